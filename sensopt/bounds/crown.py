@@ -1,0 +1,146 @@
+"""Linear bound propagation on one-parameter input sets.
+
+Every batch element b is a segment ``x_b(t) = centre_b + t * direction_b`` with t in
+[-1, 1] (a piece [a, b] of a clear-to-condition family, reparametrised). Because the
+input is one number, every linear bound is a pair (w, k) meaning ``w t + k``, and
+concretising it over t is ``k +/- |w|``.
+
+Two methods:
+
+* ``forward``: linear bounds pushed forward layer by layer (centre/radius form through
+  ``W`` and ``|W|``), the ReLUs relaxed with CROWN's triangle and adaptive lower slope.
+  Costs about four forward passes per element.
+* ``crown``: CROWN's backward propagation. Intermediate bounds of every layer are the
+  intersection of the forward bounds and, for each neuron the forward bounds leave
+  unstable, its backward (CROWN) bound; the output bound is the backward one intersected
+  with the forward one. The first block is exact (the input is affine in t), and the second
+  block's forward bounds equal CROWN's exactly, so backward passes start at block 3.
+
+Both return, for every element, an interval on the output and linear lower/upper bounds
+in t, each sound for t in [-1, 1] (before the floating-point margin, which the caller adds).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from .compiled import CompiledNetwork
+from .relu import ReluRelaxation
+
+METHODS = ("crown", "forward")
+
+
+@dataclass
+class BatchBounds:
+    lo: torch.Tensor  # (B,)
+    hi: torch.Tensor  # (B,)
+    lo_w: torch.Tensor  # lower linear bound lo_w t + lo_k
+    lo_k: torch.Tensor
+    hi_w: torch.Tensor
+    hi_k: torch.Tensor
+    stats: dict = field(default_factory=dict)
+
+
+def _flat(x):
+    return x.reshape(x.shape[0], -1)
+
+
+class _Engine:
+    def __init__(self, net: CompiledNetwork, centre, direction, max_elems: int):
+        self.net = net
+        self.max_elems = max_elems
+        first = net.blocks[0]
+        # exact first block: z1(t) = K1 + t W1
+        self.K1 = _flat(first.apply(centre))
+        self.W1 = _flat(first.apply_linear(direction))
+        self.relax: list[ReluRelaxation] = []
+
+    def backward_bounds(self, k: int, rows: torch.Tensor, units: torch.Tensor, sign: torch.Tensor):
+        """Upper bounds (w, k) in t of sign * z_k[unit] for batch rows, by CROWN."""
+        net = self.net
+        block = net.blocks[k]
+        widest = max(b.size for b in net.blocks[: k + 1])
+        chunk = max(1, self.max_elems // max(widest, 1))
+        out_w = torch.empty(rows.shape[0], dtype=net.dtype, device=net.device)
+        out_k = torch.empty_like(out_w)
+        for start in range(0, rows.shape[0], chunk):
+            sl = slice(start, start + chunk)
+            r, j, sg = rows[sl], units[sl], sign[sl]
+            lam = torch.zeros(r.shape[0], block.size, dtype=net.dtype, device=net.device)
+            lam[torch.arange(r.shape[0], device=net.device), j] = sg
+            lam, const = block.backward(lam.reshape((r.shape[0],) + block.out_shape))
+            for i in range(k - 1, -1, -1):
+                lam, c = self.relax[i].backward(_flat(lam), r)
+                const = const + c
+                if i == 0:
+                    out_k[sl] = const + (lam * self.K1[r]).sum(dim=1)
+                    out_w[sl] = (lam * self.W1[r]).sum(dim=1)
+                else:
+                    prev = net.blocks[i]
+                    lam, c = prev.backward(lam.reshape((r.shape[0],) + prev.out_shape))
+                    const = const + c
+        return out_w, out_k
+
+
+def propagate(net: CompiledNetwork, centre: torch.Tensor, direction: torch.Tensor,
+              method: str = "crown", max_elems: int = 1 << 22) -> BatchBounds:
+    """Bound the output of ``net`` on segments centre + t*direction, t in [-1, 1]."""
+    if method not in METHODS:
+        raise ValueError(f"unknown bound method {method!r}; choose one of {', '.join(METHODS)}")
+    eng = _Engine(net, centre, direction, max_elems)
+    B = centre.shape[0]
+    K = net.depth
+    stats = {"unstable": [], "backward_rows": []}
+    lo_w = up_w = eng.W1
+    lo_k = up_k = eng.K1
+    l = lo_k - lo_w.abs()
+    u = up_k + up_w.abs()
+    if K == 1:  # affine network: exact
+        w, k = lo_w[:, 0], lo_k[:, 0]
+        return BatchBounds(k - w.abs(), k + w.abs(), w, k, w, k, stats)
+    for idx in range(1, K):
+        relax = ReluRelaxation.from_bounds(l, u)
+        eng.relax.append(relax)
+        stats["unstable"].append(int(relax.unstable.sum()))
+        lo_w, lo_k, up_w, up_k = relax.forward_forms(lo_w, lo_k, up_w, up_k)
+        block = net.blocks[idx]
+        shape = (B,) + block.in_shape
+        mw, mk = (up_w + lo_w) / 2, (up_k + lo_k) / 2
+        rw, rk = (up_w - lo_w) / 2, (up_k - lo_k) / 2
+        cw = _flat(block.apply_linear(mw.reshape(shape)))
+        ck = _flat(block.apply(mk.reshape(shape)))
+        aw = _flat(block.apply_abs(rw.reshape(shape)))
+        ak = _flat(block.apply_abs(rk.reshape(shape)))
+        lo_w, lo_k, up_w, up_k = cw - aw, ck - ak, cw + aw, ck + ak
+        l = lo_k - lo_w.abs()
+        u = up_k + up_w.abs()
+        last = idx == K - 1
+        if method == "crown" and (idx >= 2 or last):
+            if last:
+                rows = torch.arange(B, device=net.device)
+                units = torch.zeros(B, dtype=torch.long, device=net.device)
+            else:
+                rows, units = torch.nonzero((l < 0) & (u > 0), as_tuple=True)
+            n = rows.shape[0]
+            stats["backward_rows"].append(2 * n)
+            if n:
+                rr = torch.cat([rows, rows])
+                uu = torch.cat([units, units])
+                sg = torch.cat([torch.ones(n, dtype=net.dtype, device=net.device),
+                                -torch.ones(n, dtype=net.dtype, device=net.device)])
+                bw, bk = eng.backward_bounds(idx, rr, uu, sg)
+                ub = bk[:n] + bw[:n].abs()
+                lb = -(bk[n:] + bw[n:].abs())
+                if last:
+                    # the backward linear bounds are the ones reported; intervals intersect
+                    hi = torch.minimum(u[:, 0], ub)
+                    lo = torch.maximum(l[:, 0], lb)
+                    return BatchBounds(lo, torch.maximum(hi, lo), -bw[n:], -bk[n:],
+                                       bw[:n], bk[:n], stats)
+                u[rows, units] = torch.minimum(u[rows, units], ub)
+                l[rows, units] = torch.maximum(l[rows, units], lb)
+                u = torch.maximum(u, l)  # rounding can cross them by an ulp
+        elif last:
+            return BatchBounds(l[:, 0], u[:, 0], lo_w[:, 0], lo_k[:, 0], up_w[:, 0], up_k[:, 0], stats)
+    raise AssertionError("unreachable: the loop returns at the last block")

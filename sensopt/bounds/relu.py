@@ -1,0 +1,62 @@
+"""The bounded ReLU: CROWN's linear relaxation from pre-activation bounds [l, u].
+
+For a neuron with l < 0 < u (unstable) the relaxation is
+
+    upper:  relu(z) <= u/(u-l) * (z - l)          (the chord)
+    lower:  relu(z) >= alpha * z,  alpha = 1 if u > -l else 0   (CROWN's adaptive slope)
+
+Stable neurons are exact: slope 1 (l >= 0) or 0 (u <= 0), intercept 0. The relaxation
+holds for every z in [l, u]; the engine guarantees that the pre-activation stays there.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class ReluRelaxation:
+    """Per-neuron relaxation, each tensor shaped (B, n) like the pre-activation bounds."""
+
+    upper_slope: torch.Tensor
+    upper_icpt: torch.Tensor
+    lower_slope: torch.Tensor
+    unstable: torch.Tensor  # bool
+
+    @staticmethod
+    def from_bounds(l: torch.Tensor, u: torch.Tensor) -> "ReluRelaxation":
+        active = l >= 0
+        unstable = (l < 0) & (u > 0)
+        width = torch.where(unstable, u - l, torch.ones_like(u))
+        chord = torch.where(unstable, u / width, active.to(u.dtype))
+        upper_icpt = torch.where(unstable, -chord * l, torch.zeros_like(u))
+        lower = torch.where(unstable, (u > -l).to(u.dtype), active.to(u.dtype))
+        return ReluRelaxation(chord, upper_icpt, lower, unstable)
+
+    def forward_forms(self, lo_w, lo_k, up_w, up_k):
+        """Relax forward linear forms: z in [lo_w t + lo_k, up_w t + up_k] for t in [-1, 1].
+
+        Returns the forms bounding relu(z). Slopes are nonnegative, so the upper form
+        comes from the upper input form and the lower from the lower one.
+        """
+        return (
+            self.lower_slope * lo_w,
+            self.lower_slope * lo_k,
+            self.upper_slope * up_w,
+            self.upper_slope * up_k + self.upper_icpt,
+        )
+
+    def backward(self, lam: torch.Tensor, rows: torch.Tensor):
+        """Coefficients lam (R, n) on relu(z) -> coefficients on z and a constant (R,).
+
+        The upper relaxation is taken where a coefficient is positive, the lower where it
+        is negative, so the result is an upper bound of lam . relu(z). ``rows`` gives the
+        batch element of each row.
+        """
+        su = self.upper_slope[rows]
+        sl = self.lower_slope[rows]
+        pos = lam.clamp(min=0)
+        neg = lam - pos
+        const = (pos * self.upper_icpt[rows]).sum(dim=1)
+        return pos * su + neg * sl, const
