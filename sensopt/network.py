@@ -188,6 +188,10 @@ class Network:
             layers.append(layer)
         return Network(tuple(layers), self.input_shape, self.name)
 
+    def fingerprint(self) -> str:
+        """sha256 of the layer structure and all parameters (float64); see weights_sha256."""
+        return weights_sha256(self)
+
     def describe(self) -> str:
         parts = []
         for layer in self.layers:
@@ -219,3 +223,368 @@ def network_from_layers(layers: Sequence[Layer], input_shape, name: str = "") ->
             )
         out.append(layer)
     return Network(tuple(out), tuple(input_shape), name)
+
+
+# ---------------------------------------------------------------------------------------
+# Loading: checkpoint files, state dicts checked against an architecture, torch modules.
+# ---------------------------------------------------------------------------------------
+
+import hashlib  # noqa: E402
+import os  # noqa: E402
+import pickle  # noqa: E402
+import re  # noqa: E402
+from collections.abc import Mapping  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from torch import nn  # noqa: E402
+
+_WRAPPER_KEYS = ("state_dict", "model_state_dict")
+
+
+def _one_line(text: str, limit: int = 200) -> str:
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(text))
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _load_error(path: Path, exc: BaseException) -> NetworkError:
+    msg = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))
+    if isinstance(exc, pickle.UnpicklingError):
+        found = re.search(r"GLOBAL\s+(\S+)", msg)
+        if found:
+            return NetworkError(
+                f"checkpoint {path} holds a non-tensor object ({found.group(1)}); "
+                "sensopt only loads tensors (weights_only=True)"
+            )
+        found = re.search(r"Unpickler error:(.*)", msg, flags=re.DOTALL)
+        tail = found.group(1) if found else ""
+        lines = [line.strip() for line in tail.splitlines() if line.strip()]
+        detail = _one_line(lines[0]) if lines else "unpickling failed"
+        return NetworkError(
+            f"cannot read checkpoint {path}: corrupt or not a torch.save file ({detail})"
+        )
+    if isinstance(exc, EOFError):
+        return NetworkError(f"cannot read checkpoint {path}: the file is empty or truncated")
+    detail = _one_line(msg) or type(exc).__name__
+    return NetworkError(f"cannot read checkpoint {path}: {detail}")
+
+
+def load_state_dict_file(path: Union[str, os.PathLike]) -> dict[str, torch.Tensor]:
+    """Read a checkpoint's tensors onto the CPU, never unpickling code.
+
+    Accepts a plain state dict or a dict holding one under ``state_dict`` or
+    ``model_state_dict`` (the first of those keys present wins); a leading ``module.``
+    (DataParallel) is stripped from every key that has it.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise NetworkError(f"checkpoint {path} not found")
+    if not path.is_file():
+        raise NetworkError(f"checkpoint {path} is not a file")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for bad files; report them as one
+        raise _load_error(path, exc) from None
+    if not isinstance(obj, Mapping):
+        raise NetworkError(
+            f"checkpoint {path} holds a {type(obj).__name__}, not a mapping of tensors"
+        )
+    for key in _WRAPPER_KEYS:
+        if isinstance(obj.get(key), Mapping):
+            obj = obj[key]
+            break
+    out: dict[str, torch.Tensor] = {}
+    for key, value in obj.items():
+        if not isinstance(key, str):
+            raise NetworkError(f"checkpoint {path} has a non-string key {key!r}")
+        if not isinstance(value, torch.Tensor):
+            raise NetworkError(
+                f"checkpoint {path}: entry {key!r} is a {type(value).__name__}, not a tensor"
+            )
+        name = key[len("module."):] if key.startswith("module.") else key
+        if name in out:
+            raise NetworkError(
+                f"checkpoint {path}: key {name!r} appears with and without 'module.'"
+            )
+        out[name] = value
+    if not out:
+        raise NetworkError(f"checkpoint {path} holds no tensors")
+    return out
+
+
+def _checked_float64(what: str, t: torch.Tensor) -> torch.Tensor:
+    if not (t.is_floating_point()):
+        raise NetworkError(f"{what} has dtype {t.dtype}, expected a floating-point tensor")
+    t = t.detach().to(device="cpu", dtype=torch.float64).clone()
+    bad = (~torch.isfinite(t)).sum().item()
+    if bad:
+        raise NetworkError(f"{what} holds {bad} NaN/inf value(s) of {t.numel()}")
+    return t
+
+
+def _shape_str(shape) -> str:
+    return "(" + ", ".join(str(int(d)) for d in shape) + ")"
+
+
+def from_state_dict(state_dict: Mapping[str, torch.Tensor], arch, name: str = "") -> Network:
+    """Check ``state_dict`` against ``arch`` (StudentArch, preset, string or .toml path).
+
+    Every expected key must be present, no other key may be, every shape must match and
+    every value must be finite; tensors are copied to float64 on the CPU.
+    """
+    from .architecture import parse_arch
+
+    arch = parse_arch(arch)
+    layout = arch.state_dict_layout()
+    if not isinstance(state_dict, Mapping):
+        raise NetworkError(f"a state dict is a mapping of tensors, got {type(state_dict).__name__}")
+    missing = [k for k in layout if k not in state_dict]
+    unexpected = [str(k) for k in state_dict if k not in layout]
+    if missing or unexpected:
+        parts = []
+        if missing:
+            parts.append("missing " + ", ".join(missing))
+        if unexpected:
+            parts.append("unexpected " + ", ".join(unexpected))
+        raise NetworkError(f"state dict does not match {arch.spec()}: " + "; ".join(parts))
+    wrong = []
+    for key, expected in layout.items():
+        value = state_dict[key]
+        if not isinstance(value, torch.Tensor):
+            raise NetworkError(f"tensor {key} is a {type(value).__name__}, not a tensor")
+        if tuple(value.shape) != tuple(expected):
+            wrong.append((key, expected, tuple(value.shape)))
+    if wrong:
+        key, expected, found = wrong[0]
+        more = f" (and {len(wrong) - 1} more mismatched tensors)" if len(wrong) > 1 else ""
+        raise NetworkError(
+            f"tensor {key}: expected shape {_shape_str(expected)}, found {_shape_str(found)}"
+            f" for {arch.spec()}{more}"
+        )
+    tensors = {key: _checked_float64(f"tensor {key}", state_dict[key]) for key in layout}
+    return arch._assemble(tensors, name)
+
+
+def load_network(path: Union[str, os.PathLike], arch) -> Network:
+    """Load a checkpoint file and build it with ``arch``; the name is the file's stem."""
+    path = Path(path)
+    state_dict = load_state_dict_file(path)
+    try:
+        return from_state_dict(state_dict, arch, name=path.stem)
+    except NetworkError as exc:
+        raise NetworkError(f"{path.name}: {exc}") from None
+
+
+# -- torch modules --------------------------------------------------------------------------
+
+
+def _plain(module: nn.Module, base: type) -> bool:
+    """``module`` is a ``base`` whose evaluation has not been overridden by a subclass."""
+    if not isinstance(module, base):
+        return False
+    cls = type(module)
+    if cls.forward is not base.forward:
+        return False
+    if base is nn.Conv2d and cls._conv_forward is not nn.Conv2d._conv_forward:
+        return False
+    return True
+
+
+# Identity at eval time; dropped.
+_DROPPED_PLAIN = (
+    nn.Identity,
+    nn.Dropout,
+    nn.Dropout1d,
+    nn.Dropout2d,
+    nn.Dropout3d,
+    nn.AlphaDropout,
+    nn.FeatureAlphaDropout,
+)
+
+
+def _tensor(what: str, t: torch.Tensor) -> torch.Tensor:
+    if isinstance(t, (nn.parameter.UninitializedParameter, nn.parameter.UninitializedBuffer)):
+        raise NetworkError(f"{what} is uninitialized (lazy module never run)")
+    return _checked_float64(what, t)
+
+
+def _conv_record(m: nn.Conv2d, where: str) -> Conv2d:
+    label = f"Conv2d at {where}"
+    if tuple(m.dilation) != (1, 1):
+        raise NetworkError(f"{label}: dilation={tuple(m.dilation)} is not supported (only 1)")
+    if m.groups != 1:
+        raise NetworkError(f"{label}: groups={m.groups} is not supported (only 1)")
+    if m.padding_mode != "zeros":
+        raise NetworkError(
+            f"{label}: padding_mode={m.padding_mode!r} is not supported (only 'zeros')"
+        )
+    kh, kw = m.kernel_size
+    if isinstance(m.padding, str):
+        if m.padding == "valid":
+            padding = (0, 0)
+        elif kh % 2 == 1 and kw % 2 == 1:  # 'same' with odd kernels pads symmetrically
+            padding = ((kh - 1) // 2, (kw - 1) // 2)
+        else:
+            raise NetworkError(f"{label}: padding='same' with an even kernel pads asymmetrically")
+    else:
+        padding = _pair(m.padding)
+    weight = _tensor(f"{label} weight", m.weight)
+    bias = (
+        _tensor(f"{label} bias", m.bias)
+        if m.bias is not None
+        else torch.zeros(weight.shape[0], dtype=torch.float64)
+    )
+    return Conv2d(weight, bias, _pair(m.stride), padding)
+
+
+def _linear_record(m: nn.Linear, where: str) -> Linear:
+    label = f"Linear at {where}"
+    weight = _tensor(f"{label} weight", m.weight)
+    bias = (
+        _tensor(f"{label} bias", m.bias)
+        if m.bias is not None
+        else torch.zeros(weight.shape[0], dtype=torch.float64)
+    )
+    return Linear(weight, bias)
+
+
+def _pool_record(m: nn.AvgPool2d, where: str) -> AvgPool2d:
+    label = f"AvgPool2d at {where}"
+    if m.ceil_mode:
+        raise NetworkError(f"{label}: ceil_mode=True is not supported")
+    if not m.count_include_pad:
+        raise NetworkError(f"{label}: count_include_pad=False is not supported")
+    if m.divisor_override is not None:
+        raise NetworkError(f"{label}: divisor_override={m.divisor_override} is not supported")
+    kernel = _pair(m.kernel_size)
+    stride = _pair(m.stride) if m.stride is not None else kernel
+    return AvgPool2d(kernel, stride, _pair(m.padding))
+
+
+def _fold_batchnorm(prev, m, kind: str, where: str):
+    label = f"{kind} at {where}"
+    target = Conv2d if kind == "BatchNorm2d" else Linear
+    if not isinstance(prev, target):
+        after = "nothing" if prev is None else type(prev).__name__
+        raise NetworkError(
+            f"{label} has no preceding {target.__name__} to fold into (it follows {after})"
+        )
+    if m.running_mean is None or m.running_var is None:
+        raise NetworkError(f"{label} has no running statistics (track_running_stats=False)")
+    n = prev.weight.shape[0]
+    if m.num_features != n:
+        raise NetworkError(f"{label} has {m.num_features} features, the layer before has {n}")
+    mean = _tensor(f"{label} running_mean", m.running_mean)
+    var = _tensor(f"{label} running_var", m.running_var)
+    if m.affine:
+        gamma = _tensor(f"{label} weight", m.weight)
+        beta = _tensor(f"{label} bias", m.bias)
+    else:
+        gamma = torch.ones(n, dtype=torch.float64)
+        beta = torch.zeros(n, dtype=torch.float64)
+    scale = gamma / torch.sqrt(var + float(m.eps))
+    if not torch.isfinite(scale).all():
+        raise NetworkError(f"{label}: running_var + eps is not positive")
+    shape = (n,) + (1,) * (prev.weight.dim() - 1)
+    weight = prev.weight * scale.reshape(shape)
+    bias = (prev.bias - mean) * scale + beta
+    if isinstance(prev, Conv2d):
+        return Conv2d(weight, bias, prev.stride, prev.padding)
+    return Linear(weight, bias)
+
+
+def _walk(module: nn.Module, where: str, out: list) -> None:
+    if getattr(module, "_forward_hooks", None) or getattr(module, "_forward_pre_hooks", None):
+        # e.g. the old-style weight_norm recomputes the weight in a pre-hook
+        raise NetworkError(
+            f"{type(module).__name__} at {where or '<root>'} has forward hooks, "
+            "which a converted network would not run"
+        )
+    if _plain(module, nn.Sequential):
+        for child_name, child in module.named_children():
+            _walk(child, f"{where}.{child_name}" if where else child_name, out)
+        return
+    at = where or "<root>"
+    if _plain(module, nn.Conv2d):
+        out.append(_conv_record(module, at))
+    elif _plain(module, nn.Linear):
+        out.append(_linear_record(module, at))
+    elif _plain(module, nn.ReLU):
+        out.append(ReLU())
+    elif _plain(module, nn.Flatten):
+        if module.start_dim != 1 or module.end_dim != -1:
+            raise NetworkError(
+                f"Flatten at {at}: start_dim={module.start_dim}, end_dim={module.end_dim} "
+                "is not supported (only 1, -1)"
+            )
+        out.append(Flatten())
+    elif _plain(module, nn.AvgPool2d):
+        out.append(_pool_record(module, at))
+    elif any(_plain(module, base) for base in _DROPPED_PLAIN):
+        return
+    elif _plain(module, nn.BatchNorm2d) or _plain(module, nn.BatchNorm1d):
+        kind = "BatchNorm2d" if isinstance(module, nn.BatchNorm2d) else "BatchNorm1d"
+        prev = out.pop() if out else None
+        out.append(_fold_batchnorm(prev, module, kind, at))
+    else:
+        raise NetworkError(f"unsupported layer {type(module).__name__} at {at}")
+
+
+def from_module(module: nn.Module, input_shape, name: str = "") -> Network:
+    """Convert a (possibly nested) ``nn.Sequential`` to a float64 Network, in eval semantics.
+
+    Accepted: Conv2d (dilation 1, groups 1, zero padding), Linear, ReLU, Flatten (from
+    dim 1), AvgPool2d (count_include_pad=True, ceil_mode=False), Identity and Dropout
+    (dropped), BatchNorm2d / BatchNorm1d (folded into the Conv2d / Linear right before
+    them, with their running statistics). The module itself is not modified.
+    """
+    if not isinstance(module, nn.Module):
+        raise NetworkError(f"from_module needs a torch.nn.Module, got {type(module).__name__}")
+    layers: list = []
+    with torch.no_grad():
+        _walk(module, "", layers)
+    if not layers:
+        raise NetworkError("the module has no layers left after dropping Identity/Dropout")
+    try:
+        return Network(tuple(layers), tuple(input_shape), name)
+    except NetworkError as exc:
+        raise NetworkError(f"module does not fit input {tuple(input_shape)}: {exc}") from None
+
+
+# -- provenance -----------------------------------------------------------------------------
+
+
+def _layer_signature(layer) -> str:
+    if isinstance(layer, Conv2d):
+        o, i, kh, kw = layer.weight.shape
+        return (
+            f"Conv2d(out={o},in={i},k={kh}x{kw},"
+            f"stride={tuple(layer.stride)},padding={tuple(layer.padding)})"
+        )
+    if isinstance(layer, Linear):
+        return f"Linear(out={layer.weight.shape[0]},in={layer.weight.shape[1]})"
+    if isinstance(layer, AvgPool2d):
+        return (
+            f"AvgPool2d(k={tuple(layer.kernel)},"
+            f"stride={tuple(layer.stride)},padding={tuple(layer.padding)})"
+        )
+    return type(layer).__name__
+
+
+def weights_sha256(network: Network) -> str:
+    """Hex sha256 over the input shape, each layer's structure and its parameters.
+
+    Parameters enter in layer order (weight, then bias) as little-endian float64 bytes,
+    so the digest does not depend on device or storage dtype, only on the values. The
+    network's name is not part of it.
+    """
+    h = hashlib.sha256()
+    h.update(b"sensopt-network-v1\n")
+    h.update(f"input={tuple(network.input_shape)}\n".encode())
+    for layer in network.layers:
+        h.update(_layer_signature(layer).encode() + b"\n")
+        for t in (getattr(layer, "weight", None), getattr(layer, "bias", None)):
+            if t is not None:
+                arr = t.detach().to(device="cpu", dtype=torch.float64).contiguous().numpy()
+                h.update(arr.astype("<f8", copy=False).tobytes())
+    return h.hexdigest()
