@@ -1,0 +1,121 @@
+"""One case (network x condition) through the whole chain, and a study of cases.
+
+family -> per-pose bounds -> criterion (certified) -> witness search and replay
+(exhibited) -> verdict, for the circle, square and triangle profile classes.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .bounds import PiecewiseBounds, PreparedNetwork, bound_family
+from .criterion import PROFILE_CLASSES, certified
+from .family import Family
+from .network import Network
+from .verdict import decide
+from .witness import replay, search
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """Certified and exhibited extremes of the road-averaged deviation over one class."""
+
+    profile_class: str
+    cert_lo: float
+    cert_hi: float
+    exh_lo: float
+    exh_hi: float
+    witness_lo: np.ndarray  # (P,) the profile that exhibits exh_lo
+    witness_hi: np.ndarray
+    verdict: str
+    exact: bool = False
+
+    @property
+    def gap(self) -> float:
+        """Largest distance between what is proved and what is shown, either side."""
+        return max(self.cert_hi - self.exh_hi, self.exh_lo - self.cert_lo)
+
+    def worst(self, which: str = "cert") -> float:
+        """The signed extreme of larger magnitude (``cert`` or ``exh``)."""
+        lo, hi = getattr(self, which + "_lo"), getattr(self, which + "_hi")
+        return hi if abs(hi) >= abs(lo) else lo
+
+    def s_star(self) -> float | None:
+        """The common strength of the worst exhibited side (square only)."""
+        if self.profile_class != "square":
+            return None
+        w = self.witness_hi if abs(self.exh_hi) >= abs(self.exh_lo) else self.witness_lo
+        return float(w[0])
+
+
+@dataclass(frozen=True)
+class CaseResult:
+    model: str
+    condition: str
+    tol: float
+    vacuous: bool
+    outcomes: dict  # profile class -> Outcome
+    bounds: PiecewiseBounds
+    timings: dict = field(default_factory=dict)
+    evaluations: int = 0
+
+    @property
+    def verdict(self) -> str:
+        """The case verdict is the seed paper's criterion: a free strength per pose."""
+        return self.outcomes["triangle"].verdict
+
+
+def certify_case(network: Network, family: Family, tol: float, pieces=16,
+                 method: str = "crown", prepared: PreparedNetwork | None = None,
+                 progress: bool = False, batch: int = 512) -> CaseResult:
+    prep = prepared or PreparedNetwork.of(network)
+    t0 = time.perf_counter()
+    pb = bound_family(network, family, pieces, method, batch=batch, progress=progress,
+                      prepared=prep)
+    t1 = time.perf_counter()
+    edges = np.concatenate([pb.a[0], pb.b[0, -1:]])
+    calls = [0]
+
+    def fast(x):  # search on the simplified network (equal to the original within its error)
+        calls[0] += x.shape[0]
+        return prep.compiled.forward(x.to(prep.compiled.device))
+
+    found = search(fast, family, pb.f0, edges)
+    P = family.P
+    ones = np.ones(P)
+    # candidate witnesses per class and side; a smaller class's witness belongs to every
+    # larger class, so the exhibited values are ordered circle <= square <= triangle
+    candidates = {
+        "circle": ([ones], [ones]),
+        "square": ([np.full(P, found.common_lo), ones], [np.full(P, found.common_hi), ones]),
+    }
+    candidates["triangle"] = ([found.free_lo] + candidates["square"][0],
+                              [found.free_hi] + candidates["square"][1])
+    replays: dict = {}
+
+    def replayed(w):
+        key = w.tobytes()
+        if key not in replays:
+            replays[key] = replay(network, family, w, pb.f0)
+        return replays[key]
+
+    outcomes = {}
+    for cls in PROFILE_CLASSES:
+        cert = certified(cls, pb)
+        lows = [replayed(w) for w in candidates[cls][0]]
+        highs = [replayed(w) for w in candidates[cls][1]]
+        r_lo = min(lows, key=lambda r: r.mean)
+        r_hi = max(highs, key=lambda r: r.mean)
+        outcomes[cls] = Outcome(cls, cert.lo, cert.hi, r_lo.mean, r_hi.mean, r_lo.profile,
+                                r_hi.profile, decide(cert.lo, cert.hi, r_lo.mean, r_hi.mean, tol),
+                                cert.exact)
+    t2 = time.perf_counter()
+    return CaseResult(
+        model=network.name, condition=family.condition, tol=tol, vacuous=family.vacuous,
+        outcomes=outcomes, bounds=pb,
+        timings={"bounds_s": t1 - t0, "witness_s": t2 - t1},
+        evaluations=calls[0],
+    )
+
