@@ -5,17 +5,23 @@ family -> per-pose bounds -> criterion (certified) -> witness search and replay
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
+import torch
 
 from .bounds import PiecewiseBounds, PreparedNetwork, bound_family
 from .criterion import PROFILE_CLASSES, certified
-from .family import Family
+from .family import Family, FamilyError, make_family
 from .network import Network
+from .provenance import provenance
+from .tolerance import ToleranceInputs, linear_tolerance
 from .verdict import decide
-from .witness import replay, search
+from .witness import SearchResult, replay, search
 
 
 @dataclass(frozen=True)
@@ -82,8 +88,12 @@ def certify_case(network: Network, family: Family, tol: float, pieces=16,
         calls[0] += x.shape[0]
         return prep.compiled.forward(x.to(prep.compiled.device))
 
-    found = search(fast, family, pb.f0, edges)
     P = family.P
+    if family.vacuous:  # every profile gives the clear frames: nothing to search
+        zeros = np.zeros(P)
+        found = SearchResult(zeros, zeros, 0.0, 0.0)
+    else:
+        found = search(fast, family, pb.f0, edges)
     ones = np.ones(P)
     # candidate witnesses per class and side; a smaller class's witness belongs to every
     # larger class, so the exhibited values are ordered circle <= square <= triangle
@@ -119,3 +129,82 @@ def certify_case(network: Network, family: Family, tol: float, pieces=16,
         evaluations=calls[0],
     )
 
+
+
+def _case_key(parameters: dict, inputs: dict, condition: str) -> str:
+    blob = json.dumps({"parameters": parameters, "inputs": inputs, "condition": condition},
+                      sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None = None,
+                  conditions=None, pieces: int = 16, stride: int = 1, method: str = "crown",
+                  device: str = "cpu", batch: int = 512, progress: bool = False,
+                  inputs: dict | None = None, checkpoint=None, include_clear: bool = True,
+                  log=None) -> dict:
+    """Certify every condition of a capture set; returns the JSON-ready study record.
+
+    With ``checkpoint`` (a folder), every finished case is saved there at once and a rerun
+    with the same inputs and parameters takes it from there instead of recomputing it.
+    """
+    from .report import case_to_dict, write_json
+
+    tol_inputs = tol_inputs or ToleranceInputs()
+    tol = linear_tolerance(tol_inputs)
+    if tuple(captures.frame_shape) != tuple(network.input_shape):
+        raise FamilyError(
+            f"captures have frames of shape {tuple(captures.frame_shape)} but the network takes "
+            f"{tuple(network.input_shape)}"
+        )
+    names = list(captures.condition_names) if conditions is None else list(conditions)
+    if include_clear and conditions is None:
+        names = ["clear"] + names
+    wanted = [n for n in names if n != "clear"]
+    caps = captures.select(stride=stride, conditions=wanted or None)
+    dev = torch.device(device)
+    net = network.to(device=dev)
+    prep = PreparedNetwork.of(net)
+    parameters = {
+        "pieces": int(pieces), "stride": int(stride), "method": method, "dtype": "float64",
+        "tolerance_inputs": tol_inputs.as_dict(), "tol": tol, "tolerance_model": "linear kinematic bicycle",
+        "simplify_threshold": 1e-30, "margin": prep.margin,
+        "witness_search": {"per_piece": 4, "rounds": 3, "points": 9},
+        "conditions": names, "poses": caps.P,
+    }
+    inputs = dict(inputs or {})
+    inputs.setdefault("network", {"fingerprint": network.fingerprint(), "name": network.name})
+    inputs.setdefault("captures", {"sha256": captures.sha256, "source": captures.source})
+    ckpt = Path(checkpoint) if checkpoint else None
+    if ckpt:
+        ckpt.mkdir(parents=True, exist_ok=True)
+    cases = []
+    for name in names:
+        part = ckpt / f"{_case_key(parameters, inputs, name)}-{name}.json" if ckpt else None
+        if part is not None and part.exists():
+            cases.append(json.loads(part.read_text()))
+            if log:
+                log(f"{name}: resumed from {part}")
+            continue
+        clear, cond = (caps.clear, caps.clear) if name == "clear" else caps.segment(name)
+        family = make_family(clear, cond, name, device=dev)
+        case = certify_case(net, family, tol, pieces, method, prepared=prep, progress=progress,
+                            batch=batch)
+        d = case_to_dict(case)
+        cases.append(d)
+        if part is not None:
+            write_json(part, d)
+        if log:
+            log(f"{name}: {d['verdict']} in {d['timings']['bounds_s'] + d['timings']['witness_s']:.1f} s")
+    return {
+        "what": "sensopt certificate: certified and exhibited road-averaged steering deviation",
+        "notes": _notes(),
+        "provenance": provenance(inputs, parameters),
+        "tol": tol,
+        "cases": cases,
+    }
+
+
+def _notes() -> dict:
+    from .report import NOTES
+
+    return dict(NOTES)

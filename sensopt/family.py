@@ -55,8 +55,8 @@ class Family:
 
 
 def make_family(clear, cond, condition: str = "cond", device=None) -> Family:
-    clear_t = torch.as_tensor(np.asarray(clear, dtype=np.float64), device=device)
-    cond_t = torch.as_tensor(np.asarray(cond, dtype=np.float64), device=device)
+    clear_t = torch.tensor(np.asarray(clear, dtype=np.float64), device=device)
+    cond_t = torch.tensor(np.asarray(cond, dtype=np.float64), device=device)
     if clear_t.dim() != 4 or clear_t.shape != cond_t.shape:
         raise FamilyError(
             f"clear {tuple(clear_t.shape)} and {condition} {tuple(cond_t.shape)} must both be (P,C,H,W)"

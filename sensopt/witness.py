@@ -66,7 +66,6 @@ class SearchResult:
     free_lo: np.ndarray  # (P,)
     common_hi: float
     common_lo: float
-    evaluations: int
 
 
 def search(forward, family: Family, f0: np.ndarray, edges: np.ndarray,
@@ -77,7 +76,6 @@ def search(forward, family: Family, f0: np.ndarray, edges: np.ndarray,
         [np.linspace(edges[i], edges[i + 1], per_piece + 1) for i in range(n)]))
     P = family.P
     D = evaluate(forward, family, np.tile(grid, (P, 1))) - f0[:, None]
-    evals = D.size
     h = float(np.diff(grid).max())
 
     def per_pose(s):
@@ -92,5 +90,4 @@ def search(forward, family: Family, f0: np.ndarray, edges: np.ndarray,
         out["free_" + name] = _zoom(per_pose, free0, h, rounds, points, sign)
         common0 = np.array([grid[(sign * D.mean(axis=0)).argmax()]])
         out["common_" + name] = float(_zoom(road, common0, h, rounds, points, sign)[0])
-    evals += 2 * rounds * points * P * 2 + 4 * P
-    return SearchResult(out["free_hi"], out["free_lo"], out["common_hi"], out["common_lo"], evals)
+    return SearchResult(out["free_hi"], out["free_lo"], out["common_hi"], out["common_lo"])

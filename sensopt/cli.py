@@ -1,0 +1,233 @@
+"""The ``sensopt`` command line: certify, bounds, demo."""
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+
+
+def _tolerance_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("tolerance inputs (defaults: the seed paper's Tesla Model 3 at 20 mph)")
+    g.add_argument("--wheelbase", type=float, default=3.005, help="m (default 3.005)")
+    g.add_argument("--vehicle-width", type=float, default=2.164, help="m, mirrors included (default 2.164)")
+    g.add_argument("--lane-width", type=float, default=3.5, help="m (default 3.5)")
+    g.add_argument("--speed", type=float, default=8.9408, help="m/s (default 8.9408 = 20 mph)")
+    g.add_argument("--t-cl", type=float, default=1.85, help="closed-loop reaction horizon, s (default 1.85)")
+    g.add_argument("--delta-max-deg", type=float, default=70.0, help="steering limit, deg (default 70)")
+
+
+def _bound_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--pieces", type=int, default=16, help="equal pieces of s in [0,1] per pose (default 16)")
+    p.add_argument("--method", choices=["crown", "forward"], default="crown",
+                   help="crown: backward bounds (tight); forward: cheaper forward-only bounds")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
+    p.add_argument("--batch", type=int, default=512, help="(pose, piece) pairs bounded together")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
+
+
+def _input_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, help="a state dict (.pth/.pt), read with weights_only=True")
+    p.add_argument("--arch", required=True,
+                   help="architecture: a preset (s_clear_84x28, s_mixed_84x28, ...), "
+                        "'student:c=8,16,16;fc=32[;k=5,5,3;s=2,2,2;in=3x28x84]' or a .toml file")
+    p.add_argument("--captures", required=True, help="an .npz or a folder of PNGs (see README)")
+    p.add_argument("--preprocess", help="a preprocess .toml for PNG folders (crop_rows, crop_cols, size)")
+    p.add_argument("--conditions", help="comma-separated condition names (default: all, plus the vacuous clear row)")
+    p.add_argument("--stride", type=int, default=1, help="use every stride-th pose (default 1)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sensopt",
+        description="Prove, or refute with a witness, that a steering network keeps its lane "
+                    "under a clear-to-condition disturbance family.")
+    parser.add_argument("--version", action="version", version=f"sensopt {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("certify", help="certified and exhibited road-averaged bias per condition")
+    _input_args(c)
+    _bound_args(c)
+    _tolerance_args(c)
+    c.add_argument("--out", help="write the result JSON here (finished cases are kept in OUT.parts/ "
+                                 "so an interrupted run resumes)")
+
+    b = sub.add_parser("bounds", help="write per-pose, per-piece bounds to an .npz")
+    _input_args(b)
+    _bound_args(b)
+    b.add_argument("--out", required=True, help="the .npz to write")
+
+    d = sub.add_parser("demo", help="build (or reuse) the default study and print its table")
+    d.add_argument("--study", default="synthetic", help="a study name from studies/ or a .toml path")
+    d.add_argument("--out", default="results/demo.json", help="result JSON (default results/demo.json)")
+    d.add_argument("--device", default="cpu")
+    d.add_argument("--quiet", action="store_true")
+    return parser
+
+
+def _device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: no CUDA device is available here")
+    return name
+
+
+def _tolerance(args):
+    from .tolerance import ToleranceInputs
+
+    return ToleranceInputs(args.wheelbase, args.vehicle_width, args.lane_width, args.speed,
+                           args.t_cl, args.delta_max_deg)
+
+
+def _load_inputs(args):
+    from .architecture import parse_arch
+    from .captures import Preprocess, read_captures
+    from .network import load_network
+    from .provenance import file_sha256
+
+    arch = parse_arch(args.arch)
+    network = load_network(args.model, arch)
+    pre = Preprocess.from_toml(args.preprocess) if args.preprocess else None
+    captures = read_captures(args.captures, preprocess=pre)
+    inputs = {
+        "model": {"path": str(args.model), "sha256": file_sha256(args.model),
+                  "fingerprint": network.fingerprint(), "arch": arch.spec()},
+        "captures": {"path": str(args.captures), "sha256": captures.sha256,
+                     "preprocess": None if pre is None else repr(pre)},
+    }
+    if args.preprocess:
+        inputs["preprocess"] = {"path": str(args.preprocess), "sha256": file_sha256(args.preprocess)}
+    conditions = [c.strip() for c in args.conditions.split(",") if c.strip()] if args.conditions else None
+    if args.stride < 1:
+        raise ValueError(f"--stride must be at least 1, got {args.stride}")
+    return network, captures, inputs, conditions
+
+
+def _log(args):
+    if args.quiet:
+        return None
+    return lambda msg: print(msg, file=sys.stderr)
+
+
+def _run_certify(network, captures, inputs, conditions, tol_inputs, args, pieces, stride,
+                 method, out: Path | None):
+    from .certify import certify_study
+    from .report import format_table, write_json
+
+    parts = out.with_name(out.name + ".parts") if out else None
+    payload = certify_study(
+        network, captures, tol_inputs, conditions=conditions, pieces=pieces, stride=stride,
+        method=method, device=_device(args.device), batch=getattr(args, "batch", 512),
+        progress=not args.quiet and sys.stderr.isatty(), inputs=inputs, checkpoint=parts,
+        log=_log(args),
+    )
+    print(format_table(payload["cases"]))
+    if out:
+        write_json(out, payload)
+        if parts and parts.exists():
+            shutil.rmtree(parts)
+        print(f"wrote {out}")
+    return payload
+
+
+def cmd_certify(args) -> int:
+    network, captures, inputs, conditions = _load_inputs(args)
+    _run_certify(network, captures, inputs, conditions, _tolerance(args), args, args.pieces,
+                 args.stride, args.method, Path(args.out) if args.out else None)
+    return 0
+
+
+def cmd_bounds(args) -> int:
+    import json
+
+    from .bounds import bound_family
+    from .bounds.piecewise import PreparedNetwork
+    from .family import make_family
+    from .provenance import provenance
+
+    network, captures, inputs, conditions = _load_inputs(args)
+    caps = captures.select(stride=args.stride, conditions=conditions)
+    dev = _device(args.device)
+    net = network.to(device=dev)
+    prep = PreparedNetwork.of(net)
+    arrays = {}
+    for name in caps.condition_names:
+        family = make_family(*caps.segment(name), name, device=dev)
+        t0 = time.perf_counter()
+        pb = bound_family(net, family, args.pieces, args.method, batch=args.batch,
+                          progress=not args.quiet and sys.stderr.isatty(), prepared=prep)
+        for k, v in pb.to_arrays().items():
+            arrays[f"{name}/{k}"] = v
+        if not args.quiet:
+            print(f"{name}: {caps.P} poses x {args.pieces} pieces in {time.perf_counter() - t0:.2f} s",
+                  file=sys.stderr)
+    params = {"pieces": args.pieces, "stride": args.stride, "method": args.method,
+              "margin": prep.margin, "dtype": "float64", "conditions": list(caps.condition_names),
+              "layout": "per condition: a, b (piece ends), lo, hi (bounds on f), lin_lo, lin_hi "
+                        "(slope, intercept in s), f0, f1, dev_lo, dev_hi (bounds on D = f - f0)"}
+    arrays["provenance_json"] = np.array(json.dumps(provenance(inputs, params)))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(out)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .provenance import file_sha256
+    from .study import build_study, load_study
+    from .tolerance import ToleranceInputs
+
+    config = load_study(args.study)
+    built = build_study(config, log=_log(args) or (lambda m: None))
+    network, captures = built.network(), built.captures()
+    inputs = {
+        "study": {"name": config.name, "config": str(config.path),
+                  "config_sha256": file_sha256(config.path), "digest": config.spec.digest()},
+        "model": {"path": str(built.model_path), "sha256": built.manifest["student_sha256"],
+                  "fingerprint": network.fingerprint(), "arch": built.arch},
+        "captures": {"path": str(built.captures_path), "sha256": captures.sha256},
+    }
+    cert = config.certify
+    args.batch = 512
+    print(f"study {config.name}: {captures.P} poses, student {built.arch} "
+          f"(synthetic stand-in for the built-in world; see README)")
+    _run_certify(network, captures, inputs, None, ToleranceInputs(), args,
+                 int(cert.get("pieces", 16)), int(cert.get("stride", 1)),
+                 cert.get("method", "crown"), Path(args.out) if args.out else None)
+    return 0
+
+
+def main(argv=None) -> int:
+    from .captures import CapturesError
+    from .family import FamilyError
+    from .network import NetworkError
+    from .study import StudyError
+    from .tolerance import ToleranceError
+
+    args = build_parser().parse_args(argv)
+    handlers = {"certify": cmd_certify, "bounds": cmd_bounds, "demo": cmd_demo}
+    try:
+        return handlers[args.command](args)
+    except (CapturesError, NetworkError, ToleranceError, FamilyError, StudyError, ValueError,
+            FileNotFoundError) as exc:
+        print(f"sensopt: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("sensopt: interrupted; finished cases are kept and a rerun resumes from them",
+              file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

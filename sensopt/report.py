@@ -1,0 +1,144 @@
+"""Reports: case records as plain dicts (JSON), and the Table-1-style text table.
+
+Every number in a case record is in steering units (fraction of the steering limit)
+unless its key ends in ``_rel`` (divided by the tolerance).
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .certify import CaseResult
+
+NOTES = {
+    "certified": "every strength profile of the class keeps the road-averaged bias within tol (sound bound)",
+    "exhibited": "the road-averaged bias of a saved witness profile, replayed on the network in float64",
+    "gap": "certified minus exhibited, worse side: how far the proof is from what is shown",
+    "vacuous": "clear against clear: the deviation is zero by construction; the certificate is true and uninformative",
+}
+
+
+def _f(x) -> float:
+    return float(x)
+
+
+def case_to_dict(case: CaseResult) -> dict:
+    tol = case.tol
+    pb = case.bounds
+    classes = {}
+    for cls, o in case.outcomes.items():
+        d = {
+            "certified": [_f(o.cert_lo), _f(o.cert_hi)],
+            "exhibited": [_f(o.exh_lo), _f(o.exh_hi)],
+            "certified_rel": [_f(o.cert_lo / tol), _f(o.cert_hi / tol)],
+            "exhibited_rel": [_f(o.exh_lo / tol), _f(o.exh_hi / tol)],
+            "gap": _f(o.gap),
+            "gap_rel": _f(o.gap / tol),
+            "verdict": o.verdict,
+            "exact": bool(o.exact),
+            "witness_lo": [round(float(v), 12) for v in o.witness_lo],
+            "witness_hi": [round(float(v), 12) for v in o.witness_hi],
+        }
+        if cls == "square":
+            d["s_star"] = o.s_star()
+            d["s_star_lo"], d["s_star_hi"] = float(o.witness_lo[0]), float(o.witness_hi[0])
+        classes[cls] = d
+    width = pb.hi - pb.lo
+    return {
+        "model": case.model,
+        "condition": case.condition,
+        "poses": int(pb.P),
+        "vacuous": bool(case.vacuous),
+        "verdict": case.verdict,
+        "tol": _f(tol),
+        "classes": classes,
+        "bounds": {
+            "method": pb.method,
+            "pieces": int(pb.pieces),
+            "margin": _f(pb.margin),
+            "piece_width_median": _f(np.median(width)),
+            "piece_width_max": _f(width.max()),
+            "unstable_per_layer": pb.stats.get("unstable", []),
+            "backward_rows_per_layer": pb.stats.get("backward_rows", []),
+            "removed_units": pb.stats.get("removed_units", 0),
+            "simplify_error": _f(pb.stats.get("simplify_error", 0.0)),
+        },
+        "timings": {k: _f(v) for k, v in case.timings.items()},
+        "network_evaluations": int(case.evaluations),
+    }
+
+
+def _rel(x: float) -> str:
+    return f"{x:+.3f}"
+
+
+def _worst(pair) -> float:
+    lo, hi = pair
+    return hi if abs(hi) >= abs(lo) else lo
+
+
+def format_table(cases: list, extra_columns: dict | None = None) -> str:
+    """The seed paper's Table 1, extended: each class certified and exhibited, in units of tol.
+
+    For each class the signed extreme of larger magnitude is shown; ``extra_columns`` maps a
+    heading to a function of the case dict (e.g. closed-loop results).
+    """
+    extra_columns = extra_columns or {}
+    head = ["model", "condition", "circle", "square exh (s*)", "square cert",
+            "triangle exh", "triangle cert", "verdict"] + list(extra_columns)
+    rows = []
+    for c in cases:
+        k = c["classes"]
+        sq = k["square"]
+        s_star = sq.get("s_star")
+        verdict = c["verdict"] + ("\u2020" if c["vacuous"] else "")
+        rows.append([
+            c["model"], c["condition"],
+            _rel(_worst(k["circle"]["exhibited_rel"])),
+            f"{_rel(_worst(sq['exhibited_rel']))} ({s_star:.3f})" if s_star is not None else "",
+            _rel(_worst(sq["certified_rel"])),
+            _rel(_worst(k["triangle"]["exhibited_rel"])),
+            _rel(_worst(k["triangle"]["certified_rel"])),
+            verdict,
+        ] + [str(f(c)) for f in extra_columns.values()])
+    widths = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
+    line = "  ".join(h.ljust(w) for h, w in zip(head, widths))
+    out = [line, "-" * len(line)]
+    for r in rows:
+        out.append("  ".join(str(v).ljust(w) for v, w in zip(r, widths)))
+    if any(c["vacuous"] for c in cases):
+        out.append("\u2020 vacuous: " + NOTES["vacuous"])
+    tol = cases[0]["tol"] if cases else float("nan")
+    out.append(
+        f"values: road-averaged bias / tol (tol = {tol:.6f}); the worse side of [min, max] is shown; "
+        "cert = sound bound, exh = replayed witness; verdict = triangle (any strength per pose)."
+    )
+    return "\n".join(out)
+
+
+def write_json(path, payload: dict) -> Path:
+    """Write atomically (temporary file then rename), so an interrupted write loses nothing."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(payload, f, indent=1, allow_nan=True, default=_json_default)
+        f.write("\n")
+    os.replace(tmp, path)
+    return path
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"cannot write {type(o).__name__} to JSON")
+
+
+__all__ = ["NOTES", "case_to_dict", "format_table", "write_json"]
