@@ -84,9 +84,11 @@ def certify_case(network: Network, family: Family, tol: float, pieces=16,
     edges = np.concatenate([pb.a[0], pb.b[0, -1:]])
     calls = [0]
 
-    def fast(x):  # search on the simplified network (equal to the original within its error)
+    def fast(x):
+        # search on the simplified network in float32: it only proposes profiles, every
+        # reported value is a float64 replay on the original network
         calls[0] += x.shape[0]
-        return prep.compiled.forward(x.to(prep.compiled.device))
+        return prep.search.forward(x.to(device=prep.compiled.device, dtype=torch.float32)).double()
 
     P = family.P
     if family.vacuous:  # every profile gives the clear frames: nothing to search

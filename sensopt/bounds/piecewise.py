@@ -79,10 +79,11 @@ class PreparedNetwork:
     """A network compiled for bounding, with its simplification and margin."""
 
     network: Network
-    compiled: object
+    compiled: object  # simplified, float64: what the bounds are computed on
     margin: float
     simplify_error: float
     removed_units: int
+    search: object  # simplified, float32: fast forward passes for witness search only
 
     @staticmethod
     def of(network: Network, simplify_units: bool = True, threshold: float = 1e-30):
@@ -94,7 +95,8 @@ class PreparedNetwork:
         else:
             net_b = net
         compiled = compile_network(net_b)
-        return PreparedNetwork(net, compiled, safety_margin(compiled, err), err, removed)
+        search = compile_network(net_b.to(dtype=torch.float32))
+        return PreparedNetwork(net, compiled, safety_margin(compiled, err), err, removed, search)
 
 
 def bound_family(network, family: Family, pieces=16, method: str = "crown",
