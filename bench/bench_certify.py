@@ -56,8 +56,10 @@ def main():
     clear = render(scene, spec, "clear")
     conds = {c: render(scene, spec, c) for c in ("fog", "night", "low_sun")}
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, P = {args.poses}, 16 pieces, float64")
-    print(f"{'network':18s} {'cond':8s} {'crown s':>8s} {'fwd s':>7s} {'infer s':>8s} "
-          f"{'crown/inf':>9s} {'width/sampled med':>17s} {'worst':>8s}")
+    print("crown, fwd: bounds of one P-pose 16-piece case; infer64: float64 inference of the original "
+          "network at the P x 17 piece ends; infer32: float32 (oneDNN) inference of the simplified one")
+    print(f"{'network':18s} {'cond':8s} {'crown s':>8s} {'fwd s':>7s} {'infer64':>8s} {'infer32':>8s} "
+          f"{'crown/inf64':>11s} {'crown/inf32':>11s} {'width/sampled med':>17s} {'worst':>8s}")
     for fname, arch in NETS:
         net = load_network(folder / fname, arch)
         prep = PreparedNetwork.of(net)
@@ -67,14 +69,17 @@ def main():
             t_fwd, _ = timed(lambda: bound_family(net, fam, 16, "forward", prepared=prep), args.repeat)
             ends = np.tile(np.linspace(0, 1, 17), (fam.P, 1))
             t_inf, _ = timed(lambda: evaluate(net.forward, fam, ends), args.repeat)
+            t_inf32, _ = timed(lambda: evaluate(lambda x: prep.search.forward(x.float()), fam, ends),
+                               args.repeat)
             # tightness against dense samples inside each piece
             s = np.concatenate([np.linspace(i / 16, (i + 1) / 16, args.dense) for i in range(16)])
             f = evaluate(prep.compiled.forward, fam, np.tile(s, (fam.P, 1))).reshape(fam.P, 16, args.dense)
             sampled = f.max(axis=2) - f.min(axis=2)
             width = pb.hi - pb.lo
             ratio = width / np.maximum(sampled, 1e-12)
-            print(f"{arch:18s} {cname:8s} {t_crown:8.2f} {t_fwd:7.2f} {t_inf:8.2f} "
-                  f"{t_crown / t_inf:9.2f} {np.median(ratio):17.3f} {ratio.max():8.2f}")
+            print(f"{arch:18s} {cname:8s} {t_crown:8.2f} {t_fwd:7.2f} {t_inf:8.2f} {t_inf32:8.2f} "
+                  f"{t_crown / t_inf:11.2f} {t_crown / t_inf32:11.2f} {np.median(ratio):17.3f} "
+                  f"{ratio.max():8.2f}")
         fam60 = make_family(clear[:60], conds["fog"][:60], "fog")
         t60, _ = timed(lambda: bound_family(net, fam60, 16, "crown", prepared=prep), args.repeat)
         print(f"{arch:18s} 60-pose 16-piece crown case (fog): {t60:.2f} s "
