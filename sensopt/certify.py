@@ -16,7 +16,7 @@ import torch
 
 from .bounds import PiecewiseBounds, PreparedNetwork, bound_family
 from .criterion import PROFILE_CLASSES, certified
-from .family import Family, FamilyError, make_family
+from .family import Family, make_family, require_frames_match
 from .network import Network
 from .provenance import provenance
 from .tolerance import ToleranceInputs, linear_tolerance
@@ -134,7 +134,11 @@ def certify_case(network: Network, family: Family, tol: float, pieces=16,
 
 
 def _case_key(parameters: dict, inputs: dict, condition: str) -> str:
-    blob = json.dumps({"parameters": parameters, "inputs": inputs, "condition": condition},
+    """Identifies a case by content: hashes and parameters, not where the files lie."""
+    content = {k: {f: v for f, v in (d.items() if isinstance(d, dict) else [("value", d)])
+                   if f not in ("path", "source", "config")}
+               for k, d in inputs.items()}
+    blob = json.dumps({"parameters": parameters, "inputs": content, "condition": condition},
                       sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -153,11 +157,7 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
 
     tol_inputs = tol_inputs or ToleranceInputs()
     tol = linear_tolerance(tol_inputs)
-    if tuple(captures.frame_shape) != tuple(network.input_shape):
-        raise FamilyError(
-            f"captures have frames of shape {tuple(captures.frame_shape)} but the network takes "
-            f"{tuple(network.input_shape)}"
-        )
+    require_frames_match(captures.frame_shape, network)
     names = list(captures.condition_names) if conditions is None else list(conditions)
     if include_clear and conditions is None:
         names = ["clear"] + names
@@ -183,10 +183,14 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
     for name in names:
         part = ckpt / f"{_case_key(parameters, inputs, name)}-{name}.json" if ckpt else None
         if part is not None and part.exists():
-            cases.append(json.loads(part.read_text()))
-            if log:
-                log(f"{name}: resumed from {part}")
-            continue
+            try:
+                cases.append(json.loads(part.read_text()))
+                if log:
+                    log(f"{name}: resumed from {part}")
+                continue
+            except (OSError, ValueError):
+                if log:
+                    log(f"{name}: saved part {part} is unreadable; recomputing it")
         clear, cond = (caps.clear, caps.clear) if name == "clear" else caps.segment(name)
         family = make_family(clear, cond, name, device=dev)
         case = certify_case(net, family, tol, pieces, method, prepared=prep, progress=progress,

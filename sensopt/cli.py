@@ -90,6 +90,7 @@ def _tolerance(args):
 def _load_inputs(args):
     from .architecture import parse_arch
     from .captures import Preprocess, read_captures
+    from .family import require_frames_match
     from .network import load_network
     from .provenance import file_sha256
 
@@ -97,6 +98,7 @@ def _load_inputs(args):
     network = load_network(args.model, arch)
     pre = Preprocess.from_toml(args.preprocess) if args.preprocess else None
     captures = read_captures(args.captures, preprocess=pre)
+    require_frames_match(captures.frame_shape, network)
     inputs = {
         "model": {"path": str(args.model), "sha256": file_sha256(args.model),
                   "fingerprint": network.fingerprint(), "arch": arch.spec()},

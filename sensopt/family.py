@@ -54,6 +54,15 @@ class Family:
         return x.reshape((-1,) + tuple(clear.shape[1:]))
 
 
+def require_frames_match(frame_shape, network) -> None:
+    """Frames must be exactly the network's input (C, H, W)."""
+    if tuple(frame_shape) != tuple(network.input_shape):
+        raise FamilyError(
+            f"captures have frames of shape {tuple(frame_shape)} but the network takes "
+            f"{tuple(network.input_shape)}"
+        )
+
+
 def make_family(clear, cond, condition: str = "cond", device=None) -> Family:
     clear_t = torch.tensor(np.asarray(clear, dtype=np.float64), device=device)
     cond_t = torch.tensor(np.asarray(cond, dtype=np.float64), device=device)

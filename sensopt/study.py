@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import sys
 from dataclasses import dataclass, fields
@@ -18,6 +19,7 @@ import torch
 
 import studies
 
+from .bounds import METHODS
 from .captures import read_captures, write_captures
 from .network import load_network
 from .provenance import file_sha256
@@ -70,6 +72,15 @@ def load_study(name_or_path) -> StudyConfig:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise StudyError(f"{path}: not valid TOML ({exc})") from None
+    for table, allowed in (("", {"study", "synthetic", "certify"}), ("study", {"name", "kind"}),
+                           ("certify", {"pieces", "stride", "method"})):
+        keys = doc if not table else doc.get(table, {})
+        if not isinstance(keys, dict):
+            raise StudyError(f"{path}: [{table}] must be a table")
+        unknown = sorted(set(keys) - allowed)
+        if unknown:
+            where = f"[{table}] keys" if table else "tables"
+            raise StudyError(f"{path}: unknown {where} {', '.join(unknown)}")
     kind = doc.get("study", {}).get("kind")
     if kind != "synthetic":
         raise StudyError(f"{path}: study kind {kind!r} is not supported (supported: 'synthetic')")
@@ -78,14 +89,23 @@ def load_study(name_or_path) -> StudyConfig:
     unknown = sorted(set(raw) - known)
     if unknown:
         raise StudyError(f"{path}: unknown [synthetic] keys {', '.join(unknown)}")
-    for key in ("size", "conditions"):
-        if key in raw:
-            raw[key] = tuple(raw[key])
-    spec = SyntheticSpec(**raw)
-    if spec.poses < 1:
-        raise StudyError(f"{path}: poses must be at least 1, got {spec.poses}")
+    try:
+        for key in ("size", "conditions"):
+            if key in raw:
+                raw[key] = tuple(raw[key])
+        spec = SyntheticSpec(**raw)
+        spec.validate()
+    except (TypeError, ValueError) as exc:
+        raise StudyError(f"{path}: {exc}") from None
+    certify = dict(doc.get("certify", {}))
+    for key in ("pieces", "stride"):
+        v = certify.get(key, 1)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise StudyError(f"{path}: [certify] {key} must be a positive integer, got {v!r}")
+    if certify.get("method", "crown") not in METHODS:
+        raise StudyError(f"{path}: [certify] method must be one of {', '.join(METHODS)}")
     name = doc.get("study", {}).get("name", path.stem)
-    return StudyConfig(name, spec, dict(doc.get("certify", {})), path)
+    return StudyConfig(name, spec, certify, path)
 
 
 def cache_root() -> Path:
@@ -96,7 +116,7 @@ def build_study(config: StudyConfig, cache: Path | None = None, log=None) -> Bui
     log = log or (lambda msg: print(msg, file=sys.stderr))
     folder = (cache or cache_root()) / f"{config.name}-{config.spec.digest()}"
     cap_path, man_path = folder / "captures.npz", folder / "manifest.json"
-    model_path = folder / f"synthetic_{config.spec.arch}.pt"
+    model_path = folder / f"synthetic_{re.sub(r'[^A-Za-z0-9_.-]+', '_', config.spec.arch)}.pt"
     if man_path.exists():
         try:
             manifest = json.loads(man_path.read_text())

@@ -35,6 +35,31 @@ class SyntheticSpec:
     train_epochs: int = 12
     arch: str = "s_clear_84x28"
 
+    def validate(self) -> None:
+        """Raise ValueError naming the first setting that cannot be built."""
+        from .architecture import parse_arch
+
+        ints = ("poses", "seed", "supersample", "train_frames", "train_epochs")
+        for name in ints:
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or (v < 1 and name != "seed"):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        for name in ("fog_density", "night_ambient", "sun_shadow"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
+                raise ValueError(f"{name} must be a nonnegative number, got {v!r}")
+        unknown = [c for c in self.conditions if c not in CONDITIONS]
+        if unknown or not self.conditions:
+            raise ValueError(f"conditions must be a non-empty subset of {', '.join(CONDITIONS)}; "
+                             f"got {list(self.conditions)}")
+        if len(self.size) != 2 or not all(isinstance(v, int) and v > 0 for v in self.size):
+            raise ValueError(f"size must be [W, H] in pixels, got {list(self.size)}")
+        arch = parse_arch(self.arch)
+        W, H = self.size
+        if tuple(arch.input_shape) != (3, H, W):
+            raise ValueError(f"size {W}x{H} does not match the student {self.arch!r}, which takes "
+                             f"{arch.input_shape[2]}x{arch.input_shape[1]} RGB crops")
+
     def digest(self) -> str:
         return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
 

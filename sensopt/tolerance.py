@@ -9,6 +9,7 @@ in network units (a fraction of the steering limit delta_max).
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass
 
 
@@ -30,7 +31,7 @@ class ToleranceInputs:
     def __post_init__(self):
         for name in ("wheelbase", "vehicle_width", "lane_width", "speed", "t_cl", "delta_max_deg"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v <= 0:
                 raise ToleranceError(f"{name} must be a positive finite number, got {v!r}")
         if self.lane_width <= self.vehicle_width:
             raise ToleranceError(

@@ -24,6 +24,9 @@ from sensopt.network import Conv2d, Flatten, Linear, ReLU, network_from_layers
 from sensopt.verdict import CERTIFIED, NOT_CERTIFIED, VIOLATED, SoundnessError, decide
 
 SEEDS = list(range(8))
+# the witness search ranks candidates on a float32 copy of the network, so it may settle on
+# a point whose float64 value is below the best float64 grid value by float32 rounding
+SEARCH_SLACK = 1e-5
 
 
 # ------------------------------------------------------------------ random tiny cases
@@ -84,7 +87,7 @@ def tiny(seed: int) -> Tiny:
     if seed % 2:
         cond = rng.uniform(size=clear.shape)  # a strong disturbance
     else:
-        cond = np.clip(clear + rng.normal(scale=0.05, size=clear.shape), 0, 1)  # a mild one
+        cond = np.clip(clear + rng.normal(scale=0.25, size=clear.shape), 0, 1)  # a mild one
     fam = make_family(clear, cond, f"cond{seed}")
     tol = float(rng.uniform(0.01, 0.3))
     pieces = _pieces(rng, seed)
@@ -247,8 +250,8 @@ def test_search_beats_its_own_grid(seed):
         f = t.network.forward(t.family.images(np.tile(grid, (P, 1)))).numpy().reshape(P, -1)
     D = f - pb.f0[:, None]
     o = t.case.outcomes["triangle"]
-    assert D.max(axis=1).mean() <= o.exh_hi + 1e-12
-    assert D.min(axis=1).mean() >= o.exh_lo - 1e-12
+    assert D.max(axis=1).mean() <= o.exh_hi + SEARCH_SLACK
+    assert D.min(axis=1).mean() >= o.exh_lo - SEARCH_SLACK
 
 
 def test_brute_force_two_poses():
@@ -279,13 +282,14 @@ def test_brute_force_two_poses():
     joint = road(net, fam, fine[pick].T)
     assert np.allclose(joint, avg[pick[:, 0], pick[:, 1]], atol=1e-14)
     # a grid that the search also visits (pieces x 4 points) cannot beat the witness
+    # (beyond the float32 rounding of the search network)
     coarse = np.linspace(0, 1, 4 * pieces + 1)
     Dc = per_pose(coarse)
     avg_c = (Dc[0][:, None] + Dc[1][None, :]) / 2
-    assert avg_c.max() <= tri.exh_hi + 1e-12
-    assert avg_c.min() >= tri.exh_lo - 1e-12
-    assert np.diag(avg_c).max() <= sq.exh_hi + 1e-12
-    assert np.diag(avg_c).min() >= sq.exh_lo - 1e-12
+    assert avg_c.max() <= tri.exh_hi + SEARCH_SLACK
+    assert avg_c.min() >= tri.exh_lo - SEARCH_SLACK
+    assert np.diag(avg_c).max() <= sq.exh_hi + SEARCH_SLACK
+    assert np.diag(avg_c).min() >= sq.exh_lo - SEARCH_SLACK
     # and the witness is close to the fine-grid optimum: the search zooms in on its best
     # grid point with steps far below the fine grid's spacing, so it misses at most a
     # narrow peak between grid points (none here: the fine optimum is near the witness)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..family import Family
+from ..family import Family, require_frames_match
 from ..network import Network
 from .compiled import compile_network
 from .crown import METHODS, propagate
@@ -112,6 +112,7 @@ def bound_family(network, family: Family, pieces=16, method: str = "crown",
     edges = uniform_edges(pieces) if np.isscalar(pieces) else np.asarray(pieces, dtype=np.float64)
     if edges.ndim != 1 or edges[0] != 0.0 or edges[-1] != 1.0 or np.any(np.diff(edges) <= 0):
         raise ValueError("piece edges must increase strictly from 0 to 1")
+    require_frames_match(tuple(family.clear.shape[1:]), network)
     prep = prepared or PreparedNetwork.of(network)
     dev = prep.compiled.device
     P, n = family.P, len(edges) - 1
