@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 
 from ..network import AFFINE, Network, NetworkError, ReLU
-from .affine import BoundAffine, bound_affine
+from .affine import BoundAffine, BoundFlatten, bound_affine
 
 
 @dataclass
@@ -27,6 +27,11 @@ class Block:
         for d in self.out_shape:
             n *= d
         return n
+
+    @property
+    def chained(self) -> bool:
+        """More than one operator that changes values (Flatten only reshapes)."""
+        return sum(not isinstance(op, BoundFlatten) for op in self.ops) > 1
 
     def apply(self, x):
         for op in self.ops:

@@ -14,7 +14,8 @@ Two methods:
   intersection of the forward bounds and, for each neuron the forward bounds leave
   unstable, its backward (CROWN) bound; the output bound is the backward one intersected
   with the forward one. The first block is exact (the input is affine in t), and the second
-  block's forward bounds equal CROWN's exactly, so backward passes start at block 3.
+  block's forward bounds equal CROWN's exactly when it is one operator, so backward passes
+  start at block 3 (or at block 2 when that block chains several operators).
 
 Both return, for every element, an interval on the output and linear lower/upper bounds
 in t, each sound for t in [-1, 1] (before the floating-point margin, which the caller adds).
@@ -116,7 +117,9 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor, direction: torch.Tenso
         l = lo_k - lo_w.abs()
         u = up_k + up_w.abs()
         last = idx == K - 1
-        if method == "crown" and (idx >= 2 or last):
+        # block 2's forward bounds equal CROWN's only when it is a single operator:
+        # a chain (pool then linear, two linears) composes |W2||W1| instead of |W2 W1|
+        if method == "crown" and (idx >= 2 or last or block.chained):
             if last:
                 rows = torch.arange(B, device=net.device)
                 units = torch.zeros(B, dtype=torch.long, device=net.device)
