@@ -48,13 +48,10 @@ def _flat(x):
 
 
 class _Engine:
-    def __init__(self, net: CompiledNetwork, centre, direction, max_elems: int):
+    def __init__(self, net: CompiledNetwork, K1, W1, max_elems: int):
         self.net = net
         self.max_elems = max_elems
-        first = net.blocks[0]
-        # exact first block: z1(t) = K1 + t W1
-        self.K1 = _flat(first.apply(centre))
-        self.W1 = _flat(first.apply_linear(direction))
+        self.K1, self.W1 = K1, W1  # exact first block: z1(t) = K1 + t W1
         self.relax: list[ReluRelaxation] = []
 
     def backward_bounds(self, k: int, rows: torch.Tensor, units: torch.Tensor, sign: torch.Tensor):
@@ -84,13 +81,25 @@ class _Engine:
         return out_w, out_k
 
 
-def propagate(net: CompiledNetwork, centre: torch.Tensor, direction: torch.Tensor,
-              method: str = "crown", max_elems: int = 1 << 22) -> BatchBounds:
-    """Bound the output of ``net`` on segments centre + t*direction, t in [-1, 1]."""
+def first_block(net: CompiledNetwork, centre: torch.Tensor, direction: torch.Tensor):
+    """The exact first block on segments: z1(t) = K1 + t W1, both flattened (B, n1)."""
+    first = net.blocks[0]
+    return _flat(first.apply(centre)), _flat(first.apply_linear(direction))
+
+
+def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
+              direction: torch.Tensor | None = None, method: str = "crown",
+              max_elems: int = 1 << 22, first=None) -> BatchBounds:
+    """Bound the output of ``net`` on segments centre + t*direction, t in [-1, 1].
+
+    ``first`` may give the first block's (K1, W1) directly instead of centre and direction:
+    it is affine, so a caller bounding many pieces of one segment computes it once per pose.
+    """
     if method not in METHODS:
         raise ValueError(f"unknown bound method {method!r}; choose one of {', '.join(METHODS)}")
-    eng = _Engine(net, centre, direction, max_elems)
-    B = centre.shape[0]
+    K1, W1 = first if first is not None else first_block(net, centre, direction)
+    eng = _Engine(net, K1, W1, max_elems)
+    B = K1.shape[0]
     K = net.depth
     stats = {"unstable": [], "backward_rows": []}
     lo_w = up_w = eng.W1

@@ -118,8 +118,11 @@ def bound_family(network, family: Family, pieces=16, method: str = "crown",
     P, n = family.P, len(edges) - 1
     a = np.broadcast_to(edges[:-1], (P, n)).copy()
     b = np.broadcast_to(edges[1:], (P, n)).copy()
-    clear = family.clear.to(dev)
-    delta = family.delta.to(dev)
+    # the first block is affine: z1_p(s) = alpha_p + s beta_p, computed once per pose
+    first = prep.compiled.blocks[0]
+    with torch.no_grad():
+        alpha = first.apply(family.clear.to(dev)).reshape(P, -1)
+        beta = first.apply_linear(family.delta.to(dev)).reshape(P, -1)
     mid = torch.as_tensor((a + b) / 2, device=dev).reshape(-1)
     rad = torch.as_tensor((b - a) / 2, device=dev).reshape(-1)
     pose_of = torch.arange(P, device=dev).repeat_interleave(n)
@@ -137,10 +140,9 @@ def bound_family(network, family: Family, pieces=16, method: str = "crown",
         for st in starts:
             sl = slice(st, min(st + batch, P * n))
             p = pose_of[sl]
-            shape = (-1, 1, 1, 1)
-            centre = clear[p] + mid[sl].reshape(shape) * delta[p]
-            direction = rad[sl].reshape(shape) * delta[p]
-            bb = propagate(prep.compiled, centre, direction, method, max_elems)
+            K1 = alpha[p] + mid[sl, None] * beta[p]
+            W1 = rad[sl, None] * beta[p]
+            bb = propagate(prep.compiled, method=method, max_elems=max_elems, first=(K1, W1))
             for k in out:
                 out[k][sl] = getattr(bb, k)
             for k in stats:
