@@ -113,7 +113,13 @@ def build_mlp(seed, in_shape, widths, scale=1.0, mix=Mix(), P=2, length=1.0):
     rng = np.random.default_rng(seed)
     clear, cond = _segments(rng, P, in_shape, length)
     h = _probe(clear, cond).flatten(1)
-    layers, n = [Flatten()], h.shape[1]
+    layers = [Flatten()] + _dense_head(rng, h, widths, scale, mix)
+    return network_from_layers(layers, in_shape), clear, cond
+
+
+def _dense_head(rng, h, widths, scale, mix):
+    """(Linear, ReLU) per width on features h (N, n), then Linear(., 1)."""
+    layers, n = [], h.shape[1]
     for width in widths:
         W, tiny = _weights(rng, (width, n), n, scale, mix.zero)
         z = h @ _t(W).T
@@ -122,7 +128,7 @@ def build_mlp(seed, in_shape, widths, scale=1.0, mix=Mix(), P=2, length=1.0):
         h, n = torch.relu(z + _t(b)), width
     W, _ = _weights(rng, (1, n), n, scale, 0.0)
     layers.append(Linear(_t(W), _t(rng.normal(size=1))))
-    return network_from_layers(layers, in_shape), clear, cond
+    return layers
 
 
 def _flat_size(layers, shape) -> int:
@@ -167,17 +173,7 @@ def build_conv(seed, in_shape, convs, pool=None, fc=(), scale=1.0, mix=Mix(), P=
         else:
             layers += [conv, ReLU(), pool_layer]
             h = pool_layer.forward(torch.relu(h))
-    layers.append(Flatten())
-    h = h.flatten(1)
-    n = h.shape[1]
-    for width in fc:
-        W, tiny = _weights(rng, (width, n), n, scale, mix.zero)
-        z = h @ _t(W).T
-        b = _biases(rng, z, tiny, scale, mix)
-        layers += [Linear(_t(W), _t(b)), ReLU()]
-        h, n = torch.relu(z + _t(b)), width
-    W, _ = _weights(rng, (1, n), n, scale, 0.0)
-    layers.append(Linear(_t(W), _t(rng.normal(size=1))))
+    layers += [Flatten()] + _dense_head(rng, h.flatten(1), fc, scale, mix)
     return network_from_layers(layers, in_shape), clear, cond
 
 

@@ -298,6 +298,15 @@ def test_resume_recomputes_only_the_missing_case(files, capsys, monkeypatch):
     _study_from_cli_args(argv, parts)
     missing = next(parts.glob("*-night.json"))
     missing.unlink()
+    calls = _count_cases(monkeypatch)
+    rc, _, err = run(argv, capsys)
+    assert rc == 0, err
+    assert calls == ["night"]
+    assert [c["condition"] for c in json.loads(out.read_text())["cases"]] == ["clear", *CONDITIONS]
+
+
+def _count_cases(monkeypatch) -> list:
+    """Record the condition of every case that is computed (not resumed)."""
     calls = []
     real = sensopt.certify.certify_case
 
@@ -306,10 +315,7 @@ def test_resume_recomputes_only_the_missing_case(files, capsys, monkeypatch):
         return real(network, family, *a, **k)
 
     monkeypatch.setattr(sensopt.certify, "certify_case", counting)
-    rc, _, err = run(argv, capsys)
-    assert rc == 0, err
-    assert calls == ["night"]
-    assert [c["condition"] for c in json.loads(out.read_text())["cases"]] == ["clear", *CONDITIONS]
+    return calls
 
 
 def test_changed_parameters_do_not_resume(files, capsys, monkeypatch):
@@ -317,14 +323,7 @@ def test_changed_parameters_do_not_resume(files, capsys, monkeypatch):
     argv = base(files, "certify", "--out", str(out), "--conditions", "fog")
     parts = out.with_name(out.name + ".parts")
     _study_from_cli_args(argv, parts)
-    calls = []
-    real = sensopt.certify.certify_case
-
-    def counting(network, family, *a, **k):
-        calls.append(family.condition)
-        return real(network, family, *a, **k)
-
-    monkeypatch.setattr(sensopt.certify, "certify_case", counting)
+    calls = _count_cases(monkeypatch)
     assert run(argv + ["--t-cl", "2.5"], capsys)[0] == 0  # another tol: another key
     assert calls == ["fog"]
 

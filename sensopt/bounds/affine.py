@@ -21,6 +21,13 @@ import torch.nn.functional as F
 from ..network import AvgPool2d, Conv2d, Flatten, Linear
 
 
+def _output_padding(in_shape, out_shape, kernel, stride, padding) -> tuple[int, int]:
+    """What conv_transpose2d needs to recover the exact input size of a strided window op."""
+    (h, w), (ho, wo) = in_shape[1:], out_shape[1:]
+    return (h - ((ho - 1) * stride[0] - 2 * padding[0] + kernel[0]),
+            w - ((wo - 1) * stride[1] - 2 * padding[1] + kernel[1]))
+
+
 class BoundAffine(ABC):
     in_shape: tuple
     out_shape: tuple
@@ -59,14 +66,8 @@ class BoundConv2d(BoundAffine):
         self.padding = layer.padding
         self.in_shape = tuple(in_shape)
         self.out_shape = tuple(out_shape)
-        # conv_transpose2d needs output_padding to recover the exact input size.
-        _, kh, kw = self.weight.shape[1:]
-        ho, wo = self.out_shape[1:]
-        h, w = self.in_shape[1:]
-        self.output_padding = (
-            h - ((ho - 1) * self.stride[0] - 2 * self.padding[0] + kh),
-            w - ((wo - 1) * self.stride[1] - 2 * self.padding[1] + kw),
-        )
+        self.output_padding = _output_padding(self.in_shape, self.out_shape,
+                                              tuple(self.weight.shape[2:]), self.stride, self.padding)
 
     def apply(self, x):
         return F.conv2d(x, self.weight, self.bias, self.stride, self.padding)
@@ -127,12 +128,8 @@ class BoundAvgPool2d(BoundAffine):
         kh, kw = self.kernel
         # The transpose of average pooling is a grouped transposed convolution.
         self.weight = torch.full((c, 1, kh, kw), 1.0 / (kh * kw), device=device, dtype=dtype)
-        ho, wo = self.out_shape[1:]
-        h, w = self.in_shape[1:]
-        self.output_padding = (
-            h - ((ho - 1) * self.stride[0] - 2 * self.padding[0] + kh),
-            w - ((wo - 1) * self.stride[1] - 2 * self.padding[1] + kw),
-        )
+        self.output_padding = _output_padding(self.in_shape, self.out_shape, self.kernel,
+                                              self.stride, self.padding)
 
     def apply(self, x):
         return F.avg_pool2d(x, self.kernel, self.stride, self.padding, count_include_pad=True)
