@@ -143,6 +143,10 @@ class StudentArch:
 
     # -- weights --------------------------------------------------------------------------
 
+    def torch_module(self) -> torch.nn.Module:
+        """A trainable float32 torch module whose ``state_dict`` has exactly this layout."""
+        return _StudentModule(self)
+
     def build(self, state_dict: Mapping[str, torch.Tensor], name: str = "") -> Network:
         """Check ``state_dict`` against :meth:`state_dict_layout` and build the Network."""
         from .network import from_state_dict
@@ -164,6 +168,25 @@ class StudentArch:
             if j < n_fc:
                 layers.append(ReLU())
         return Network(tuple(layers), self.input_shape, name)
+
+
+class _StudentModule(torch.nn.Module):
+    def __init__(self, arch: StudentArch):
+        super().__init__()
+        conv, c_in = [], arch.input_shape[0]
+        for c, k, s in zip(arch.channels, arch.kernels, arch.strides):
+            conv += [torch.nn.Conv2d(c_in, c, k, s), torch.nn.ReLU()]
+            c_in = c
+        fc, n_in = [], arch.flat_features
+        for n in arch.fc:
+            fc += [torch.nn.Linear(n_in, n), torch.nn.ReLU()]
+            n_in = n
+        fc.append(torch.nn.Linear(n_in, 1))
+        self.conv = torch.nn.Sequential(*conv)
+        self.fc = torch.nn.Sequential(*fc)
+
+    def forward(self, x):
+        return self.fc(self.conv(x).flatten(1)).squeeze(1)
 
 
 def _shape_text(shape) -> str:

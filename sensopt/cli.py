@@ -64,6 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="build (or reuse) the default study and print its table")
     d.add_argument("--study", default="synthetic", help="a study name from studies/ or a .toml path")
+    w = sub.add_parser("world", help="the built-in lane-keeping world")
+    wsub = w.add_subparsers(dest="world_command", required=True)
+    wb = wsub.add_parser("build", help="build a world study (renders, trains, drives, captures)")
+    wb.add_argument("name", help="a study name from studies/ (highway, arterial) or a .toml path")
+    wb.add_argument("--into", help="build into this folder (e.g. studies/highway to refresh the shipped copy)")
+    wb.add_argument("--quiet", action="store_true")
     d.add_argument("--out", default="results/demo.json", help="result JSON (default results/demo.json)")
     d.add_argument("--device", default="cpu")
     d.add_argument("--quiet", action="store_true")
@@ -119,31 +125,42 @@ def _log(args):
     return lambda msg: print(msg, file=sys.stderr)
 
 
-def _run_certify(network, captures, inputs, conditions, tol_inputs, args, pieces, stride,
-                 method, out: Path | None):
+def _certify(network, captures, inputs, conditions, tol_inputs, args, pieces, stride, method,
+             parts: Path | None):
     from .certify import certify_study
-    from .report import format_table, write_json
 
-    parts = out.with_name(out.name + ".parts") if out else None
-    payload = certify_study(
+    return certify_study(
         network, captures, tol_inputs, conditions=conditions, pieces=pieces, stride=stride,
         method=method, device=_device(args.device), batch=getattr(args, "batch", 512),
         progress=not args.quiet and sys.stderr.isatty(), inputs=inputs, checkpoint=parts,
         log=_log(args),
     )
-    print(format_table(payload["cases"]))
+
+
+def _finish(out: Path | None, payload: dict, parts: list) -> None:
+    from .report import write_json
+
     if out:
         write_json(out, payload)
-        if parts and parts.exists():
-            shutil.rmtree(parts)
+        for p in parts:
+            if p and p.exists():
+                shutil.rmtree(p)
         print(f"wrote {out}")
-    return payload
+
+
+def _parts(out: Path | None, tag: str = "") -> Path | None:
+    return out.with_name(out.name + tag + ".parts") if out else None
 
 
 def cmd_certify(args) -> int:
+    from .report import format_table
+
     network, captures, inputs, conditions = _load_inputs(args)
-    _run_certify(network, captures, inputs, conditions, _tolerance(args), args, args.pieces,
-                 args.stride, args.method, Path(args.out) if args.out else None)
+    out = Path(args.out) if args.out else None
+    payload = _certify(network, captures, inputs, conditions, _tolerance(args), args, args.pieces,
+                       args.stride, args.method, _parts(out))
+    print(format_table(payload["cases"]))
+    _finish(out, payload, [_parts(out)])
     return 0
 
 
@@ -186,27 +203,80 @@ def cmd_bounds(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    """Build or reuse a study, certify every student on its captures, print Table 1."""
     from .provenance import file_sha256
+    from .report import format_table
     from .study import build_study, load_study
     from .tolerance import ToleranceInputs
 
     config = load_study(args.study)
     built = build_study(config, log=_log(args) or (lambda m: None))
-    network, captures = built.network(), built.captures()
-    inputs = {
-        "study": {"name": config.name, "config": str(config.path),
-                  "config_sha256": file_sha256(config.path), "digest": config.spec.digest()},
-        "model": {"path": str(built.model_path), "sha256": built.manifest["student_sha256"],
-                  "fingerprint": network.fingerprint(), "arch": built.arch},
-        "captures": {"path": str(built.captures_path), "sha256": captures.sha256},
-    }
+    captures = built.captures()
+    out = Path(args.out) if args.out else None
     cert = config.certify
     args.batch = 512
-    print(f"study {config.name}: {captures.P} poses, student {built.arch} "
-          f"(synthetic stand-in for the built-in world; see README)")
-    _run_certify(network, captures, inputs, None, ToleranceInputs(), args,
-                 int(cert.get("pieces", 16)), int(cert.get("stride", 1)),
-                 cert.get("method", "crown"), Path(args.out) if args.out else None)
+    kind = ("synthetic stand-in for the built-in world; see README" if config.kind == "synthetic"
+            else f"built-in world, route {config.spec.route}")
+    print(f"study {config.name}: {captures.P} poses ({kind})")
+    cases, parts, runs = [], [], []
+    for name, path, arch in built.students or (("", built.model_path, built.arch),):
+        network = built.network(name or None)
+        inputs = {
+            "study": {"name": config.name, "config": str(config.path),
+                      "config_sha256": file_sha256(config.path)},
+            "model": {"path": str(path), "sha256": file_sha256(path),
+                      "fingerprint": network.fingerprint(), "arch": arch},
+            "captures": {"path": str(built.captures_path), "sha256": captures.sha256},
+        }
+        part = _parts(out, f".{name}" if name else "")
+        payload = _certify(network, captures, inputs, None, ToleranceInputs(), args,
+                           int(cert.get("pieces", 16)), int(cert.get("stride", 1)),
+                           cert.get("method", "crown"), part)
+        cases += payload["cases"]
+        runs.append(payload)
+        parts.append(part)
+    extra = {}
+    loop = built.closed_loop
+    if loop:
+        def case(c):
+            return loop["cases"].get(f"{c['model']}/{c['condition']}")
+
+        def passed(c):
+            k = case(c)
+            return "" if k is None else ("PASS" if k["passed"] else "FAIL")
+
+        def worst(c):
+            k = case(c)
+            return "" if k is None else (f"{k['worst_cte_m'] / 0.3048:.2f}" if k["passed"] else "exceeds")
+
+        extra = {"closed loop": passed, "worst CTE (ft)": worst}
+        for c in cases:
+            c["closed_loop"] = case(c) and {k: v for k, v in case(c).items() if k != "traces"}
+    print(format_table(cases, extra))
+    prov = runs[0]["provenance"]  # the parameters are the same for every student
+    if len(runs) > 1:
+        prov["inputs"]["models"] = [r["provenance"]["inputs"]["model"] for r in runs]
+        prov["inputs"].pop("model")
+        prov["inputs"].pop("network", None)
+    payload = {"what": runs[0]["what"], "notes": runs[0]["notes"], "tol": runs[0]["tol"],
+               "study": config.name, "cases": cases, "provenance": prov}
+    _finish(out, payload, parts)
+    return 0
+
+
+def cmd_world(args) -> int:
+    from .study import build_study, load_study
+
+    config = load_study(args.name)
+    if config.kind != "world":
+        raise ValueError(f"study {args.name!r} is not a world study")
+    t0 = time.perf_counter()
+    built = build_study(config, log=_log(args) or (lambda m: None),
+                        into=Path(args.into) if args.into else None)
+    print(f"study {config.name} built in {built.folder} ({time.perf_counter() - t0:.0f} s this run)")
+    for key, c in built.closed_loop["cases"].items():
+        worst = f"{c['worst_cte_m'] / 0.3048:.2f} ft" if c["passed"] else "exceeds"
+        print(f"  {key:32s} {'PASS' if c['passed'] else 'FAIL'}  worst |CTE| {worst}")
     return 0
 
 
@@ -218,7 +288,7 @@ def main(argv=None) -> int:
     from .tolerance import ToleranceError
 
     args = build_parser().parse_args(argv)
-    handlers = {"certify": cmd_certify, "bounds": cmd_bounds, "demo": cmd_demo}
+    handlers = {"certify": cmd_certify, "bounds": cmd_bounds, "demo": cmd_demo, "world": cmd_world}
     try:
         return handlers[args.command](args)
     except (CapturesError, NetworkError, ToleranceError, FamilyError, StudyError, ValueError,

@@ -35,9 +35,13 @@ class StudyError(ValueError):
 @dataclass(frozen=True)
 class StudyConfig:
     name: str
-    spec: SyntheticSpec
+    spec: object  # SyntheticSpec or sensopt.world.build.WorldSpec
     certify: dict
     path: Path
+
+    @property
+    def kind(self) -> str:
+        return "synthetic" if isinstance(self.spec, SyntheticSpec) else "world"
 
 
 @dataclass(frozen=True)
@@ -45,15 +49,20 @@ class BuiltStudy:
     config: StudyConfig
     folder: Path
     captures_path: Path
-    model_path: Path
+    model_path: Path  # the first student's
     arch: str
     manifest: dict
+    students: tuple = ()  # (name, path, arch) for every student
+    closed_loop: dict | None = None  # world studies: the closed-loop record
 
     def captures(self):
         return read_captures(self.captures_path)
 
-    def network(self):
-        return load_network(self.model_path, self.arch)
+    def network(self, name: str | None = None):
+        for student, path, arch in self.students or (("", self.model_path, self.arch),):
+            if name in (None, student):
+                return load_network(path, arch)
+        raise StudyError(f"study {self.config.name} has no student {name!r}")
 
 
 def available_studies() -> list[str]:
@@ -72,7 +81,8 @@ def load_study(name_or_path) -> StudyConfig:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise StudyError(f"{path}: not valid TOML ({exc})") from None
-    for table, allowed in (("", {"study", "synthetic", "certify"}), ("study", {"name", "kind"}),
+    for table, allowed in (("", {"study", "synthetic", "world", "students", "certify"}),
+                           ("study", {"name", "kind"}),
                            ("certify", {"pieces", "stride", "method"})):
         keys = doc if not table else doc.get(table, {})
         if not isinstance(keys, dict):
@@ -82,8 +92,10 @@ def load_study(name_or_path) -> StudyConfig:
             where = f"[{table}] keys" if table else "tables"
             raise StudyError(f"{path}: unknown {where} {', '.join(unknown)}")
     kind = doc.get("study", {}).get("kind")
+    if kind == "world":
+        return _load_world(path, doc)
     if kind != "synthetic":
-        raise StudyError(f"{path}: study kind {kind!r} is not supported (supported: 'synthetic')")
+        raise StudyError(f"{path}: study kind {kind!r} is not supported (supported: 'synthetic', 'world')")
     known = {f.name for f in fields(SyntheticSpec)}
     raw = dict(doc.get("synthetic", {}))
     unknown = sorted(set(raw) - known)
@@ -97,6 +109,11 @@ def load_study(name_or_path) -> StudyConfig:
         spec.validate()
     except (TypeError, ValueError) as exc:
         raise StudyError(f"{path}: {exc}") from None
+    return StudyConfig(doc.get("study", {}).get("name", path.stem), spec,
+                       _certify_table(path, doc), path)
+
+
+def _certify_table(path, doc) -> dict:
     certify = dict(doc.get("certify", {}))
     for key in ("pieces", "stride"):
         v = certify.get(key, 1)
@@ -104,16 +121,62 @@ def load_study(name_or_path) -> StudyConfig:
             raise StudyError(f"{path}: [certify] {key} must be a positive integer, got {v!r}")
     if certify.get("method", "crown") not in METHODS:
         raise StudyError(f"{path}: [certify] method must be one of {', '.join(METHODS)}")
-    name = doc.get("study", {}).get("name", path.stem)
-    return StudyConfig(name, spec, certify, path)
+    return certify
+
+
+def _load_world(path: Path, doc: dict) -> StudyConfig:
+    from .world.build import StudentSpec, WorldSpec
+    from .world.training import TrainSpec
+
+    world = dict(doc.get("world", {}))
+    known = {f.name for f in fields(WorldSpec)} - {"students"}
+    unknown = sorted(set(world) - known)
+    if unknown:
+        raise StudyError(f"{path}: unknown [world] keys {', '.join(unknown)}")
+    train_keys = {f.name for f in fields(TrainSpec)}
+    students = []
+    for i, entry in enumerate(doc.get("students", [])):
+        entry = dict(entry)
+        name = entry.pop("name", None)
+        if not name or not isinstance(name, str) or not name.replace("-", "").replace("_", "").isalnum():
+            raise StudyError(f"{path}: [[students]] entry {i + 1} needs a name of letters, digits, - or _")
+        if "train_conditions" in entry:
+            entry["conditions"] = entry.pop("train_conditions")
+        bad = sorted(set(entry) - train_keys)
+        if bad:
+            raise StudyError(f"{path}: unknown keys in student {name}: {', '.join(bad)}")
+        if "conditions" in entry:
+            entry["conditions"] = tuple(entry["conditions"])
+        try:
+            students.append(StudentSpec(name, TrainSpec(**entry)))
+        except TypeError as exc:
+            raise StudyError(f"{path}: student {name}: {exc}") from None
+    try:
+        for key in ("crop_rows", "size", "conditions"):
+            if key in world:
+                world[key] = tuple(world[key])
+        spec = WorldSpec(students=tuple(students), **world)
+        spec.validate()
+    except (TypeError, ValueError) as exc:
+        raise StudyError(f"{path}: {exc}") from None
+    return StudyConfig(doc.get("study", {}).get("name", path.stem), spec, _certify_table(path, doc), path)
+
+
+def spec_digest(spec) -> str:
+    import hashlib
+    from dataclasses import asdict
+
+    return hashlib.sha256(json.dumps(asdict(spec), sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def cache_root() -> Path:
     return Path(os.environ.get("SENSOPT_CACHE", ".sensopt-cache"))
 
 
-def build_study(config: StudyConfig, cache: Path | None = None, log=None) -> BuiltStudy:
+def build_study(config: StudyConfig, cache: Path | None = None, log=None, into: Path | None = None) -> BuiltStudy:
     log = log or (lambda msg: print(msg, file=sys.stderr))
+    if config.kind == "world":
+        return _build_world(config, cache, log, into)
     folder = (cache or cache_root()) / f"{config.name}-{config.spec.digest()}"
     cap_path, man_path = folder / "captures.npz", folder / "manifest.json"
     model_path = folder / f"synthetic_{re.sub(r'[^A-Za-z0-9_.-]+', '_', config.spec.arch)}.pt"
@@ -149,3 +212,49 @@ def build_study(config: StudyConfig, cache: Path | None = None, log=None) -> Bui
     tmp.write_text(json.dumps(manifest, indent=1))
     os.replace(tmp, man_path)
     return BuiltStudy(config, folder, cap_path, model_path, spec.arch, manifest)
+
+
+def shipped_folder(config: StudyConfig) -> Path:
+    """Where a pre-built copy of a study ships in the repository: studies/<name>/."""
+    return STUDIES_DIR / config.name
+
+
+def _world_built(config, folder: Path, digest: str):
+    """The built study in ``folder`` if its manifest matches the config and its files."""
+    man_path = folder / "manifest.json"
+    if not man_path.exists():
+        return None
+    try:
+        manifest = json.loads(man_path.read_text())
+        ok = manifest["digest"] == digest and all(
+            file_sha256(folder / f) == h for f, h in manifest["files"].items())
+    except (OSError, ValueError, KeyError):
+        ok = False
+    if not ok:
+        return False
+    students = tuple((s.name, folder / f"{s.name}.pt", s.train.arch) for s in config.spec.students)
+    return BuiltStudy(config, folder, folder / "captures.npz", students[0][1], students[0][2],
+                      manifest, students, json.loads((folder / "closedloop.json").read_text()))
+
+
+def _build_world(config: StudyConfig, cache, log, into) -> BuiltStudy:
+    from .world.build import build_world, manifest
+
+    digest = spec_digest(config.spec)
+    if into is None:  # a shipped, matching copy is used as it is
+        shipped = _world_built(config, shipped_folder(config), digest)
+        if shipped:
+            return shipped
+    folder = Path(into) if into else (cache or cache_root()) / f"{config.name}-{digest}"
+    found = _world_built(config, folder, digest)
+    if found:
+        return found
+    if found is False:
+        log(f"study folder {folder} does not match its manifest or config: finishing or redoing "
+            f"the stages whose files are missing")
+        (folder / "manifest.json").unlink(missing_ok=True)
+    build_world(config.spec, folder, log=log)
+    tmp = folder / "manifest.tmp"
+    tmp.write_text(json.dumps(manifest(config.spec, folder, digest), indent=1))
+    os.replace(tmp, folder / "manifest.json")
+    return _world_built(config, folder, digest)

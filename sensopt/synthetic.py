@@ -166,36 +166,16 @@ def train_student(spec: SyntheticSpec):
     x = torch.as_tensor(render(scene, spec, "clear"), dtype=torch.float32)
     y = torch.as_tensor(expert_steering(scene), dtype=torch.float32)
     torch.manual_seed(spec.seed)
-    layers, c_in = [], arch.input_shape[0]
-    for c, k, s in zip(arch.channels, arch.kernels, arch.strides):
-        layers += [torch.nn.Conv2d(c_in, c, k, s), torch.nn.ReLU()]
-        c_in = c
-    layers.append(torch.nn.Flatten())
-    n_in = arch.flat_features
-    for w in arch.fc:
-        layers += [torch.nn.Linear(n_in, w), torch.nn.ReLU()]
-        n_in = w
-    layers.append(torch.nn.Linear(n_in, 1))
-    model = torch.nn.Sequential(*layers)
+    model = arch.torch_module()
     opt = torch.optim.Adam(model.parameters(), lr=2e-3)
     gen = torch.Generator().manual_seed(spec.seed)
     for epoch in range(spec.train_epochs):
         order = torch.randperm(len(x), generator=gen)
         for i in range(0, len(x), 64):
             idx = order[i:i + 64]
-            loss = torch.mean((model(x[idx]).squeeze(1) - y[idx]) ** 2)
+            loss = torch.mean((model(x[idx]) - y[idx]) ** 2)
             opt.zero_grad()
             loss.backward()
             opt.step()
-    names = {}
-    ci = fi = 0
-    for i, m in enumerate(model):
-        if isinstance(m, torch.nn.Conv2d):
-            names[i] = f"conv.{2 * ci}"
-            ci += 1
-        elif isinstance(m, torch.nn.Linear):
-            names[i] = f"fc.{2 * fi}"
-            fi += 1
-    sd = {f"{names[i]}.{p}": t.detach().clone() for i, m in enumerate(model) if i in names
-          for p, t in m.state_dict().items()}
+    sd = {k: v.detach().clone() for k, v in model.state_dict().items()}
     return from_state_dict(sd, arch, name=f"synthetic_{spec.arch}"), sd

@@ -1,0 +1,196 @@
+"""Building a world study: route, expert lap, captures, students, closed-loop laps.
+
+Every stage writes its result into the build folder atomically and is skipped when its
+file is already there, so a killed build resumes from what was finished:
+
+    expert.npz        the expert's clear lap (poses at every control step)
+    captures.npz      clear and every condition frame at every ``capture_every``-th pose
+    <student>/        training stages (behaviour cloning, DAgger rounds), resumable
+    <student>.pt      the trained student (state dict; read back with weights_only=True)
+    closedloop.json   per student and condition: three laps, pass/fail, worst |CTE|
+    manifest.json     the config digest and the hashes of every file (written last)
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..captures import captures_from_arrays, write_captures
+from ..provenance import file_sha256
+from .closedloop import LAP_OFFSETS, drive, expert_policy, start_states
+from .conditions import CONDITIONS, get_condition
+from .render import CropSpec, render_crop
+from .roads import get_route
+from .training import TrainSpec, train_student
+from .vehicle import VehicleParams, cte_budget
+
+FEET = 0.3048
+
+
+@dataclass(frozen=True)
+class StudentSpec:
+    name: str
+    train: TrainSpec
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    route: str
+    crop_rows: tuple = (240, 450)
+    size: tuple = (84, 28)
+    supersample: int = 1
+    capture_every: int = 8
+    conditions: tuple = ("fog", "night", "low_sun")
+    laps: int = 3
+    students: tuple = field(default_factory=tuple)
+
+    @property
+    def crop(self) -> CropSpec:
+        return CropSpec(tuple(self.crop_rows), tuple(self.size), self.supersample)
+
+    def validate(self) -> None:
+        get_route(self.route)
+        if not isinstance(self.capture_every, int) or self.capture_every < 1:
+            raise ValueError(f"capture_every must be a positive number of control steps, got {self.capture_every!r}")
+        unknown = [c for c in self.conditions if c not in CONDITIONS or c == "clear"]
+        if unknown or not self.conditions:
+            raise ValueError(f"conditions must be a non-empty list from "
+                             f"{', '.join(c for c in CONDITIONS if c != 'clear')}; got {list(self.conditions)}")
+        if not 1 <= self.laps <= len(LAP_OFFSETS):
+            raise ValueError(f"laps must be between 1 and {len(LAP_OFFSETS)}")
+        if not self.students:
+            raise ValueError("a world study needs at least one [[students]] entry")
+        names = [s.name for s in self.students]
+        if len(set(names)) != len(names):
+            raise ValueError(f"student names must be distinct, got {names}")
+        for s in self.students:
+            s.train.validate(self.crop)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _atomic_json(path: Path, payload) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(payload, indent=1))
+    os.replace(tmp, path)
+
+
+def expert_lap(spec: WorldSpec, params: VehicleParams) -> np.ndarray:
+    """The expert's clear lap from the centreline start: poses (steps, 3) at every tick."""
+    route = get_route(spec.route)
+    poses = []
+    state = start_states(route, [LAP_OFFSETS[1]])
+
+    def policy(states, active):
+        poses.append(states[0].copy())
+        return expert_policy(route, params)(states, active)
+
+    drive(route, policy, state, params)
+    return np.array(poses)
+
+
+def build_world(spec: WorldSpec, folder: Path, params: VehicleParams = VehicleParams(), log=None) -> dict:
+    """Build (or finish building) a world study in ``folder``; returns the closed-loop record."""
+    log = log or (lambda m: None)
+    spec.validate()
+    folder.mkdir(parents=True, exist_ok=True)
+    route = get_route(spec.route)
+    timings = {}
+    # 1. the expert's lap and the capture poses
+    lap_file = folder / "expert.npz"
+    if not lap_file.exists():
+        t0 = time.perf_counter()
+        lap = expert_lap(spec, params)
+        tmp = folder / "expert.tmp.npz"
+        np.savez(tmp, poses=lap)
+        os.replace(tmp, lap_file)
+        timings["expert_s"] = time.perf_counter() - t0
+    with np.load(lap_file, allow_pickle=False) as z:
+        lap = z["poses"]
+    poses = lap[:: spec.capture_every]
+    # 2. captures: every condition rendered at exactly the same poses
+    cap_file = folder / "captures.npz"
+    if not cap_file.exists():
+        t0 = time.perf_counter()
+        log(f"rendering captures: {len(poses)} poses x {len(spec.conditions) + 1} conditions")
+        frames = {c: render_crop(route, poses, get_condition(c), spec.crop)
+                  for c in ("clear",) + tuple(spec.conditions)}
+        station, _, _, _ = route.project(poses[:, 0], poses[:, 1])
+        clear = frames.pop("clear")
+        caps = captures_from_arrays(clear, frames, pose=poses, station=station,
+                                    source=f"world:{spec.route}")
+        write_captures(cap_file, caps, dtype=np.float32)
+        timings["captures_s"] = time.perf_counter() - t0
+    # 3. students
+    for st in spec.students:
+        out = folder / f"{st.name}.pt"
+        if out.exists():
+            continue
+        t0 = time.perf_counter()
+        log(f"training {st.name} ({st.train.arch}) on {', '.join(st.train.conditions)}")
+        sd, history = train_student(route, st.train, spec.crop, folder / st.name, params, log)
+        tmp = out.with_suffix(".tmp")
+        torch.save(sd, tmp)
+        os.replace(tmp, out)
+        _atomic_json(folder / f"{st.name}.history.json", history)
+        timings[f"train_{st.name}_s"] = time.perf_counter() - t0
+    # 4. closed loop: every student in clear and every condition, three laps each
+    loop_file = folder / "closedloop.json"
+    record = json.loads(loop_file.read_text()) if loop_file.exists() else {"cases": {}}
+    budget = cte_budget(params=params)
+    for st in spec.students:
+        model = _load_module(st, folder)
+        for cond in ("clear",) + tuple(spec.conditions):
+            key = f"{st.name}/{cond}"
+            if key in record["cases"]:
+                continue
+            t0 = time.perf_counter()
+            condition = get_condition(cond)
+
+            def policy(states, active, model=model, condition=condition):
+                with torch.no_grad():
+                    x = torch.as_tensor(render_crop(route, states, condition, spec.crop),
+                                        dtype=torch.float32)
+                    return model(x).numpy().astype(np.float64)
+
+            laps = drive(route, policy, start_states(route, LAP_OFFSETS[: spec.laps]), params,
+                         budget=budget)
+            record["cases"][key] = {
+                "student": st.name, "condition": cond,
+                "passed": bool(all(r.passed for r in laps)),
+                "laps": [{"passed": bool(r.passed), "worst_cte_m": float(r.worst_cte),
+                          "fail_step": r.fail_step, "steps": int(r.steps)} for r in laps],
+                "worst_cte_m": float(max(r.worst_cte for r in laps)),
+                "traces": [np.round(r.cte, 4).tolist() for r in laps],
+                "seconds": time.perf_counter() - t0,
+            }
+            _atomic_json(loop_file, record)  # after every case: a killed build keeps it
+            c = record["cases"][key]
+            log(f"closed loop {key}: {'pass' if c['passed'] else 'FAIL'}, worst |CTE| "
+                f"{c['worst_cte_m'] / FEET:.2f} ft")
+    record["budget_m"] = budget
+    _atomic_json(loop_file, record)
+    return record
+
+
+def _load_module(st: StudentSpec, folder: Path):
+    from ..architecture import parse_arch
+
+    model = parse_arch(st.train.arch).torch_module()
+    model.load_state_dict(torch.load(folder / f"{st.name}.pt", map_location="cpu", weights_only=True))
+    model.eval()
+    return model
+
+
+def manifest(spec: WorldSpec, folder: Path, digest: str) -> dict:
+    files = ["expert.npz", "captures.npz", "closedloop.json"] + [f"{s.name}.pt" for s in spec.students]
+    return {"digest": digest, "spec": spec.as_dict(),
+            "files": {f: file_sha256(folder / f) for f in files},
+            "torch": torch.__version__, "threads": torch.get_num_threads()}

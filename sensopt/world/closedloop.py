@@ -1,0 +1,173 @@
+"""Closed-loop laps: a policy drives the vehicle once round a route, many laps at a time.
+
+A lap starts at a state near station 0 and runs one full traversal of the loop: until the
+station travelled from its start (summed tick by tick, each increment wrapped into
+[-length/2, length/2) so the wrap at the start line does not count) reaches
+``route.length``. Tick ``k`` (k = 0 .. steps) holds the state after ``k`` steps; the policy
+is called at every tick but the last, and the command it returns is held over the interval
+that starts at that tick.
+
+A lap *fails* at the first tick whose |CTE| exceeds ``budget`` (the vehicle edge leaves the
+lane); it is then traced on until |CTE| exceeds ``stop_at`` (3 ft, the seed paper's
+off-road mark) or the traversal ends, whichever is first.
+"""
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+
+import numpy as np
+
+from .expert import pure_pursuit
+from .vehicle import VehicleError, VehicleParams, cte_budget, step
+
+# Default start offsets, (lateral m left-positive, heading rad) from the centreline at station
+# 0 (a straight on both routes): on the centre line, and 0.15 m either side with the heading
+# turned 1 deg further away from the centre, so the policy has to recover from both sides.
+LAP_OFFSETS = (
+    (-0.15, -math.radians(1.0)),
+    (0.0, 0.0),
+    (0.15, math.radians(1.0)),
+)
+
+STOP_AT = 0.9144  # m, 3 ft
+
+
+@dataclass(frozen=True)
+class LapResult:
+    """One lap. ``cte[k]`` (signed, m, left positive) and ``station[k]`` (route station, m, in
+    [0, length)) are at tick k = 0 .. steps, so both have ``steps + 1`` entries; ``fail_step``
+    is the first tick with |cte| > budget (index into ``cte``), None if there is none.
+    ``worst_cte`` is max |cte| over ticks 0 .. fail_step (the whole lap when it passed).
+    ``passed``: no failure and the traversal completed."""
+
+    passed: bool
+    worst_cte: float
+    fail_step: int | None
+    steps: int
+    cte: np.ndarray
+    station: np.ndarray
+
+
+def start_states(route, offsets=LAP_OFFSETS) -> np.ndarray:
+    """States (N, 3) at station 0 displaced by ``offsets`` (N, 2): lateral m (left positive)
+    along the centreline normal, and heading rad added to the centreline heading."""
+    off = np.asarray(offsets, dtype=np.float64)
+    if off.ndim != 2 or off.shape[1] != 2 or off.shape[0] == 0:
+        raise VehicleError(f"offsets must have shape (N, 2) with N >= 1, got {off.shape}")
+    if not np.all(np.isfinite(off)):
+        raise VehicleError("offsets must be finite")
+    x, y, psi, _ = route.centre(np.zeros(off.shape[0]))
+    lat, dpsi = off[:, 0], off[:, 1]
+    yaw = np.mod(psi + dpsi + math.pi, 2 * math.pi) - math.pi
+    return np.stack([x - lat * np.sin(psi), y + lat * np.cos(psi), yaw], axis=1)
+
+
+def _positive(name, v):
+    if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v <= 0:
+        raise VehicleError(f"{name} must be a positive finite number, got {v!r}")
+
+
+def _where(route, states):
+    """Route station in [0, length) (project may return length itself at the seam) and CTE."""
+    st, cte, _, _ = route.project(states[:, 0], states[:, 1])
+    st = np.mod(st, route.length)
+    return np.where(st >= route.length, 0.0, st), cte
+
+
+def default_max_steps(route, params: VehicleParams = VehicleParams()) -> int:
+    """A cap well above one traversal: twice the nominal ticks per lap, plus ten."""
+    return 2 * math.ceil(route.length / params.step_length) + 10
+
+
+def drive(route, policy, states0, params: VehicleParams = VehicleParams(), bias=0.0,
+          budget: float = cte_budget(), stop_at: float = STOP_AT, max_steps=None) -> list[LapResult]:
+    """Drive one lap per row of ``states0`` (N, 3) simultaneously; a LapResult per lap.
+
+    ``policy(states (M, 3), active_index (M,)) -> steer (M,)`` network units, called once per
+    tick with the laps still running (``active_index`` are their rows in ``states0``).
+    ``bias`` (scalar or (N,) per lap) is added to every command. A lap still running after
+    ``max_steps`` steps (default :func:`default_max_steps`) stops there unfinished and does
+    not pass.
+    """
+    s = np.array(states0, dtype=np.float64)
+    if s.ndim != 2 or s.shape[1] != 3 or s.shape[0] == 0:
+        raise VehicleError(f"states0 must have shape (N, 3) with N >= 1, got {s.shape}")
+    if not np.all(np.isfinite(s)):
+        raise VehicleError("states0 must be finite")
+    n = s.shape[0]
+    b = np.asarray(bias, dtype=np.float64)
+    if b.shape not in ((), (n,)):
+        raise VehicleError(f"bias must be a scalar or have shape ({n},), got {b.shape}")
+    b = np.broadcast_to(b, (n,))
+    _positive("budget", budget)
+    _positive("stop_at", stop_at)
+    if stop_at < budget:
+        raise VehicleError(f"stop_at {stop_at} m must not be below budget {budget} m")
+    if max_steps is None:
+        max_steps = default_max_steps(route, params)
+    if isinstance(max_steps, bool) or not isinstance(max_steps, numbers.Integral) or max_steps < 0:
+        raise VehicleError(f"max_steps must be a non-negative integer, got {max_steps!r}")
+
+    length = route.length
+    st, cte = _where(route, s)
+    ctes = [[float(c)] for c in cte]
+    stations = [[float(x)] for x in st]
+    last = st.copy()
+    travelled = np.zeros(n)
+    fail = [None] * n
+    done = np.zeros(n, dtype=bool)
+    finished = np.zeros(n, dtype=bool)
+    steps = np.zeros(n, dtype=int)
+    for i in range(n):
+        if abs(cte[i]) > budget:
+            fail[i] = 0
+        if abs(cte[i]) > stop_at:
+            done[i] = True
+
+    for k in range(1, max_steps + 1):
+        active = np.flatnonzero(~done)
+        if active.size == 0:
+            break
+        u = np.asarray(policy(s[active].copy(), active.copy()), dtype=np.float64)
+        if u.shape != (active.size,):
+            raise VehicleError(f"policy returned shape {u.shape}, expected ({active.size},)")
+        s[active] = step(s[active], u, params, b[active])
+        st, cte = _where(route, s[active])
+        travelled[active] += np.mod(st - last[active] + length / 2, length) - length / 2
+        last[active] = st
+        for j, i in enumerate(active):
+            c = float(cte[j])
+            ctes[i].append(c)
+            stations[i].append(float(st[j]))
+            steps[i] = k
+            if fail[i] is None and abs(c) > budget:
+                fail[i] = k
+            if abs(c) > stop_at:
+                done[i] = True
+            if travelled[i] >= length:
+                done[i] = finished[i] = True
+
+    results = []
+    for i in range(n):
+        c = np.asarray(ctes[i])
+        upto = c if fail[i] is None else c[: fail[i] + 1]
+        results.append(LapResult(
+            passed=bool(fail[i] is None and finished[i]),
+            worst_cte=float(np.max(np.abs(upto))),
+            fail_step=fail[i],
+            steps=int(steps[i]),
+            cte=c,
+            station=np.asarray(stations[i]),
+        ))
+    return results
+
+
+def expert_policy(route, params: VehicleParams = VehicleParams(), lookahead=None):
+    """The pure-pursuit expert as a ``drive`` policy."""
+
+    def policy(states, active_index):
+        return pure_pursuit(route, states, params, lookahead)
+
+    return policy

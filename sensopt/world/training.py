@@ -1,0 +1,195 @@
+"""Training students in the world: behaviour cloning on expert labels, then DAgger.
+
+Behaviour cloning renders the route at perturbed poses (lateral and heading offsets
+around the centreline) in every training condition and fits the student to the
+pure-pursuit expert's command there. Each DAgger round lets the current student drive one
+lap per training condition with beta-mixing (the executed command is
+``beta * expert + (1 - beta) * student``, beta halving every round), labels every visited
+pose with the expert, aggregates, and fine-tunes from the previous round's weights at a
+reduced learning rate (the warm start the seed paper found necessary).
+
+Resumable: the weights after behaviour cloning and after every round are saved in the
+work folder together with the poses gathered so far; a rerun continues from the last
+finished stage. Seeded and deterministic on a given machine and thread count.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..architecture import parse_arch
+from .conditions import get_condition
+from .expert import pure_pursuit
+from .render import CropSpec, render_crop
+from .roads import Route
+from .vehicle import VehicleParams, step
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    arch: str
+    conditions: tuple = ("clear",)
+    seed: int = 0
+    bc_poses: int = 1200  # perturbed poses for behaviour cloning (each rendered per condition)
+    lateral_m: float = 0.8  # perturbation spread (uniform, +/-)
+    heading_deg: float = 8.0
+    epochs: int = 12
+    lr: float = 2e-3
+    batch: int = 64
+    dagger_rounds: int = 2
+    dagger_epochs: int = 5
+    dagger_lr_factor: float = 0.3
+    beta0: float = 0.5
+    reset_cte_m: float = 1.5  # a DAgger rollout further off than this restarts on the centreline
+
+    def validate(self, crop: CropSpec) -> None:
+        arch = parse_arch(self.arch)
+        W, H = crop.size
+        if tuple(arch.input_shape) != (3, H, W):
+            raise ValueError(f"student {self.arch!r} takes {arch.input_shape[2]}x{arch.input_shape[1]} "
+                             f"crops but the camera crop is {W}x{H}")
+        for c in self.conditions:
+            get_condition(c)
+        if not self.conditions:
+            raise ValueError("a student needs at least one training condition")
+        for name in ("bc_poses", "epochs", "batch"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be at least 1")
+
+
+def perturbed_poses(route: Route, n: int, spec: TrainSpec, rng: np.random.Generator) -> np.ndarray:
+    s = rng.uniform(0, route.length, n)
+    x, y, psi, _ = route.centre(s)
+    u = rng.uniform(-spec.lateral_m, spec.lateral_m, n)
+    dpsi = np.deg2rad(rng.uniform(-spec.heading_deg, spec.heading_deg, n))
+    return np.stack([x - u * np.sin(psi), y + u * np.cos(psi), psi + dpsi], axis=1)
+
+
+class _Data:
+    """Poses and their expert labels; images rendered per training condition on demand."""
+
+    def __init__(self, route, spec, crop, params):
+        self.route, self.spec, self.crop, self.params = route, spec, crop, params
+        self.poses = np.zeros((0, 3))
+        self.images = torch.zeros((0,) + (3, crop.size[1], crop.size[0]))
+        self.labels = torch.zeros(0)
+
+    def add(self, poses: np.ndarray, conditions=None):
+        """Add poses rendered in ``conditions`` (default: every training condition)."""
+        labels = pure_pursuit(self.route, poses, self.params)
+        imgs, lab = [], []
+        for c in conditions or self.spec.conditions:
+            for i in range(0, len(poses), 256):
+                imgs.append(torch.as_tensor(
+                    render_crop(self.route, poses[i:i + 256], get_condition(c), self.crop),
+                    dtype=torch.float32))
+            lab.append(torch.as_tensor(labels, dtype=torch.float32))
+        self.poses = np.concatenate([self.poses, poses])
+        self.images = torch.cat([self.images] + imgs)
+        self.labels = torch.cat([self.labels] + lab)
+
+
+def _fit(model, data: _Data, epochs: int, lr: float, batch: int, seed: int) -> float:
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    gen = torch.Generator().manual_seed(seed)
+    loss = torch.tensor(0.0)
+    for _ in range(epochs):
+        order = torch.randperm(len(data.labels), generator=gen)
+        for i in range(0, len(order), batch):
+            idx = order[i:i + batch]
+            loss = torch.mean((model(data.images[idx]) - data.labels[idx]) ** 2)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    return float(loss)
+
+
+def _rollout(route, model, condition, beta, params, spec, crop, steps) -> np.ndarray:
+    """One beta-mixed lap; returns the visited poses."""
+    state = np.array([[float(np.asarray(v).reshape(-1)[0]) for v in route.centre(0.0)[:3]]])
+    visited = []
+    cond = get_condition(condition)
+    for _ in range(steps):
+        visited.append(state[0].copy())
+        with torch.no_grad():
+            img = torch.as_tensor(render_crop(route, state, cond, crop), dtype=torch.float32)
+            student = model(img).numpy().astype(np.float64)
+        expert = pure_pursuit(route, state, params)
+        state = step(state, beta * expert + (1 - beta) * student, params)
+        _, cte, _, _ = route.project(state[:, 0], state[:, 1])
+        if abs(float(cte[0])) > spec.reset_cte_m:  # off the road: restart on the centreline here
+            st, _, _, _ = route.project(state[:, 0], state[:, 1])
+            x, y, psi, _ = route.centre(st)
+            state = np.stack([x, y, psi], axis=1)
+    return np.array(visited)
+
+
+def train_student(route: Route, spec: TrainSpec, crop: CropSpec, workdir, params=VehicleParams(),
+                  log=None) -> tuple[dict, list]:
+    """Train (or resume) a student; returns its state dict and a per-stage history."""
+    log = log or (lambda m: None)
+    spec.validate(crop)
+    work = Path(workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    arch = parse_arch(spec.arch)
+    torch.manual_seed(spec.seed)
+    model = arch.torch_module()
+    rng = np.random.default_rng(spec.seed)
+    data = _Data(route, spec, crop, params)
+    steps = int(round(route.length / (params.speed * params.dt)))
+    history: list = []
+    stages = ["bc"] + [f"dagger{r + 1}" for r in range(spec.dagger_rounds)]
+    for k, stage in enumerate(stages):
+        ckpt, gathered, summary = work / f"{stage}.pt", work / f"{stage}-poses.npz", work / f"{stage}.json"
+        bc = perturbed_poses(route, spec.bc_poses, spec, rng) if k == 0 else None
+        if ckpt.exists() and gathered.exists() and summary.exists():  # finished earlier
+            with np.load(gathered, allow_pickle=False) as z:
+                for c in z.files:
+                    data.add(z[c], [c] if k else None)
+            model.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=True))
+            history.append(json.loads(summary.read_text()))
+            log(f"  {stage}: resumed")
+            continue
+        if k == 0:
+            new = {"all": bc}
+            data.add(bc)
+        else:
+            beta = spec.beta0 * 0.5 ** (k - 1)
+            new = {}
+            for c in spec.conditions:  # each rollout sees its own condition
+                new[c] = _rollout(route, model, c, beta, params, spec, crop, steps)
+                data.add(new[c], [c])
+        epochs = spec.epochs if k == 0 else spec.dagger_epochs
+        lr = spec.lr if k == 0 else spec.lr * spec.dagger_lr_factor
+        loss = _fit(model, data, epochs, lr, spec.batch, spec.seed + k)
+        entry = {"stage": stage, "poses": int(len(data.poses)), "frames": int(len(data.labels)),
+                 "final_batch_mse": loss}
+        history.append(entry)
+        tmp = gathered.with_suffix(".tmp.npz")
+        np.savez(tmp, **new)
+        os.replace(tmp, gathered)
+        _atomic_write(summary, json.dumps(entry))
+        _atomic_save(model.state_dict(), ckpt)  # written last: marks the stage finished
+        log(f"  {stage}: {entry['frames']} frames, batch mse {loss:.2e}")
+    sd = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    return sd, history
+
+
+def _atomic_save(state, path: Path):
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def _atomic_write(path: Path, text: str):
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+__all__ = ["TrainSpec", "perturbed_poses", "train_student"]
