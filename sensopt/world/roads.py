@@ -236,7 +236,16 @@ def arterial() -> Route:
     ], unknown=(0, 2))
 
 
-ROUTES = {"highway": highway, "arterial": arterial}
+def tiny() -> Route:
+    """A short loop (about 370 m) for tests and quick builds: four 90 deg arcs of 30 m."""
+    d = math.radians
+    return closed_route("tiny", [
+        Straight(0.0), Arc(30.0, d(90)), Straight(0.0), Arc(30.0, d(90)), Straight(50.0),
+        Arc(30.0, d(90)), Straight(40.0), Arc(30.0, d(90)),
+    ], unknown=(0, 2))
+
+
+ROUTES = {"highway": highway, "arterial": arterial, "tiny": tiny}
 
 
 def get_route(name: str) -> Route:
