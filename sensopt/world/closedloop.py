@@ -86,7 +86,8 @@ def drive(route, policy, states0, params: VehicleParams = VehicleParams(), bias=
     """Drive one lap per row of ``states0`` (N, 3) simultaneously; a LapResult per lap.
 
     ``policy(states (M, 3), active_index (M,)) -> steer (M,)`` network units, called once per
-    tick with the laps still running (``active_index`` are their rows in ``states0``).
+    tick with the laps still running (``active_index`` are their rows in ``states0``); an
+    (M, 1) answer is taken as (M,).
     ``bias`` (scalar or (N,) per lap) is added to every command. A lap still running after
     ``max_steps`` steps (default :func:`default_max_steps`) stops there unfinished and does
     not pass.
@@ -131,6 +132,8 @@ def drive(route, policy, states0, params: VehicleParams = VehicleParams(), bias=
         if active.size == 0:
             break
         u = np.asarray(policy(s[active].copy(), active.copy()), dtype=np.float64)
+        if u.shape == (active.size, 1):
+            u = u[:, 0]
         if u.shape != (active.size,):
             raise VehicleError(f"policy returned shape {u.shape}, expected ({active.size},)")
         s[active] = step(s[active], u, params, b[active])
