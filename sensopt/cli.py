@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     wsub = w.add_subparsers(dest="world_command", required=True)
     wb = wsub.add_parser("build", help="build a world study (renders, trains, drives, captures)")
     wb.add_argument("name", help="a study name from studies/ (highway, arterial) or a .toml path")
-    wb.add_argument("--into", help="build into this folder (e.g. studies/highway to refresh the shipped copy)")
+    wb.add_argument("--into", help="also copy the built study here (studies/NAME refreshes the copy that ships)")
     wb.add_argument("--quiet", action="store_true")
     d.add_argument("--out", default="results/demo.json", help="result JSON (default results/demo.json)")
     d.add_argument("--device", default="cpu")

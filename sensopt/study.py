@@ -237,24 +237,58 @@ def _world_built(config, folder: Path, digest: str):
                       manifest, students, json.loads((folder / "closedloop.json").read_text()))
 
 
+def _drop_corrupt(folder: Path, digest: str, log) -> None:
+    """Remove what a mismatching manifest says is stale, and what was built from it."""
+    man = folder / "manifest.json"
+    try:
+        old = json.loads(man.read_text())
+        files, same_config = old["files"], old["digest"] == digest
+    except (OSError, ValueError, KeyError):
+        files, same_config = {}, True
+    if not same_config:
+        log(f"study folder {folder} was built from another config: rebuilding it")
+        shutil.rmtree(folder)
+        return
+    bad = [f for f, h in files.items()
+           if not (folder / f).exists() or file_sha256(folder / f) != h]
+    if "expert.npz" in bad:
+        bad.append("captures.npz")
+    if any(f.endswith(".pt") for f in bad):
+        bad.append("closedloop.json")
+    log(f"study folder {folder}: {', '.join(sorted(set(bad))) or 'manifest'} do not match; "
+        f"rebuilding those")
+    for f in set(bad):
+        (folder / f).unlink(missing_ok=True)
+    man.unlink(missing_ok=True)
+
+
 def _build_world(config: StudyConfig, cache, log, into) -> BuiltStudy:
+    """Use the shipped copy when it matches; else build (or finish) in the cache.
+
+    With ``into``, the finished study's files (those its manifest lists) are copied there,
+    e.g. ``studies/<name>`` to refresh the copy that ships with the repository.
+    """
     from .world.build import build_world, manifest
 
     digest = spec_digest(config.spec)
-    if into is None:  # a shipped, matching copy is used as it is
+    if into is None:
         shipped = _world_built(config, shipped_folder(config), digest)
         if shipped:
             return shipped
-    folder = Path(into) if into else (cache or cache_root()) / f"{config.name}-{digest}"
+    folder = (cache or cache_root()) / f"{config.name}-{digest}"
     found = _world_built(config, folder, digest)
-    if found:
+    if not found:
+        if found is False:
+            _drop_corrupt(folder, digest, log)
+        build_world(config.spec, folder, log=log)
+        tmp = folder / "manifest.tmp"
+        tmp.write_text(json.dumps(manifest(config.spec, folder, digest), indent=1))
+        os.replace(tmp, folder / "manifest.json")
+        found = _world_built(config, folder, digest)
+    if into is None:
         return found
-    if found is False:
-        log(f"study folder {folder} does not match its manifest or config: finishing or redoing "
-            f"the stages whose files are missing")
-        (folder / "manifest.json").unlink(missing_ok=True)
-    build_world(config.spec, folder, log=log)
-    tmp = folder / "manifest.tmp"
-    tmp.write_text(json.dumps(manifest(config.spec, folder, digest), indent=1))
-    os.replace(tmp, folder / "manifest.json")
-    return _world_built(config, folder, digest)
+    dest = Path(into)
+    dest.mkdir(parents=True, exist_ok=True)
+    for f in list(found.manifest["files"]) + ["manifest.json"]:
+        shutil.copyfile(folder / f, dest / f)
+    return _world_built(config, dest, digest)

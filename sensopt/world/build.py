@@ -162,6 +162,7 @@ def build_world(spec: WorldSpec, folder: Path, params: VehicleParams = VehiclePa
 
             laps = drive(route, policy, start_states(route, LAP_OFFSETS[: spec.laps]), params,
                          budget=budget)
+            timings[f"closedloop_{key}_s"] = time.perf_counter() - t0
             record["cases"][key] = {
                 "student": st.name, "condition": cond,
                 "passed": bool(all(r.passed for r in laps)),
@@ -177,6 +178,10 @@ def build_world(spec: WorldSpec, folder: Path, params: VehicleParams = VehiclePa
                 f"{c['worst_cte_m'] / FEET:.2f} ft")
     record["budget_m"] = budget
     _atomic_json(loop_file, record)
+    tfile = folder / "timings.json"
+    done = json.loads(tfile.read_text()) if tfile.exists() else {}
+    done.update(timings)
+    _atomic_json(tfile, done)
     return record
 
 
@@ -191,6 +196,8 @@ def _load_module(st: StudentSpec, folder: Path):
 
 def manifest(spec: WorldSpec, folder: Path, digest: str) -> dict:
     files = ["expert.npz", "captures.npz", "closedloop.json"] + [f"{s.name}.pt" for s in spec.students]
+    tfile = folder / "timings.json"
     return {"digest": digest, "spec": spec.as_dict(),
             "files": {f: file_sha256(folder / f) for f in files},
+            "build_seconds": json.loads(tfile.read_text()) if tfile.exists() else {},
             "torch": torch.__version__, "threads": torch.get_num_threads()}

@@ -96,6 +96,11 @@ class Route:
         object.__setattr__(self, "_starts", tuple(starts))
         object.__setattr__(self, "_closure", (x, y, psi - 2 * math.pi))
 
+    @property
+    def piece_starts(self) -> tuple:
+        """Per piece: (start station, start x, start y, start heading)."""
+        return self._starts
+
     # ------------------------------------------------------------------ summary numbers
     @property
     def length(self) -> float:

@@ -106,7 +106,7 @@ def _fit(model, data: _Data, epochs: int, lr: float, batch: int, seed: int) -> f
             opt.zero_grad()
             loss.backward()
             opt.step()
-    return float(loss)
+    return float(loss.detach())
 
 
 def _rollout(route, model, condition, beta, params, spec, crop, steps) -> np.ndarray:
