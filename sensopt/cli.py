@@ -63,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", required=True, help="the .npz to write")
 
     d = sub.add_parser("demo", help="build (or reuse) the default study and print its table")
-    d.add_argument("--study", default="synthetic", help="a study name from studies/ or a .toml path")
+    d.add_argument("--study", default="highway", help="a study name from studies/ or a .toml path "
+                   "(default highway, which ships pre-built; synthetic is the analytic stand-in)")
     w = sub.add_parser("world", help="the built-in lane-keeping world")
     wsub = w.add_subparsers(dest="world_command", required=True)
     wb = wsub.add_parser("build", help="build a world study (renders, trains, drives, captures)")
