@@ -28,6 +28,23 @@ def _output_padding(in_shape, out_shape, kernel, stride, padding) -> tuple[int, 
             w - ((wo - 1) * stride[1] - 2 * padding[1] + kernel[1]))
 
 
+def _window_transpose(lam, window, weight, stride, padding, in_shape, groups):
+    """The transposed window op restricted to an output window.
+
+    ``lam`` (R, C_out, oh, ow) holds coefficients on output rows [y0, y1) and columns
+    [x0, x1) (``window``); returns the coefficients on the input rectangle they reach,
+    clipped to the input map, and that rectangle.
+    """
+    y0, _, x0, _ = window
+    kh, kw = weight.shape[2:]
+    full = F.conv_transpose2d(lam, weight, None, stride, 0, 0, groups)
+    iy0, ix0 = y0 * stride[0] - padding[0], x0 * stride[1] - padding[1]
+    H, W = in_shape[1:]
+    a, b = max(iy0, 0), min(iy0 + full.shape[2], H)
+    c, d = max(ix0, 0), min(ix0 + full.shape[3], W)
+    return full[:, :, a - iy0:b - iy0, c - ix0:d - ix0], (a, b, c, d)
+
+
 class BoundAffine(ABC):
     in_shape: tuple
     out_shape: tuple
@@ -86,6 +103,10 @@ class BoundConv2d(BoundAffine):
     def bias_dot(self, lam):
         return lam.sum(dim=(2, 3)) @ self.bias
 
+    def vjp_window(self, lam, window):
+        return _window_transpose(lam, window, self.weight, self.stride, self.padding,
+                                 self.in_shape, groups=1)
+
     def fan_in(self):
         return int(self.weight[0].numel()) + 1
 
@@ -142,6 +163,10 @@ class BoundAvgPool2d(BoundAffine):
             lam, self.weight, None, self.stride, self.padding, self.output_padding,
             groups=self.in_shape[0],
         )
+
+    def vjp_window(self, lam, window):
+        return _window_transpose(lam, window, self.weight, self.stride, self.padding,
+                                 self.in_shape, groups=self.in_shape[0])
 
     def fan_in(self):
         return self.kernel[0] * self.kernel[1]

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 
 from ..network import AFFINE, Network, NetworkError, ReLU
-from .affine import BoundAffine, BoundFlatten, bound_affine
+from .affine import BoundAffine, BoundAvgPool2d, BoundConv2d, BoundFlatten, bound_affine
 
 
 @dataclass
@@ -27,6 +27,19 @@ class Block:
         for d in self.out_shape:
             n *= d
         return n
+
+    @property
+    def spatial(self) -> bool:
+        """Only window operators (Conv2d, AvgPool2d): backward passes can stay windowed."""
+        return bool(self.ops) and all(isinstance(op, (BoundConv2d, BoundAvgPool2d)) for op in self.ops)
+
+    def backward_window(self, lam, window):
+        """Windowed ``backward``: lam (R, C, h, w) on an output window -> input window."""
+        const = lam.new_zeros(lam.shape[0])
+        for op in reversed(self.ops):
+            const = const + op.bias_dot(lam)
+            lam, window = op.vjp_window(lam, window)
+        return lam, window, const
 
     @property
     def chained(self) -> bool:
