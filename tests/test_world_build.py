@@ -68,8 +68,9 @@ def test_captures_are_rendered_at_the_same_poses(built):
     assert np.array_equal(caps.pose, lap[::config.spec.capture_every])
     route = get_route("tiny")
     # a part of the study, re-rendered, is bit for bit what was stored (float32 storage)
-    again = render_crop(route, caps.pose[:2], get_condition("fog"), config.spec.crop)
-    assert np.array_equal(again.astype(np.float32), caps.conditions["fog"][:2].astype(np.float32))
+    for name, stored in (("clear", caps.clear), ("fog", caps.conditions["fog"])):
+        again = render_crop(route, caps.pose[:2], get_condition(name), config.spec.crop)
+        assert np.array_equal(again.astype(np.float32), stored[:2].astype(np.float32))
     assert np.array_equal(caps.station, route.project(caps.pose[:, 0], caps.pose[:, 1])[0])
 
 
