@@ -592,6 +592,10 @@ def write_captures(path: PathLike, captures: Captures, dtype=np.float64, compres
 # --------------------------------------------------------------------------------------
 
 
+class _UnexpectedTile(Exception):
+    """Pillow laid the PNG out in a way the 16-bit decoder below does not know."""
+
+
 def _png16_with_rawmode(data: bytes, expected: str, rawmode: str) -> np.ndarray:
     """Decode a 16-bit PNG with Pillow's own unfiltering but another unpacker.
 
@@ -604,7 +608,7 @@ def _png16_with_rawmode(data: bytes, expected: str, rawmode: str) -> np.ndarray:
     im = Image.open(io.BytesIO(data))
     tiles = list(im.tile)
     if len(tiles) != 1 or tiles[0][0] != "zip" or tiles[0][3] != expected:
-        raise NotImplementedError(f"unexpected PNG tile {tiles!r}")
+        raise _UnexpectedTile(f"unexpected PNG tile {tiles!r}")
     t = tiles[0]
     im.tile = [t._replace(args=rawmode) if hasattr(t, "_replace") else (t[0], t[1], t[2], rawmode)]
     im.load()
@@ -643,7 +647,7 @@ def _decode_png(data: bytes, where: str) -> np.ndarray:
             scale = 255.0
     except CapturesError:
         raise
-    except NotImplementedError as e:
+    except _UnexpectedTile as e:
         raise CapturesError(where, f"unreadable PNG (16-bit colour not decodable with this Pillow: {e})") from None
     except Exception as e:  # Pillow raises OSError, SyntaxError, ValueError, zlib.error, ...
         raise CapturesError(where, f"unreadable PNG ({type(e).__name__}: {e})") from None
