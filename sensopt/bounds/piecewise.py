@@ -136,8 +136,9 @@ def bound_family(network, family: Family, pieces=16, method: str = "crown",
         from tqdm import tqdm
 
         bar = tqdm(total=P * n, desc=f"bounds {family.condition}", unit="piece", leave=False)
+    vacuous = family.vacuous  # every segment is a point: the bound is the forward value
     with torch.no_grad():
-        for st in starts:
+        for st in ([] if vacuous else starts):
             sl = slice(st, min(st + batch, P * n))
             p = pose_of[sl]
             K1 = alpha[p] + mid[sl, None] * beta[p]
@@ -152,6 +153,12 @@ def bound_family(network, family: Family, pieces=16, method: str = "crown",
                 bar.update(sl.stop - sl.start)
         f0 = prep.network.forward(family.clear.to(dev))
         f1 = prep.network.forward(family.cond.to(dev))
+        if vacuous:
+            point = f0.repeat_interleave(n)
+            for k in ("lo", "hi", "lo_k", "hi_k"):
+                out[k][:] = point
+            out["lo_w"][:] = 0.0
+            out["hi_w"][:] = 0.0
     if bar:
         bar.close()
     m = prep.margin
