@@ -451,12 +451,7 @@ def test_affine_network_is_exact(seed, conv, pieces):
         layers, n = [Flatten()], 5
     layers += [Linear(_t(rng.normal(size=(4, n))), _t(rng.normal(size=4))),
                Linear(_t(rng.normal(size=(1, 4))), _t(rng.normal(size=1)))]
-    net = network_from_layers(layers, shape)
-    clear, cond = _segments(rng, 2, shape, 1.0)
-    fam = make_family(clear, cond)
-    for method in METHODS:
-        pb = bound_family(net, fam, pieces, method)
-        _assert_exact(pb, *_exact_affine_range(net, fam, pb))
+    for pb in _exact_for_both_methods(layers, shape, rng, pieces):
         assert np.allclose(pb.lin_lo[..., 0], pb.lin_hi[..., 0], rtol=1e-12, atol=1e-12)
 
 
@@ -475,13 +470,21 @@ def test_all_active_relu_network_is_exact(seed, conv, pieces):
         layers, n = [Flatten()], 4
     layers += [Linear(pos(6, n), pos(6)), ReLU(), Linear(pos(5, 6), pos(5)), ReLU(),
                Linear(_t(rng.normal(size=(1, 5))), _t(rng.normal(size=1)))]
+    for pb in _exact_for_both_methods(layers, shape, rng, pieces):
+        assert sum(pb.stats["unstable"]) == 0
+
+
+def _exact_for_both_methods(layers, shape, rng, pieces):
+    """Bound a network that is affine on the family with both methods; each must be exact."""
     net = network_from_layers(layers, shape)
     clear, cond = _segments(rng, 2, shape, 1.0)
     fam = make_family(clear, cond)
+    out = []
     for method in METHODS:
         pb = bound_family(net, fam, pieces, method)
         _assert_exact(pb, *_exact_affine_range(net, fam, pb))
-        assert sum(pb.stats["unstable"]) == 0
+        out.append(pb)
+    return out
 
 
 @SMALLER
