@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     _tolerance_args(c)
     c.add_argument("--out", help="write the result JSON here (finished cases are kept in OUT.parts/ "
                                  "so an interrupted run resumes)")
+    c.add_argument("--closed-loop", help="a world study's closedloop.json: joined to the table by "
+                                         "model (checkpoint file name) and condition")
 
     b = sub.add_parser("bounds", help="write per-pose, per-piece bounds to an .npz")
     _input_args(b)
@@ -153,14 +155,45 @@ def _parts(out: Path | None, tag: str = "") -> Path | None:
     return out.with_name(out.name + tag + ".parts") if out else None
 
 
+def _join_closed_loop(loop: dict | None, cases: list) -> dict:
+    """Add each case's closed-loop record (keyed model/condition) and return table columns."""
+    if not loop:
+        return {}
+
+    def case(c):
+        return loop["cases"].get(f"{c['model']}/{c['condition']}")
+
+    def passed(c):
+        k = case(c)
+        return "" if k is None else ("PASS" if k["passed"] else "FAIL")
+
+    def worst(c):
+        k = case(c)
+        return "" if k is None else (f"{k['worst_cte_m'] / 0.3048:.2f}" if k["passed"] else "exceeds")
+
+    for c in cases:
+        c["closed_loop"] = case(c) and {k: v for k, v in case(c).items() if k != "traces"}
+    return {"closed loop": passed, "worst CTE (ft)": worst}
+
+
 def cmd_certify(args) -> int:
+    import json
+
     from .report import format_table
 
     network, captures, inputs, conditions = _load_inputs(args)
     out = Path(args.out) if args.out else None
+    loop = None
+    if args.closed_loop:
+        try:
+            loop = json.loads(Path(args.closed_loop).read_text())
+            loop["cases"]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise ValueError(f"--closed-loop {args.closed_loop}: not a closed-loop record "
+                             f"(closedloop.json of a world study)") from None
     payload = _certify(network, captures, inputs, conditions, _tolerance(args), args, args.pieces,
                        args.stride, args.method, _parts(out))
-    print(format_table(payload["cases"]))
+    print(format_table(payload["cases"], _join_closed_loop(loop, payload["cases"])))
     _finish(out, payload, [_parts(out)])
     return 0
 
@@ -236,23 +269,7 @@ def cmd_demo(args) -> int:
         cases += payload["cases"]
         runs.append(payload)
         parts.append(part)
-    extra = {}
-    loop = built.closed_loop
-    if loop:
-        def case(c):
-            return loop["cases"].get(f"{c['model']}/{c['condition']}")
-
-        def passed(c):
-            k = case(c)
-            return "" if k is None else ("PASS" if k["passed"] else "FAIL")
-
-        def worst(c):
-            k = case(c)
-            return "" if k is None else (f"{k['worst_cte_m'] / 0.3048:.2f}" if k["passed"] else "exceeds")
-
-        extra = {"closed loop": passed, "worst CTE (ft)": worst}
-        for c in cases:
-            c["closed_loop"] = case(c) and {k: v for k, v in case(c).items() if k != "traces"}
+    extra = _join_closed_loop(built.closed_loop, cases)
     print(format_table(cases, extra))
     prov = runs[0]["provenance"]  # the parameters are the same for every student
     if len(runs) > 1:

@@ -129,3 +129,14 @@ def test_corrupt_file_is_rebuilt(built):
     b.captures_path.write_bytes(b"garbage" * 10)
     again = build_study(config, cache=root / "cache", log=lambda m: None)
     assert again.manifest["files"]["captures.npz"] == good  # re-rendered, bit for bit
+
+
+def test_certify_joins_a_closed_loop_record(built, capsys):
+    config, b, root = built
+    argv = ["certify", "--model", str(b.folder / "clear-trained.pt"), "--arch", "student:c=2,2,2;fc=4",
+            "--captures", str(b.captures_path), "--pieces", "2", "--quiet",
+            "--closed-loop", str(b.folder / "closedloop.json"), "--out", str(root / "j.json")]
+    assert main(argv) == 0
+    assert "closed loop" in capsys.readouterr().out
+    cases = json.loads((root / "j.json").read_text())["cases"]
+    assert all(c["closed_loop"]["condition"] == c["condition"] for c in cases)
