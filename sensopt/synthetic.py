@@ -1,6 +1,7 @@
 """A small deterministic synthetic study: procedural road crops and a student trained on them.
 
-This stands in for the built-in lane-keeping world until that exists. It is *not* a
+It predates the built-in lane-keeping world (``sensopt.world``) and stays as a quick,
+analytic check of the whole chain (``sensopt demo --study synthetic``). It is *not* a
 renderer of record: the road is drawn analytically in the student's crop (a pinhole
 camera 1.5 m above a flat road, 90 deg FOV, full-frame rows 240:450 area-sampled to the
 crop size) and the conditions are simple image models (fog: distance attenuation towards

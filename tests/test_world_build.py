@@ -140,3 +140,17 @@ def test_certify_joins_a_closed_loop_record(built, capsys):
     assert "closed loop" in capsys.readouterr().out
     cases = json.loads((root / "j.json").read_text())["cases"]
     assert all(c["closed_loop"]["condition"] == c["condition"] for c in cases)
+
+
+def test_training_resumes_finished_stages(built, monkeypatch):
+    import torch
+
+    import sensopt.world.training as tr
+
+    config, b, _ = built
+    st = config.spec.students[0]
+    monkeypatch.setattr(tr, "_fit", lambda *a, **k: pytest.fail("a finished stage was retrained"))
+    sd, history = tr.train_student(get_route("tiny"), st.train, config.spec.crop, b.folder / st.name)
+    shipped = torch.load(b.folder / f"{st.name}.pt", map_location="cpu", weights_only=True)
+    assert all(torch.equal(sd[k], shipped[k]) for k in shipped)
+    assert [h["stage"] for h in history] == ["bc", "dagger1"]
