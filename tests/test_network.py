@@ -121,7 +121,7 @@ def test_spec_round_trips(n, data):
     kernels = tuple(data.draw(st.lists(st.integers(1, 5), min_size=n, max_size=n)))
     strides = tuple(data.draw(st.lists(st.integers(1, 3), min_size=n, max_size=n)))
     fc = tuple(data.draw(st.lists(st.integers(1, 128), max_size=2)))
-    arch = StudentArch(channels, kernels, strides, fc, (3, 40, 60))
+    arch = StudentArch(channels, kernels, strides, fc, (3, 200, 200))  # fits any drawn stack
     assert parse_arch(arch.spec()) == arch
 
 
