@@ -16,7 +16,7 @@ import torch
 
 from .bounds import PiecewiseBounds, PreparedNetwork, bound_family
 from .criterion import PROFILE_CLASSES, certified
-from .family import Family, make_family, require_frames_match
+from .family import Family, make_family
 from .network import Network
 from .provenance import provenance
 from .tolerance import ToleranceInputs, linear_tolerance
@@ -157,7 +157,6 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
 
     tol_inputs = tol_inputs or ToleranceInputs()
     tol = linear_tolerance(tol_inputs)
-    require_frames_match(captures.frame_shape, network)
     names = list(captures.condition_names) if conditions is None else list(conditions)
     if include_clear and conditions is None:
         names = ["clear"] + names

@@ -159,6 +159,7 @@ def _join_closed_loop(loop: dict | None, cases: list) -> dict:
     """Add each case's closed-loop record (keyed model/condition) and return table columns."""
     if not loop:
         return {}
+    from .world.build import FEET
 
     def case(c):
         return loop["cases"].get(f"{c['model']}/{c['condition']}")
@@ -169,7 +170,7 @@ def _join_closed_loop(loop: dict | None, cases: list) -> dict:
 
     def worst(c):
         k = case(c)
-        return "" if k is None else (f"{k['worst_cte_m'] / 0.3048:.2f}" if k["passed"] else "exceeds")
+        return "" if k is None else (f"{k['worst_cte_m'] / FEET:.2f}" if k["passed"] else "exceeds")
 
     for c in cases:
         c["closed_loop"] = case(c) and {k: v for k, v in case(c).items() if k != "traces"}
@@ -292,8 +293,10 @@ def cmd_world(args) -> int:
     built = build_study(config, log=_log(args) or (lambda m: None),
                         into=Path(args.into) if args.into else None)
     print(f"study {config.name} built in {built.folder} ({time.perf_counter() - t0:.0f} s this run)")
+    from .world.build import FEET
+
     for key, c in built.closed_loop["cases"].items():
-        worst = f"{c['worst_cte_m'] / 0.3048:.2f} ft" if c["passed"] else "exceeds"
+        worst = f"{c['worst_cte_m'] / FEET:.2f} ft" if c["passed"] else "exceeds"
         print(f"  {key:32s} {'PASS' if c['passed'] else 'FAIL'}  worst |CTE| {worst}")
     return 0
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import json
 import platform
 import subprocess
 from pathlib import Path
@@ -28,6 +29,14 @@ def array_sha256(*arrays) -> str:
         h.update(str(a.dtype).encode() + str(a.shape).encode())
         h.update(a.tobytes())
     return h.hexdigest()
+
+
+def spec_digest(spec) -> str:
+    """A short content hash of a config record (a dataclass), for cache folder names."""
+    from dataclasses import asdict
+
+    blob = json.dumps(asdict(spec), sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
 
 
 def git_commit() -> dict:

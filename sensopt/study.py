@@ -22,7 +22,7 @@ import studies
 from .bounds import METHODS
 from .captures import read_captures, write_captures
 from .network import load_network
-from .provenance import file_sha256
+from .provenance import file_sha256, spec_digest
 from .synthetic import SyntheticSpec, build_captures, train_student
 
 STUDIES_DIR = Path(studies.__file__).resolve().parent
@@ -160,13 +160,6 @@ def _load_world(path: Path, doc: dict) -> StudyConfig:
     except (TypeError, ValueError) as exc:
         raise StudyError(f"{path}: {exc}") from None
     return StudyConfig(doc.get("study", {}).get("name", path.stem), spec, _certify_table(path, doc), path)
-
-
-def spec_digest(spec) -> str:
-    import hashlib
-    from dataclasses import asdict
-
-    return hashlib.sha256(json.dumps(asdict(spec), sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def cache_root() -> Path:

@@ -12,9 +12,7 @@ real vehicle.
 """
 from __future__ import annotations
 
-import hashlib
-import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -62,7 +60,9 @@ class SyntheticSpec:
                              f"{arch.input_shape[2]}x{arch.input_shape[1]} RGB crops")
 
     def digest(self) -> str:
-        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+        from .provenance import spec_digest
+
+        return spec_digest(self)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .compiled import CompiledNetwork
-from .relu import ReluRelaxation
+from .relu import ReluRelaxation, relax_step
 
 METHODS = ("crown", "forward")
 
@@ -94,12 +94,8 @@ class _Engine:
                 for i in range(k - 1, -1, -1):
                     relax, shape = views[i]
                     a, b, c, d = win
-                    crop = _crop(relax, shape, win)
-                    pos_l = lam.clamp(min=0)
-                    neg_l = lam - pos_l
-                    su, sl, tu = (t[r] for t in crop)
-                    const = const + (pos_l * tu).sum(dim=(1, 2, 3))
-                    lam = pos_l * su + neg_l * sl
+                    lam, c_relu = relax_step(lam, *(t[r] for t in _crop(relax, shape, win)))
+                    const = const + c_relu
                     if i == 0:
                         out_k[g] = const + (lam * K1[r, :, a:b, c:d]).sum(dim=(1, 2, 3))
                         out_w[g] = (lam * W1[r, :, a:b, c:d]).sum(dim=(1, 2, 3))

@@ -50,13 +50,18 @@ class ReluRelaxation:
     def backward(self, lam: torch.Tensor, rows: torch.Tensor):
         """Coefficients lam (R, n) on relu(z) -> coefficients on z and a constant (R,).
 
-        The upper relaxation is taken where a coefficient is positive, the lower where it
-        is negative, so the result is an upper bound of lam . relu(z). ``rows`` gives the
-        batch element of each row.
+        ``rows`` gives the batch element of each row.
         """
-        su = self.upper_slope[rows]
-        sl = self.lower_slope[rows]
-        pos = lam.clamp(min=0)
-        neg = lam - pos
-        const = (pos * self.upper_icpt[rows]).sum(dim=1)
-        return pos * su + neg * sl, const
+        return relax_step(lam, self.upper_slope[rows], self.lower_slope[rows], self.upper_icpt[rows])
+
+
+def relax_step(lam, upper_slope, lower_slope, upper_icpt):
+    """An upper bound of lam . relu(z) as (coefficients on z, constant per row).
+
+    The upper relaxation is taken where a coefficient is positive, the lower where it is
+    negative. All tensors share lam's shape, (R, ...).
+    """
+    pos = lam.clamp(min=0)
+    neg = lam - pos
+    const = (pos * upper_icpt).reshape(lam.shape[0], -1).sum(dim=1)
+    return pos * upper_slope + neg * lower_slope, const

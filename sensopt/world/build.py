@@ -88,9 +88,11 @@ def expert_lap(spec: WorldSpec, params: VehicleParams) -> np.ndarray:
     poses = []
     state = start_states(route, [LAP_OFFSETS[1]])
 
+    expert = expert_policy(route, params)
+
     def policy(states, active):
         poses.append(states[0].copy())
-        return expert_policy(route, params)(states, active)
+        return expert(states, active)
 
     drive(route, policy, state, params)
     return np.array(poses)
