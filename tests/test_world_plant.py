@@ -93,7 +93,7 @@ def test_dynamic_model_settles_at_the_single_track_steady_state_yaw_rate():
 
 
 def test_honest_expert_keeps_its_lane_through_latency_actuator_and_tyres():
-    for name in ("highway", "arterial"):
+    for name in ("highway", "arterial", "highway-reverse", "arterial-reverse"):
         route = get_route(name)
         loop = LoopSpec()
         expert = expert_policy(route, P, loop=loop)
@@ -123,3 +123,29 @@ def test_loop_record_round_trips_and_refuses_unknown_keys():
 def test_the_vehicle_period_must_be_the_loops():
     with pytest.raises(VehicleError, match="control period"):
         Plant(LoopSpec(rate_hz=10.0), P)
+
+
+@pytest.mark.parametrize("name", ["highway", "arterial", "highway-reverse", "arterial-reverse"])
+def test_the_teacher_keeps_its_lane_from_the_pose_alone_where_pure_pursuit_does_not(name):
+    from sensopt.world.expert import pure_pursuit, teacher
+
+    route = get_route(name)
+    loop = LoopSpec()
+    starts = start_states(route, LAP_OFFSETS)
+    taught = drive(route, lambda s, a: teacher(route, s, P, loop), starts, P, loop=loop)
+    assert all(lap.passed for lap in taught), name
+    # pure pursuit from the visible pose at its 0.6 s look-ahead: a tick of latency makes it
+    # oscillate out of the lane (docs/closedloop.md): why the students need another teacher
+    naive = drive(route, lambda s, a: pure_pursuit(route, s, P), starts, P, loop=loop)
+    assert not any(lap.passed for lap in naive)
+
+
+def test_under_the_ideal_loop_the_teacher_is_pure_pursuit_bit_for_bit():
+    from sensopt.world.expert import pure_pursuit, teacher
+
+    route = get_route("arterial")
+    x, y, psi, _ = route.centre(np.linspace(0, route.length, 50, endpoint=False))
+    poses = np.stack([x + 0.3, y - 0.2, psi + 0.05], axis=1)
+    assert np.array_equal(teacher(route, poses, P, LoopSpec.ideal()), pure_pursuit(route, poses, P))
+    assert np.array_equal(teacher(route, poses, P, None), pure_pursuit(route, poses, P))
+    assert not np.array_equal(teacher(route, poses, P, LoopSpec()), pure_pursuit(route, poses, P))
