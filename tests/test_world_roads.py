@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from sensopt.world.roads import Arc, RouteError, Straight, closed_route, get_route
+from sensopt.world.roads import Arc, RouteError, Straight, Tour, closed_route, get_route
 
 
-@pytest.mark.parametrize("name", ["highway", "arterial", "tiny"])
+@pytest.mark.parametrize("name", ["highway", "arterial", "tiny", "highway-reverse", "arterial-reverse"])
 def test_routes_close(name):
     r = get_route(name)
     assert r.closure_error < 1e-9
@@ -55,3 +55,33 @@ def test_bad_routes_are_one_line_errors():
         closed_route("x", [Straight(0.0), Arc(10.0, math.pi), Straight(0.0)], (0, 2))
     with pytest.raises(RouteError, match="parallel"):
         closed_route("x", [Straight(0.0), Arc(10.0, math.pi), Straight(0.0), Arc(10.0, math.pi)], (0, 2))
+
+
+@pytest.mark.parametrize("name", ["highway", "arterial", "tiny"])
+def test_the_reversed_loop_is_the_same_course_the_other_way_round(name):
+    f, r = get_route(name), get_route(name + "-reverse")
+    assert r.name == name + "-reverse" and r.reversed().pieces == f.pieces
+    assert r.length == pytest.approx(f.length, abs=1e-9) and r.min_radius == f.min_radius
+    assert isinstance(r.pieces[0], Straight)  # laps start on a straight in both directions
+    L0 = f.pieces[0].length
+    s = np.linspace(0.0, r.length, 997, endpoint=False) + 0.37
+    inside = np.ones(s.shape, dtype=bool)
+    for a in [0.0] + [st[0] for st in r.piece_starts] + [r.length]:  # away from piece joins
+        inside &= np.abs(np.mod(s - a + r.length / 2, r.length) - r.length / 2) > 1e-6
+    back = np.mod(L0 - s, f.length)
+    # the curvature at reverse station s is minus the forward one at the same place
+    assert np.array_equal(r.centre(s)[3][inside], -f.centre(back)[3][inside])
+    turn = sum(p.angle for p in r.pieces if isinstance(p, Arc))
+    assert turn == pytest.approx(-2 * math.pi)  # clockwise, where the forward loop is anticlockwise
+
+
+def test_a_tour_lays_the_loops_end_to_end():
+    t = Tour.of("tiny", ["forward", "reverse"])
+    L = get_route("tiny").length
+    assert t.offsets == (0.0, L) and t.length == pytest.approx(2 * L)
+    k, st = t.split(np.array([0.0, L - 1e-9, L, 1.5 * L]))
+    assert k.tolist() == [0, 0, 1, 1] and st == pytest.approx([0.0, L - 1e-9, 0.0, 0.5 * L])
+    assert Tour.of("tiny", ["reverse"]).routes[0].name == "tiny-reverse"
+    for bad in ([], ["forward", "forward"], ["sideways"], "forward"):
+        with pytest.raises(RouteError, match="directions"):
+            Tour.of("tiny", bad)

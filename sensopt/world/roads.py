@@ -94,7 +94,8 @@ class Route:
                 psi = psi2
             s += p.length
         object.__setattr__(self, "_starts", tuple(starts))
-        object.__setattr__(self, "_closure", (x, y, psi - 2 * math.pi))
+        # a loop turns through +2 pi (anticlockwise) or -2 pi (a reversed one)
+        object.__setattr__(self, "_closure", (x, y, math.remainder(psi, 2 * math.pi)))
 
     @property
     def piece_starts(self) -> tuple:
@@ -118,6 +119,16 @@ class Route:
     @property
     def min_radius(self) -> float:
         return min(p.radius for p in self.pieces if isinstance(p, Arc))
+
+    def reversed(self) -> "Route":
+        """The loop driven the other way round: from the far end of the first piece (a
+        straight on every built-in route, so a lap again starts on a straight), the pieces
+        in reverse order, each arc of the same radius turning the other way, with the same
+        right-hand cross-section. Its curvature at reverse station ``s`` is minus the
+        forward curvature at ``length(first piece) - s`` (modulo the length)."""
+        pieces = (self.pieces[0],) + tuple(reversed(self.pieces[1:]))
+        flipped = tuple(Arc(p.radius, -p.angle) if isinstance(p, Arc) else p for p in pieces)
+        return Route(reverse_name(self.name), flipped, self.section)
 
     # ------------------------------------------------------------------ along the route
     def centre(self, station):
@@ -251,10 +262,71 @@ def tiny() -> Route:
 
 
 ROUTES = {"highway": highway, "arterial": arterial, "tiny": tiny}
+REVERSE = "-reverse"  # a route name with this suffix is that route driven the other way round
+
+# Why the reverse direction is not the opposing carriageway: that lane lies 10.5 m left of
+# the ego lane, inside every left turn, so the arterial's 22 m corners become 11.5 m ones,
+# which neither the expert nor the teacher takes at 20 mph through the honest loop
+# (measured: worst |CTE| 1.06 m and 1.19 m against the 0.668 m budget). The reversed loop
+# keeps the radii and the right-hand cross-section; it is the course's mirror image in
+# plan, driven on the right, not the same tarmac.
+
+
+DIRECTIONS = ("forward", "reverse")
+
+
+@dataclass(frozen=True)
+class Tour:
+    """The loops a study drives one after the other: its route in each of its directions.
+
+    A point of the tour is ``(k, station)`` on ``routes[k]``, or one *tour station*
+    ``offsets[k] + station`` in [0, length): the first loop's stations, then the second's
+    shifted by the first loop's length."""
+
+    directions: tuple
+    routes: tuple
+
+    @staticmethod
+    def of(route: str, directions=("forward",)) -> "Tour":
+        d = tuple(directions) if isinstance(directions, (list, tuple)) else None
+        if not d or any(x not in DIRECTIONS for x in d) or len(set(d)) != len(d):
+            raise RouteError(f"directions must be a non-empty list of distinct names from "
+                             f"{', '.join(DIRECTIONS)}; got {directions!r}")
+        forward = get_route(route)
+        return Tour(d, tuple(forward if x == "forward" else forward.reversed() for x in d))
+
+    @property
+    def offsets(self) -> tuple:
+        out, at = [], 0.0
+        for r in self.routes:
+            out.append(at)
+            at += r.length
+        return tuple(out)
+
+    @property
+    def lengths(self) -> tuple:
+        return tuple(r.length for r in self.routes)
+
+    @property
+    def length(self) -> float:
+        return float(sum(self.lengths))
+
+    def split(self, tour_station):
+        """(loop index, station on that loop) of tour stations in [0, length)."""
+        q = np.asarray(tour_station, dtype=np.float64)
+        k = np.clip(np.searchsorted(np.asarray(self.offsets), q, side="right") - 1, 0, len(self.routes) - 1)
+        return k, q - np.asarray(self.offsets)[k]
+
+
+def reverse_name(name: str) -> str:
+    return name[: -len(REVERSE)] if name.endswith(REVERSE) else name + REVERSE
 
 
 def get_route(name: str) -> Route:
+    base = name[: -len(REVERSE)] if isinstance(name, str) and name.endswith(REVERSE) else name
     try:
-        return ROUTES[name]()
-    except KeyError:
-        raise RouteError(f"unknown route {name!r}; available: {', '.join(ROUTES)}") from None
+        route = ROUTES[base]()
+    except (KeyError, TypeError):
+        have = ", ".join(f"{r}, {r}{REVERSE}" for r in ROUTES)
+        raise RouteError(f"unknown route {name!r}; available: {have}") from None
+    return route.reversed() if base != name else route
