@@ -150,6 +150,9 @@ def build_parser() -> argparse.ArgumentParser:
                                  "so an interrupted run resumes)")
     c.add_argument("--closed-loop", help="a world study's closedloop.json: joined to the table by "
                                          "model (checkpoint file name) and condition")
+    c.add_argument("--drive", metavar="STUDY",
+                   help="a world study whose student --model is and whose captures --captures are: "
+                        "drive the witnesses of every case that is not certified round its laps")
 
     b = sub.add_parser("bounds", help="write per-pose, per-piece bounds to an .npz")
     _input_args(b)
@@ -159,6 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="build (or reuse) the default study and print its table")
     d.add_argument("--study", default="highway", help="a study name from studies/ or a .toml path "
                    "(default highway, which ships pre-built; synthetic is the analytic stand-in)")
+    d.add_argument("--drive", action="store_true",
+                   help="drive the witnesses of every case that is not certified (world studies; "
+                        "about a minute per witness on the highway)")
     _sensitivity_parsers(sub)
     w = sub.add_parser("world", help="the built-in lane-keeping world")
     wsub = w.add_subparsers(dest="world_command", required=True)
@@ -297,6 +303,47 @@ def _join_closed_loop(loop: dict | None, cases: list) -> dict:
     return {"closed loop": passed, "worst CTE (ft)": worst}
 
 
+def _drive_study(name, network, captures, stride):
+    """The built world study ``name`` whose student ``network`` is and whose captures are
+    ``captures`` (for ``certify --drive``); a one-line error otherwise."""
+    from .study import build_study, load_study
+
+    config = load_study(name)
+    if config.kind != "world":
+        raise ValueError(f"--drive {name}: not a world study ({config.kind}); nothing to drive")
+    built = build_study(config)
+    if stride != 1:
+        raise ValueError("--drive needs every captured pose (--stride 1): a witness is placed "
+                         "at the study's captured poses")
+    if captures.sha256 != built.captures().sha256:
+        raise ValueError(f"--drive {name}: --captures are not the study's captures "
+                         f"({built.captures_path})")
+    mine = network.fingerprint()
+    for student, _, _ in built.students:
+        if built.network(student).fingerprint() == mine:
+            return built, student
+    raise ValueError(f"--drive {name}: --model is none of the study's students "
+                     f"({', '.join(s for s, _, _ in built.students)})")
+
+
+def _confirm(built, cases, out, args, student=None) -> dict:
+    """Drive the witnesses of the cases that are not certified; the table's column."""
+    import tempfile
+
+    from .world.confirm import confirm_cases, driven_column
+
+    parts = _parts(out, ".drive") or Path(tempfile.gettempdir()) / f"sensopt-drive-{built.config.name}"
+    confirm_cases(built, cases, parts, _log(args), student)
+    return {"driven witnesses": driven_column}
+
+
+def _between_note(cases) -> None:
+    from .world.confirm import BETWEEN_NOTE
+
+    if any((c.get("driven") or {}).get("between_test_cases") for c in cases):
+        print(BETWEEN_NOTE)
+
+
 def cmd_certify(args) -> int:
     import json
 
@@ -312,12 +359,20 @@ def cmd_certify(args) -> int:
         except (OSError, ValueError, KeyError, TypeError):
             raise ValueError(f"--closed-loop {args.closed_loop}: not a closed-loop record "
                              f"(closedloop.json of a world study)") from None
+    built, student = _drive_study(args.drive, network, captures, args.stride) if args.drive else (None, None)
+    if built is not None and loop is None:
+        loop = built.closed_loop
     payload = _certify(network, captures, inputs, conditions, _tolerance(args), args, args.pieces,
                        args.stride, args.method, _parts(out))
-    print(format_table(payload["cases"], _join_closed_loop(loop, payload["cases"])))
+    extra = _join_closed_loop(loop, payload["cases"])
+    if built is not None:
+        extra.update(_confirm(built, payload["cases"], out, args, student))
+    print(format_table(payload["cases"], extra))
+    if built is not None:
+        _between_note(payload["cases"])
     print()
     print(format_classes(payload["cases"]))
-    _finish(out, payload, [_parts(out)])
+    _finish(out, payload, [_parts(out), _parts(out, ".drive")])
     return 0
 
 
@@ -416,7 +471,13 @@ def cmd_demo(args) -> int:
         runs.append(payload)
         parts.append(part)
     extra = _join_closed_loop(built.closed_loop, cases)
+    if args.drive:
+        if config.kind != "world":
+            raise ValueError(f"--drive needs a world study; {config.name} is {config.kind}")
+        extra.update(_confirm(built, cases, out, args))
     print(format_table(cases, extra))
+    if args.drive:
+        _between_note(cases)
     print()
     print(format_classes(cases))
     prov = runs[0]["provenance"]  # the parameters are the same for every student
@@ -426,7 +487,7 @@ def cmd_demo(args) -> int:
         prov["inputs"].pop("network", None)
     payload = {"what": runs[0]["what"], "notes": runs[0]["notes"], "tol": runs[0]["tol"],
                "study": config.name, "cases": cases, "provenance": prov}
-    _finish(out, payload, parts)
+    _finish(out, payload, parts + [_parts(out, ".drive")])
     return 0
 
 
@@ -657,7 +718,7 @@ def _calibrate(config, args) -> int:
     if not args.precision > 0:
         raise ValueError(f"--precision must be positive, got {args.precision}")
     rec = calibrate_study(built, which, log=log, condition=args.condition, tol=args.precision)
-    print(f"T_cl calibration on {config.name} ({rec['route']}, {rec['route_length_m']:.0f} m, "
+    print(f"T_cl calibration on {config.name} ({rec['route']} {'+'.join(rec['directions'])}, {rec['route_length_m']:.0f} m a loop, "
           f"budget {rec['budget_m']:.3f} m, {len(rec['offsets'])} laps per bias)")
     for name, p in rec["policies"].items():
         for sign, r in p.get("signs", {}).items():

@@ -161,7 +161,7 @@ def _load_world(path: Path, doc: dict) -> StudyConfig:
         except TypeError as exc:
             raise StudyError(f"{path}: student {name}: {exc}") from None
     try:
-        for key in ("crop_rows", "size", "conditions"):
+        for key in ("crop_rows", "size", "conditions", "directions"):
             if key in world:
                 world[key] = tuple(world[key])
         if "loop" in world:

@@ -25,6 +25,7 @@ size = [84, 28]
 capture_every = 40
 conditions = ["fog"]
 laps = 1
+directions = ["forward", "reverse"]
 
 [[students]]
 name = "clear-trained"
@@ -56,22 +57,37 @@ def test_build_writes_every_stage(built):
         assert f in names
     loop = b.closed_loop
     assert set(loop["cases"]) == {"clear-trained/clear", "clear-trained/fog"}
-    for case in loop["cases"].values():
-        assert len(case["laps"]) == 1 and isinstance(case["passed"], bool)
+    for case in loop["cases"].values():  # one lap in each direction
+        assert [lap["direction"] for lap in case["laps"]] == ["forward", "reverse"]
+        assert isinstance(case["passed"], bool)
 
 
-def test_captures_are_rendered_at_the_same_poses(built):
+def test_captures_are_rendered_at_the_same_poses_of_both_directions(built):
     config, b, _ = built
     caps = read_captures(b.captures_path)
+    tour = config.spec.tour
+    assert [r.name for r in tour.routes] == ["tiny", "tiny-reverse"]
     with np.load(b.folder / "expert.npz") as z:
-        lap = z["poses"]
-    assert np.array_equal(caps.pose, lap[::config.spec.capture_every])
-    route = get_route("tiny")
-    # a part of the study, re-rendered, is bit for bit what was stored (float32 storage)
-    for name, stored in (("clear", caps.clear), ("fog", caps.conditions["fog"])):
-        again = render_crop(route, caps.pose[:2], get_condition(name), config.spec.crop)
-        assert np.array_equal(again.astype(np.float32), stored[:2].astype(np.float32))
-    assert np.array_equal(caps.station, route.project(caps.pose[:, 0], caps.pose[:, 1])[0])
+        poses = [z[d][::config.spec.capture_every] for d in tour.directions]
+    assert np.array_equal(caps.pose, np.concatenate(poses))
+    with np.load(b.captures_path) as z:
+        stored = {k: z[k] for k in ("clear", "fog")}
+    assert all(v.dtype == np.uint8 for v in stored.values())  # a camera's eight bits
+    at = 0
+    for k, (route, p) in enumerate(zip(tour.routes, poses)):
+        rows = slice(at, at + len(p))
+        # tour stations: the reverse loop's poses come after the forward loop's length
+        assert np.array_equal(caps.station[rows], tour.offsets[k] + route.project(p[:, 0], p[:, 1])[0])
+        # a part of the study, re-rendered: its stored eight bits exactly, within 0.5 / 255
+        for name in ("clear", "fog"):
+            again = render_crop(route, p[:2], get_condition(name), config.spec.crop)
+            assert np.array_equal(np.rint(again * 255).astype(np.uint8), stored[name][rows][:2])
+            seen = caps.clear if name == "clear" else caps.conditions[name]
+            assert np.max(np.abs(again - seen[rows][:2])) <= 0.5 / 255 + 1e-15
+        at += len(p)
+    assert at == caps.P
+    assert tour.offsets[1] == get_route("tiny").length
+    assert np.all(caps.station[len(poses[0]):] >= tour.offsets[1])
 
 
 def test_rebuild_is_free_and_resumes(built, monkeypatch):
@@ -150,7 +166,34 @@ def test_training_resumes_finished_stages(built, monkeypatch):
     config, b, _ = built
     st = config.spec.students[0]
     monkeypatch.setattr(tr, "_fit", lambda *a, **k: pytest.fail("a finished stage was retrained"))
-    sd, history = tr.train_student(get_route("tiny"), st.train, config.spec.crop, b.folder / st.name)
+    spec = config.spec
+    sd, history = tr.train_student(spec.tour.routes, st.train, spec.crop, b.folder / st.name,
+                                   spec.params, loop=spec.loop)
     shipped = torch.load(b.folder / f"{st.name}.pt", map_location="cpu", weights_only=True)
     assert all(torch.equal(sd[k], shipped[k]) for k in shipped)
     assert [h["stage"] for h in history] == ["bc", "dagger1"]
+    # a work folder gathered on both directions does not resume training on one
+    with pytest.raises(ValueError, match="gathered on 2 routes"):
+        tr.train_student(get_route("tiny"), st.train, spec.crop, b.folder / st.name, spec.params,
+                         loop=spec.loop)
+
+
+def test_a_drive_covers_both_directions_and_s0_is_the_clear_lap_bit_for_bit(built):
+    from sensopt.world import drive as wd
+    from sensopt.world.closedloop import LAP_OFFSETS, drive, start_states, student_policy
+    from sensopt.world.vehicle import cte_budget
+
+    config, b, _ = built
+    spec = config.spec
+    res = wd.drive_profile(b, "clear-trained", "fog", "0")
+    assert [lap.direction for lap in res.laps] == ["forward", "reverse"]
+    for lap, route in zip(res.laps, spec.tour.routes):
+        policy = student_policy(route, b.network("clear-trained"), spec.crop, "clear")
+        ref = drive(route, policy, start_states(route, LAP_OFFSETS[: spec.laps]), spec.params,
+                    budget=cte_budget(params=spec.params), loop=spec.loop)[0]
+        assert np.array_equal(lap.cte, ref.cte) and np.array_equal(lap.station, ref.station)
+    # a witness has one strength per captured pose of both loops, at their tour stations
+    caps = b.captures()
+    w = np.linspace(0.0, 1.0, caps.P).tolist()
+    p = wd.witness_profile(b, w, "w")
+    assert p.s_at(caps.station).tolist() == w and p.loops == spec.tour.lengths

@@ -442,3 +442,114 @@ def test_render_cache_reuses_crops_bit_for_bit(study):
         cache.crops(route, np.array([[poses[0, 0], poses[0, 1], 0.01 * (i + 1)]]), get_condition("clear"), spec.crop, cam)
     assert cache._bytes <= cache.max_bytes
     assert math.isfinite(float(cache._bytes))
+
+
+# ------------------------------------------------------------------ certify --drive
+
+TIGHT_T_CL = "60"  # a horizon so long that the band (tol ~ 1e-5) holds no real deviation
+
+
+@pytest.fixture(scope="module")
+def tight_result(study):
+    from sensopt.certify import certify_study
+    from sensopt.tolerance import ToleranceInputs
+
+    built, _ = study
+    caps = built.captures()
+    return certify_study(built.network(STUDENT), caps, ToleranceInputs(t_cl=float(TIGHT_T_CL)),
+                         conditions=["fog"], pieces=2, profiles="square,triangle",
+                         inputs={"captures": {"sha256": caps.sha256}}, window=None,
+                         max_pieces=4 * caps.P, time_limit=20)
+
+
+def test_confirm_drives_every_witness_of_a_case_that_is_not_certified(study, tight_result, tmp_path, monkeypatch):
+    from sensopt.world import confirm as wc
+
+    built, _ = study
+    payload = tight_result
+    cases = json.loads(json.dumps(payload["cases"]))
+    fog = next(c for c in cases if c["condition"] == "fog")
+    assert fog["verdict"] != "certified"  # the hand-made steerer is not certifiable
+    confs = wc.confirm_cases(built, cases, tmp_path / "parts")
+    conf = confs[f"{STUDENT}/fog"]
+    assert [d.profile_class for d in conf.driven] == ["square", "triangle"]  # circle is the record's lap
+    station = built.captures().station
+    for d in conf.driven:
+        k = fog["classes"][d.profile_class]
+        w = k[f"witness_{d.side}"]
+        lo, hi = k["exhibited"]
+        assert d.side == ("hi" if abs(hi) >= abs(lo) else "lo")
+        spec = w[0] if d.profile_class == "square" else wd.witness_profile(built, w, "w")
+        again = wd.drive_profile(built, STUDENT, "fog", spec)
+        assert (again.passed, again.worst_cte_m) == (d.passed, d.worst_cte_m)
+        if d.profile_class == "square":
+            assert d.s_star == w[0] and all(v == w[0] for v in w)
+        else:
+            assert wd.witness_profile(built, w, "w").s_at(station).tolist() == w
+    assert conf.condition_passed == built.closed_loop["cases"][f"{STUDENT}/fog"]["passed"]
+    assert conf.between_test_cases == (bool(conf.failures) and conf.condition_passed)
+    assert fog["driven"] == conf.as_dict()
+    cell = wc.driven_column(fog)
+    assert cell.startswith("confirmed by driving" if conf.failures else "drives clean")
+    # resumed: every drive is read back from the parts folder, none is driven again
+    monkeypatch.setattr(wc, "drive_profile", lambda *a, **k: pytest.fail("drove again"))
+    assert wc.confirm_cases(built, json.loads(json.dumps(payload["cases"])), tmp_path / "parts")[
+        f"{STUDENT}/fog"] == conf
+
+
+def test_confirmation_words_and_the_failure_between_test_cases():
+    from sensopt.world.confirm import Confirmation, DrivenWitness
+
+    fail = DrivenWitness("square", "hi", 0.6, 0.6, 0.6, False, 0.9, 0.9)
+    clean = DrivenWitness("triangle", "hi", 0.0, 1.0, None, True, 0.2, 0.1)
+    assert Confirmation("m", "fog", "violated", True, (clean, fail)).summary == \
+        "confirmed by driving square at s* = 0.60"
+    assert Confirmation("m", "fog", "violated", True, (clean, fail)).between_test_cases
+    assert not Confirmation("m", "fog", "violated", False, (fail,)).between_test_cases  # s = 1 fails too
+    assert Confirmation("m", "fog", "inconclusive", True, (clean,)).summary == "drives clean"
+    assert not Confirmation("m", "fog", "inconclusive", True, (clean,)).between_test_cases
+    assert DrivenWitness("rate:0.1", "lo", 0, 1, None, False, 1, 1).label() == "rate:0.1 witness"
+
+
+def test_certify_drive_puts_the_driven_witnesses_beside_the_certificate(study, tmp_path, capsys, monkeypatch):
+    built, root = study
+    monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
+    out = tmp_path / "r.json"
+    argv = ["certify", "--model", str(built.model_path), "--arch", ARCH, "--captures",
+            str(built.captures_path), "--conditions", "fog", "--pieces", "2", "--profiles",
+            "square,triangle", "--t-cl", TIGHT_T_CL, "--drive", str(built.config.path), "--out", str(out),
+            "--quiet"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "driven witnesses" in text and "closed loop" in text
+    rec = read_json(out)
+    fog = next(c for c in rec["cases"] if c["condition"] == "fog")
+    assert fog["driven"]["summary"] in text
+    assert {d["class"] for d in fog["driven"]["driven"]} == {"square", "triangle"}
+    assert not (tmp_path / "r.json.drive.parts").exists()  # finished: the parts are gone
+    # a model that is not the study's student, or other captures: one line, exit 2
+    other = tmp_path / "other.pt"
+    sd = torch.load(built.model_path, weights_only=True)
+    sd = {k: v + 0.01 for k, v in sd.items()}
+    torch.save(sd, other)
+    bad = list(argv)
+    bad[bad.index("--model") + 1] = str(other)
+    assert main(bad) == 2
+    assert "none of the study's students" in capsys.readouterr().err
+
+
+def test_a_profile_on_a_tour_wraps_each_loop_on_its_own_knots():
+    L1, L2 = 100.0, 60.0
+    p = wd.Profile("t", "witness", stations=(10.0, 50.0, 110.0, 140.0), values=(0.2, 0.6, 1.0, 0.0),
+                   length=L1 + L2, loops=(L1, L2))
+    assert p.s_at(np.array([10.0, 50.0, 110.0, 140.0])).tolist() == [0.2, 0.6, 1.0, 0.0]
+    assert p.s_at(30.0) == pytest.approx(0.4)
+    # the first loop wraps from 50 round its end (100) to 10: never into the second loop's knots
+    assert p.s_at(np.array([75.0, 0.0])) == pytest.approx([0.6 - 0.4 * 25 / 60, 0.6 - 0.4 * 50 / 60])
+    # the second loop, [100, 160): 140 -> round its end -> 110 (= 170 one loop on)
+    assert p.s_at(np.array([155.0, 100.0])) == pytest.approx([0.5, 2 / 3])
+    assert p.s_at(125.0) == pytest.approx(0.5)
+    with pytest.raises(wd.DriveError, match="no knot on the tour's loop"):
+        wd.Profile("t", "witness", stations=(10.0,), values=(0.5,), length=L1 + L2, loops=(L1, L2))
+    with pytest.raises(wd.DriveError, match="do not sum"):
+        wd.Profile("t", "witness", stations=(10.0, 120.0), values=(0.5, 0.5), length=L1 + L2, loops=(L1, 50.0))

@@ -1,13 +1,18 @@
 """Building a world study: route, expert lap, captures, students, closed-loop laps.
 
+A study drives its loop in each of its ``directions`` (``forward``, and ``reverse``: the
+loop the other way round, :meth:`.roads.Route.reversed`), one after the other: the
+study's *tour* (:class:`.roads.Tour`). A captured pose's ``station`` is its distance along
+the tour, so the forward poses have stations in [0, L) and the reverse ones in [L, 2L).
+
 Every stage writes its result into the build folder atomically and is skipped when its
 file is already there, so a killed build resumes from what was finished:
 
-    expert.npz        the expert's clear lap (poses at every control step)
-    captures.npz      clear and every condition frame at every ``capture_every``-th pose
+    expert.npz        the expert's clear lap per direction (poses at every control step)
+    captures.npz      clear and every condition frame at every ``capture_every``-th pose (uint8)
     <student>/        training stages (behaviour cloning, DAgger rounds), resumable
     <student>.pt      the trained student (state dict; read back with weights_only=True)
-    closedloop.json   per student and condition: three laps, pass/fail, worst |CTE|
+    closedloop.json   per student and condition: the laps of every direction, pass/fail, worst |CTE|
     manifest.json     the config digest and the hashes of every file (written last)
 """
 from __future__ import annotations
@@ -23,11 +28,11 @@ import torch
 from ..captures import captures_from_arrays, write_captures
 from ..provenance import file_sha256
 from ..storage import write_atomic, write_npz, write_text
-from .closedloop import LAP_OFFSETS, drive, expert_policy, start_states, student_policy
+from .closedloop import LAP_OFFSETS, drive, expert_policy, start_states, student_policy, worst_cte_after
 from .conditions import CONDITIONS, get_condition
 from .plant import LoopSpec
 from .render import CropSpec, render_crop
-from .roads import get_route
+from .roads import Tour, get_route
 from .training import TrainSpec, train_student
 from .vehicle import VehicleParams, cte_budget
 
@@ -50,10 +55,15 @@ class WorldSpec:
     conditions: tuple = ("fog", "night", "low_sun")
     laps: int = 3
     students: tuple = field(default_factory=tuple)
-    # latency, actuator, vehicle model ([world.loop]). The default stays the ideal loop the
-    # shipped studies were built with until they are rebuilt under the honest loop
-    # (LoopSpec(): one tick of latency, a lagged and rate-limited actuator, linear tyres).
-    loop: LoopSpec = LoopSpec.ideal()
+    # latency, actuator, vehicle model ([world.loop]): one tick of latency, a lagged and
+    # rate-limited actuator, linear tyres (LoopSpec's defaults, sourced in docs/closedloop.md)
+    loop: LoopSpec = LoopSpec()
+    directions: tuple = ("forward",)  # the loop driven forward, and/or the other way round
+
+    @property
+    def tour(self) -> Tour:
+        """The routes of the study's directions, driven one after the other."""
+        return Tour.of(self.route, self.directions)
 
     @property
     def params(self) -> VehicleParams:
@@ -66,6 +76,7 @@ class WorldSpec:
 
     def validate(self) -> None:
         get_route(self.route)
+        self.tour  # checks the directions
         if not isinstance(self.capture_every, int) or self.capture_every < 1:
             raise ValueError(f"capture_every must be a positive number of control steps, got {self.capture_every!r}")
         unknown = [c for c in self.conditions if c not in CONDITIONS or c == "clear"]
@@ -87,8 +98,15 @@ class WorldSpec:
         before the loop was configurable keeps its digest."""
         d = asdict(self)
         d["loop"] = self.loop.as_dict()
+        if self.directions == ("forward",):
+            d.pop("directions")
         if self.loop == LoopSpec.ideal():
             d.pop("loop")
+        else:  # the labels the students learn from change what they become
+            from .expert import PREVIEW_LOOKAHEAD_S, PREVIEW_S
+
+            d["teacher"] = {"kind": "preview_pursuit", "lookahead_s": PREVIEW_LOOKAHEAD_S,
+                            "preview_s": PREVIEW_S}
         return d
 
 
@@ -96,9 +114,10 @@ def _atomic_json(path: Path, payload) -> None:
     write_text(path, json.dumps(payload, indent=1))
 
 
-def expert_lap(spec: WorldSpec, params: VehicleParams | None = None) -> np.ndarray:
-    """The expert's clear lap from the centreline start: poses (steps, 3) at every tick."""
-    route = get_route(spec.route)
+def expert_lap(spec: WorldSpec, params: VehicleParams | None = None, route=None) -> np.ndarray:
+    """The expert's clear lap from the centreline start of ``route`` (default the study's
+    forward route): poses (steps, 3) at every tick."""
+    route = route or get_route(spec.route)
     params = params or spec.params
     poses = []
     state = start_states(route, [LAP_OFFSETS[1]])
@@ -119,30 +138,33 @@ def build_world(spec: WorldSpec, folder: Path, log=None) -> dict:
     spec.validate()
     params = spec.params
     folder.mkdir(parents=True, exist_ok=True)
-    route = get_route(spec.route)
+    tour = spec.tour
     timings = {}
-    # 1. the expert's lap and the capture poses
+    # 1. the expert's lap in every direction and the capture poses
     lap_file = folder / "expert.npz"
     if not lap_file.exists():
         t0 = time.perf_counter()
-        lap = expert_lap(spec, params)
-        write_npz(lap_file, compressed=False, poses=lap)
+        laps = {d: expert_lap(spec, params, r) for d, r in zip(tour.directions, tour.routes)}
+        write_npz(lap_file, compressed=False, **laps)
         timings["expert_s"] = time.perf_counter() - t0
     with np.load(lap_file, allow_pickle=False) as z:
-        lap = z["poses"]
-    poses = lap[:: spec.capture_every]
+        poses = [z[d][:: spec.capture_every] for d in tour.directions]
     # 2. captures: every condition rendered at exactly the same poses
     cap_file = folder / "captures.npz"
     if not cap_file.exists():
         t0 = time.perf_counter()
-        log(f"rendering captures: {len(poses)} poses x {len(spec.conditions) + 1} conditions")
-        frames = {c: render_crop(route, poses, get_condition(c), spec.crop)
+        log(f"rendering captures: {sum(map(len, poses))} poses x {len(spec.conditions) + 1} conditions")
+        frames = {c: np.concatenate([render_crop(r, p, get_condition(c), spec.crop)
+                                     for r, p in zip(tour.routes, poses)])
                   for c in ("clear",) + tuple(spec.conditions)}
-        station, _, _, _ = route.project(poses[:, 0], poses[:, 1])
+        station = np.concatenate([tour.offsets[k] + r.project(p[:, 0], p[:, 1])[0]
+                                  for k, (r, p) in enumerate(zip(tour.routes, poses))])
         clear = frames.pop("clear")
-        caps = captures_from_arrays(clear, frames, pose=poses, station=station,
-                                    source=f"world:{spec.route}")
-        write_captures(cap_file, caps, dtype=np.float32)
+        caps = captures_from_arrays(clear, frames, pose=np.concatenate(poses), station=station,
+                                    source=f"world:{spec.route}:{','.join(tour.directions)}")
+        # a camera's eight bits: round(255 x), within 0.5 / 255 of the render
+        # (tests/test_world_build.py); the certificate is about these stored frames
+        write_captures(cap_file, caps, dtype=np.uint8)
         timings["captures_s"] = time.perf_counter() - t0
     # 3. students
     for st in spec.students:
@@ -151,7 +173,7 @@ def build_world(spec: WorldSpec, folder: Path, log=None) -> dict:
             continue
         t0 = time.perf_counter()
         log(f"training {st.name} ({st.train.arch}) on {', '.join(st.train.conditions)}")
-        sd, history = train_student(route, st.train, spec.crop, folder / st.name, params, log,
+        sd, history = train_student(tour.routes, st.train, spec.crop, folder / st.name, params, log,
                                     loop=spec.loop)
         write_atomic(out, lambda f: torch.save(sd, f))
         _atomic_json(folder / f"{st.name}.history.json", history)
@@ -167,22 +189,31 @@ def build_world(spec: WorldSpec, folder: Path, log=None) -> dict:
             if key in record["cases"]:
                 continue
             t0 = time.perf_counter()
-            policy = student_policy(route, model, spec.crop, cond, dtype=torch.float32)
-            laps = drive(route, policy, start_states(route, LAP_OFFSETS[: spec.laps]), params,
-                         budget=budget, loop=spec.loop)
+            laps, where = [], []
+            for d, route in zip(tour.directions, tour.routes):
+                policy = student_policy(route, model, spec.crop, cond, dtype=torch.float32)
+                laps += drive(route, policy, start_states(route, LAP_OFFSETS[: spec.laps]), params,
+                              budget=budget, loop=spec.loop)
+                where += [d] * spec.laps
             timings[f"closedloop_{key}_s"] = time.perf_counter() - t0
             record["cases"][key] = {
                 "student": st.name, "condition": cond,
                 "passed": bool(all(r.passed for r in laps)),
-                "laps": [{"passed": bool(r.passed), "worst_cte_m": float(r.worst_cte),
-                          "fail_step": r.fail_step, "steps": int(r.steps)} for r in laps],
+                "laps": [{"direction": d, "passed": bool(r.passed), "worst_cte_m": float(r.worst_cte),
+                          "worst_cte_after_1s_m": worst_cte_after(r.cte, r.fail_step, params.dt),
+                          "fail_step": r.fail_step, "steps": int(r.steps)} for d, r in zip(where, laps)],
                 "worst_cte_m": float(max(r.worst_cte for r in laps)),
+                "worst_cte_after_1s_m": _max_or_none(worst_cte_after(r.cte, r.fail_step, params.dt)
+                                                     for r in laps),
                 "traces": [np.round(r.cte, 4).tolist() for r in laps],
                 "seconds": time.perf_counter() - t0,
             }
             _atomic_json(loop_file, record)  # after every case: a killed build keeps it
             c = record["cases"][key]
             log(f"closed loop {key}: {'pass' if c['passed'] else 'FAIL'}, worst |CTE| "
+                f"{c['worst_cte_m'] / FEET:.2f} ft ({c['worst_cte_after_1s_m'] / FEET:.2f} ft after 1 s)"
+                if c["worst_cte_after_1s_m"] is not None else
+                f"closed loop {key}: {'pass' if c['passed'] else 'FAIL'}, worst |CTE| "
                 f"{c['worst_cte_m'] / FEET:.2f} ft")
     record["budget_m"] = budget
     _atomic_json(loop_file, record)
@@ -191,6 +222,11 @@ def build_world(spec: WorldSpec, folder: Path, log=None) -> dict:
     done.update(timings)
     _atomic_json(tfile, done)
     return record
+
+
+def _max_or_none(values):
+    vals = [v for v in values if v is not None]
+    return max(vals) if vals else None
 
 
 def _load_module(st: StudentSpec, folder: Path):

@@ -211,31 +211,47 @@ def calibrate(route, policy, params: VehicleParams = VehicleParams(), lane_width
               b_max: float = 1.0, max_steps=None, log=None, loop=None) -> Calibration:
     """Find b_crit for both signs of bias, and the T_cl each tolerance model implies.
 
-    ``route``: a Route or a route name; ``policy``: a ``drive`` policy. The lane budget is
+    ``route``: a Route or a route name, or a sequence of them (a study's tour: its loop in
+    each direction; the laps are then every offset on every route, route by route);
+    ``policy``: a ``drive`` policy, or one per route. The lane budget is
     ``cte_budget(lane_width, params)``. ``models`` None means every model in
     ``sensopt.vehicle.MODELS`` at call time. ``log(str)`` hears of every evaluation.
     """
     t_start = time.perf_counter()
     log = log or (lambda msg: None)
-    route = get_route(route) if isinstance(route, str) else route
-    if not isinstance(route, Route):
-        raise CalibrationError(f"route must be a Route or a route name, got {type(route).__name__}")
+    routes = [get_route(r) if isinstance(r, str) else r
+              for r in (route if isinstance(route, (list, tuple)) else [route])]
+    for r in routes:
+        if not isinstance(r, Route):
+            raise CalibrationError(f"route must be a Route or a route name, got {type(r).__name__}")
+    if not routes:
+        raise CalibrationError("no route to calibrate on")
+    policies = list(policy) if isinstance(policy, (list, tuple)) else [policy] * len(routes)
+    if len(policies) != len(routes):
+        raise CalibrationError(f"{len(policies)} policies for {len(routes)} routes")
     tol = _number("tol", tol)
     b_max = _number("b_max", b_max, hi=1e6)
     b_start = min(_number("b_start", b_start), b_max)
     models = _models(models)
     budget = cte_budget(lane_width, params)
     off = [tuple(map(float, o)) for o in np.asarray(offsets, dtype=np.float64).reshape(-1, 2)]
-    states = start_states(route, off)  # also validates the offsets
-    n = len(off)
-    steps_cap = default_max_steps(route, params) if max_steps is None else max_steps
+    states = [start_states(r, off) for r in routes]  # also validates the offsets
+    n = len(off) * len(routes)  # lap i: offset i % len(off) on route i // len(off)
+    caps = [default_max_steps(r, params) if max_steps is None else max_steps for r in routes]
 
     def run(jobs):
-        """Drive (lap index, signed bias) jobs in one batch; the LapResults."""
-        rows = np.array([i for i, _ in jobs])
-        bias = np.array([b for _, b in jobs], dtype=np.float64)
-        return drive(route, policy, states[rows], params, bias=bias, budget=budget,
-                     stop_at=budget, max_steps=steps_cap, loop=loop)
+        """Drive (lap index, signed bias) jobs in one batch per route; the LapResults."""
+        out = [None] * len(jobs)
+        for k, r in enumerate(routes):
+            mine = [j for j, (i, _) in enumerate(jobs) if i // len(off) == k]
+            if not mine:
+                continue
+            rows = np.array([jobs[j][0] % len(off) for j in mine])
+            bias = np.array([jobs[j][1] for j in mine], dtype=np.float64)
+            for j, res in zip(mine, drive(r, policies[k], states[k][rows], params, bias=bias,
+                                          budget=budget, stop_at=budget, max_steps=caps[k], loop=loop)):
+                out[j] = res
+        return out
 
     t0 = time.perf_counter()
     zero = run([(i, 0.0) for i in range(n)])
@@ -243,7 +259,7 @@ def calibrate(route, policy, params: VehicleParams = VehicleParams(), lane_width
                   "steps": r.steps} for r in zero]
     passes = all(r.passed for r in zero)
     log(f"b = 0: {sum(r.passed for r in zero)}/{n} laps pass ({time.perf_counter() - t0:.1f} s)")
-    common = dict(route=route.name, offsets=[list(o) for o in off], params=asdict(params),
+    common = dict(route=",".join(r.name for r in routes), offsets=[list(o) for o in off], params=asdict(params),
                   lane_width=float(lane_width), budget=budget, tol=tol, b_start=b_start,
                   b_max=b_max, models=list(models), passes_at_zero=passes, zero_laps=zero_laps)
     if not passes:
@@ -329,13 +345,14 @@ def calibrate_study(built, which=None, log=None, condition: str = "clear", tol: 
     if unknown:
         raise CalibrationError(f"study {built.config.name} has no policy {', '.join(unknown)}; "
                                f"choose from expert, {', '.join(students)}")
-    route = get_route(spec.route)
+    tour = spec.tour
     params = spec.params
     offsets = LAP_OFFSETS[: spec.laps]
     files = built.manifest.get("files", {})
     record = {
         "study": built.config.name, "folder": str(built.folder),
-        "digest": built.manifest.get("digest"), "route": spec.route, "route_length_m": route.length,
+        "digest": built.manifest.get("digest"), "route": spec.route, "route_length_m": tour.routes[0].length,
+        "directions": list(tour.directions),
         "offsets": [list(o) for o in offsets], "params": asdict(params), "loop": spec.loop.as_dict(),
         "lane_width_m": LANE_WIDTH,
         "budget_m": cte_budget(LANE_WIDTH, params), "tol": tol, "condition": condition,
@@ -344,15 +361,16 @@ def calibrate_study(built, which=None, log=None, condition: str = "clear", tol: 
     }
     for name in which:
         if name == "expert":
-            policy = expert_policy(route, params, loop=spec.loop)
+            policy = [expert_policy(r, params, loop=spec.loop) for r in tour.routes]
             about = {"kind": "expert", "policy": "pure pursuit (sensopt.world.expert)"}
         else:
             path, arch = students[name]
-            policy = student_policy(route, built.network(name), spec.crop, condition)
+            net = built.network(name)
+            policy = [student_policy(r, net, spec.crop, condition) for r in tour.routes]
             about = {"kind": "student", "arch": arch, "file": path.name,
                      "sha256": files.get(path.name), "network": "float64 sensopt.network.Network"}
         log(f"calibrating {name}")
-        cal = calibrate(route, policy, params, LANE_WIDTH, tol, models, offsets,
+        cal = calibrate(list(tour.routes), policy, params, LANE_WIDTH, tol, models, offsets,
                         log=lambda m, name=name: log(f"  {name} {m}"), loop=spec.loop, **kwargs)
         record["policies"][name] = {**about, **cal.as_dict()}
         log(f"{name}: " + summary_line(cal))

@@ -179,6 +179,21 @@ def drive(route, policy, states0, params: VehicleParams = VehicleParams(), bias=
     return results
 
 
+def ticks_within(dt: float, seconds: float = 1.0) -> int:
+    """The ticks k with k * dt < seconds (5 at 5 Hz for the first second)."""
+    return int(math.ceil(seconds / dt - 1e-9))
+
+
+def worst_cte_after(cte, fail_step, dt: float, seconds: float = 1.0) -> float | None:
+    """max |cte[k]| over the ticks from ``seconds`` on (k >= :func:`ticks_within`) up to
+    ``fail_step`` (the whole trace when None), as ``LapResult.worst_cte`` is taken up to the
+    failure; None when no such tick is left (a lap that failed within the first second)."""
+    c = np.abs(np.asarray(cte, dtype=np.float64))
+    end = len(c) - 1 if fail_step is None else int(fail_step)
+    part = c[ticks_within(dt, seconds): end + 1]
+    return float(part.max()) if part.size else None
+
+
 def expert_policy(route, params: VehicleParams = VehicleParams(), lookahead=None,
                   loop: LoopSpec | None = None):
     """The pure-pursuit expert as a ``drive`` policy.

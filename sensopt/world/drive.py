@@ -53,10 +53,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .closedloop import LAP_OFFSETS, _where, drive, start_states
+from .closedloop import LAP_OFFSETS, _where, drive, start_states, ticks_within, worst_cte_after
 from .conditions import CONDITIONS, Clear, ConditionError, Fog, LowSun, Night, get_condition
 from .render import Camera, render_crop
-from .roads import get_route
 from .vehicle import cte_budget
 
 __all__ = [
@@ -72,6 +71,7 @@ __all__ = [
     "parse_profile_spec",
     "physical_condition",
     "ticks_within",
+    "witness_profile",
     "worst_cte_after",
 ]
 
@@ -126,6 +126,10 @@ class Profile:
     first one plus ``length``); one knot is a constant. At a knot's station ``s_at`` returns
     that knot's value exactly. ``source``: where it came from (path, sha256, case, class,
     side) for provenance.
+
+    A study that drives its loop both ways has a *tour* of several loops (``loops``: their
+    lengths, summing to ``length``; :class:`.roads.Tour`): stations are tour stations, and
+    each loop is interpolated and wrapped on its own knots (every loop needs one).
     """
 
     spec: str
@@ -135,6 +139,7 @@ class Profile:
     values: tuple = ()
     length: float | None = None
     source: dict = field(default_factory=dict, compare=False)
+    loops: tuple = ()  # the tour's loop lengths; () is one loop of ``length``
 
     def __post_init__(self):
         if self.kind not in ("constant", "witness", "csv"):
@@ -153,21 +158,37 @@ class Profile:
                              f"in [0, {self.length})")
         if np.any(np.isnan(v)) or np.any((v < 0) | (v > 1)):
             raise DriveError(f"profile {self.spec!r}: strengths must lie in [0, 1]")
-        # the closed route: the last knot again one length before the first, the first one after
-        object.__setattr__(self, "_t", np.concatenate([[t[-1] - self.length], t, [t[0] + self.length]]))
-        object.__setattr__(self, "_v", np.concatenate([[v[-1]], v, [v[0]]]))
+        loops = tuple(float(x) for x in self.loops) or (float(self.length),)
+        if abs(sum(loops) - self.length) > 1e-9 * self.length or min(loops) <= 0:
+            raise DriveError(f"profile {self.spec!r}: loop lengths {loops} do not sum to {self.length}")
+        starts = np.concatenate([[0.0], np.cumsum(loops)[:-1]])
+        pieces = []
+        for a, L in zip(starts, loops):
+            m = (t >= a) & (t < a + L)
+            if not m.any():
+                raise DriveError(f"profile {self.spec!r}: no knot on the tour's loop [{a:g}, {a + L:g}) m")
+            tk, vk = t[m], v[m]
+            # the closed loop: its last knot again one length before its first, the first one after
+            pieces.append((a, L, np.concatenate([[tk[-1] - L], tk, [tk[0] + L]]),
+                           np.concatenate([[vk[-1]], vk, [vk[0]]])))
+        object.__setattr__(self, "_pieces", tuple(pieces))
 
     def s_at(self, station) -> np.ndarray:
-        """Strength at route stations (any shape, m; taken modulo the route length)."""
+        """Strength at (tour) stations (any shape, m; taken modulo the tour length)."""
         q = np.asarray(station, dtype=np.float64)
         if self.kind == "constant":
             return np.full(q.shape, float(self.value))
         q = _wrap(q, self.length)
-        t, v = self._t, self._v
-        j = np.clip(np.searchsorted(t, q, side="right") - 1, 0, len(t) - 2)
-        w = (q - t[j]) / (t[j + 1] - t[j])
-        s = v[j] + w * (v[j + 1] - v[j])  # exactly v[j] at a knot (w = 0) and between equal knots
-        return np.clip(s, 0.0, 1.0)
+        out = np.empty(q.shape)
+        for a, L, t, v in self._pieces:
+            m = (q >= a) & (q < a + L)
+            if not m.any():
+                continue
+            x = q[m]
+            j = np.clip(np.searchsorted(t, x, side="right") - 1, 0, len(t) - 2)
+            w = (x - t[j]) / (t[j + 1] - t[j])
+            out[m] = v[j] + w * (v[j + 1] - v[j])  # exactly v[j] at a knot (w = 0), between equal knots
+        return np.clip(out, 0.0, 1.0)
 
     def describe(self) -> str:
         from ..names import safe_text
@@ -189,6 +210,8 @@ class Profile:
             d["value"] = self.value
         else:
             d.update(stations=list(self.stations), values=list(self.values), length_m=self.length)
+            if len(self.loops) > 1:
+                d["loops_m"] = list(self.loops)
         d["source"] = dict(self.source)
         return d
 
@@ -209,7 +232,7 @@ def _split_result_spec(spec: str):
     return spec[: cuts[0]], spec[cuts[0] + 1:]
 
 
-def _read_csv_profile(spec: str, path: Path, length: float) -> Profile:
+def _read_csv_profile(spec: str, path: Path, tour) -> Profile:
     where = str(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -242,6 +265,11 @@ def _read_csv_profile(spec: str, path: Path, length: float) -> Profile:
             raise DriveError(f"profile {where}:{n}: stations must be strictly increasing "
                              f"({a:g} m after {st[-1]:g} m)")
         st.append(a)
+    length = tour.length
+    if len(tour.routes) > 1 and (st[0] < 0 or st[-1] >= length):
+        raise DriveError(f"profile {where}: stations are tour stations in [0, {length:g}) m on a study "
+                         f"that drives {', '.join(tour.directions)} (the loops one after the other), "
+                         f"got [{st[0]:g}, {st[-1]:g}]")
     if st[-1] - st[0] >= length:
         raise DriveError(f"profile {where}: the stations span {st[-1] - st[0]:g} m, not less than the "
                          f"route length {length:g} m (the profile would overlap itself round the loop)")
@@ -249,7 +277,8 @@ def _read_csv_profile(spec: str, path: Path, length: float) -> Profile:
     order = np.argsort(t, kind="stable")
     return Profile(spec, "csv", stations=tuple(float(t[i]) for i in order),
                    values=tuple(sv[i] for i in order), length=float(length),
-                   source={"path": where, "sha256": _file_sha256(path), "rows": len(st)})
+                   source={"path": where, "sha256": _file_sha256(path), "rows": len(st)},
+                   loops=tour.lengths if len(tour.routes) > 1 else ())
 
 
 def _case_key(c) -> str:
@@ -304,28 +333,40 @@ def _read_witness_profile(spec: str, path_text: str, rest: str, built, trust_edi
                          f"exhibited values and witnesses") from None
     for i, v in enumerate(witness):
         _strength(v, f"profile {where}: class {cls!r} witness_{side}[{i}]")
-    caps = built.captures()
-    if len(witness) != caps.P or case.get("poses", len(witness)) != len(witness):
-        raise DriveError(f"profile {where}: case {case_name!r} has {len(witness)} poses but the study's "
-                         f"captures have {caps.P} (certified with --stride or on other captures?)")
+    if case.get("poses", len(witness)) != len(witness):
+        raise DriveError(f"profile {where}: case {case_name!r} records {case.get('poses')} poses but its "
+                         f"witness has {len(witness)}")
     recorded = result
     for key in ("provenance", "inputs", "captures", "sha256"):
         recorded = recorded.get(key) if isinstance(recorded, dict) else None
-    if recorded is not None and str(recorded) != caps.sha256:
-        raise DriveError(f"profile {where}: certified on other captures (sha256 {str(recorded)[:12]}...) "
+    return witness_profile(built, witness, spec, recorded, {
+        "path": where, "sha256": _file_sha256(path), "case": case_name, "class": cls, "side": side,
+        "exhibited": [exh_lo, exh_hi], "verdict": k.get("verdict"), "trusted_edited": bool(trust_edited)})
+
+
+def witness_profile(built, witness, spec: str, captures_sha256=None, source=None) -> Profile:
+    """The profile of a witness (one strength per captured pose of ``built``), placed at the
+    captured poses' stations; ``captures_sha256``, when given, must be the study's."""
+    caps = built.captures()
+    where = safe_spec = str(spec)
+    if len(witness) != caps.P:
+        raise DriveError(f"profile {where}: the witness has {len(witness)} poses but the study's "
+                         f"captures have {caps.P} (certified with --stride or on other captures?)")
+    values = [_strength(v, f"profile {safe_spec}: witness[{i}]") for i, v in enumerate(witness)]
+    if captures_sha256 is not None and str(captures_sha256) != caps.sha256:
+        raise DriveError(f"profile {where}: certified on other captures (sha256 {str(captures_sha256)[:12]}...) "
                          f"than the study's ({caps.sha256[:12]}...)")
     if caps.station is None:
         raise DriveError(f"study {built.config.name!r}: its captures have no stations to place a witness on")
-    length = get_route(built.config.spec.route).length
-    t = _wrap(caps.station, length)
+    tour = built.config.spec.tour
+    t = _wrap(caps.station, tour.length)
     order = np.argsort(t, kind="stable")
     if np.any(np.diff(t[order]) <= 0):
         raise DriveError(f"study {built.config.name!r}: two captured poses share a station")
     return Profile(spec, "witness", stations=tuple(float(t[i]) for i in order),
-                   values=tuple(witness[i] for i in order), length=float(length),
-                   source={"path": where, "sha256": _file_sha256(path), "case": case_name, "class": cls,
-                           "side": side, "exhibited": [exh_lo, exh_hi], "verdict": k.get("verdict"),
-                           "captures_sha256": caps.sha256, "trusted_edited": bool(trust_edited)})
+                   values=tuple(values[i] for i in order), length=float(tour.length),
+                   source=dict(source or {}, captures_sha256=caps.sha256),
+                   loops=tour.lengths if len(tour.routes) > 1 else ())
 
 
 def parse_profile_spec(spec, built, trust_edited: bool = False) -> Profile:
@@ -348,12 +389,11 @@ def parse_profile_spec(spec, built, trust_edited: bool = False) -> Profile:
         number = None
     if number is not None:
         return Profile(text, "constant", value=_strength(number, f"profile {text!r}"))
-    length = get_route(built.config.spec.route).length
     if Path(text).is_file():
         if text.lower().endswith(".json"):
             raise DriveError(f"profile {text!r}: a result file needs its case and class: "
                              f"{text}:MODEL/CONDITION:CLASS[:lo|:hi]")
-        return _read_csv_profile(text, Path(text), length)
+        return _read_csv_profile(text, Path(text), built.config.spec.tour)
     if ":" in text:
         path, rest = _split_result_spec(text)
         return _read_witness_profile(text, path, rest, built, trust_edited)
@@ -504,11 +544,13 @@ class LapDrive:
     steps: int
     skip: int
     cte: np.ndarray
-    station: np.ndarray
+    station: np.ndarray  # on this lap's loop (not the tour station)
     s: np.ndarray
+    direction: str = "forward"
 
     def as_dict(self) -> dict:
         return {
+            "direction": self.direction,
             "offset": {"lateral_m": float(self.offset[0]), "heading_rad": float(self.offset[1])},
             "passed": bool(self.passed), "worst_cte_m": float(self.worst_cte_m),
             "worst_cte_after_1s_m": None if self.worst_cte_after_1s_m is None else float(self.worst_cte_after_1s_m),
@@ -601,21 +643,6 @@ def _frames(route, states, s, clear, cond, crop, camera, physical, cache):
     return out
 
 
-def ticks_within(dt: float, seconds: float = 1.0) -> int:
-    """The ticks k with k * dt < seconds (5 at 5 Hz for the first second)."""
-    return int(math.ceil(seconds / dt - 1e-9))
-
-
-def worst_cte_after(cte, fail_step, dt: float, seconds: float = 1.0) -> float | None:
-    """max |cte[k]| over the ticks from ``seconds`` on (k >= :func:`ticks_within`) up to
-    ``fail_step`` (the whole trace when None), as ``LapResult.worst_cte`` is taken up to the
-    failure; None when no such tick is left (a lap that failed within the first second)."""
-    c = np.abs(np.asarray(cte, dtype=np.float64))
-    end = len(c) - 1 if fail_step is None else int(fail_step)
-    part = c[ticks_within(dt, seconds): end + 1]
-    return float(part.max()) if part.size else None
-
-
 def drive_profile(built, student, condition: str, profile, physical: bool = False, *,
                   trust_edited: bool = False, cache: RenderCache | None = None,
                   camera: Camera | None = None, max_steps: int | None = None, log=None) -> DriveResult:
@@ -638,7 +665,7 @@ def drive_profile(built, student, condition: str, profile, physical: bool = Fals
     profile = parse_profile_spec(profile, built, trust_edited=trust_edited)
     cache = CACHE if cache is None else cache
     camera = camera or Camera()
-    route = get_route(spec.route)
+    tour = spec.tour
     params = spec.params
     loop = spec.loop
     crop = spec.crop
@@ -646,21 +673,23 @@ def drive_profile(built, student, condition: str, profile, physical: bool = Fals
     offsets = tuple(tuple(float(v) for v in o) for o in LAP_OFFSETS[: spec.laps])
     clear = get_condition("clear")
     hits0, misses0 = cache.hits, cache.misses
-
-    def policy(states, active_index):
-        st, _ = _where(route, states)
-        s = profile.s_at(st)
-        x = _frames(route, states, s, clear, cond, crop, camera, physical, cache)
-        with torch.no_grad():
-            u = net(torch.as_tensor(x))
-            return np.asarray(u.detach().cpu().numpy(), dtype=np.float64).reshape(-1)
-
-    results = drive(route, policy, start_states(route, offsets), params, budget=budget, loop=loop,
-                    max_steps=max_steps)
     skip = ticks_within(loop.dt)
-    laps = [LapDrive(off, r.passed, r.worst_cte, worst_cte_after(r.cte, r.fail_step, loop.dt),
-                     r.fail_step, r.steps, skip, r.cte, r.station, profile.s_at(r.station))
-            for off, r in zip(offsets, results)]
+    laps = []
+    for direction, route, at in zip(tour.directions, tour.routes, tour.offsets):
+        def policy(states, active_index, route=route, at=at):
+            st, _ = _where(route, states)
+            s = profile.s_at(at + st)
+            x = _frames(route, states, s, clear, cond, crop, camera, physical, cache)
+            with torch.no_grad():
+                u = net(torch.as_tensor(x))
+                return np.asarray(u.detach().cpu().numpy(), dtype=np.float64).reshape(-1)
+
+        results = drive(route, policy, start_states(route, offsets), params, budget=budget, loop=loop,
+                        max_steps=max_steps)
+        laps += [LapDrive(off, r.passed, r.worst_cte, worst_cte_after(r.cte, r.fail_step, loop.dt),
+                          r.fail_step, r.steps, skip, r.cte, r.station, profile.s_at(at + r.station),
+                          direction)
+                 for off, r in zip(offsets, results)]
     seconds = time.perf_counter() - t0
     renders = {"rendered": cache.misses - misses0, "from_cache": cache.hits - hits0}
     result = DriveResult(built.config.name, spec.route, name, condition, bool(physical), profile, budget,
@@ -674,12 +703,12 @@ def format_drive(result: DriveResult) -> str:
     """A short table: per lap pass/fail, worst |CTE| after 1 s and overall, fail step, s range."""
     from ..names import safe_text
 
-    head = ["lap", "offset", "result", "worst |CTE| after 1 s", "worst |CTE|", "fail step", "steps", "s range"]
+    head = ["lap", "direction", "offset", "result", "worst |CTE| after 1 s", "worst |CTE|", "fail step", "steps", "s range"]
     rows = []
     for i, lap in enumerate(result.laps):
         after = "-" if lap.worst_cte_after_1s_m is None else f"{lap.worst_cte_after_1s_m:.3f} m"
         s_used = lap.s[:-1] if len(lap.s) > 1 else lap.s
-        rows.append([str(i), f"{lap.offset[0]:+.2f} m {math.degrees(lap.offset[1]):+.0f} deg",
+        rows.append([str(i), lap.direction, f"{lap.offset[0]:+.2f} m {math.degrees(lap.offset[1]):+.0f} deg",
                      "pass" if lap.passed else "FAIL", after, f"{lap.worst_cte_m:.3f} m",
                      "-" if lap.fail_step is None else str(lap.fail_step), str(lap.steps),
                      f"[{float(np.min(s_used)):.3f}, {float(np.max(s_used)):.3f}]"])

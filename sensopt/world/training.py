@@ -5,7 +5,7 @@ around the centreline) in every training condition and fits the student to the
 pure-pursuit expert's command there. Each DAgger round lets the current student drive one
 lap per training condition with beta-mixing (the executed command is
 ``beta * expert + (1 - beta) * student``, beta halving every round), labels every visited
-pose with the expert, aggregates, and fine-tunes from the previous round's weights at a
+pose with the teacher (:func:`.expert.teacher`: a function of the pose, so of the image), aggregates, and fine-tunes from the previous round's weights at a
 reduced learning rate (the warm start the seed paper found necessary).
 
 Resumable: the weights after behaviour cloning and after every round are saved in the
@@ -24,7 +24,7 @@ import torch
 from ..architecture import parse_arch
 from ..storage import write_atomic, write_npz, write_text
 from .conditions import get_condition
-from .expert import pure_pursuit
+from .expert import teacher
 from .render import CropSpec, render_crop
 from .roads import Route
 from .plant import LoopSpec, Plant
@@ -74,21 +74,21 @@ def perturbed_poses(route: Route, n: int, spec: TrainSpec, rng: np.random.Genera
 class _Data:
     """Poses and their expert labels; images rendered per training condition on demand."""
 
-    def __init__(self, route, spec, crop, params):
-        self.route, self.spec, self.crop, self.params = route, spec, crop, params
+    def __init__(self, spec, crop, params, loop=None):
+        self.spec, self.crop, self.params, self.loop = spec, crop, params, loop
         self.poses = np.zeros((0, 3))
         self.images = torch.zeros((0,) + (3, crop.size[1], crop.size[0]))
         self.labels = torch.zeros(0)
 
-    def add(self, poses: np.ndarray, conditions=None, labels=None):
-        """Add poses rendered in ``conditions`` (default: every training condition), with
-        the expert's labels (default: pure pursuit from the pose itself)."""
-        labels = pure_pursuit(self.route, poses, self.params) if labels is None else labels
+    def add(self, route, poses: np.ndarray, conditions=None, labels=None):
+        """Add poses on ``route`` rendered in ``conditions`` (default: every training
+        condition), with the teacher's labels (default: computed here)."""
+        labels = teacher(route, poses, self.params, self.loop) if labels is None else labels
         imgs, lab = [], []
         for c in conditions or self.spec.conditions:
             for i in range(0, len(poses), 256):
                 imgs.append(torch.as_tensor(
-                    render_crop(self.route, poses[i:i + 256], get_condition(c), self.crop),
+                    render_crop(route, poses[i:i + 256], get_condition(c), self.crop),
                     dtype=torch.float32))
             lab.append(torch.as_tensor(labels, dtype=torch.float32))
         self.poses = np.concatenate([self.poses, poses])
@@ -113,11 +113,7 @@ def _fit(model, data: _Data, epochs: int, lr: float, batch: int, seed: int) -> f
 
 def _rollout(route, model, condition, beta, params, spec, crop, steps, loop=None):
     """One beta-mixed lap through the study's loop (latency, actuator, vehicle); returns the
-    visited poses and the expert's labels there.
-
-    The expert labels a visited state from the pose the car will have when a command
-    issued there takes effect (``Plant.ahead``: the rollout knows the hidden state the
-    camera does not show); without latency that is the pose itself."""
+    visited poses and the teacher's labels there (and the teacher is what is mixed in)."""
     plant = Plant(loop or LoopSpec.ideal(1.0 / params.dt), params)
     ps = plant.start([[float(np.asarray(v).reshape(-1)[0]) for v in route.centre(0.0)[:3]]])
     visited, labels = [], []
@@ -128,7 +124,7 @@ def _rollout(route, model, condition, beta, params, spec, crop, steps, loop=None
         with torch.no_grad():
             img = torch.as_tensor(render_crop(route, state, cond, crop), dtype=torch.float32)
             student = model(img).numpy().astype(np.float64).reshape(-1)
-        expert = pure_pursuit(route, plant.ahead(ps).pose, params)
+        expert = teacher(route, state, params, loop)
         labels.append(float(expert[0]))
         ps = plant.step(ps, beta * expert + (1 - beta) * student)
         _, cte, _, _ = route.project(ps.pose[:, 0], ps.pose[:, 1])
@@ -140,49 +136,72 @@ def _rollout(route, model, condition, beta, params, spec, crop, steps, loop=None
 
 
 LABELS = "labels:"  # gathered-poses key prefix of the expert's labels at those poses
+ALL = "all"  # the behaviour-cloning poses' key: rendered in every training condition
 
 
-def train_student(route: Route, spec: TrainSpec, crop: CropSpec, workdir, params=VehicleParams(),
+def _key(route_index: int, what: str) -> str:
+    """Gathered-poses key: the first route's keys are bare (``all``, a condition), the
+    others' carry the route's index (``1:all``, ``1:fog``)."""
+    return what if route_index == 0 else f"{route_index}:{what}"
+
+
+def _unkey(key: str):
+    head, sep, tail = key.partition(":")
+    return (int(head), tail) if sep and head.isdigit() else (0, key)
+
+
+def train_student(routes, spec: TrainSpec, crop: CropSpec, workdir, params=VehicleParams(),
                   log=None, loop=None) -> tuple[dict, list]:
-    """Train (or resume) a student; returns its state dict and a per-stage history."""
+    """Train (or resume) a student on ``routes`` (a Route, or the routes of a study's tour:
+    the behaviour-cloning poses are shared out between them, and every DAgger round drives
+    each of them in every training condition); returns its state dict and a per-stage
+    history."""
     log = log or (lambda m: None)
     spec.validate(crop)
+    routes = (routes,) if isinstance(routes, Route) else tuple(routes)
     work = Path(workdir)
     work.mkdir(parents=True, exist_ok=True)
     arch = parse_arch(spec.arch)
     torch.manual_seed(spec.seed)
     model = arch.torch_module()
     rng = np.random.default_rng(spec.seed)
-    data = _Data(route, spec, crop, params)
-    steps = int(round(route.length / (params.speed * params.dt)))
+    data = _Data(spec, crop, params, loop)
     history: list = []
     stages = ["bc"] + [f"dagger{r + 1}" for r in range(spec.dagger_rounds)]
+    share = [spec.bc_poses // len(routes) + (i < spec.bc_poses % len(routes)) for i in range(len(routes))]
     for k, stage in enumerate(stages):
         ckpt, gathered, summary = work / f"{stage}.pt", work / f"{stage}-poses.npz", work / f"{stage}.json"
-        bc = perturbed_poses(route, spec.bc_poses, spec, rng) if k == 0 else None
+        bc = [perturbed_poses(r, n, spec, rng) for r, n in zip(routes, share)] if k == 0 else None
         if ckpt.exists() and gathered.exists() and summary.exists():  # finished earlier
             with np.load(gathered, allow_pickle=False) as z:
-                for c in z.files:
-                    if not c.startswith(LABELS):
-                        labels = z[LABELS + c] if LABELS + c in z.files else None
-                        data.add(z[c], [c] if k else None, labels)
+                seen = 1 + max(_unkey(key)[0] for key in z.files)
+                if seen > len(routes):
+                    raise ValueError(f"{gathered}: poses gathered on {seen} routes, but training on "
+                                     f"{len(routes)}; use a fresh work folder")
+                for key in z.files:
+                    if not key.startswith(LABELS):
+                        i, c = _unkey(key)
+                        labels = z[LABELS + key] if LABELS + key in z.files else None
+                        data.add(routes[i], z[key], None if c == ALL else [c], labels)
             model.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=True))
             history.append(json.loads(summary.read_text()))
             log(f"  {stage}: resumed")
             continue
+        new = {}
         if k == 0:
-            # perturbed poses carry no history: labelled as if the wheel were straight with no
-            # command pending (the expert's prediction from a car at rest in its lane)
-            plant = Plant(loop or LoopSpec.ideal(1.0 / params.dt), params)
-            new = {"all": bc, LABELS + "all": pure_pursuit(route, plant.ahead(plant.start(bc)).pose, params)}
-            data.add(bc, None, new[LABELS + "all"])
+            for i, (route, poses) in enumerate(zip(routes, bc)):
+                key = _key(i, ALL)
+                new[key], new[LABELS + key] = poses, teacher(route, poses, params, loop)
+                data.add(route, poses, None, new[LABELS + key])
         else:
             beta = spec.beta0 * 0.5 ** (k - 1)
-            new = {}
-            for c in spec.conditions:  # each rollout sees its own condition
-                new[c], new[LABELS + c] = _rollout(route, model, c, beta, params, spec, crop,
-                                                   steps, loop)
-                data.add(new[c], [c], new[LABELS + c])
+            for i, route in enumerate(routes):
+                steps = int(round(route.length / (params.speed * params.dt)))
+                for c in spec.conditions:  # each rollout sees its own condition
+                    key = _key(i, c)
+                    new[key], new[LABELS + key] = _rollout(route, model, c, beta, params, spec, crop,
+                                                           steps, loop)
+                    data.add(route, new[key], [c], new[LABELS + key])
         epochs = spec.epochs if k == 0 else spec.dagger_epochs
         lr = spec.lr if k == 0 else spec.lr * spec.dagger_lr_factor
         loss = _fit(model, data, epochs, lr, spec.batch, spec.seed + k)
