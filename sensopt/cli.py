@@ -24,8 +24,10 @@ def _tolerance_args(p: argparse.ArgumentParser) -> None:
 
 def _bound_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pieces", type=int, default=16, help="equal pieces of s in [0,1] per pose (default 16)")
-    p.add_argument("--method", choices=["crown", "forward", "alpha"], default="crown",
+    p.add_argument("--method", choices=["crown", "forward", "alpha", "fast"], default="crown",
                    help="crown: backward bounds (tight); forward: cheaper forward-only bounds; "
+                        "fast: forward's hidden-layer bounds with crown's output pass (for wide "
+                        "networks; never looser than forward); "
                         "alpha: crown with the output's lower ReLU slopes optimised (never looser)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
     p.add_argument("--batch", type=int, default=512, help="(pose, piece) pairs bounded together")
@@ -295,12 +297,18 @@ def _join_closed_loop(loop: dict | None, cases: list) -> dict:
         return "" if k is None else ("PASS" if k["passed"] else "FAIL")
 
     def worst(c):
+        # after the first second: before it, the laps' 0.15 m start offsets dominate
         k = case(c)
-        return "" if k is None else (f"{k['worst_cte_m'] / FEET:.2f}" if k["passed"] else "exceeds")
+        if k is None:
+            return ""
+        if not k["passed"]:
+            return "exceeds"
+        w = k.get("worst_cte_after_1s_m")
+        return "" if w is None else f"{w / FEET:.2f}"
 
     for c in cases:
         c["closed_loop"] = case(c) and {k: v for k, v in case(c).items() if k != "traces"}
-    return {"closed loop": passed, "worst CTE (ft)": worst}
+    return {"closed loop": passed, "worst CTE after 1 s (ft)": worst}
 
 
 def _drive_study(name, network, captures, stride):

@@ -41,7 +41,7 @@ REFERENCE = SHARED / "reference"
 LIRPA_JSON = REFERENCE / "auto_lirpa_crown_S_clear_fog_4poses.json"
 LIRPA_CAPTURES = REFERENCE / "captures_S_clear_fog_4poses.npz"
 
-METHODS = ("crown", "forward", "alpha")
+METHODS = ("crown", "forward", "alpha", "fast")
 
 
 def scaled(examples: int) -> settings:
@@ -386,6 +386,17 @@ def test_crown_no_looser_than_forward(case):
     fwd = bound_family(case.network, fam, case.pieces, "forward")
     assert np.all(crown.lo >= fwd.lo - LOOSER_SLACK), (crown.lo - fwd.lo).min()
     assert np.all(crown.hi <= fwd.hi + LOOSER_SLACK), (fwd.hi - crown.hi).min()
+
+
+@PROPERTY
+@given(any_case)
+def test_fast_no_looser_than_forward(case):
+    # fast keeps forward's intermediate bounds and intersects the output with forward's
+    fam = case.family
+    fast = bound_family(case.network, fam, case.pieces, "fast")
+    fwd = bound_family(case.network, fam, case.pieces, "forward")
+    assert np.all(fast.lo >= fwd.lo - LOOSER_SLACK), (fast.lo - fwd.lo).min()
+    assert np.all(fast.hi <= fwd.hi + LOOSER_SLACK), (fwd.hi - fast.hi).min()
 
 
 @PROPERTY

@@ -26,6 +26,14 @@ Three methods, each never looser than the one before it:
 * ``alpha``: ``crown``, then the lower slopes of the output's backward pass optimised
   per element (``alpha.py``), intersected with ``crown``'s output.
 
+And one between ``forward`` and ``crown``, for networks too wide for ``crown``'s
+intermediate backward passes (on the 168x56 students these cost about 50 forward
+passes' worth):
+
+* ``fast``: the ``forward`` chain's intermediate bounds and relaxations, and ``crown``'s
+  two backward passes from the output only, intersected with the forward output bound.
+  Never looser than ``forward``; about forward's cost.
+
 All return, for every element, an interval on the output and linear lower/upper bounds
 in t, each sound for t in [-1, 1] (before the floating-point margin, which the caller adds).
 A reported linear bound is the backward one unless a forward form is at least as tight at
@@ -41,7 +49,7 @@ from .alpha import optimise_output
 from .compiled import CompiledNetwork
 from .relu import ReluRelaxation, relax_step
 
-METHODS = ("crown", "forward", "alpha")
+METHODS = ("crown", "forward", "alpha", "fast")
 
 
 @dataclass
@@ -324,6 +332,8 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
         # block 2's forward bounds equal CROWN's only when it is a single operator:
         # a chain (pool then linear, two linears) composes |W2||W1| instead of |W2 W1|
         if not (idx >= 2 or last or block.chained):
+            continue
+        if method == "fast" and not last:  # intermediate bounds stay the forward chain's
             continue
         if last:
             rows = torch.arange(B, device=net.device)
