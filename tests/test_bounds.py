@@ -378,37 +378,18 @@ def test_bounds_do_not_depend_on_batching(case):
 # ------------------------------------------------------------------------- tightness
 
 
+# crown and fast end at forward's output bound at worst, alpha at crown's: alpha starts
+# from crown's slopes and keeps crown's output wherever it is tighter, on the same
+# intermediate bounds (the slack is for lo and hi, which can cross by an ulp)
+@pytest.mark.parametrize("tight,loose", [("crown", "forward"), ("fast", "forward"), ("alpha", "crown")])
 @PROPERTY
-@given(any_case)
-def test_crown_no_looser_than_forward(case):
+@given(case=any_case)
+def test_no_looser_than_the_method_it_refines(tight, loose, case):
     fam = case.family
-    crown = bound_family(case.network, fam, case.pieces, "crown")
-    fwd = bound_family(case.network, fam, case.pieces, "forward")
-    assert np.all(crown.lo >= fwd.lo - LOOSER_SLACK), (crown.lo - fwd.lo).min()
-    assert np.all(crown.hi <= fwd.hi + LOOSER_SLACK), (fwd.hi - crown.hi).min()
-
-
-@PROPERTY
-@given(any_case)
-def test_fast_no_looser_than_forward(case):
-    # fast keeps forward's intermediate bounds and intersects the output with forward's
-    fam = case.family
-    fast = bound_family(case.network, fam, case.pieces, "fast")
-    fwd = bound_family(case.network, fam, case.pieces, "forward")
-    assert np.all(fast.lo >= fwd.lo - LOOSER_SLACK), (fast.lo - fwd.lo).min()
-    assert np.all(fast.hi <= fwd.hi + LOOSER_SLACK), (fwd.hi - fast.hi).min()
-
-
-@PROPERTY
-@given(any_case)
-def test_alpha_no_looser_than_crown(case):
-    # alpha starts from crown's slopes and keeps crown's output wherever it is tighter, on
-    # the same intermediate bounds (the slack is for lo and hi, which can cross by an ulp)
-    fam = case.family
-    crown = bound_family(case.network, fam, case.pieces, "crown")
-    alpha = bound_family(case.network, fam, case.pieces, "alpha")
-    assert np.all(alpha.lo >= crown.lo - LOOSER_SLACK), (alpha.lo - crown.lo).min()
-    assert np.all(alpha.hi <= crown.hi + LOOSER_SLACK), (crown.hi - alpha.hi).min()
+    t = bound_family(case.network, fam, case.pieces, tight)
+    lo = bound_family(case.network, fam, case.pieces, loose)
+    assert np.all(t.lo >= lo.lo - LOOSER_SLACK), (t.lo - lo.lo).min()
+    assert np.all(t.hi <= lo.hi + LOOSER_SLACK), (lo.hi - t.hi).min()
 
 
 def _issue_mlp(seed):
