@@ -112,7 +112,7 @@ def test_demo_prints_closed_loop_and_certificate(built, capsys, monkeypatch):
     out = root / "demo.json"
     assert main(["demo", "--study", str(config.path), "--out", str(out), "--quiet"]) == 0
     table = capsys.readouterr().out
-    assert "closed loop" in table and "worst CTE (ft)" in table and "clear-trained" in table
+    assert "closed loop" in table and "worst CTE after 1 s (ft)" in table and "clear-trained" in table
     d = json.loads(out.read_text())
     assert {c["condition"] for c in d["cases"]} == {"clear", "fog"}
     assert all(c["closed_loop"] is not None for c in d["cases"])
@@ -197,3 +197,28 @@ def test_a_drive_covers_both_directions_and_s0_is_the_clear_lap_bit_for_bit(buil
     w = np.linspace(0.0, 1.0, caps.P).tolist()
     p = wd.witness_profile(b, w, "w")
     assert p.s_at(caps.station).tolist() == w and p.loops == spec.tour.lengths
+
+
+def test_demo_drive_adds_the_driven_witness_column(built, capsys, monkeypatch):
+    import functools
+
+    import sensopt.tolerance
+
+    config, b, root = built
+    monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
+    # a horizon so long that the band (tol ~ 4e-8) holds no real deviation: fog is not certified
+    tight = functools.partial(sensopt.tolerance.ToleranceInputs, t_cl=1000.0)
+    monkeypatch.setattr(sensopt.tolerance, "ToleranceInputs", tight)
+    out = root / "demo-drive.json"
+    argv = ["demo", "--study", str(config.path), "--drive", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    table = capsys.readouterr().out
+    assert "driven witnesses" in table
+    cases = json.loads(out.read_text())["cases"]
+    assert any(c["verdict"] != "certified" for c in cases)
+    for c in cases:
+        if c["verdict"] == "certified":
+            assert c["driven"] is None
+        else:
+            assert {d["class"] for d in c["driven"]["driven"]} == set(c["classes"]) - {"circle"}
+    assert not (root / "demo-drive.json.drive.parts").exists()

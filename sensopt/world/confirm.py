@@ -122,13 +122,14 @@ def _condition_passed(built, student: str, condition: str, parts, log) -> bool:
     return _drive(built, student, condition, None, 1.0, parts, log)["passed"]
 
 
-def _drive(built, student, condition, witness, constant, parts, log) -> dict:
+def _drive(built, student, condition, witness, constant, parts, log, about=None) -> dict:
     """The drive record of one profile (a witness list, or a constant), resumed from ``parts``."""
     from ..storage import read_json, write_json
     from .drive import Profile
 
     profile = (Profile(f"{constant:g}", "constant", value=float(constant)) if witness is None
-               else witness_profile(built, witness, f"{student}/{condition} witness"))
+               else witness_profile(built, witness, f"{student}/{condition} witness",
+                                    source={"path": "this run", **(about or {})}))
     key = _drive_key(built, _student_sha(built, student), condition, profile)
     path = Path(parts) / f"drive-{key}.json" if parts else None
     if path is not None and path.exists():
@@ -163,7 +164,7 @@ def confirm_case(built, case: dict, parts=None, log=None, student=None) -> Confi
         w = [float(v) for v in k[f"witness_{side}"]]
         single = cls == "square"
         rec = _drive(built, student, condition, None if single else w, w[0] if single else None,
-                     parts, log)
+                     parts, log, {"case": f"{student}/{condition}", "class": cls, "side": side})
         driven.append(DrivenWitness(cls, side, min(w), max(w), w[0] if single else None,
                                     bool(rec["passed"]), float(rec["worst_cte_m"]),
                                     rec["worst_cte_after_1s_m"]))
