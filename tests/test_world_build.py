@@ -217,8 +217,9 @@ def test_demo_drive_adds_the_driven_witness_column(built, capsys, monkeypatch):
     cases = json.loads(out.read_text())["cases"]
     assert any(c["verdict"] != "certified" for c in cases)
     for c in cases:
-        if c["verdict"] == "certified":
+        if c["vacuous"]:
             assert c["driven"] is None
-        else:
-            assert {d["class"] for d in c["driven"]["driven"]} == set(c["classes"]) - {"circle"}
+        else:  # every whole-route class but the condition itself
+            want = {k for k in c["classes"] if k != "circle" and "@" not in k}
+            assert {d["class"] for d in c["driven"]["driven"]} == want
     assert not (root / "demo-drive.json.drive.parts").exists()

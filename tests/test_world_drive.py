@@ -507,6 +507,9 @@ def test_confirmation_words_and_the_failure_between_test_cases():
     assert Confirmation("m", "fog", "violated", True, (clean, fail)).between_test_cases
     assert not Confirmation("m", "fog", "violated", False, (fail,)).between_test_cases  # s = 1 fails too
     assert Confirmation("m", "fog", "inconclusive", True, (clean,)).summary == "drives clean"
+    assert Confirmation("m", "fog", "certified", True, (clean,)).summary == "drives clean"
+    assert Confirmation("m", "fog", "certified", True, (fail,)).summary == \
+        "but square at s* = 0.60 leaves the lane"
     assert not Confirmation("m", "fog", "inconclusive", True, (clean,)).between_test_cases
     assert DrivenWitness("rate:0.1", "lo", 0, 1, None, False, 1, 1).label() == "rate:0.1 witness"
 

@@ -1,24 +1,28 @@
-"""Confirming a certificate by driving it: the witnesses of every case that is not certified,
-driven round the study's laps.
+"""Confirming a certificate by driving it: the witnesses of every case, driven round the
+study's laps.
 
 A certificate speaks of a lap-averaged steering bias; the lane is kept or lost in a lap.
-For a certify case (``model/condition`` of a result, as ``certify`` and ``demo`` write it)
-whose verdict is not ``certified``, :func:`confirm_case` drives, with
+For every certify case (``model/condition`` of a result, as ``certify`` and ``demo`` write
+it) except the vacuous clear-against-clear ones, :func:`confirm_case` drives, with
 :func:`.drive.drive_profile` (pixel blend, the study's loop and laps):
 
 * the ``square`` witness: the one strength s* along the whole route;
-* the witness of every other class except ``circle`` (``triangle``: any strength per pose;
-  the constrained classes: ``rate:R``, ``segments:K``, ``monotone``, windowed ones), on the
-  worse side (larger |exhibited|), interpolated along station between captured poses;
+* the witness of every other whole-route class except ``circle`` (``triangle``: any
+  strength per pose; the constrained classes ``rate:R``, ``segments:K``, ``monotone``), on
+  the worse side (larger |exhibited|), interpolated along station between captured poses
+  (windowed classes are left out: their witnesses are the same profiles judged on a window);
 
 and takes the rendered condition itself (s = 1 everywhere, the ``circle``) from the study's
-closed-loop record (driven here when the record lacks the case).
+closed-loop record (driven here when the record lacks the case). A witness of a certified
+case is the profile that comes closest to the band's edge; driving it tests the certificate
+where the lap-mean criterion says least.
 
-Words (:attr:`Confirmation.summary`): ``confirmed by driving square at s* = 0.60`` when a
-driven witness leaves the lane (the first failing one in class order), ``drives clean``
-when every driven witness keeps it. A case is a **failure between the test cases** when a
-driven witness fails while the rendered condition (s = 1) passes: a failure that testing
-the rendered conditions would not have found.
+Words (:attr:`Confirmation.summary`): for a case that is not certified, ``confirmed by
+driving square at s* = 0.60`` when a driven witness leaves the lane (the first failing one
+in class order) and ``drives clean`` when every one keeps it; for a certified case,
+``drives clean`` or ``but square at s* = 0.60 leaves the lane``. A case is a **failure
+between the test cases** when a driven witness fails while the rendered condition (s = 1)
+passes: a failure that testing the rendered conditions would not have found.
 
 Every drive is kept as a sealed JSON under the ``parts`` folder (named by a digest of the
 study, the student's weights, the condition, the profile and the loop), so an interrupted
@@ -80,10 +84,14 @@ class Confirmation:
 
     @property
     def summary(self) -> str:
+        from ..verdict import CERTIFIED
+
         if not self.driven:
             return "nothing to drive"
         if self.failures:
-            return f"confirmed by driving {self.failures[0].label()}"
+            first = self.failures[0].label()
+            return (f"but {first} leaves the lane" if self.verdict == CERTIFIED
+                    else f"confirmed by driving {first}")
         return "drives clean"
 
     def as_dict(self) -> dict:
@@ -98,7 +106,9 @@ def _worse_side(k: dict) -> str:
 
 
 def _drive_key(built, student_sha: str, condition: str, profile) -> str:
-    shape = ({"constant": profile.value} if profile.kind == "constant"
+    flat = profile.kind != "constant" and len(set(profile.values)) == 1  # drives as a constant
+    shape = ({"constant": profile.value if profile.kind == "constant" else profile.values[0]}
+             if profile.kind == "constant" or flat
              else {"stations": list(profile.stations), "values": list(profile.values)})
     payload = {"study": built.config.name, "digest": (built.manifest or {}).get("digest"),
                "student": student_sha, "condition": condition, "profile": shape,
@@ -149,16 +159,14 @@ def _drive(built, student, condition, witness, constant, parts, log, about=None)
 
 def confirm_case(built, case: dict, parts=None, log=None, student=None) -> Confirmation | None:
     """Drive the witnesses of one certify case of ``built``'s student ``student`` (default
-    ``case['model']``); None for a certified case (nothing to confirm)."""
-    from ..verdict import CERTIFIED
-
-    if case["verdict"] == CERTIFIED:
+    ``case['model']``); None for a vacuous case (clear against clear: nothing to drive)."""
+    if case.get("vacuous"):
         return None
     student, condition = student or case["model"], case["condition"]
     passed_at_one = _condition_passed(built, student, condition, parts, log)
     driven = []
     for cls, k in case["classes"].items():
-        if cls in NOT_DRIVEN:
+        if cls in NOT_DRIVEN or "@" in cls:  # the condition itself, and windowed classes
             continue
         side = _worse_side(k)
         w = [float(v) for v in k[f"witness_{side}"]]
@@ -173,7 +181,7 @@ def confirm_case(built, case: dict, parts=None, log=None, student=None) -> Confi
 
 def confirm_cases(built, cases: list, parts=None, log=None, student=None) -> dict:
     """:func:`confirm_case` for every case; each case dict gains ``driven`` (its record, or
-    None when certified). Returns ``{model/condition: Confirmation}``."""
+    None when vacuous). Returns ``{model/condition: Confirmation}``."""
     out = {}
     for c in cases:
         conf = confirm_case(built, c, parts, log, student)
