@@ -1,19 +1,23 @@
-"""Benchmark: the three bound methods side by side in one run, on the real students.
+"""Benchmark: the four bound methods side by side in one run, on the real students.
 
 For each real checkpoint (../shared/peer-checkpoints, skipped when absent), on the
 reference captures (../shared/reference, 4 poses clear -> fog, when present) and on
 deterministic synthetic pose-paired crops (as bench_certify.py draws them; fog, night and
 low sun), 16 equal pieces per pose:
 
-* wall time of ``forward``, ``crown`` and ``alpha`` (best of ``--repeat``, interleaved), and
-  their ratios;
-* how often ``crown`` tightens ``forward`` and ``alpha`` tightens ``crown``: the fraction of
+* wall time of ``forward``, ``fast``, ``crown`` and ``alpha`` (best of ``--repeat``,
+  interleaved), and their ratios;
+* how often ``fast`` and ``crown`` tighten ``forward``, ``crown`` tightens ``fast`` and
+  ``alpha`` tightens ``crown``: the fraction of
   pieces whose width hi - lo is smaller by more than 1e-12, and the median (over those
   pieces) and maximum width saved, in units of the output and as a fraction of the
   looser width;
-* that no method is looser than the one before it (counted; it must be 0).
+* that no method is looser than the one it refines (fast and crown: forward; alpha: crown;
+  counted, it must be 0). ``--study arterial`` measures a shipped world study's students
+  on its own captures instead (the 168x56 students, where crown's cost shows).
 
 Usage: python bench/bench_bounds_methods.py [--poses 32] [--repeat 2] [--shared ../shared]
+       [--study arterial]
 """
 from __future__ import annotations
 
@@ -30,7 +34,9 @@ from sensopt.network import load_network
 from sensopt.synthetic import SyntheticSpec, render, route_scenes
 
 NETS = [("S_clear_84x28.pth", "s_clear_84x28"), ("S_mixed_84x28_w3.pth", "s_mixed_84x28")]
-METHODS = ("forward", "crown", "alpha")
+METHODS = ("forward", "fast", "crown", "alpha")
+PAIRS = (("forward", "fast"), ("forward", "crown"), ("fast", "crown"), ("crown", "alpha"))
+REFINES = (("forward", "fast"), ("forward", "crown"), ("crown", "alpha"))
 STRICT = 1e-12
 
 
@@ -74,45 +80,65 @@ def cases(args):
         yield f"syn {cond}", clear, render(scene, spec, cond)
 
 
+def study_nets(name, poses):
+    """(arch, network, [(label, clear, cond)]) of a shipped world study's students."""
+    from sensopt.study import build_study, load_study
+
+    built = build_study(load_study(name))
+    caps = built.captures()
+    take = np.linspace(0, caps.P - 1, min(poses, caps.P)).round().astype(int)
+    data = [(f"{name[:4]} {c}", *(a[take] for a in caps.segment(c))) for c in caps.condition_names]
+    for student, _, arch in built.students:
+        yield arch, built.network(student), data
+
+
+def peer_nets(args, folder):
+    for fname, arch in NETS:
+        if not (folder / fname).exists():
+            print(f"{fname} absent: skipped")
+            continue
+        yield arch, load_network(folder / fname, arch), list(cases(args))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--poses", type=int, default=32, help="synthetic poses per condition")
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--shared", default=str(Path(__file__).resolve().parents[2] / "shared"))
+    ap.add_argument("--study", help="a shipped world study (e.g. arterial): its students on its captures")
     args = ap.parse_args()
     folder = Path(args.shared) / "peer-checkpoints"
-    if not folder.exists():
+    if not args.study and not folder.exists():
         print(f"no checkpoints at {folder}: nothing to measure")
         return
     torch.backends.mkldnn.enabled = False  # ~10x faster on these students (their README)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, 16 pieces, float64, "
           f"best of {args.repeat}; 'tighter': fraction of pieces narrower by > {STRICT:g}, "
           "then median (over those) / max width saved in output units and relative")
-    head = (f"{'network':14s} {'data':11s} {'P':>3s} {'fwd s':>6s} {'crown s':>7s} {'alpha s':>7s} "
-            f"{'cr/fwd':>6s} {'al/cr':>6s} | {'crown vs forward':^40s} | {'alpha vs crown':^40s}")
+    head = (f"{'network':14s} {'data':11s} {'P':>3s} " + " ".join(f"{m + ' s':>8s}" for m in METHODS)
+            + f" {'fa/fwd':>6s} {'fa/cr':>6s} {'cr/fwd':>6s} {'al/cr':>6s}"
+            + "".join(f" | {t + ' vs ' + lo:^40s}" for lo, t in PAIRS))
     print(head)
-    print(f"{'':65s}| {'tighter':>7s} {'med':>8s} {'max':>8s} {'med rel':>7s} {'max rel':>7s} | "
-          f"{'tighter':>7s} {'med':>8s} {'max':>8s} {'med rel':>7s} {'max rel':>7s}")
+    print(" " * (31 + 9 * len(METHODS) + 28) + "".join(
+        f" | {'tighter':>7s} {'med':>8s} {'max':>8s} {'med rel':>7s} {'max rel':>7s}" for _ in PAIRS))
     looser = 0
-    for fname, arch in NETS:
-        if not (folder / fname).exists():
-            print(f"{fname} absent: skipped")
-            continue
-        net = load_network(folder / fname, arch)
+    nets = study_nets(args.study, args.poses) if args.study else peer_nets(args, folder)
+    for arch, net, data in nets:
         prep = PreparedNetwork.of(net)
-        for label, clear, cond in cases(args):
+        for label, clear, cond in data:
             fam = make_family(clear, cond, label)
             t, pb = timed({m: (lambda m=m: bound_family(net, fam, 16, m, prepared=prep))
                            for m in METHODS}, args.repeat)
-            row = (f"{arch:14s} {label:11s} {fam.P:3d} {t['forward']:6.2f} {t['crown']:7.2f} "
-                   f"{t['alpha']:7.2f} {t['crown'] / t['forward']:6.2f} "
-                   f"{t['alpha'] / t['crown']:6.2f}")
-            for loose, tight in (("forward", "crown"), ("crown", "alpha")):
+            row = (f"{arch:14s} {label:11s} {fam.P:3d} " + " ".join(f"{t[m]:8.2f}" for m in METHODS)
+                   + f" {t['fast'] / t['forward']:6.2f} {t['fast'] / t['crown']:6.2f}"
+                   f" {t['crown'] / t['forward']:6.2f} {t['alpha'] / t['crown']:6.2f}")
+            for loose, tight in PAIRS:
                 frac, med, mx, mrel, xrel, bad = tightening(pb[loose], pb[tight])
-                looser += bad
+                if (loose, tight) in REFINES:
+                    looser += bad
                 row += f" | {frac:7.2f} {med:8.2e} {mx:8.2e} {mrel:7.3f} {xrel:7.3f}"
             print(row, flush=True)
-    print(f"pieces where a method is looser than the one before it: {looser}")
+    print(f"pieces where a method is looser than the one it refines: {looser}")
 
 
 if __name__ == "__main__":
