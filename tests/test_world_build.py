@@ -219,7 +219,9 @@ def test_demo_drive_adds_the_driven_witness_column(built, capsys, monkeypatch):
     for c in cases:
         if c["vacuous"]:
             assert c["driven"] is None
-        else:  # every whole-route class but the condition itself
+        else:  # every whole-route class but the condition itself; square and triangle if certified
             want = {k for k in c["classes"] if k != "circle" and "@" not in k}
+            if c["verdict"] == "certified":
+                want = {"square", "triangle"}
             assert {d["class"] for d in c["driven"]["driven"]} == want
     assert not (root / "demo-drive.json.drive.parts").exists()

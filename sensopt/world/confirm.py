@@ -15,7 +15,9 @@ it) except the vacuous clear-against-clear ones, :func:`confirm_case` drives, wi
 and takes the rendered condition itself (s = 1 everywhere, the ``circle``) from the study's
 closed-loop record (driven here when the record lacks the case). A witness of a certified
 case is the profile that comes closest to the band's edge; driving it tests the certificate
-where the lap-mean criterion says least.
+where the lap-mean criterion says least. For a certified case only the ``square`` and
+``triangle`` witnesses are driven (``CERTIFIED_DRIVEN``): the constrained classes' witnesses
+lie inside the triangle's band too, and a full passing lap costs minutes of rendering.
 
 Words (:attr:`Confirmation.summary`): for a case that is not certified, ``confirmed by
 driving square at s* = 0.60`` when a driven witness leaves the lane (the first failing one
@@ -38,6 +40,7 @@ from pathlib import Path
 from .drive import DriveError, drive_profile, witness_profile
 
 NOT_DRIVEN = ("circle",)  # s = 1 everywhere: the rendered condition, the closed-loop record's lap
+CERTIFIED_DRIVEN = ("square", "triangle")  # what is driven of a certified case
 
 
 @dataclass(frozen=True)
@@ -160,6 +163,8 @@ def _drive(built, student, condition, witness, constant, parts, log, about=None)
 def confirm_case(built, case: dict, parts=None, log=None, student=None) -> Confirmation | None:
     """Drive the witnesses of one certify case of ``built``'s student ``student`` (default
     ``case['model']``); None for a vacuous case (clear against clear: nothing to drive)."""
+    from ..verdict import CERTIFIED
+
     if case.get("vacuous"):
         return None
     student, condition = student or case["model"], case["condition"]
@@ -167,6 +172,8 @@ def confirm_case(built, case: dict, parts=None, log=None, student=None) -> Confi
     driven = []
     for cls, k in case["classes"].items():
         if cls in NOT_DRIVEN or "@" in cls:  # the condition itself, and windowed classes
+            continue
+        if case["verdict"] == CERTIFIED and cls not in CERTIFIED_DRIVEN:
             continue
         side = _worse_side(k)
         w = [float(v) for v in k[f"witness_{side}"]]
