@@ -727,7 +727,7 @@ def _calibrate(config, args) -> int:
         raise ValueError(f"--precision must be positive, got {args.precision}")
     rec = calibrate_study(built, which, log=log, condition=args.condition, tol=args.precision)
     print(f"T_cl calibration on {config.name} ({rec['route']} {'+'.join(rec['directions'])}, {rec['route_length_m']:.0f} m a loop, "
-          f"budget {rec['budget_m']:.3f} m, {len(rec['offsets'])} laps per bias)")
+          f"budget {rec['budget_m']:.3f} m, {len(rec['offsets']) * len(rec['directions'])} laps per bias)")
     for name, p in rec["policies"].items():
         for sign, r in p.get("signs", {}).items():
             if r.get("status") != "found":
