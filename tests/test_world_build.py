@@ -7,6 +7,7 @@ import textwrap
 import numpy as np
 import pytest
 
+from helpers import build_tiny_study
 from sensopt.captures import read_captures
 from sensopt.cli import main
 from sensopt.study import StudyError, build_study, load_study
@@ -44,10 +45,8 @@ pieces = 4
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     root = tmp_path_factory.mktemp("world")
-    toml = root / "tinyworld.toml"
-    toml.write_text(TINY)
-    config = load_study(toml)
-    return config, build_study(config, cache=root / "cache", log=lambda m: None), root
+    config, b = build_tiny_study(root, "tinyworld", TINY)
+    return config, b, root
 
 
 def test_build_writes_every_stage(built):

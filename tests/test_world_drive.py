@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import one_line_error
+from helpers import build_tiny_study, one_line_error
 from sensopt.cli import main
 from sensopt.storage import read_json, write_json
-from sensopt.study import build_study, load_study
+from sensopt.study import load_study
 from sensopt.world import drive as wd
 from sensopt.world.closedloop import LAP_OFFSETS, drive, start_states, student_policy
 from sensopt.world.conditions import get_condition
@@ -86,15 +86,8 @@ def handmade_student(route, train, crop, work, params, log, loop=None):
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    import sensopt.world.build as wb
-
     root = tmp_path_factory.mktemp("drive")
-    toml = root / "tinydrive.toml"
-    toml.write_text(TOML)
-    config = load_study(toml)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(wb, "train_student", handmade_student)
-        built = build_study(config, cache=root / "cache", log=lambda m: None)
+    _, built = build_tiny_study(root, "tinydrive", TOML, train=handmade_student)
     return built, root
 
 
