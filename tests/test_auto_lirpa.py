@@ -145,27 +145,19 @@ def _no_looser(method, pb, lo, hi, tol):
     assert np.all(pb.hi <= hi + tol), (method, (hi - pb.hi).min())
 
 
+@pytest.mark.parametrize("precision", ["float32", pytest.param("float64", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("name,arch", STUDENTS, ids=[a for _, a in STUDENTS])
-def test_ours_no_looser_than_auto_lirpa_float32(name, arch):
+def test_ours_no_looser_than_auto_lirpa(name, arch, precision):
     _require(name)
-    lo, hi = auto_lirpa_crown(name, arch, "float32")
+    lo, hi = auto_lirpa_crown(name, arch, precision)
     bounds, _, _ = ours(name, arch)
     for method, pb in bounds.items():
-        _no_looser(method, pb, lo, hi, F32_TOL * _scale(lo, hi))
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name,arch", STUDENTS, ids=[a for _, a in STUDENTS])
-def test_ours_no_looser_than_auto_lirpa_float64(name, arch):
-    _require(name)
-    lo, hi = auto_lirpa_crown(name, arch, "float64")
-    bounds, _, _ = ours(name, arch)
-    for method, pb in bounds.items():
-        _no_looser(method, pb, lo, hi, pb.margin + F64_TOL * _scale(lo, hi))
-    # and auto_LiRPA's float32 run is its float64 one up to F32_TOL: that is float32 error
-    lo32, hi32 = auto_lirpa_crown(name, arch, "float32")
-    tol = F32_TOL * _scale(lo, hi)
-    assert np.all(np.abs(lo32 - lo) <= tol) and np.all(np.abs(hi32 - hi) <= tol)
+        slack = F32_TOL * _scale(lo, hi) if precision == "float32" else pb.margin + F64_TOL * _scale(lo, hi)
+        _no_looser(method, pb, lo, hi, slack)
+    if precision == "float64":  # auto_LiRPA's float32 run is its float64 one up to float32 error
+        lo32, hi32 = auto_lirpa_crown(name, arch, "float32")
+        tol = F32_TOL * _scale(lo, hi)
+        assert np.all(np.abs(lo32 - lo) <= tol) and np.all(np.abs(hi32 - hi) <= tol)
 
 
 @pytest.mark.parametrize("name,arch", STUDENTS, ids=[a for _, a in STUDENTS])
