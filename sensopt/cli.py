@@ -316,13 +316,13 @@ def _drive_study(name, network, captures, stride):
     ``captures`` (for ``certify --drive``); a one-line error otherwise."""
     from .study import build_study, load_study
 
+    if stride != 1:
+        raise ValueError("--drive needs every captured pose (--stride 1): a witness is placed "
+                         "at the study's captured poses")
     config = load_study(name)
     if config.kind != "world":
         raise ValueError(f"--drive {name}: not a world study ({config.kind}); nothing to drive")
     built = build_study(config)
-    if stride != 1:
-        raise ValueError("--drive needs every captured pose (--stride 1): a witness is placed "
-                         "at the study's captured poses")
     if captures.sha256 != built.captures().sha256:
         raise ValueError(f"--drive {name}: --captures are not the study's captures "
                          f"({built.captures_path})")

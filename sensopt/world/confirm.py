@@ -135,15 +135,18 @@ def _condition_passed(built, student: str, condition: str, parts, log) -> bool:
     return _drive(built, student, condition, None, 1.0, parts, log)["passed"]
 
 
-def _drive(built, student, condition, witness, constant, parts, log, about=None) -> dict:
-    """The drive record of one profile (a witness list, or a constant), resumed from ``parts``."""
+def _drive(built, student, condition, witness, constant, parts, log, about=None, caps=None,
+           student_sha=None) -> dict:
+    """The drive record of one profile (a witness list, or a constant), resumed from ``parts``.
+    ``caps`` and ``student_sha``: the study's captures and the student's file digest, when the
+    caller has them (read once per case, not once per drive)."""
     from ..storage import read_json, write_json
     from .drive import Profile
 
     profile = (Profile(f"{constant:g}", "constant", value=float(constant)) if witness is None
                else witness_profile(built, witness, f"{student}/{condition} witness",
-                                    source={"path": "this run", **(about or {})}))
-    key = _drive_key(built, _student_sha(built, student), condition, profile)
+                                    source={"path": "this run", **(about or {})}, captures=caps))
+    key = _drive_key(built, student_sha or _student_sha(built, student), condition, profile)
     path = Path(parts) / f"drive-{key}.json" if parts else None
     if path is not None and path.exists():
         try:
@@ -169,6 +172,7 @@ def confirm_case(built, case: dict, parts=None, log=None, student=None) -> Confi
         return None
     student, condition = student or case["model"], case["condition"]
     passed_at_one = _condition_passed(built, student, condition, parts, log)
+    caps, sha = built.captures(), _student_sha(built, student)
     driven = []
     for cls, k in case["classes"].items():
         if cls in NOT_DRIVEN or "@" in cls:  # the condition itself, and windowed classes
@@ -179,7 +183,8 @@ def confirm_case(built, case: dict, parts=None, log=None, student=None) -> Confi
         w = [float(v) for v in k[f"witness_{side}"]]
         single = cls == "square"
         rec = _drive(built, student, condition, None if single else w, w[0] if single else None,
-                     parts, log, {"case": f"{student}/{condition}", "class": cls, "side": side})
+                     parts, log, {"case": f"{student}/{condition}", "class": cls, "side": side},
+                     caps, sha)
         driven.append(DrivenWitness(cls, side, min(w), max(w), w[0] if single else None,
                                     bool(rec["passed"]), float(rec["worst_cte_m"]),
                                     rec["worst_cte_after_1s_m"]))

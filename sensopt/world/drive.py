@@ -344,15 +344,16 @@ def _read_witness_profile(spec: str, path_text: str, rest: str, built, trust_edi
         "exhibited": [exh_lo, exh_hi], "verdict": k.get("verdict"), "trusted_edited": bool(trust_edited)})
 
 
-def witness_profile(built, witness, spec: str, captures_sha256=None, source=None) -> Profile:
+def witness_profile(built, witness, spec: str, captures_sha256=None, source=None, captures=None) -> Profile:
     """The profile of a witness (one strength per captured pose of ``built``), placed at the
-    captured poses' stations; ``captures_sha256``, when given, must be the study's."""
-    caps = built.captures()
-    where = safe_spec = str(spec)
+    captured poses' stations; ``captures_sha256``, when given, must be the study's.
+    ``captures``: the study's captures when the caller has read them already."""
+    caps = captures if captures is not None else built.captures()
+    where = str(spec)
     if len(witness) != caps.P:
         raise DriveError(f"profile {where}: the witness has {len(witness)} poses but the study's "
                          f"captures have {caps.P} (certified with --stride or on other captures?)")
-    values = [_strength(v, f"profile {safe_spec}: witness[{i}]") for i, v in enumerate(witness)]
+    values = [_strength(v, f"profile {where}: witness[{i}]") for i, v in enumerate(witness)]
     if captures_sha256 is not None and str(captures_sha256) != caps.sha256:
         raise DriveError(f"profile {where}: certified on other captures (sha256 {str(captures_sha256)[:12]}...) "
                          f"than the study's ({caps.sha256[:12]}...)")
