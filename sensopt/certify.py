@@ -318,7 +318,8 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
     parameters = {
         "pieces": int(pieces), "stride": int(stride), "method": method, "dtype": "float64",
         "tolerance_inputs": tol_inputs.as_dict(), "tol": tol, "tolerance_model": "linear kinematic bicycle",
-        "simplify_threshold": 1e-30, "margin": prep.margin,
+        "simplify_threshold": 1e-30, "margin": "per piece, from its own rounding bound (bounds/margin.py)",
+        "margin_a_priori": prep.margin,
         "witness_search": {"per_piece": 4, "rounds": 3, "points": 9},
         "conditions": names, "poses": caps.P,
         "profiles": [c.name for c in classes], "gap_rel": gap, "budget": budget.as_dict(),

@@ -416,7 +416,8 @@ def cmd_bounds(args) -> int:
             print(f"{safe_text(name)}: {caps.P} poses x {args.pieces} pieces in "
                   f"{time.perf_counter() - t0:.2f} s", file=sys.stderr)
     parameters = {"pieces": args.pieces, "stride": args.stride, "method": args.method,
-                  "margin": prep.margin, "dtype": "float64", "conditions": list(caps.condition_names),
+                  "margin": "per piece, from its own rounding bound (bounds/margin.py)",
+                  "margin_a_priori": prep.margin, "dtype": "float64", "conditions": list(caps.condition_names),
                   "layout": "per condition: a, b (piece ends), lo, hi (bounds on f), lin_lo, lin_hi "
                             "(slope, intercept in s), f0, f1, dev_lo, dev_hi (bounds on D = f - f0)"}
     record = json.dumps(provenance(inputs, parameters))

@@ -47,6 +47,7 @@ import torch
 
 from .alpha import optimise_output
 from .compiled import CompiledNetwork
+from .margin import rounding_model
 from .relu import ReluRelaxation, relax_step
 
 METHODS = ("crown", "forward", "alpha", "fast")
@@ -61,6 +62,7 @@ class BatchBounds:
     hi_w: torch.Tensor
     hi_k: torch.Tensor
     stats: dict = field(default_factory=dict)
+    rounding: torch.Tensor | None = None  # (B,) rounding error bound, before margin.SAFETY
 
 
 def _flat(x):
@@ -277,24 +279,32 @@ def _tighter_linear(w, k, w2, k2, sign: float):
     return torch.where(better, w2, w), torch.where(better, k2, k)
 
 
-def _output(l, u, lw, lk, uw, uk, forms, stats) -> BatchBounds:
+def _mag(l, u):
+    """Largest magnitude of a value in [l, u], elementwise."""
+    return torch.maximum(l.abs(), u.abs())
+
+
+def _output(l, u, lw, lk, uw, uk, forms, stats, rounding) -> BatchBounds:
     """The output's bounds: the interval (l, u) and linear bounds (lw, lk), (uw, uk), each
     replaced by a forward form in ``forms`` (output-sized chains) that is tighter at both
     ends of [-1, 1]."""
     for chain in forms:
         lw, lk = _tighter_linear(lw, lk, chain.lo_w[:, 0], chain.lo_k[:, 0], -1.0)
         uw, uk = _tighter_linear(uw, uk, chain.up_w[:, 0], chain.up_k[:, 0], 1.0)
-    return BatchBounds(l, torch.maximum(u, l), lw, lk, uw, uk, stats)
+    return BatchBounds(l, torch.maximum(u, l), lw, lk, uw, uk, stats, rounding)
 
 
 def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
               direction: torch.Tensor | None = None, method: str = "crown",
-              max_elems: int = 1 << 22, first=None, alpha_options=None) -> BatchBounds:
+              max_elems: int = 1 << 22, first=None, alpha_options=None,
+              input_abs: float = 1.0) -> BatchBounds:
     """Bound the output of ``net`` on segments centre + t*direction, t in [-1, 1].
 
     ``first`` may give the first block's (K1, W1) directly instead of centre and direction:
     it is affine, so a caller bounding many pieces of one segment computes it once per pose.
     ``alpha_options`` (:class:`alpha.AlphaOptions`) tunes the ``alpha`` method's optimiser.
+    ``input_abs`` bounds the input's entries in magnitude (1 for images in [0, 1]); with the
+    magnitudes of every block met on the way it gives ``rounding`` (``margin.RoundingModel``).
     """
     if method not in METHODS:
         raise ValueError(f"unknown bound method {method!r}; choose one of {', '.join(METHODS)}")
@@ -303,12 +313,15 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
     B = K1.shape[0]
     K = net.depth
     stats = {"unstable": [], "backward_rows": []}
+    model = rounding_model(net)
     if K == 1:  # affine network: exact
         w, k = W1[:, 0], K1[:, 0]
-        return BatchBounds(k - w.abs(), k + w.abs(), w, k, w, k, stats)
+        return BatchBounds(k - w.abs(), k + w.abs(), w, k, w, k, stats,
+                           model.error([float(input_abs)]).expand(B))
     chain = pure = _Chain(W1, K1, W1, K1)
     shared = True  # the pure forward chain is the fed one until a backward bound tightens l, u
     l, u = chain.interval()
+    mags = [float(input_abs), _mag(l, u)]  # |input| of every block, for the rounding error
     for idx in range(1, K):
         relax = ReluRelaxation.from_bounds(l, u)
         eng.relax.append(relax)
@@ -316,18 +329,24 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
         block = net.blocks[idx]
         chain = chain.step(relax, block)
         l, u = chain.interval()
+        last = idx == K - 1
         if shared:
             pure = chain
+            y = None if last else _mag(l, u)
         else:
             pure = pure.step(ReluRelaxation.from_bounds(*pure.interval()), block)
             lf, uf = pure.interval()
+            y = None if last else torch.maximum(_mag(l, u), _mag(lf, uf))
             l, u = torch.maximum(l, lf), torch.minimum(u, uf)
             u = torch.maximum(u, l)  # rounding can cross them by an ulp
-        last = idx == K - 1
+        if last:
+            rounding = model.error(mags)
+        else:
+            mags.append(y)
         if method == "forward":
             if last:
                 return BatchBounds(l[:, 0], u[:, 0], chain.lo_w[:, 0], chain.lo_k[:, 0],
-                                   chain.up_w[:, 0], chain.up_k[:, 0], stats)
+                                   chain.up_w[:, 0], chain.up_k[:, 0], stats, rounding)
             continue
         # block 2's forward bounds equal CROWN's only when it is a single operator:
         # a chain (pool then linear, two linears) composes |W2||W1| instead of |W2 W1|
@@ -360,7 +379,7 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
                 hi = torch.minimum(hi, bk[:n] + bw[:n].abs())
             # the backward linear bounds are reported unless a forward one is tighter
             forms = [chain] if shared else [chain, pure]
-            return _output(lo, hi, -bw[n:], -bk[n:], bw[:n], bk[:n], forms, stats)
+            return _output(lo, hi, -bw[n:], -bk[n:], bw[:n], bk[:n], forms, stats, rounding)
         old_u, old_l = u[rows, units], l[rows, units]
         u[rows, units] = torch.minimum(old_u, ub)
         l[rows, units] = torch.maximum(old_l, lb)

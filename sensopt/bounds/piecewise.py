@@ -16,7 +16,7 @@ from ..family import Family, require_frames_match
 from ..network import Network
 from .compiled import compile_network
 from .crown import METHODS, propagate
-from .margin import safety_margin
+from .margin import point_error, safety_factor, safety_margin
 from .simplify import simplify
 
 
@@ -31,7 +31,7 @@ class PiecewiseBounds:
     lin_hi: np.ndarray  # (P, n, 2): f(x_p(s)) <= slope*s + icpt on the piece
     f0: np.ndarray  # (P,) f at s = 0 (the clear frame), float64 forward pass
     f1: np.ndarray  # (P,) f at s = 1 (the condition frame)
-    margin: float  # outward margin already included in lo, hi and the intercepts
+    margin: float  # the largest outward margin included in lo, hi and the intercepts
     method: str
     stats: dict = field(default_factory=dict)
 
@@ -80,7 +80,7 @@ class PreparedNetwork:
 
     network: Network
     compiled: object  # simplified, float64: what the bounds are computed on
-    margin: float
+    margin: float  # a priori, for any input in [0, 1]; bounds use their own (margin.py)
     simplify_error: float
     removed_units: int
     search: object  # simplified, float32: fast forward passes for witness search only
@@ -98,12 +98,25 @@ class PreparedNetwork:
         search = compile_network(net_b.to(dtype=torch.float32))
         return PreparedNetwork(net, compiled, safety_margin(compiled, err), err, removed, search)
 
+    def original(self):
+        """The unsimplified network compiled in float64 (what ``f0``, ``f1`` and witnesses
+        are evaluated on)."""
+        if not self.removed_units:
+            return self.compiled
+        kept = self.__dict__.get("_original")
+        if kept is None:
+            kept = compile_network(self.network)
+            object.__setattr__(self, "_original", kept)
+        return kept
+
 
 class SegmentBounder:
     """Bounds f(x_p(s)) on any pieces [a, b] of any poses of one family, batched.
 
     The first block is affine, z1_p(s) = alpha_p + s beta_p, computed once per pose; every
-    call then bounds the listed (pose, piece) pairs and adds the margin outward.
+    call then bounds the listed (pose, piece) pairs and adds each one's margin outward:
+    ``margin.safety_factor`` times the larger of that piece's rounding bound and the one of
+    its pose's forward passes at s = 0 and s = 1, plus the simplification's error.
     """
 
     def __init__(self, network, family: Family, method: str = "crown", batch: int = 512,
@@ -124,13 +137,26 @@ class SegmentBounder:
             self.beta = first.apply_linear(family.delta.to(dev)).reshape(family.P, -1)
             self.f0 = self.prep.network.forward(family.clear.to(dev)).cpu().numpy()
             self.f1 = self.prep.network.forward(family.cond.to(dev)).cpu().numpy()
+            orig = self.prep.original()
+            ends = torch.maximum(point_error(orig, family.clear.to(dev)),
+                                 point_error(orig, family.cond.to(dev)))
+        self.factor = safety_factor(self.prep.compiled)
+        self.point_rounding = ends.cpu().numpy()  # (P,) at s = 0 and s = 1, the larger
+        self.largest_margin = self.margin_of(np.arange(family.P), np.zeros(family.P))
+        self.largest_margin = float(self.largest_margin.max())
         self.pieces_bounded = 0
         self.seconds = 0.0
         self.stats = {"unstable": None, "backward_rows": None}
 
     @property
     def margin(self) -> float:
-        return self.prep.margin
+        """The largest margin of any piece bounded so far (and of the end-point passes)."""
+        return self.largest_margin
+
+    def margin_of(self, pose, rounding) -> np.ndarray:
+        """Margins (N,) of pieces of ``pose`` whose computations round by ``rounding``."""
+        e = np.maximum(np.asarray(rounding, dtype=np.float64), self.point_rounding[pose])
+        return self.factor * e + self.prep.simplify_error
 
     def bound(self, pose, a, b, progress=None) -> dict:
         """lo, hi (N,) and lin_lo, lin_hi (N, 2: slope, intercept in s) for the pieces
@@ -142,13 +168,14 @@ class SegmentBounder:
         t0 = time.perf_counter()
         dev = self.prep.compiled.device
         out = {k: torch.empty(N, dtype=torch.float64, device=dev)
-               for k in ("lo", "hi", "lo_w", "lo_k", "hi_w", "hi_k")}
+               for k in ("lo", "hi", "lo_w", "lo_k", "hi_w", "hi_k", "rounding")}
         if self.family.vacuous:  # every segment is a point: the bound is the forward value
             point = torch.as_tensor(self.f0[pose], device=dev)
             for k in ("lo", "hi", "lo_k", "hi_k"):
                 out[k][:] = point
             out["lo_w"][:] = 0.0
             out["hi_w"][:] = 0.0
+            out["rounding"][:] = 0.0  # the end-point passes' own, taken below
         else:
             mid = torch.as_tensor((a + b) / 2, device=dev)
             rad = torch.as_tensor((b - a) / 2, device=dev)
@@ -168,7 +195,9 @@ class SegmentBounder:
                         self.stats[k] = v if self.stats[k] is None else self.stats[k] + v
                     if progress:
                         progress(sl.stop - sl.start)
-        m = self.margin
+        m = self.margin_of(pose, out["rounding"].cpu().numpy())
+        if N:
+            self.largest_margin = max(self.largest_margin, float(m.max()))
         r = (b - a) / 2
         c = (a + b) / 2
 
