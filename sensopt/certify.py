@@ -103,7 +103,7 @@ def _order(classes):
 
 def certify_case(network: Network, family: Family, tol: float, pieces=16,
                  method: str = "crown", prepared: PreparedNetwork | None = None,
-                 progress: bool = False, batch: int = 512, profiles=None,
+                 progress: bool = False, batch: int | None = None, profiles=None,
                  budget: Budget | None = None, solver: str = "dp", check=(),
                  window: int | None = None, exact: bool = False,
                  search_grid: bool = False) -> CaseResult:
@@ -274,7 +274,7 @@ def _case_key(parameters: dict, inputs: dict, condition: str) -> str:
 
 def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None = None,
                   conditions=None, pieces: int = 16, stride: int = 1, method: str = "crown",
-                  device: str = "cpu", batch: int = 512, progress: bool = False,
+                  device: str = "cpu", batch: int | None = None, progress: bool = False,
                   inputs: dict | None = None, checkpoint=None, include_clear: bool = True,
                   log=None, profiles=None, gap: float = 1e-3, max_pieces: int | None = None,
                   time_limit: float | None = 600.0, solver: str = "dp", check=(),

@@ -30,7 +30,8 @@ def _bound_args(p: argparse.ArgumentParser) -> None:
                         "networks; never looser than forward); "
                         "alpha: crown with the output's lower ReLU slopes optimised (never looser)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
-    p.add_argument("--batch", type=int, default=512, help="(pose, piece) pairs bounded together")
+    p.add_argument("--batch", type=int, default=None,
+                   help="(pose, piece) pairs bounded together (default: sized to the network)")
     p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
 
 
@@ -262,7 +263,7 @@ def _certify(network, captures, inputs, conditions, tol_inputs, args, pieces, st
     criterion = criterion if criterion is not None else _criterion_options(args)
     return certify_study(
         network, captures, tol_inputs, conditions=conditions, pieces=pieces, stride=stride,
-        method=method, device=_device(args.device), batch=getattr(args, "batch", 512),
+        method=method, device=_device(args.device), batch=getattr(args, "batch", None),
         progress=not args.quiet and sys.stderr.isatty(), inputs=inputs, checkpoint=parts,
         log=_log(args), **criterion,
     )
@@ -451,7 +452,7 @@ def cmd_demo(args) -> int:
     captures = built.captures()
     out = Path(args.out) if args.out else None
     cert = config.certify
-    args.batch = 512
+    args.batch = None
     from .criterion.profile import DEFAULT_PROFILES
 
     criterion = {"profiles": cert.get("profiles", DEFAULT_PROFILES),

@@ -780,3 +780,53 @@ def test_real_checkpoint_bounds_contain_dense_samples(name, arch, no_onednn):
                 assert np.all(f[p] <= slope_hi * s + icpt_hi), (name, method, pieces, p)
             assert np.allclose(pb.f0, f[:, 0], rtol=0, atol=1e-12)
             assert np.allclose(pb.f1, f[:, -1], rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------- the sparse first ReLU
+
+
+@PROPERTY
+@given(any_case, st.sampled_from(("forward", "fast")))
+def test_sparse_first_relu_equals_the_dense_pass(case, method):
+    """``first_relu.py`` computes the same bounds as the dense pass, to rounding."""
+    import sensopt.bounds.crown as crown
+
+    fam = case.family
+    sparse = bound_family(case.network, fam, case.pieces, method)
+    keep = crown.sparse_operator
+    crown.sparse_operator = lambda block: None
+    try:
+        dense = bound_family(case.network, fam, case.pieces, method)
+    finally:
+        crown.sparse_operator = keep
+    scale = 1.0 + np.abs(dense.hi).max() + np.abs(dense.lo).max()
+    for k in ("lo", "hi", "lin_lo", "lin_hi"):
+        a, b = getattr(sparse, k), getattr(dense, k)
+        assert np.allclose(a, b, rtol=0, atol=1e-11 * scale), (k, np.abs(a - b).max())
+
+
+@pytest.mark.parametrize("stride,pad", [(1, 0), (2, 0), (2, 1), (3, 2)])
+def test_conv_scatter_and_gather_are_the_operator_and_its_transpose(stride, pad):
+    from sensopt.bounds.compiled import compile_network
+
+    rng = np.random.default_rng(stride * 10 + pad)
+    net = network_from_layers([Conv2d(_t(rng.normal(size=(2, 3, 3, 3))), _t(rng.normal(size=3)), (1, 1), (0, 0)), ReLU(),
+                               Conv2d(_t(rng.normal(size=(4, 2, 3, 3))), _t(rng.normal(size=4)), (stride, stride), (pad, pad)),
+                               ReLU(), Flatten(), Linear(_t(rng.normal(size=(1, 4 * ((7 + 2 * pad - 3) // stride + 1) ** 2))), _t([0.0]))],
+                              (3, 9, 9))
+    op = compile_network(net).blocks[1].ops[0]
+    B, n_in = 3, int(np.prod(op.in_shape))
+    x = torch.zeros(B, n_in, dtype=torch.float64)
+    rows = torch.as_tensor(rng.integers(0, B, 40))
+    index = torch.as_tensor(rng.integers(0, n_in, 40))
+    vals = torch.as_tensor(rng.normal(size=(40, 2)))
+    (got, got2), (got_abs,) = op.scatter(B, rows, index, vals, vals[:, :1].abs(), max_elems=64)
+    for ch, out in ((0, got), (1, got2)):
+        x = torch.zeros(B, n_in, dtype=torch.float64).index_put_((rows, index), vals[:, ch], accumulate=True)
+        want = op.apply_linear(x.reshape((B,) + op.in_shape)).reshape(B, -1)
+        assert torch.allclose(out, want, atol=1e-12)
+    x = torch.zeros(B, n_in, dtype=torch.float64).index_put_((rows, index), vals[:, 0].abs(), accumulate=True)
+    assert torch.allclose(got_abs, op.apply_abs(x.reshape((B,) + op.in_shape)).reshape(B, -1), atol=1e-12)
+    lam = torch.as_tensor(rng.normal(size=(B,) + op.out_shape))
+    want = op.vjp(lam).reshape(B, -1)[rows, index]
+    assert torch.allclose(op.gather(lam.reshape(B, -1), rows, index, max_elems=64), want, atol=1e-12)

@@ -7,7 +7,9 @@ Each operator knows four things about itself, all batched over a leading dimensi
 * ``apply_abs(x)``: the elementwise absolute operator ``|W| x`` (used on radii and on
   magnitude bounds for the floating-point margin);
 * ``vjp(lam)`` and ``bias_dot(lam)``: the transposed operator and ``lam . bias`` for the
-  backward (CROWN) pass.
+  backward (CROWN) pass;
+* Conv2d and Linear also ``scatter`` (the operator on inputs nonzero at a few entries) and
+  ``gather`` (chosen entries of the transposed operator), which ``first_relu.py`` uses.
 
 Shapes are per-sample (without the batch dimension).
 """
@@ -110,6 +112,56 @@ class BoundConv2d(BoundAffine):
     def fan_in(self):
         return int(self.weight[0].numel()) + 1
 
+    def _pairs(self, index):
+        """Every (entry, kernel tap) that reaches an output: entry, output position, and the
+        tap's column W[:, c, ky, kx] (pairs, C_out), for flat input indices ``index``."""
+        C, H, W = self.in_shape
+        _, OH, OW = self.out_shape
+        kh, kw = self.weight.shape[2:]
+        (sy, sx), (py, px) = self.stride, self.padding
+        c, y, x = index // (H * W), (index // W) % H, index % W
+        dev = index.device
+        ny = y[:, None] + py - torch.arange(kh, device=dev)[None]  # (E, kh): sy * oy
+        nx = x[:, None] + px - torch.arange(kw, device=dev)[None]
+        vy = (ny >= 0) & (ny < OH * sy) & (ny % sy == 0)
+        vx = (nx >= 0) & (nx < OW * sx) & (nx % sx == 0)
+        e, ky, kx = torch.nonzero(vy[:, :, None] & vx[:, None, :], as_tuple=True)
+        out = (ny[e, ky] // sy) * OW + nx[e, kx] // sx  # output position oy * OW + ox
+        taps = self.weight.permute(1, 2, 3, 0)  # (C, kh, kw, C_out)
+        return e, out, taps[c[e], ky, kx]
+
+    def scatter(self, B, rows, index, values, abs_values=None, max_elems=1 << 22):
+        """W v summed over sparse inputs: entry e puts ``values[e]`` (E, nv) at input
+        ``index[e]`` of batch row ``rows[e]``. Returns (nv, B, out_size); with
+        ``abs_values`` (E, na) also |W| applied to those, (na, B, out_size)."""
+        C_out, OH, OW = self.out_shape
+        nv = values.shape[1]
+        na = 0 if abs_values is None else abs_values.shape[1]
+        out = values.new_zeros(B * OH * OW, C_out, nv + na)
+        step = max(1, max_elems // max(C_out * (nv + na) * 4, 1))  # entries per chunk
+        for st in range(0, index.shape[0], step):
+            sl = slice(st, st + step)
+            e, pos, cols = self._pairs(index[sl])
+            src = cols[:, :, None] * values[sl][e][:, None, :]
+            if na:
+                src = torch.cat([src, cols.abs()[:, :, None] * abs_values[sl][e][:, None, :]], 2)
+            out.index_add_(0, rows[sl][e] * (OH * OW) + pos, src)
+        out = out.reshape(B, OH * OW, C_out, nv + na).permute(3, 0, 2, 1).reshape(nv + na, B, -1)
+        return out[:nv], (out[nv:] if na else None)
+
+    def gather(self, lam, rows, index, max_elems=1 << 22):
+        """(W^T lam)[rows[e], index[e]] for every entry: lam (R, out_size) -> (E,)."""
+        C_out, OH, OW = self.out_shape
+        lam_t = lam.reshape(lam.shape[0], C_out, OH * OW).transpose(1, 2).reshape(-1, C_out)
+        out = lam.new_zeros(index.shape[0])
+        step = max(1, max_elems // max(C_out * 8, 1))
+        for st in range(0, index.shape[0], step):
+            sl = slice(st, st + step)
+            e, pos, cols = self._pairs(index[sl])
+            part = (cols * lam_t[rows[sl][e] * (OH * OW) + pos]).sum(dim=1)
+            out[st:st + step].index_add_(0, e, part)
+        return out
+
 
 class BoundLinear(BoundAffine):
     def __init__(self, layer: Linear, in_shape, out_shape):
@@ -136,6 +188,35 @@ class BoundLinear(BoundAffine):
 
     def fan_in(self):
         return int(self.weight.shape[1]) + 1
+
+    def scatter(self, B, rows, index, values, abs_values=None, max_elems=1 << 22):
+        """As :meth:`BoundConv2d.scatter`: W's columns ``index`` times the values, summed
+        into batch rows ``rows``."""
+        n_out = self.weight.shape[0]
+        nv = values.shape[1]
+        na = 0 if abs_values is None else abs_values.shape[1]
+        out = values.new_zeros(B, n_out, nv + na)
+        cols_t = self.weight.t()
+        step = max(1, max_elems // max(n_out * (nv + na), 1))
+        for st in range(0, index.shape[0], step):
+            sl = slice(st, st + step)
+            cols = cols_t[index[sl]]  # (E, n_out)
+            src = cols[:, :, None] * values[sl][:, None, :]
+            if na:
+                src = torch.cat([src, cols.abs()[:, :, None] * abs_values[sl][:, None, :]], 2)
+            out.index_add_(0, rows[sl], src)
+        out = out.permute(2, 0, 1)
+        return out[:nv], (out[nv:] if na else None)
+
+    def gather(self, lam, rows, index, max_elems=1 << 22):
+        """(W^T lam)[rows[e], index[e]] for every entry: lam (R, out_size) -> (E,)."""
+        cols_t = self.weight.t()
+        out = lam.new_empty(index.shape[0])
+        step = max(1, max_elems // max(self.weight.shape[0], 1))
+        for st in range(0, index.shape[0], step):
+            sl = slice(st, st + step)
+            out[sl] = (cols_t[index[sl]] * lam[rows[sl]]).sum(dim=1)
+        return out
 
 
 class BoundAvgPool2d(BoundAffine):

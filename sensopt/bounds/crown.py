@@ -47,6 +47,7 @@ import torch
 
 from .alpha import optimise_output
 from .compiled import CompiledNetwork
+from .first_relu import FirstRelu, sparse_operator
 from .margin import rounding_model
 from .relu import ReluRelaxation, relax_step
 
@@ -70,11 +71,12 @@ def _flat(x):
 
 
 class _Engine:
-    def __init__(self, net: CompiledNetwork, K1, W1, max_elems: int):
+    def __init__(self, net: CompiledNetwork, K1, W1, max_elems: int, first: FirstRelu | None = None):
         self.net = net
         self.max_elems = max_elems
         self.K1, self.W1 = K1, W1  # exact first block: z1(t) = K1 + t W1
-        self.relax: list[ReluRelaxation] = []
+        self.first = first  # the first ReLU relaxed sparsely (first_relu.py), or None
+        self.relax: list[ReluRelaxation | None] = []  # None for the first ReLU when sparse
         self._ends = None  # z_i at t = -1 and t = +1, see end_values
 
     def backward_bounds(self, k: int, rows: torch.Tensor, units: torch.Tensor, sign: torch.Tensor):
@@ -127,32 +129,38 @@ class _Engine:
                         const = const + cst
         return out_w, out_k
 
-    def dense_chunk(self, k, r, j, sg, lower=None, vjp=None):
+    def dense_chunk(self, k, r, j, sg, lower=None, vjp=None, end=None):
         """Upper bounds (w, k) of sg * z_k[j] for batch rows r, one chunk, dense tensors.
 
         ``lower``, if given, holds for every ReLU i < k the lower slopes (len(r), n_i) to use
         instead of the relaxation's own (None keeps them for that ReLU). ``vjp(op, lam)``,
         if given, applies each transposed operator instead of ``op.vjp`` (``alpha`` passes
-        one with a cheap derivative); the values are the same.
+        one with a cheap derivative); the values are the same. With the first ReLU sparse,
+        the pass ends at block 1 (``FirstRelu.close``, which takes ``end`` for its slopes).
         """
         net = self.net
         block = net.blocks[k]
         lam = torch.zeros(r.shape[0], block.size, dtype=net.dtype, device=net.device)
         lam[torch.arange(r.shape[0], device=net.device), j] = sg
-        lam, const = _block_backward(block, lam.reshape((r.shape[0],) + block.out_shape), vjp)
-        for i in range(k - 1, -1, -1):
-            lam, c = self.relax[i].backward(_flat(lam), r, None if lower is None else lower[i])
-            const = const + c
+        const = torch.zeros(r.shape[0], dtype=net.dtype, device=net.device)
+        i = k
+        while True:  # lam: coefficients on z_i
             if i == 0:
                 return (lam * self.W1[r]).sum(dim=1), const + (lam * self.K1[r]).sum(dim=1)
+            if i == 1 and self.first is not None:
+                w, c = self.first.close(_flat(lam), r, end)
+                return w, const + c
             prev = net.blocks[i]
             lam, c = _block_backward(prev, lam.reshape((r.shape[0],) + prev.out_shape), vjp)
             const = const + c
-        raise AssertionError("unreachable: block 0 ends every backward pass")
+            lam, c = self.relax[i - 1].backward(_flat(lam), r, None if lower is None else lower[i - 1])
+            const = const + c
+            i -= 1
 
     def dense_rows(self, k) -> int:
         """How many rows one dense chunk of a backward pass from block k may hold."""
-        widest = max(b.size for b in self.net.blocks[: k + 1])
+        start = 1 if self.first is not None else 0  # a sparse first ReLU never holds block 0
+        widest = max(b.size for b in self.net.blocks[start: k + 1])
         return max(1, self.max_elems // max(widest, 1))
 
     def _backward_dense(self, k, rows, units, sign, end=None):
@@ -164,7 +172,8 @@ class _Engine:
         for start in range(0, rows.shape[0], chunk):
             sl = slice(start, start + chunk)
             lower = None if end is None else self.end_slopes(k, rows[sl], end[sl])
-            out_w[sl], out_k[sl] = self.dense_chunk(k, rows[sl], units[sl], sign[sl], lower)
+            out_w[sl], out_k[sl] = self.dense_chunk(k, rows[sl], units[sl], sign[sl], lower,
+                                                    end=None if end is None else end[sl])
         return out_w, out_k
 
     def end_values(self, k):
@@ -173,10 +182,15 @@ class _Engine:
         if self._ends is None or len(self._ends[0]) < k:
             net, B = self.net, self.K1.shape[0]
             self._ends = []
-            for t in (-1.0, 1.0):
+            for side, t in enumerate((-1.0, 1.0)):
                 z = self.K1 + t * self.W1
                 zs = [z]
-                for block in net.blocks[1:k]:
+                rest = net.blocks[1:k]
+                if self.first is not None and k > 1:
+                    z = self.first.ends[side]
+                    zs.append(z)
+                    rest = net.blocks[2:k]
+                for block in rest:
                     z = _flat(block.apply(torch.relu(z).reshape((B,) + block.in_shape)))
                     zs.append(z)
                 self._ends.append(zs)
@@ -189,6 +203,9 @@ class _Engine:
         minus, plus = self.end_values(k)
         out = []
         for relax, zm, zp in zip(self.relax[:k], minus, plus):
+            if relax is None:  # the sparse first ReLU takes the end itself (FirstRelu.close)
+                out.append(None)
+                continue
             exact = torch.where((end > 0)[:, None], zp[r] > 0, zm[r] > 0).to(zm.dtype)
             out.append(torch.where((end == 0)[:, None], relax.lower_slope[r],
                                    relax.lower_rows(exact, r)))
@@ -309,9 +326,13 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
     if method not in METHODS:
         raise ValueError(f"unknown bound method {method!r}; choose one of {', '.join(METHODS)}")
     K1, W1 = first if first is not None else first_block(net, centre, direction)
-    eng = _Engine(net, K1, W1, max_elems)
     B = K1.shape[0]
     K = net.depth
+    sparse = None
+    if method in ("forward", "fast") and K >= 2:
+        op = sparse_operator(net.blocks[1])
+        sparse = None if op is None else FirstRelu(op, K1, W1, max_elems)
+    eng = _Engine(net, K1, W1, max_elems, sparse)
     stats = {"unstable": [], "backward_rows": []}
     model = rounding_model(net)
     if K == 1:  # affine network: exact
@@ -323,11 +344,16 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
     l, u = chain.interval()
     mags = [float(input_abs), _mag(l, u)]  # |input| of every block, for the rounding error
     for idx in range(1, K):
-        relax = ReluRelaxation.from_bounds(l, u)
-        eng.relax.append(relax)
-        stats["unstable"].append(int(relax.unstable.sum()))
         block = net.blocks[idx]
-        chain = chain.step(relax, block)
+        if idx == 1 and sparse is not None:
+            eng.relax.append(None)
+            stats["unstable"].append(sparse.unstable)
+            chain = _Chain(*sparse.chain)
+        else:
+            relax = ReluRelaxation.from_bounds(l, u)
+            eng.relax.append(relax)
+            stats["unstable"].append(int(relax.unstable.sum()))
+            chain = chain.step(relax, block)
         l, u = chain.interval()
         last = idx == K - 1
         if shared:

@@ -110,6 +110,17 @@ class PreparedNetwork:
         return kept
 
 
+BATCH_VALUES = 1 << 19  # values per (batch, widest layer) tensor when the batch is sized
+
+
+def auto_batch(compiled) -> int:
+    """(pose, piece) pairs to bound together on this network: about 2^19 values in the
+    widest layer's tensors (4 MB in float64). The engine is bound by memory traffic, and on
+    2 cores 8-16 pieces of a 168x56 student run 2x faster per piece than 512."""
+    widest = max(block.size for block in compiled.blocks)
+    return int(min(512, max(4, BATCH_VALUES // max(widest, 1))))
+
+
 class SegmentBounder:
     """Bounds f(x_p(s)) on any pieces [a, b] of any poses of one family, batched.
 
@@ -119,16 +130,16 @@ class SegmentBounder:
     its pose's forward passes at s = 0 and s = 1, plus the simplification's error.
     """
 
-    def __init__(self, network, family: Family, method: str = "crown", batch: int = 512,
+    def __init__(self, network, family: Family, method: str = "crown", batch: int | None = None,
                  prepared: PreparedNetwork | None = None, max_elems: int = 1 << 22):
         if method not in METHODS:
             raise ValueError(f"unknown bound method {method!r}; choose one of {', '.join(METHODS)}")
         from .. import params
 
-        batch = params.whole("batch", batch, 1)
         max_elems = params.whole("max_elems", max_elems, 1)
         require_frames_match(tuple(family.clear.shape[1:]), network)
         self.prep = prepared or PreparedNetwork.of(network)
+        batch = auto_batch(self.prep.compiled) if batch is None else params.whole("batch", batch, 1)
         self.family, self.method, self.batch, self.max_elems = family, method, batch, max_elems
         dev = self.prep.compiled.device
         first = self.prep.compiled.blocks[0]
@@ -217,12 +228,12 @@ class SegmentBounder:
 
 
 def bound_family(network, family: Family, pieces=16, method: str = "crown",
-                 batch: int = 512, progress=None, prepared: PreparedNetwork | None = None,
+                 batch: int | None = None, progress=None, prepared: PreparedNetwork | None = None,
                  max_elems: int = 1 << 22, bounder: SegmentBounder | None = None) -> PiecewiseBounds:
     """Sound bounds on f(x_p(s)) for every pose p and every piece of [0, 1].
 
     ``pieces`` is a count (equal pieces) or an array of edges 0 = e_0 < ... < e_n = 1.
-    ``batch`` is how many (pose, piece) pairs are bounded together.
+    ``batch`` is how many (pose, piece) pairs are bounded together (default: ``auto_batch``).
     """
     from .. import params
 
