@@ -350,7 +350,7 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
         if part is not None:
             write_json(part, d)
         if log:
-            log(f"{safe_text(name)}: {d['verdict']} in {d['timings']['bounds_s'] + d['timings']['witness_s']:.1f} s")
+            log(f"{safe_text(name)}: {d['verdict']} in {sum(d['timings'].get(k, 0.0) for k in ('bounds_s', 'witness_s', 'refine_s')):.1f} s")
     return {
         "what": "sensopt certificate: certified and exhibited road-averaged steering deviation",
         "notes": _notes(),

@@ -132,8 +132,11 @@ def pieces(value, poses: int) -> int:
     return n
 
 
-def batch(value, width: int) -> int:
-    """(pose, piece) pairs bounded together; ``width`` is the widest layer of the network."""
+def batch(value, width: int) -> int | None:
+    """(pose, piece) pairs bounded together; ``width`` is the widest layer of the network.
+    None stays None: the bound engine sizes the batch to the network itself."""
+    if value is None:
+        return None
     n = whole("batch", value, 1)
     # a bounded batch holds about a dozen tensors of (batch, width) float64
     require_memory(f"batch {n} on a network {width} units wide", float(n) * width * 8 * 12)
