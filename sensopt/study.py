@@ -85,7 +85,7 @@ def load_study(name_or_path) -> StudyConfig:
         raise StudyError(f"{path}: not valid TOML ({exc})") from None
     for table, allowed in (("", {"study", "synthetic", "world", "students", "certify"}),
                            ("study", {"name", "kind"}),
-                           ("certify", {"pieces", "stride", "method"})):
+                           ("certify", {"pieces", "stride", "method", "gap"})):
         keys = doc if not table else doc.get(table, {})
         if not isinstance(keys, dict):
             raise StudyError(f"{path}: [{table}] must be a table")
@@ -127,6 +127,9 @@ def _certify_table(path, doc) -> dict:
             raise StudyError(f"{path}: [certify] {key} must be a positive integer, got {v!r}")
     if certify.get("method", "crown") not in METHODS:
         raise StudyError(f"{path}: [certify] method must be one of {', '.join(METHODS)}")
+    gap = certify.get("gap", 1e-3)
+    if isinstance(gap, bool) or not isinstance(gap, (int, float)) or not 0 < gap < 1:
+        raise StudyError(f"{path}: [certify] gap must be a fraction of tol in (0, 1), got {gap!r}")
     return certify
 
 

@@ -149,6 +149,21 @@ def test_unknown_certify_key(tmp_path):
     study_error(lambda: load_study(path), "peices")
 
 
+@pytest.mark.parametrize("gap", ["0", "1.5", "true", '"0.01"'])
+def test_certify_gap_must_be_a_fraction_of_tol(tmp_path, gap):
+    path = write_toml(tmp_path, TINY_TOML + f"gap = {gap}\n")
+    study_error(lambda: load_study(path), "[certify] gap")
+
+
+def test_demo_takes_the_gap_from_the_study(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("SENSOPT_CACHE", str(tmp_path / "cache"))
+    toml = write_toml(tmp_path, TINY_TOML + "gap = 0.02\n")
+    out = tmp_path / "demo.json"
+    assert cli.main(["demo", "--study", str(toml), "--out", str(out), "--quiet"]) == 0
+    prov = json.loads(out.read_text())["provenance"]["parameters"]
+    assert prov["gap_rel"] == 0.02
+
+
 @pytest.mark.parametrize("size", ["[20, 9]", "[12, 9]"])
 def test_size_that_does_not_fit_the_arch(tmp_path, size):
     path = write_toml(tmp_path, TINY_TOML.replace("size = [11, 9]", f"size = {size}"))

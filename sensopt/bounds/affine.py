@@ -112,9 +112,10 @@ class BoundConv2d(BoundAffine):
     def fan_in(self):
         return int(self.weight[0].numel()) + 1
 
-    def _pairs(self, index):
-        """Every (entry, kernel tap) that reaches an output: entry, output position, and the
-        tap's column W[:, c, ky, kx] (pairs, C_out), for flat input indices ``index``."""
+    def taps(self, index):
+        """Every (entry, kernel tap) that reaches an output, for flat input indices
+        ``index``: the entry, the output position (oy * OW + ox) and the tap's column
+        W[:, c, ky, kx] (pairs, C_out), sorted by entry."""
         C, H, W = self.in_shape
         _, OH, OW = self.out_shape
         kh, kw = self.weight.shape[2:]
@@ -126,41 +127,20 @@ class BoundConv2d(BoundAffine):
         vy = (ny >= 0) & (ny < OH * sy) & (ny % sy == 0)
         vx = (nx >= 0) & (nx < OW * sx) & (nx % sx == 0)
         e, ky, kx = torch.nonzero(vy[:, :, None] & vx[:, None, :], as_tuple=True)
-        out = (ny[e, ky] // sy) * OW + nx[e, kx] // sx  # output position oy * OW + ox
+        out = (ny[e, ky] // sy) * OW + nx[e, kx] // sx
         taps = self.weight.permute(1, 2, 3, 0)  # (C, kh, kw, C_out)
         return e, out, taps[c[e], ky, kx]
 
-    def scatter(self, B, rows, index, values, abs_values=None, max_elems=1 << 22):
-        """W v summed over sparse inputs: entry e puts ``values[e]`` (E, nv) at input
-        ``index[e]`` of batch row ``rows[e]``. Returns (nv, B, out_size); with
-        ``abs_values`` (E, na) also |W| applied to those, (na, B, out_size)."""
-        C_out, OH, OW = self.out_shape
-        nv = values.shape[1]
-        na = 0 if abs_values is None else abs_values.shape[1]
-        out = values.new_zeros(B * OH * OW, C_out, nv + na)
-        step = max(1, max_elems // max(C_out * (nv + na) * 4, 1))  # entries per chunk
-        for st in range(0, index.shape[0], step):
-            sl = slice(st, st + step)
-            e, pos, cols = self._pairs(index[sl])
-            src = cols[:, :, None] * values[sl][e][:, None, :]
-            if na:
-                src = torch.cat([src, cols.abs()[:, :, None] * abs_values[sl][e][:, None, :]], 2)
-            out.index_add_(0, rows[sl][e] * (OH * OW) + pos, src)
-        out = out.reshape(B, OH * OW, C_out, nv + na).permute(3, 0, 2, 1).reshape(nv + na, B, -1)
-        return out[:nv], (out[nv:] if na else None)
+    @property
+    def grid(self):
+        """(output channels, output positions): how ``taps`` lays out the output."""
+        return self.out_shape[0], self.out_shape[1] * self.out_shape[2]
 
-    def gather(self, lam, rows, index, max_elems=1 << 22):
-        """(W^T lam)[rows[e], index[e]] for every entry: lam (R, out_size) -> (E,)."""
-        C_out, OH, OW = self.out_shape
-        lam_t = lam.reshape(lam.shape[0], C_out, OH * OW).transpose(1, 2).reshape(-1, C_out)
-        out = lam.new_zeros(index.shape[0])
-        step = max(1, max_elems // max(C_out * 8, 1))
-        for st in range(0, index.shape[0], step):
-            sl = slice(st, st + step)
-            e, pos, cols = self._pairs(index[sl])
-            part = (cols * lam_t[rows[sl][e] * (OH * OW) + pos]).sum(dim=1)
-            out[st:st + step].index_add_(0, e, part)
-        return out
+    def scatter(self, B, rows, index, values, abs_values=None, max_elems=1 << 22, taps=None):
+        return _scatter(self, B, rows, index, values, abs_values, max_elems, taps)
+
+    def gather(self, lam, rows, index, max_elems=1 << 22, taps=None):
+        return _gather(self, lam, rows, index, max_elems, taps)
 
 
 class BoundLinear(BoundAffine):
@@ -189,34 +169,66 @@ class BoundLinear(BoundAffine):
     def fan_in(self):
         return int(self.weight.shape[1]) + 1
 
-    def scatter(self, B, rows, index, values, abs_values=None, max_elems=1 << 22):
-        """As :meth:`BoundConv2d.scatter`: W's columns ``index`` times the values, summed
-        into batch rows ``rows``."""
-        n_out = self.weight.shape[0]
-        nv = values.shape[1]
-        na = 0 if abs_values is None else abs_values.shape[1]
-        out = values.new_zeros(B, n_out, nv + na)
-        cols_t = self.weight.t()
-        step = max(1, max_elems // max(n_out * (nv + na), 1))
-        for st in range(0, index.shape[0], step):
-            sl = slice(st, st + step)
-            cols = cols_t[index[sl]]  # (E, n_out)
-            src = cols[:, :, None] * values[sl][:, None, :]
-            if na:
-                src = torch.cat([src, cols.abs()[:, :, None] * abs_values[sl][:, None, :]], 2)
-            out.index_add_(0, rows[sl], src)
-        out = out.permute(2, 0, 1)
-        return out[:nv], (out[nv:] if na else None)
+    def taps(self, index):
+        """As :meth:`BoundConv2d.taps`: one tap per entry, its column of W."""
+        e = torch.arange(index.shape[0], device=index.device)
+        return e, torch.zeros_like(e), self.weight.t()[index]
 
-    def gather(self, lam, rows, index, max_elems=1 << 22):
-        """(W^T lam)[rows[e], index[e]] for every entry: lam (R, out_size) -> (E,)."""
-        cols_t = self.weight.t()
-        out = lam.new_empty(index.shape[0])
-        step = max(1, max_elems // max(self.weight.shape[0], 1))
-        for st in range(0, index.shape[0], step):
-            sl = slice(st, st + step)
-            out[sl] = (cols_t[index[sl]] * lam[rows[sl]]).sum(dim=1)
-        return out
+    @property
+    def grid(self):
+        return self.weight.shape[0], 1
+
+    def scatter(self, B, rows, index, values, abs_values=None, max_elems=1 << 22, taps=None):
+        return _scatter(self, B, rows, index, values, abs_values, max_elems, taps)
+
+    def gather(self, lam, rows, index, max_elems=1 << 22, taps=None):
+        return _gather(self, lam, rows, index, max_elems, taps)
+
+
+def _chunks(op, index, width, max_elems, taps):
+    """(slice of entries, their taps) in chunks of about ``max_elems`` tap values; precomputed
+    ``taps`` (for all entries) come back whole."""
+    if taps is not None:
+        yield slice(0, index.shape[0]), taps
+        return
+    step = max(1, max_elems // max(op.grid[0] * width * 8, 1))
+    for st in range(0, index.shape[0], step):
+        sl = slice(st, st + step)
+        yield sl, op.taps(index[sl])
+
+
+def _scatter(op, B, rows, index, values, abs_values, max_elems, taps):
+    """W v summed over sparse inputs: entry e puts ``values[e]`` (E, nv) at input
+    ``index[e]`` of batch row ``rows[e]``. Returns (nv, B, out_size), and with
+    ``abs_values`` (E, na) also |W| applied to those, (na, B, out_size), else None."""
+    C_out, npos = op.grid
+    out = values.new_zeros(B * npos, C_out, values.shape[1])
+    out_abs = None if abs_values is None else values.new_zeros(B * npos, C_out, abs_values.shape[1])
+    for sl, (e, pos, cols) in _chunks(op, index, values.shape[1], max_elems, taps):
+        at = rows[sl][e] * npos + pos
+        out.index_add_(0, at, cols[:, :, None] * values[sl][e][:, None, :])
+        if out_abs is not None:
+            out_abs.index_add_(0, at, cols.abs()[:, :, None] * abs_values[sl][e][:, None, :])
+
+    def lay(t):  # (B * npos, C_out, n) -> (n, B, C_out * npos), the operator's flat order
+        return t.reshape(B, npos, C_out, -1).permute(3, 0, 2, 1).reshape(t.shape[-1], B, -1)
+
+    return lay(out), (None if out_abs is None else lay(out_abs))
+
+
+def _gather(op, lam, rows, index, max_elems, taps):
+    """(W^T lam)[rows[e], index[e]] for every entry. ``lam`` (R, out_size) gives (E,);
+    ``lam`` (R, out_size, n), n coefficient sets at once, gives (E, n)."""
+    C_out, npos = op.grid
+    flat = lam.dim() == 2
+    lam3 = lam[..., None] if flat else lam
+    n = lam3.shape[-1]
+    lam_t = lam3.reshape(lam3.shape[0], C_out, npos, n).transpose(1, 2).reshape(-1, C_out, n)
+    out = lam.new_zeros(index.shape[0], n)
+    for sl, (e, pos, cols) in _chunks(op, index, n, max_elems, taps):
+        part = (cols[:, :, None] * lam_t[rows[sl][e] * npos + pos]).sum(dim=1)
+        out[sl].index_add_(0, e, part)
+    return out[:, 0] if flat else out
 
 
 class BoundAvgPool2d(BoundAffine):

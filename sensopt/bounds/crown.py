@@ -328,21 +328,23 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
     K1, W1 = first if first is not None else first_block(net, centre, direction)
     B = K1.shape[0]
     K = net.depth
-    sparse = None
-    if method in ("forward", "fast") and K >= 2:
-        op = sparse_operator(net.blocks[1])
-        sparse = None if op is None else FirstRelu(op, K1, W1, max_elems)
-    eng = _Engine(net, K1, W1, max_elems, sparse)
     stats = {"unstable": [], "backward_rows": []}
     model = rounding_model(net)
     if K == 1:  # affine network: exact
         w, k = W1[:, 0], K1[:, 0]
         return BatchBounds(k - w.abs(), k + w.abs(), w, k, w, k, stats,
                            model.error([float(input_abs)]).expand(B))
+    aw = W1.abs()
+    l, u = K1 - aw, K1 + aw  # block 0 is exact: these are its interval bounds
+    mags = [float(input_abs), K1.abs() + aw]  # |input| of every block, for the rounding error
+    del aw
+    sparse = None
+    if method in ("forward", "fast"):
+        op = sparse_operator(net.blocks[1])
+        sparse = None if op is None else FirstRelu(op, K1, W1, l, u, max_elems)
+    eng = _Engine(net, K1, W1, max_elems, sparse)
     chain = pure = _Chain(W1, K1, W1, K1)
     shared = True  # the pure forward chain is the fed one until a backward bound tightens l, u
-    l, u = chain.interval()
-    mags = [float(input_abs), _mag(l, u)]  # |input| of every block, for the rounding error
     for idx in range(1, K):
         block = net.blocks[idx]
         if idx == 1 and sparse is not None:

@@ -41,10 +41,10 @@ def sparse_operator(block):
 class FirstRelu:
     """Block 1's forward forms and the end of backward passes, for one batch of pieces."""
 
-    def __init__(self, op, K1, W1, max_elems: int):
+    def __init__(self, op, K1, W1, l, u, max_elems: int):
+        """``l``, ``u``: K1 -/+ |W1|, the first block's exact interval bounds on the piece."""
         self.op, self.max_elems = op, max_elems
         B = K1.shape[0]
-        l, u = K1 - W1.abs(), K1 + W1.abs()
         active = (l >= 0).to(K1.dtype)
         shape = (B,) + tuple(op.in_shape)
         self.GK = op.apply((active * K1).reshape(shape)).reshape(B, -1)
@@ -64,7 +64,12 @@ class FirstRelu:
         vals = torch.stack([(up_w + lo_w) / 2, (up_k + lo_k) / 2,
                             torch.relu(k - w), torch.relu(k + w)], dim=1)
         rads = torch.stack([(up_w - lo_w) / 2, (up_k - lo_k) / 2], dim=1)
-        (cw, ck, em, ep), (aw, ak) = op.scatter(B, rows, index, vals, rads, max_elems)
+        per_entry = op.weight[0, 0].numel() if isinstance(op, BoundConv2d) else 1  # taps, at most
+        # every entry's taps, computed once for the forward scatter and both backward passes
+        # (in chunks per call instead when they would not fit in max_elems values)
+        fits = index.shape[0] * per_entry * op.grid[0] <= max_elems
+        self.taps = op.taps(index) if fits else None
+        (cw, ck, em, ep), (aw, ak) = op.scatter(B, rows, index, vals, rads, max_elems, self.taps)
         self.chain = ((self.GW + cw) - aw, (self.GK + ck) - ak, (self.GW + cw) + aw, (self.GK + ck) + ak)
         self.ends = (self.GK - self.GW + em, self.GK + self.GW + ep)  # z_1 at t = -1, +1
 
@@ -89,10 +94,24 @@ class FirstRelu:
         """
         w = (lam * self.GW[r]).sum(dim=1)
         k = (lam * self.GK[r]).sum(dim=1)
-        owner, entry = self._entries(r)
-        if entry.numel() == 0:
+        if self.rows.numel() == 0:
             return w, k
-        mu = self.op.gather(lam, owner, self.index[entry], self.max_elems)
+        B = self.GK.shape[0]
+        R = r.shape[0]
+        if R % B == 0 and torch.equal(r, torch.arange(B, device=r.device).repeat(R // B)):
+            # the usual call: every element once per coefficient set (both signs of the
+            # output): one gather over the entries, the sets side by side
+            n = R // B
+            lam_sets = lam.reshape(n, B, -1).permute(1, 2, 0)  # (B, n_1, n)
+            mu = self.op.gather(lam_sets, self.rows, self.index, self.max_elems, self.taps)
+            owner = (self.rows[:, None] + B * torch.arange(n, device=r.device)[None]).reshape(-1)
+            mu = mu.reshape(-1)
+            entry = torch.arange(self.rows.shape[0], device=r.device).repeat_interleave(n)
+        else:
+            owner, entry = self._entries(r)
+            if entry.numel() == 0:
+                return w, k
+            mu = self.op.gather(lam, owner, self.index[entry], self.max_elems)
         lower = self.lower[entry]
         if end is not None:
             e = end[owner]

@@ -195,8 +195,9 @@ class SegmentBounder:
                 for st in range(0, N, self.batch):
                     sl = slice(st, min(st + self.batch, N))
                     p = pt[sl]
-                    K1 = self.alpha[p] + mid[sl, None] * self.beta[p]
-                    W1 = rad[sl, None] * self.beta[p]
+                    beta = self.beta[p]
+                    K1 = torch.addcmul(self.alpha[p], mid[sl, None], beta)
+                    W1 = beta.mul_(rad[sl, None])
                     bb = propagate(self.prep.compiled, method=self.method,
                                    max_elems=self.max_elems, first=(K1, W1))
                     for k in out:
