@@ -200,20 +200,26 @@ def _chunks(op, index, width, max_elems, taps):
 def _scatter(op, B, rows, index, values, abs_values, max_elems, taps):
     """W v summed over sparse inputs: entry e puts ``values[e]`` (E, nv) at input
     ``index[e]`` of batch row ``rows[e]``. Returns (nv, B, out_size), and with
-    ``abs_values`` (E, na) also |W| applied to those, (na, B, out_size), else None."""
+    ``abs_values`` (E, na) also |W| applied to those, (na, B, out_size), else None.
+
+    One value set at a time, in 2-D: on CPU a (taps, C_out, n) outer product and a 3-D
+    index_add cost 3x as much as n of each in 2-D."""
     C_out, npos = op.grid
-    out = values.new_zeros(B * npos, C_out, values.shape[1])
-    out_abs = None if abs_values is None else values.new_zeros(B * npos, C_out, abs_values.shape[1])
-    for sl, (e, pos, cols) in _chunks(op, index, values.shape[1], max_elems, taps):
+    nv = values.shape[1]
+    na = 0 if abs_values is None else abs_values.shape[1]
+    out = values.new_zeros(nv + na, B * npos, C_out)
+    for sl, (e, pos, cols) in _chunks(op, index, 1, max_elems, taps):
         at = rows[sl][e] * npos + pos
-        out.index_add_(0, at, cols[:, :, None] * values[sl][e][:, None, :])
-        if out_abs is not None:
-            out_abs.index_add_(0, at, cols.abs()[:, :, None] * abs_values[sl][e][:, None, :])
-
-    def lay(t):  # (B * npos, C_out, n) -> (n, B, C_out * npos), the operator's flat order
-        return t.reshape(B, npos, C_out, -1).permute(3, 0, 2, 1).reshape(t.shape[-1], B, -1)
-
-    return lay(out), (None if out_abs is None else lay(out_abs))
+        v = values[sl][e]
+        for j in range(nv):
+            out[j].index_add_(0, at, cols * v[:, j:j + 1])
+        if na:
+            cols_abs, va = cols.abs(), abs_values[sl][e]
+            for j in range(na):
+                out[nv + j].index_add_(0, at, cols_abs * va[:, j:j + 1])
+    # (n, B * npos, C_out) -> (n, B, C_out * npos), the operator's flat order
+    out = out.reshape(nv + na, B, npos, C_out).transpose(2, 3).reshape(nv + na, B, -1)
+    return out[:nv], (out[nv:] if na else None)
 
 
 def _gather(op, lam, rows, index, max_elems, taps):
@@ -223,12 +229,14 @@ def _gather(op, lam, rows, index, max_elems, taps):
     flat = lam.dim() == 2
     lam3 = lam[..., None] if flat else lam
     n = lam3.shape[-1]
-    lam_t = lam3.reshape(lam3.shape[0], C_out, npos, n).transpose(1, 2).reshape(-1, C_out, n)
-    out = lam.new_zeros(index.shape[0], n)
-    for sl, (e, pos, cols) in _chunks(op, index, n, max_elems, taps):
-        part = (cols[:, :, None] * lam_t[rows[sl][e] * npos + pos]).sum(dim=1)
-        out[sl].index_add_(0, e, part)
-    return out[:, 0] if flat else out
+    # (n, R * npos, C_out): one coefficient set at a time, in 2-D (as _scatter)
+    lam_t = lam3.reshape(lam3.shape[0], C_out, npos, n).permute(3, 0, 2, 1).reshape(n, -1, C_out)
+    out = lam.new_zeros(n, index.shape[0])
+    for sl, (e, pos, cols) in _chunks(op, index, 1, max_elems, taps):
+        at = rows[sl][e] * npos + pos
+        for j in range(n):
+            out[j, sl].index_add_(0, e, (cols * lam_t[j][at]).sum(dim=1))
+    return out[0] if flat else out.t()
 
 
 class BoundAvgPool2d(BoundAffine):

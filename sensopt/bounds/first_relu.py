@@ -67,7 +67,7 @@ class FirstRelu:
         per_entry = op.weight[0, 0].numel() if isinstance(op, BoundConv2d) else 1  # taps, at most
         # every entry's taps, computed once for the forward scatter and both backward passes
         # (in chunks per call instead when they would not fit in max_elems values)
-        fits = index.shape[0] * per_entry * op.grid[0] <= max_elems
+        fits = index.shape[0] * per_entry * op.grid[0] <= 8 * max_elems
         self.taps = op.taps(index) if fits else None
         (cw, ck, em, ep), (aw, ak) = op.scatter(B, rows, index, vals, rads, max_elems, self.taps)
         self.chain = ((self.GW + cw) - aw, (self.GK + ck) - ak, (self.GW + cw) + aw, (self.GK + ck) + ak)
