@@ -267,6 +267,7 @@ def _case_key(parameters: dict, inputs: dict, condition: str) -> str:
     content = {k: {f: v for f, v in (d.items() if isinstance(d, dict) else [("value", d)])
                    if f not in ("path", "source", "config")}
                for k, d in inputs.items()}
+    parameters = {k: v for k, v in parameters.items() if k != "workers"}  # how, not what
     blob = json.dumps({"parameters": parameters, "inputs": content, "condition": condition},
                       sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -278,7 +279,8 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
                   inputs: dict | None = None, checkpoint=None, include_clear: bool = True,
                   log=None, profiles=None, gap: float = 1e-3, max_pieces: int | None = None,
                   time_limit: float | None = 600.0, solver: str = "dp", check=(),
-                  window="auto", refine: bool = True, exact: bool = False) -> dict:
+                  window="auto", refine: bool = True, exact: bool = False,
+                  workers: int = 1) -> dict:
     """Certify every condition of a capture set; returns the JSON-ready study record.
 
     ``gap`` is relative to tol (default 0.1%); ``max_pieces`` (default 64 per pose) and
@@ -287,6 +289,12 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
 
     With ``checkpoint`` (a folder), every finished case is saved there at once and a rerun
     with the same inputs and parameters takes it from there instead of recomputing it.
+
+    ``workers`` > 1 certifies the conditions in that many processes of one thread each (on
+    CPU): the bound engine is bound by memory traffic, and on 2 cores two one-thread
+    processes do a quarter more work than one process with two threads. Each case's result
+    is the same as in process up to the rounding of a different summation order (inside
+    the margin); the record says how many workers ran.
     """
     from .names import safe_text
     from .report import case_to_dict, write_json
@@ -304,6 +312,7 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
     wanted = [n for n in names if n != "clear"]
     stride = params.whole("stride", stride, 1)
     gap = params.positive("gap", gap, "tol")
+    workers = params.whole("workers", workers, 1)
     caps = captures.select(stride=stride, conditions=wanted or None)
     pieces = params.pieces(pieces, caps.P)
     dev = torch.device(params.device(device))
@@ -324,7 +333,7 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
         "conditions": names, "poses": caps.P,
         "profiles": [c.name for c in classes], "gap_rel": gap, "budget": budget.as_dict(),
         "criterion_solver": solver, "cross_check": list(check), "window_poses": W,
-        "window_rule": window_note, "exact_restriction": bool(exact),
+        "window_rule": window_note, "exact_restriction": bool(exact), "workers": int(workers),
     }
     inputs = dict(inputs or {})
     inputs.setdefault("network", {"fingerprint": network.fingerprint(), "name": network.name})
@@ -332,25 +341,39 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
     ckpt = Path(checkpoint) if checkpoint else None
     if ckpt:
         ckpt.mkdir(parents=True, exist_ok=True)
-    cases = []
+    cases = {}
+    pending = []
     for name in names:
         part = ckpt / f"{_case_key(parameters, inputs, name)}.json" if ckpt else None
         if part is not None and part.exists():
             d = _resumed(part, name, log)
             if d is not None:
-                cases.append(d)
+                cases[name] = d
                 continue
-        clear, cond = (caps.clear, caps.clear) if name == "clear" else caps.segment(name)
-        family = make_family(clear, cond, name, device=dev)
-        case = certify_case(net, family, tol, pieces, method, prepared=prep, progress=progress,
-                            batch=batch, profiles=classes, budget=budget, solver=solver,
-                            check=check, window=W, exact=exact)
-        d = case_to_dict(case)
-        cases.append(d)
+        pending.append((name, part))
+    options = dict(pieces=pieces, method=method, progress=progress, batch=batch, profiles=classes,
+                   budget=budget, solver=solver, check=check, window=W, exact=exact)
+
+    def finished(name, part, d):
+        cases[name] = d
         if part is not None:
             write_json(part, d)
         if log:
             log(f"{safe_text(name)}: {d['verdict']} in {sum(d['timings'].get(k, 0.0) for k in ('bounds_s', 'witness_s', 'refine_s')):.1f} s")
+
+    def segment(name):
+        return (caps.clear, caps.clear) if name == "clear" else caps.segment(name)
+
+    if workers > 1 and len(pending) > 1 and dev.type == "cpu":
+        for (name, part), d in _in_workers(net, pending, segment, tol, options, workers):
+            finished(name, part, d)
+    else:
+        for name, part in pending:
+            clear, cond = segment(name)
+            family = make_family(clear, cond, name, device=dev)
+            case = certify_case(net, family, tol, prepared=prep, **options)
+            finished(name, part, case_to_dict(case))
+    cases = [cases[name] for name in names]
     return {
         "what": "sensopt certificate: certified and exhibited road-averaged steering deviation",
         "notes": _notes(),
@@ -358,6 +381,32 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
         "tol": tol,
         "cases": cases,
     }
+
+
+def _case_in_worker(job):
+    """One case in a worker process: certify it and return its JSON-ready record."""
+    from .report import case_to_dict
+
+    network, name, clear, cond, tol, options = job
+    torch.set_num_threads(1)
+    family = make_family(clear, cond, name)
+    return case_to_dict(certify_case(network, family, tol, **options))
+
+
+def _in_workers(network, pending, segment, tol, options, workers):
+    """((name, part), record) for every pending case, as the workers finish them; the
+    conditions other than clear (the long ones) are started first."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    order = sorted(pending, key=lambda item: item[0] == "clear")
+    net = network.to(device="cpu")
+    with ProcessPoolExecutor(max_workers=min(workers, len(order)),
+                             mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_case_in_worker, (net, name, *segment(name), tol, options)): (name, part)
+                   for name, part in order}
+        for fut in as_completed(futures):
+            yield futures[fut], fut.result()
 
 
 def _resumed(part: Path, name: str, log) -> dict | None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import time
@@ -32,6 +33,9 @@ def _bound_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
     p.add_argument("--batch", type=int, default=None,
                    help="(pose, piece) pairs bounded together (default: sized to the network)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes certifying conditions side by side, one thread each "
+                        "(default: 1; demo: the CPU cores, at most one per condition)")
     p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
 
 
@@ -202,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     wd.add_argument("--quiet", action="store_true")
     d.add_argument("--out", default="results/demo.json", help="result JSON (default results/demo.json)")
     d.add_argument("--device", default="cpu")
+    d.add_argument("--workers", type=int, default=None,
+                   help="processes certifying conditions side by side, one thread each "
+                        "(default: the CPU cores, at most one per condition)")
     d.add_argument("--quiet", action="store_true")
     return parser
 
@@ -265,7 +272,8 @@ def _certify(network, captures, inputs, conditions, tol_inputs, args, pieces, st
         network, captures, tol_inputs, conditions=conditions, pieces=pieces, stride=stride,
         method=method, device=_device(args.device), batch=getattr(args, "batch", None),
         progress=not args.quiet and sys.stderr.isatty(), inputs=inputs, checkpoint=parts,
-        log=_log(args), **criterion,
+        log=_log(args), workers=1 if getattr(args, "workers", None) is None else args.workers,
+        **criterion,
     )
 
 
@@ -453,6 +461,8 @@ def cmd_demo(args) -> int:
     out = Path(args.out) if args.out else None
     cert = config.certify
     args.batch = None
+    if getattr(args, "workers", None) is None:
+        args.workers = max(1, min(os.cpu_count() or 1, len(built.captures().condition_names) + 1))
     from .criterion.profile import DEFAULT_PROFILES
 
     criterion = {"profiles": cert.get("profiles", DEFAULT_PROFILES),

@@ -395,3 +395,35 @@ def test_certify_reports_every_profile_class_with_its_gap(files, capsys):
 ])
 def test_bad_criterion_options_get_one_line_errors(files, capsys, extra, needle):
     fails(base(files, "certify", *extra), capsys, needle)
+
+
+# ------------------------------------------------------------------ workers
+
+
+def test_workers_certify_the_conditions_in_processes(files, capsys):
+    """Two worker processes: the same cases in the same order, the same verdicts, values
+    within the gap of the in-process run, the parts written, and a rerun resumes them."""
+    argv = base(files)
+    args = cli.build_parser().parse_args(argv)
+    network, captures, inputs, conditions = cli._load_inputs(args)
+    one = certify_study(network, captures, cli._tolerance(args), pieces=3, inputs=inputs)
+    parts = files["dir"] / "w.parts"
+    two = certify_study(network, captures, cli._tolerance(args), pieces=3, inputs=inputs,
+                        checkpoint=parts, workers=2)
+    assert two["provenance"]["parameters"]["workers"] == 2
+    assert [c["condition"] for c in two["cases"]] == [c["condition"] for c in one["cases"]]
+    gap = one["provenance"]["parameters"]["budget"]["gap"]
+    for a, b in zip(one["cases"], two["cases"]):
+        assert a["verdict"] == b["verdict"]
+        for name, cls in a["classes"].items():
+            other = b["classes"][name]
+            assert np.allclose(cls["certified"], other["certified"], atol=2 * gap)
+            assert np.allclose(cls["exhibited"], other["exhibited"], atol=2 * gap)
+    assert len(list(parts.glob("*.json"))) == len(one["cases"])
+    again = certify_study(network, captures, cli._tolerance(args), pieces=3, inputs=inputs,
+                          checkpoint=parts, workers=1)  # workers is how, not what: resumed
+    assert [c["classes"] for c in again["cases"]] == [c["classes"] for c in two["cases"]]
+
+
+def test_workers_must_be_a_positive_whole_number(files, capsys):
+    fails(base(files, "certify", "--workers", "0"), capsys, "workers")

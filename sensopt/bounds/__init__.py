@@ -1,10 +1,13 @@
 """Sound bounds on a network over segments of its input space.
 
 One module per idea: ``affine.py`` and ``relu.py`` are the bounded operators,
+``first_relu.py`` relaxes the first ReLU of a piece only where it is unstable,
 ``compiled.py`` splits a network into blocks, ``crown.py`` propagates bounds (methods
-``forward``, ``crown`` and ``alpha``, each never looser than the one before),
+``forward``, ``crown`` and ``alpha``, each never looser than the one before, and ``fast``
+between ``forward`` and ``crown``),
 ``alpha.py`` optimises the output's lower ReLU slopes for ``alpha``, ``simplify.py`` drops
-dead units soundly, ``margin.py`` bounds floating-point error and ``piecewise.py`` cuts
+dead units soundly, ``margin.py`` bounds floating-point error (per piece, from the
+magnitudes it meets) and ``piecewise.py`` cuts
 [0, 1] into pieces and returns the record the criteria read.
 """
 from .crown import METHODS, propagate
