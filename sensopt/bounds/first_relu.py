@@ -70,7 +70,8 @@ class FirstRelu:
         fits = index.shape[0] * per_entry * op.grid[0] <= 8 * max_elems
         self.taps = op.taps(index) if fits else None
         (cw, ck, em, ep), (aw, ak) = op.scatter(B, rows, index, vals, rads, max_elems, self.taps)
-        self.chain = ((self.GW + cw) - aw, (self.GK + ck) - ak, (self.GW + cw) + aw, (self.GK + ck) + ak)
+        cw, ck = self.GW + cw, self.GK + ck  # centre of z_1's forms: exact part + unstable
+        self.chain = (cw - aw, ck - ak, cw + aw, ck + ak)
         self.ends = (self.GK - self.GW + em, self.GK + self.GW + ep)  # z_1 at t = -1, +1
 
     @property
