@@ -34,6 +34,11 @@ passes' worth):
   two backward passes from the output only, intersected with the forward output bound.
   Never looser than ``forward``; about forward's cost.
 
+``forward`` and ``fast`` relax the first ReLU only where it is unstable when block 1 is one
+Conv2d or Linear (``first_relu.py``): the same bounds, to rounding, for a fraction of the
+arithmetic. ``crown`` and ``alpha`` keep the dense pass (their intermediate backward passes
+and slope optimisation run through every ReLU).
+
 All return, for every element, an interval on the output and linear lower/upper bounds
 in t, each sound for t in [-1, 1] (before the floating-point margin, which the caller adds).
 A reported linear bound is the backward one unless a forward form is at least as tight at
