@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from .bounds import PieceSet, PiecewiseBounds, PreparedNetwork, SegmentBounder, bound_family
+from .bounds.margin import MARGIN_RULE
 from .branch import Budget, Refinement, window_mean
 from .criterion.profile import ProfileClass, maximise, parse_profile, parse_profiles
 from .family import Family, make_family
@@ -327,7 +328,7 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
     parameters = {
         "pieces": int(pieces), "stride": int(stride), "method": method, "dtype": "float64",
         "tolerance_inputs": tol_inputs.as_dict(), "tol": tol, "tolerance_model": "linear kinematic bicycle",
-        "simplify_threshold": 1e-30, "margin": "per piece, from its own rounding bound (bounds/margin.py)",
+        "simplify_threshold": 1e-30, "margin": MARGIN_RULE,
         "margin_a_priori": prep.margin,
         "witness_search": {"per_piece": 4, "rounds": 3, "points": 9},
         "conditions": names, "poses": caps.P,

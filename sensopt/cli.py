@@ -33,9 +33,6 @@ def _bound_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
     p.add_argument("--batch", type=int, default=None,
                    help="(pose, piece) pairs bounded together (default: sized to the network)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="processes certifying conditions side by side, one thread each "
-                        "(default: 1; demo: the CPU cores, at most one per condition)")
     p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
 
 
@@ -151,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("certify", help="certified and exhibited road-averaged bias per condition")
     _input_args(c)
     _bound_args(c)
+    c.add_argument("--workers", type=int, default=None,
+                   help="processes certifying conditions side by side, one thread each (default 1)")
     _criterion_args(c)
     _tolerance_args(c)
     c.add_argument("--out", help="write the result JSON here (finished cases are kept in OUT.parts/ "
@@ -397,6 +396,7 @@ def cmd_bounds(args) -> int:
     import json
 
     from .bounds import bound_family
+    from .bounds.margin import MARGIN_RULE
     from .bounds.piecewise import PreparedNetwork
     from .family import make_family
     from .names import safe_text
@@ -425,8 +425,7 @@ def cmd_bounds(args) -> int:
             print(f"{safe_text(name)}: {caps.P} poses x {args.pieces} pieces in "
                   f"{time.perf_counter() - t0:.2f} s", file=sys.stderr)
     parameters = {"pieces": args.pieces, "stride": args.stride, "method": args.method,
-                  "margin": "per piece, from its own rounding bound (bounds/margin.py)",
-                  "margin_a_priori": prep.margin, "dtype": "float64", "conditions": list(caps.condition_names),
+                  "margin": MARGIN_RULE, "margin_a_priori": prep.margin, "dtype": "float64", "conditions": list(caps.condition_names),
                   "layout": "per condition: a, b (piece ends), lo, hi (bounds on f), lin_lo, lin_hi "
                             "(slope, intercept in s), f0, f1, dev_lo, dev_hi (bounds on D = f - f0)"}
     record = json.dumps(provenance(inputs, parameters))
@@ -462,7 +461,7 @@ def cmd_demo(args) -> int:
     cert = config.certify
     args.batch = None
     if getattr(args, "workers", None) is None:
-        args.workers = max(1, min(os.cpu_count() or 1, len(built.captures().condition_names) + 1))
+        args.workers = max(1, min(os.cpu_count() or 1, len(captures.condition_names) + 1))
     from .criterion.profile import DEFAULT_PROFILES
 
     criterion = {"profiles": cert.get("profiles", DEFAULT_PROFILES),

@@ -57,6 +57,9 @@ def forward_error_bound(compiled: CompiledNetwork, input_abs: float = 1.0) -> fl
     return float(err.abs().max())
 
 
+MARGIN_RULE = "per piece, from its own rounding bound (bounds/margin.py)"  # for the records
+
+
 def safety_factor(compiled: CompiledNetwork) -> float:
     """How many rounding-error bounds one margin spans: the witness forward pass, the bound
     computation, the ReLU chord rounding and the clear-frame subtraction, per block."""
@@ -88,7 +91,6 @@ class RoundingModel:
     """
 
     def __init__(self, compiled: CompiledNetwork):
-        self.compiled = compiled
         self.u = torch.finfo(compiled.dtype).eps / 2
         a = torch.ones((1,) + tuple(compiled.blocks[-1].out_shape), dtype=compiled.dtype,
                        device=compiled.device)

@@ -153,8 +153,7 @@ class SegmentBounder:
                                  point_error(orig, family.cond.to(dev)))
         self.factor = safety_factor(self.prep.compiled)
         self.point_rounding = ends.cpu().numpy()  # (P,) at s = 0 and s = 1, the larger
-        self.largest_margin = self.margin_of(np.arange(family.P), np.zeros(family.P))
-        self.largest_margin = float(self.largest_margin.max())
+        self.largest_margin = float(self.margin_of(np.arange(family.P), np.zeros(family.P)).max())
         self.pieces_bounded = 0
         self.seconds = 0.0
         self.stats = {"unstable": None, "backward_rows": None}
