@@ -159,6 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--drive", metavar="STUDY",
                    help="a world study whose student --model is and whose captures --captures are: "
                         "drive the witnesses of every case that is not certified round its laps")
+    c.add_argument("--cte", metavar="STUDY",
+                   help="a world study whose student --model is and whose captures --captures are: "
+                        "also certify the cross-track error of every case through the study's closed "
+                        "loop (no T_cl; minutes a case)")
 
     b = sub.add_parser("bounds", help="write per-pose, per-piece bounds to an .npz")
     _input_args(b)
@@ -171,6 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--drive", action="store_true",
                    help="drive the witnesses of every case that is not certified (world studies; "
                         "about a minute per witness on the highway)")
+    d.add_argument("--cte", action="store_true",
+                   help="also certify the cross-track error of every case through the closed loop "
+                        "(world studies; no T_cl; 1-3 minutes a case, the models cached)")
     _sensitivity_parsers(sub)
     w = sub.add_parser("world", help="the built-in lane-keeping world")
     wsub = w.add_subparsers(dest="world_command", required=True)
@@ -203,6 +210,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="read a result file that does not verify against its digest")
     wd.add_argument("--out", help="write the JSON record (with provenance) here")
     wd.add_argument("--quiet", action="store_true")
+    ws = wsub.add_parser("strengths", help="a sweep of condition strength: the lap-mean and the CTE "
+                                           "verdicts against driven laps, with agreement counts")
+    ws.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
+    ws.add_argument("--students", help="comma-separated student names (default all)")
+    ws.add_argument("--conditions", help="comma-separated condition kinds (default fog,low_sun,night)")
+    ws.add_argument("--cte-pieces", type=int, default=8, help="pieces of [0, 1] per tick (default 8)")
+    ws.add_argument("--lap-pieces", type=int, default=8, help="pieces per captured pose (default 8)")
+    ws.add_argument("--workers", type=int, default=1, help="processes, one thread each (default 1)")
+    ws.add_argument("--out", help="write the JSON record (with provenance) here")
+    ws.add_argument("--quiet", action="store_true")
     d.add_argument("--out", default="results/demo.json", help="result JSON (default results/demo.json)")
     d.add_argument("--device", default="cpu")
     d.add_argument("--workers", type=int, default=None,
@@ -319,26 +336,26 @@ def _join_closed_loop(loop: dict | None, cases: list) -> dict:
     return {"closed loop": passed, "worst CTE after 1 s (ft)": worst}
 
 
-def _drive_study(name, network, captures, stride):
+def _drive_study(name, network, captures, stride, flag="--drive"):
     """The built world study ``name`` whose student ``network`` is and whose captures are
-    ``captures`` (for ``certify --drive``); a one-line error otherwise."""
+    ``captures`` (for ``certify --drive`` and ``--cte``); a one-line error otherwise."""
     from .study import build_study, load_study
 
     if stride != 1:
-        raise ValueError("--drive needs every captured pose (--stride 1): a witness is placed "
+        raise ValueError(f"{flag} needs every captured pose (--stride 1): a witness is placed "
                          "at the study's captured poses")
     config = load_study(name)
     if config.kind != "world":
-        raise ValueError(f"--drive {name}: not a world study ({config.kind}); nothing to drive")
+        raise ValueError(f"{flag} {name}: not a world study ({config.kind}); no closed loop")
     built = build_study(config)
     if captures.sha256 != built.captures().sha256:
-        raise ValueError(f"--drive {name}: --captures are not the study's captures "
+        raise ValueError(f"{flag} {name}: --captures are not the study's captures "
                          f"({built.captures_path})")
     mine = network.fingerprint()
     for student, _, _ in built.students:
         if built.network(student).fingerprint() == mine:
             return built, student
-    raise ValueError(f"--drive {name}: --model is none of the study's students "
+    raise ValueError(f"{flag} {name}: --model is none of the study's students "
                      f"({', '.join(s for s, _, _ in built.students)})")
 
 
@@ -351,6 +368,16 @@ def _confirm(built, cases, out, args, student=None) -> dict:
     parts = _parts(out, ".drive") or Path(tempfile.gettempdir()) / f"sensopt-drive-{built.config.name}"
     confirm_cases(built, cases, parts, _log(args), student)
     return {"driven witnesses": driven_column}
+
+
+def _cte(built, cases, out, args, student=None) -> dict:
+    """Certify the CTE of every non-vacuous case (``case['cte']``); the table's columns."""
+    from .study import cache_root
+    from .world.cte import CteOptions, cte_columns, cte_cases
+
+    parts = cache_root() / "cte"  # the identified models are a cache, kept between runs
+    cte_cases(built, cases, CteOptions(), parts, _log(args), student)
+    return cte_columns()
 
 
 def _between_note(cases) -> None:
@@ -376,18 +403,29 @@ def cmd_certify(args) -> int:
             raise ValueError(f"--closed-loop {args.closed_loop}: not a closed-loop record "
                              f"(closedloop.json of a world study)") from None
     built, student = _drive_study(args.drive, network, captures, args.stride) if args.drive else (None, None)
+    cte_built, cte_student = (_drive_study(args.cte, network, captures, args.stride, "--cte") if args.cte
+                              else (None, None))
     if built is not None and loop is None:
         loop = built.closed_loop
+    if cte_built is not None and loop is None:
+        loop = cte_built.closed_loop
     payload = _certify(network, captures, inputs, conditions, _tolerance(args), args, args.pieces,
                        args.stride, args.method, _parts(out))
     extra = _join_closed_loop(loop, payload["cases"])
     if built is not None:
         extra.update(_confirm(built, payload["cases"], out, args, student))
+    if cte_built is not None:
+        extra.update(_cte(cte_built, payload["cases"], out, args, cte_student))
     print(format_table(payload["cases"], extra))
     if built is not None:
         _between_note(payload["cases"])
     print()
     print(format_classes(payload["cases"]))
+    if cte_built is not None:
+        from .report import format_cte
+
+        print()
+        print(format_cte(payload["cases"]))
     _finish(out, payload, [_parts(out), _parts(out, ".drive")])
     return 0
 
@@ -494,11 +532,20 @@ def cmd_demo(args) -> int:
         if config.kind != "world":
             raise ValueError(f"--drive needs a world study; {config.name} is {config.kind}")
         extra.update(_confirm(built, cases, out, args))
+    if args.cte:
+        if config.kind != "world":
+            raise ValueError(f"--cte needs a world study; {config.name} is {config.kind}")
+        extra.update(_cte(built, cases, out, args))
     print(format_table(cases, extra))
     if args.drive:
         _between_note(cases)
     print()
     print(format_classes(cases))
+    if args.cte:
+        from .report import format_cte
+
+        print()
+        print(format_cte(cases))
     prov = runs[0]["provenance"]  # the parameters are the same for every student
     if len(runs) > 1:
         prov["inputs"]["models"] = [r["provenance"]["inputs"]["model"] for r in runs]
@@ -622,10 +669,40 @@ def cmd_window(args) -> int:
         print(w.format())
         print()
         out[model] = w.as_dict()
-    _write_record(args, "sensopt T_cl robustness windows per tolerance model", {"windows": out},
+    margins = _cte_margins(inputs["cases"]["path"], args)
+    record = {"windows": out}
+    if margins:
+        record["cte_margins"] = margins
+    _write_record(args, "sensopt T_cl robustness windows per tolerance model", record,
                   inputs, {"tolerance_inputs": base.as_dict(), "vehicle": args.vehicle,
                            "models": models, "profile_class": args.profile_class})
     return 0
+
+
+def _cte_margins(path, args) -> list:
+    """The CTE criterion's "window" of a result that has one: no T_cl, a margin in metres."""
+    from .names import safe_text
+    from .storage import read_json
+
+    try:
+        doc = read_json(path, trust_edited=args.trust_edited)
+    except (ValueError, OSError):
+        return []
+    rows = [c for c in doc.get("cases", []) if isinstance(c, dict) and c.get("cte")] if isinstance(doc, dict) else []
+    if not rows:
+        return []
+    print("CTE criterion (no T_cl): margin = budget - certified worst |CTE|, per case")
+    out = []
+    for c in rows:
+        k = c["cte"]
+        print(f"  {safe_text(c['model'])}/{safe_text(c['condition'])}: {k['verdict']}, margin "
+              f"{k['margin_m']:+.3f} m (certified worst {k['certified_worst_cte_m']:.3f} m, "
+              f"budget {k['budget_m']:.3f} m)")
+        out.append({"case": f"{c['model']}/{c['condition']}", "verdict": k["verdict"],
+                    "margin_m": k["margin_m"], "certified_worst_cte_m": k["certified_worst_cte_m"],
+                    "budget_m": k["budget_m"]})
+    print()
+    return out
 
 
 def _check_model(name: str, flag: str = "--model") -> None:
@@ -713,6 +790,8 @@ def cmd_world(args) -> int:
         return _calibrate(config, args)
     if args.world_command == "drive":
         return _drive(config, args)
+    if args.world_command == "strengths":
+        return _strengths(config, args)
     t0 = time.perf_counter()
     built = build_study(config, log=_log(args) or (lambda m: None),
                         into=Path(args.into) if args.into else None)
@@ -755,6 +834,43 @@ def _calibrate(config, args) -> int:
         params = {k: rec[k] for k in ("route", "offsets", "params", "lane_width_m", "budget_m", "tol", "condition")}
         write_json(args.out, {"what": "sensopt T_cl calibration: the bias that leaves the lane",
                               "calibration": rec, "provenance": provenance(inputs, params)})
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _strengths(config, args) -> int:
+    from .provenance import provenance
+    from .report import write_json
+    from .study import build_study, cache_root
+    from .world.strengths import SWEEP, run_sweep
+
+    log = _log(args)
+    built = build_study(config, log=log or (lambda m: None))
+    students = [s.strip() for s in args.students.split(",")] if args.students else None
+    names = [s for s, _, _ in built.students]
+    if students and set(students) - set(names):
+        raise ValueError(f"--students: study {config.name} has {', '.join(names)}")
+    conditions = [c.strip() for c in args.conditions.split(",")] if args.conditions else None
+    if conditions and set(conditions) - set(SWEEP):
+        raise ValueError(f"--conditions: choose from {', '.join(SWEEP)}")
+    for flag, v in (("--cte-pieces", args.cte_pieces), ("--lap-pieces", args.lap_pieces), ("--workers", args.workers)):
+        if v < 1:
+            raise ValueError(f"{flag} must be at least 1, got {v}")
+    opts = {"cte_pieces": args.cte_pieces, "lap_pieces": args.lap_pieces}
+    res = run_sweep(built, students, conditions, cache_root() / "cte", args.workers, log, **opts)
+    sm = res["summary"]
+    print(f"{config.name}: {sm['points']} points, {sm['driven_pass']} drive clean")
+    print(f"  CTE verdict agrees with the driven laps at {sm['cte_agrees']} of {sm['points']}")
+    print(f"  lap mean at its best single T_cl ({sm['lap_mean_best_t_cl_s'] or float('nan'):.2f} s) agrees at "
+          f"{sm['lap_mean_best_agrees']}; at 1.85 s at {sm['lap_mean_1.85s_agrees']}")
+    print(f"  certified worst CTE below the driven worst CTE at {sm['certified_below_driven']} points"
+          + (f": {', '.join(sm['certified_below_driven_points'])}" if sm["certified_below_driven"] else ""))
+    if args.out:
+        inputs = {"study": {"name": config.name, "digest": built.manifest.get("digest")},
+                  "students": {s: built.manifest.get("files", {}).get(f"{s}.pt") for s in students or names}}
+        write_json(args.out, {"what": "sensopt strength sweep: lap-mean and CTE verdicts against driven laps",
+                              **res, "provenance": provenance(inputs, {**opts, "sweep": {k: list(v[1]) for k, v in SWEEP.items()},
+                                                                       "loop": config.spec.loop.as_dict()})})
         print(f"wrote {args.out}")
     return 0
 

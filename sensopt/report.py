@@ -168,6 +168,42 @@ def format_classes(cases: list) -> str:
     return "\n".join(out)
 
 
+def format_cte(cases: list) -> str:
+    """The CTE criterion of every case (after ``world.cte.cte_cases``): per profile class the
+    certified and exhibited worst |CTE| in metres, and what driving the witness gave."""
+    head = ["model", "condition", "class", "certified |CTE|", "exhibited", "gap", "direction",
+            "driven witness"]
+    rows, notes = [], []
+    for c in cases:
+        k = c.get("cte")
+        if not k:
+            continue
+        for name, r in k["classes"].items():
+            d = r.get("driven")
+            drv = "" if not d else f"{'keeps' if d['passed'] else 'LEAVES'} the lane ({d['worst_cte_m']:.3f} m)"
+            rows.append([safe_text(c["model"]), safe_text(c["condition"]), safe_text(name),
+                         f"{r['certified_worst_cte_m']:.3f} m", f"{r['exhibited_worst_cte_m']:.3f} m",
+                         f"{r['gap_m']:.3f} m", r["direction"], drv])
+        val = [lap["validation"]["worst_error_m"] for lap in k["laps"] if lap.get("validation")]
+        nl = k.get("nonlinear") or {}
+        notes.append(f"{safe_text(c['model'])}/{safe_text(c['condition'])}: {k['verdict']}, margin "
+                     f"{k['margin_m']:+.3f} m of the {k['budget_m']:.3f} m budget; model vs driven bias laps "
+                     f"worst {max(val) if val else float('nan'):.3f} m; CasADi nonlinear replay of the worst "
+                     f"case differs from the linear model by {nl.get('worst_difference_m', float('nan')):.3f} m")
+    if not rows:
+        return "no CTE records"
+    widths = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
+    line = "  ".join(h.ljust(w) for h, w in zip(head, widths))
+    out = [line, "-" * len(line)]
+    out += ["  ".join(str(v).ljust(w) for v, w in zip(r, widths)) for r in rows]
+    out += notes
+    out.append("CTE criterion: worst |cross-track error| over the lap (the clear lap's own CTE "
+               "included, tick by tick) through the closed-loop error model, no T_cl; certified = "
+               "sound deviation bounds on every tick through the validated (fitted) model plus its "
+               "residual envelope; exhibited = a class member's real deviations through the model.")
+    return "\n".join(out)
+
+
 def write_json(path, payload: dict) -> Path:
     """Write a record atomically, sealed with its digest (:mod:`sensopt.storage`)."""
     from .storage import write_json as _write
