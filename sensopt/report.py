@@ -184,12 +184,17 @@ def format_cte(cases: list) -> str:
             rows.append([safe_text(c["model"]), safe_text(c["condition"]), safe_text(name),
                          f"{r['certified_worst_cte_m']:.3f} m", f"{r['exhibited_worst_cte_m']:.3f} m",
                          f"{r['gap_m']:.3f} m", r["direction"], drv])
-        val = [lap["validation"]["worst_error_m"] for lap in k["laps"] if lap.get("validation")]
+        from .world.errormodel import lap_worst_error
+
+        val = [lap["validation"] for lap in k["laps"] if lap.get("validation")]
+        tick = max((v["worst_error_m"] for v in val), default=float("nan"))
+        lapw = max((lap_worst_error(v["laps"]) for v in val), default=float("nan"))
         nl = k.get("nonlinear") or {}
         notes.append(f"{safe_text(c['model'])}/{safe_text(c['condition'])}: {k['verdict']}, margin "
-                     f"{k['margin_m']:+.3f} m of the {k['budget_m']:.3f} m budget; model vs driven bias laps "
-                     f"worst {max(val) if val else float('nan'):.3f} m; CasADi nonlinear replay of the worst "
-                     f"case differs from the linear model by {nl.get('worst_difference_m', float('nan')):.3f} m")
+                     f"{k['margin_m']:+.3f} m of the {k['budget_m']:.3f} m budget; model vs driven bias laps: "
+                     f"worst {tick:.3f} m tick by tick, {lapw:.3f} m on the lap's worst |CTE|; CasADi "
+                     f"nonlinear replay of the worst case differs from the linear model by "
+                     f"{nl.get('worst_difference_m', float('nan')):.3f} m")
     if not rows:
         return "no CTE records"
     widths = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]

@@ -1,7 +1,6 @@
 """The CTE criterion's mathematics: the free-profile bound against brute force, every class
 sound against sampled members and never below its exhibited value, and the error model
 against closed forms of the ideal kinematic loop on a straight."""
-import math
 
 import numpy as np
 import pytest
@@ -43,7 +42,26 @@ def synthetic(seed, K=7, n=3, knots=4, decay=None):
     grid = np.linspace(0, 1, 9)
     dgrid = np.stack([D(np.full(K, g)) for g in grid], axis=1)
     prob = CteProblem(H, cte0, np.zeros(K + 1), ps, (grid, dgrid), D, ticks_per_pose=2)
+    prob.bounder = ExactBoxes(xs, ys)
     return prob, D, lo.min(axis=1), hi.max(axis=1), rng
+
+
+class ExactBoxes:
+    """A bounder for the synthetic deviations: the box of each piecewise-linear D_j on any
+    [a, b] (its knots inside and its values at the ends), widened by ``loose`` times the
+    piece's width (so cutting a piece tightens it, as with a real engine), flat."""
+
+    def __init__(self, xs, ys, loose=0.0):
+        self.xs, self.ys, self.loose = xs, ys, loose
+
+    def bound(self, pose, a, b):
+        lo, hi = np.empty(len(pose)), np.empty(len(pose))
+        for i, (j, x0, x1) in enumerate(zip(pose, a, b)):
+            inside = (self.xs > x0) & (self.xs < x1)
+            v = np.concatenate([self.ys[j][inside], np.interp([x0, x1], self.xs, self.ys[j])])
+            lo[i], hi[i] = v.min() - self.loose * (x1 - x0), v.max() + self.loose * (x1 - x0)
+        z = np.zeros(len(pose))
+        return {"lo": lo, "hi": hi, "lin_lo": np.stack([z, lo], 1), "lin_hi": np.stack([z, hi], 1)}
 
 
 @settings(max_examples=30, deadline=None)
@@ -107,6 +125,32 @@ def test_every_class_is_sound_and_never_below_its_exhibited_value(seed, name):
         c = prob.response(D(s))
         assert c.max() <= out.hi.certified + 1e-12
         assert c.min() >= out.lo.certified - 1e-12
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_refining_tightens_the_triangle_and_stays_sound(seed):
+    from sensopt.bounds import PieceSet
+
+    prob, D, _, _, rng = synthetic(seed, K=12, n=2, knots=8)
+    bounder = ExactBoxes(prob.bounder.xs, prob.bounder.ys, loose=0.05)
+    ps = prob.pieces
+    loose = bounder.bound(ps.pose, ps.a, ps.b)  # the same pieces, bounded loosely
+    prob._reset(PieceSet(ps.condition, ps.P, ps.pose, ps.a, ps.b, loose["lo"], loose["hi"], loose["lin_lo"],
+                         loose["lin_hi"], ps.f0, ps.f1, ps.margin, ps.method))
+    before = prob.triangle()
+    info = prob.refine(bounder, rounds=4, per_round=6, parts=2, gap=0.0)
+    after = prob.triangle()
+    assert info["pieces"] > 24 and info["rounds"] == 4
+    # each side's worst tick was worked on: both sides strictly tighter, never looser
+    assert after.hi.certified < before.hi.certified - 1e-6
+    assert after.lo.certified > before.lo.certified + 1e-6
+    for s in members(parse_profile("triangle"), prob.K, rng):
+        c = prob.response(D(s))
+        assert c.max() <= after.hi.certified + 1e-12 and c.min() >= after.lo.certified - 1e-12
+    # the coupled classes read the refined (ragged) pieces too
+    out = prob.solve(parse_profile("monotone"))
+    assert out.hi.certified <= after.hi.certified + 1e-9
 
 
 def test_a_windowed_class_is_refused_with_a_reason():

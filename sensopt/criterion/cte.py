@@ -52,6 +52,7 @@ class CteSide:
     exhibited_tick: int
     witness: np.ndarray  # (K,) the member's strength per tick
     solves: int = 0
+    model_only: float = float("nan")  # the certified bound without the model-error envelope
 
 
 @dataclass(frozen=True)
@@ -65,8 +66,11 @@ class CteOutcome:
     info: dict = field(default_factory=dict)
 
     def worst(self, which: str = "certified") -> float:
+        """``certified``, ``exhibited`` or ``model`` (certified without the envelope)."""
         if which == "certified":
             return max(self.hi.certified, -self.lo.certified)
+        if which == "model":
+            return max(self.hi.model_only, -self.lo.model_only)
         return max(self.hi.exhibited, -self.lo.exhibited)
 
     def worse_side(self, which: str = "certified") -> str:
@@ -122,8 +126,7 @@ class CteProblem:
                                  np.asarray(samples[1], dtype=np.float64))
         self.evaluate = evaluate
         self.ticks_per_pose = int(ticks_per_pose)
-        self.gp, self.gm = pieces.upper(1.0), pieces.upper(-1.0)
-        self.up, self.dn = piece_max(self.gp), piece_max(self.gm)  # >= max D, >= max -D
+        self._reset(pieces)  # gp, gm: upper bounds on D and -D; up, dn: their maxima
         self.Hp, self.Hm = np.maximum(self.H, 0.0), np.maximum(-self.H, 0.0)
 
     # -------------------------------------------------------------------------- helpers
@@ -145,7 +148,59 @@ class CteProblem:
         d = self.evaluate(ex_profile)
         ex = sign * self.response(d)
         j = int(np.argmax(ex))
-        return CteSide(float(sign * total[k]), k, float(sign * ex[j]), j, np.asarray(ex_profile), solves)
+        model_only = float(sign * np.max(sign * self.cte0 + bound))
+        return CteSide(float(sign * total[k]), k, float(sign * ex[j]), j, np.asarray(ex_profile), solves,
+                       model_only)
+
+    def _reset(self, pieces) -> None:
+        self.pieces = pieces
+        self.gp, self.gm = pieces.upper(1.0), pieces.upper(-1.0)
+        self.up, self.dn = piece_max(self.gp), piece_max(self.gm)
+
+    def _argmax_piece(self, g) -> np.ndarray:
+        """Per tick, the index of the piece whose bound attains max over [0, 1]."""
+        per = np.minimum(g.cap, np.maximum(g.slope * g.a + g.icpt, g.slope * g.b + g.icpt))
+        order = np.lexsort((-per, g.pose))
+        return order[g.starts[:-1]]
+
+    def refine(self, bounder, budget: float | None = None, rounds: int = 12, per_round: int = 64,
+               parts: int = 4, gap: float = 0.005) -> dict:
+        """Tighten the triangle's bound where it matters: at the worst tick of each side, the
+        ticks whose pieces leave the most slack (weight times the bound's excess over the
+        sampled extreme) have the piece that attains their maximum cut into ``parts`` and
+        bounded again (a child keeps whatever of its parent is tighter, so nothing loosens).
+        Stops after ``rounds``, when certified and exhibited are within ``gap`` m, or when the
+        verdict against ``budget`` is decided (certified within it, or exhibited beyond it).
+        Every class solved afterwards reads the refined pieces (the square needs the uniform
+        ones: solve it first)."""
+        t0 = time.perf_counter()
+        dmax, dmin = self.dgrid.max(axis=1), self.dgrid.min(axis=1)
+        done = 0
+        for done in range(rounds + 1):
+            picks = []
+            worst_c, worst_e = -np.inf, -np.inf
+            for sign in (1.0, -1.0):
+                a, b = self._H(sign)
+                cert = sign * self.cte0 + a @ self.up + b @ self.dn + self.env
+                k = int(np.argmax(cert))
+                hi_s, lo_s = (dmax, dmin) if sign > 0 else (-dmin, -dmax)
+                ex = sign * self.cte0 + a @ hi_s - b @ lo_s
+                worst_c, worst_e = max(worst_c, cert[k]), max(worst_e, ex.max())
+                picks.append((k, a[k], b[k], hi_s, lo_s))
+            if (worst_c - worst_e <= gap or done == rounds or
+                    (budget is not None and (worst_c <= budget or worst_e > budget))):
+                break
+            idx = []
+            iu, idn = self._argmax_piece(self.gp), self._argmax_piece(self.gm)
+            for k, wa, wb, hi_s, lo_s in picks:
+                slack_up = wa * (self.up - hi_s)
+                slack_dn = wb * (self.dn + lo_s)
+                top = np.argsort(-(slack_up + slack_dn))[:per_round]
+                idx += [iu[j] for j in top if slack_up[j] > 0] + [idn[j] for j in top if slack_dn[j] > 0]
+            if not idx:
+                break
+            self._reset(self.pieces.split(np.unique(idx), bounder, parts))
+        return {"rounds": done, "pieces": int(self.pieces.N), "seconds": time.perf_counter() - t0}
 
     # -------------------------------------------------------------------------- classes
     def circle(self) -> CteOutcome:
@@ -214,7 +269,7 @@ class CteProblem:
             free = self.free_bound(sign)
             upper = sign * self.cte0 + free + self.env
             order = np.argsort(-upper, kind="stable")
-            best, best_k, best_prof, solved = -np.inf, 0, np.zeros(self.K), 0
+            best, best_prof, solved = -np.inf, np.zeros(self.K), 0
             bound = free.copy()  # per tick; the solved ticks get their programme's value
             for k in order:
                 if k == 0 or upper[k] <= best:
@@ -245,7 +300,7 @@ class CteProblem:
                     full[win] = prof
                     full[:j0] = prof[0]  # constant extension keeps the profile in the class
                     full[k:] = prof[-1]
-                    best, best_k, best_prof = total, int(k), full
+                    best, best_prof = total, full
             # every unsolved tick keeps its triangle bound (it bounds every class)
             side = self._side(sign, bound, per_tick.project(best_prof), solved)
             sides.append(side)

@@ -29,9 +29,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +53,7 @@ class CteOptions:
     drive: bool = True  # drive the witnesses in the world
     nonlinear: bool = True  # replay the worst case through the CasADi vehicle
     budget_m: float | None = None  # default: (lane - vehicle width) / 2
+    refine_rounds: int = 12  # rounds of targeted piece splitting for the triangle (0: none)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -200,15 +200,40 @@ def drive_witness(spec, net, lap, condition, witness) -> dict:
             "steps": int(r.steps), "cte_m": np.round(r.cte, 4).tolist()}
 
 
+def cte_problem(spec, net, lm, condition, options: CteOptions = CteOptions(), clear=None):
+    """(CteProblem, its SegmentBounder, the uniform PiecewiseBounds, bound seconds) of one
+    direction's lap model ``lm`` under ``condition``; (None, ...) when the family is vacuous."""
+    from ..bounds import PieceSet, bound_family
+    from ..bounds.piecewise import SegmentBounder
+    from ..criterion.cte import CteProblem
+    from ..witness import evaluate
+
+    t0 = time.perf_counter()
+    fam = tick_family(spec, lm.lap, condition, clear)
+    if fam.vacuous:
+        return None, None, None, 0.0
+    bounder = SegmentBounder(net, fam, options.method)
+    pb = bound_family(net, fam, pieces=options.pieces, method=options.method, bounder=bounder)
+    t_bounds = time.perf_counter() - t0
+    grid = np.linspace(0.0, 1.0, options.grid)
+    f0 = pb.f0
+    dgrid = evaluate(net.forward, fam, np.broadcast_to(grid, (fam.P, grid.size)).copy()) - f0[:, None]
+
+    def deviations(profile):
+        s = np.clip(np.asarray(profile, dtype=np.float64), 0.0, 1.0)
+        return evaluate(net.forward, fam, s[:, None])[:, 0] - f0
+
+    env = (np.abs(lm.model.H) @ lm.feedback.residual) if options.envelope else np.zeros(lm.model.K + 1)
+    prob = CteProblem(lm.model.H, lm.model.cte0, env, PieceSet.from_bounds(pb), (grid, dgrid), deviations,
+                      ticks_per_pose=spec.capture_every)
+    return prob, bounder, pb, t_bounds
+
+
 def certify_cte(built, student: str, condition: str, options: CteOptions = CteOptions(),
                 models: list | None = None, parts: Path | None = None, log=None) -> dict:
     """The CTE criterion of one case (see the module note); a JSON-ready record."""
-    import torch
-
-    from ..bounds import PieceSet, bound_family
-    from ..criterion.cte import CteProblem
+    from ..criterion.cte import MAX_SOLVES, TAIL_M
     from ..criterion.profile import parse_profiles
-    from ..witness import evaluate
 
     t_start = time.perf_counter()
     spec = built.config.spec
@@ -219,31 +244,21 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
     per_dir = []
     for lm in models:
         lap, model, fb = lm.lap, lm.model, lm.feedback
-        t0 = time.perf_counter()
-        fam = tick_family(spec, lap, condition)
-        if fam.vacuous:
-            return {"vacuous": True, "condition": condition, "student": student}
-        pb = bound_family(net, fam, pieces=options.pieces, method=options.method)
-        t_bounds = time.perf_counter() - t0
-        grid = np.linspace(0.0, 1.0, options.grid)
-        f0 = pb.f0
-        dgrid = evaluate(net.forward, fam, np.broadcast_to(grid, (fam.P, grid.size)).copy()) - f0[:, None]
-
-        def deviations(profile, fam=fam, f0=f0):
-            s = np.clip(np.asarray(profile, dtype=np.float64), 0.0, 1.0)
-            return evaluate(net.forward, fam, s[:, None])[:, 0] - f0
-
-        env = (np.abs(model.H) @ fb.residual) if options.envelope else np.zeros(model.K + 1)
-        prob = CteProblem(model.H, model.cte0, env, PieceSet.from_bounds(pb), (grid, dgrid), deviations,
-                          ticks_per_pose=spec.capture_every)
-        outs = {c.name: prob.solve(c) for c in classes}
+        prob, bounder, pb, t_bounds = cte_problem(spec, net, lm, condition, options)
+        if prob is None:
+            return {"vacuous": True, "condition": _condition_name(condition), "student": student}
+        first = [c for c in classes if c.kind in ("circle", "single")]  # on the uniform pieces
+        outs = {c.name: prob.solve(c) for c in first}
+        refined = prob.refine(bounder, rounds=options.refine_rounds) if options.refine_rounds else None
+        outs.update({c.name: prob.solve(c) for c in classes if c not in first})
+        outs = {c.name: outs[c.name] for c in classes}
         per_dir.append({"lap": lap, "model": model, "fb": fb, "outcomes": outs, "problem": prob,
-                        "bounds_s": t_bounds, "margin": pb.margin, "val": lm.validation})
+                        "bounds_s": t_bounds, "margin": pb.margin, "val": lm.validation, "refined": refined})
         if log:
             tri = outs.get("triangle")
-            log(f"{student}/{condition} {lap.direction}: {fam.P} ticks bounded in {t_bounds:.1f} s"
+            log(f"{student}/{_condition_name(condition)} {lap.direction}: {lap.K} ticks bounded in {t_bounds:.1f} s"
                 + (f"; triangle worst |CTE| certified {tri.worst():.3f} m, exhibited {tri.worst('exhibited'):.3f} m"
-                   if tri else ""))
+                   if tri else "") + (f" ({refined['pieces']} pieces after {refined['rounds']} rounds)" if refined else ""))
     classes_out = {}
     worst_case = None
     for c in classes:
@@ -255,6 +270,7 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
         exs = o.hi if ex_side == "hi" else o.lo
         rec = {
             "certified_worst_cte_m": o.worst(), "exhibited_worst_cte_m": o.worst("exhibited"),
+            "certified_without_envelope_m": o.worst("model"),
             "gap_m": o.worst() - o.worst("exhibited"),
             "direction": best["lap"].direction, "side": side, "tick": sd.tick,
             "station_m": float(best["lap"].station[sd.tick]),
@@ -291,13 +307,19 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
         "driven_worst_cte_m": max((r["worst_cte_m"] for r in driven), default=None),
         "driven_leaves_lane": bool(leaves), "margin_m": budget - cert_worst,
         "classes": classes_out, "nonlinear": nonlinear,
-        "laps": [{"direction": d["lap"].direction, "ticks": d["lap"].K,
+        "laps": [{"direction": d["lap"].direction, "ticks": d["lap"].K, "refined": d["refined"],
                   "clear_worst_cte_m": float(np.abs(d["lap"].cte).max()),
                   "envelope_max_m": float(d["problem"].env.max()),
                   "bound_margin": d["margin"], "bounds_seconds": d["bounds_s"],
-                  "feedback": d["fb"].summary(), "model": {k: v for k, v in d["model"].info.items() if k != "feedback"},
+                  "feedback": d["fb"].summary(),
+                  "feedback_per_tick": {"k_e_per_m": np.round(d["fb"].k_e, 6).tolist(),
+                                        "k_psi_per_rad": np.round(d["fb"].k_psi, 6).tolist(),
+                                        "residual": np.round(d["fb"].residual, 7).tolist(),
+                                        "station_m": np.round(d["lap"].station[: d["lap"].K], 3).tolist()},
+                  "model": {k: v for k, v in d["model"].info.items() if k != "feedback"},
                   "validation": d["val"]} for d in per_dir],
-        "options": options.as_dict(), "ticks_captured": "every command tick of the nominal lap",
+        "options": options.as_dict(), "loop": spec.loop.as_dict(), "tail_m": TAIL_M, "max_solves": MAX_SOLVES,
+        "ticks_captured": "every command tick of the nominal lap",
         "sound": "deviation bounds only; the error model is fitted and validated (see laps.validation)",
         "seconds": time.perf_counter() - t_start,
     }
@@ -391,5 +413,5 @@ def cte_columns() -> dict:
             "witness driven (m)": driven}
 
 
-__all__ = ["CTE_CLASSES", "CteOptions", "LapModel", "calibrated_t_cl", "certify_cte", "cte_cases", "cte_columns",
+__all__ = ["CTE_CLASSES", "CteOptions", "LapModel", "calibrated_t_cl", "certify_cte", "cte_cases", "cte_columns", "cte_problem",
            "drive_witness", "lap_models", "tick_family"]

@@ -231,7 +231,16 @@ def validate(spec, net, lap: NominalLap, model: ErrorModel, levels=(0.25, 0.5)) 
                     "model_worst_cte_m": float(np.abs(pred[:m]).max())})
     return {"direction": model.direction, "critical_bias": model.critical_bias(budget),
             "laps": out, "worst_error_m": max(r["worst_error_m"] for r in out),
-            "worst_relative_error": max(r["relative_error"] for r in out)}
+            "worst_relative_error": max(r["relative_error"] for r in out),
+            "lap_worst_error_m": lap_worst_error(out)}
+
+
+def lap_worst_error(laps: list) -> float:
+    """max over validation laps of |model's worst |CTE| - driven worst |CTE||: how well the
+    model predicts the quantity the verdict reads (the tick-by-tick error is larger: a
+    camera policy's lap wanders by tenths of a metre under a tiny bias, mostly where the
+    CTE is small)."""
+    return max(abs(r["model_worst_cte_m"] - r["world_worst_cte_m"]) for r in laps)
 
 
 __all__ = ["ErrorModel", "cte_gradient", "drive_bias", "error_model", "linearize", "validate"]

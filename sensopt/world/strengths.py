@@ -39,13 +39,11 @@ SWEEP = {
 
 
 def points(conditions=None) -> list:
-    """(kind, parameter, value) of every sweep point."""
-    out = []
-    for kind, (param, values) in SWEEP.items():
-        if conditions and kind not in conditions:
-            continue
-        out += [(kind, param, v) for v in values]
-    return out
+    """(kind, parameter, value) of every sweep point, the kinds interleaved (so a sweep cut
+    short has covered every kind about equally)."""
+    kinds = [k for k in SWEEP if not conditions or k in conditions]
+    n = max(len(SWEEP[k][1]) for k in kinds) if kinds else 0
+    return [(k, SWEEP[k][0], SWEEP[k][1][i]) for i in range(n) for k in kinds if i < len(SWEEP[k][1])]
 
 
 def _cond(kind, param, value):
@@ -89,13 +87,25 @@ def _lap_mean(built, net, cond, pieces, method):
             "circle_mean": float((pb.f1 - pb.f0).mean())}
 
 
+def cte_part(spec, net, models, cond, pieces, method, budget, refine_rounds):
+    """Per direction (lap model, triangle CteOutcome), refined until the verdict against
+    ``budget`` is decided (or ``refine_rounds`` are spent)."""
+    from .cte import CteOptions, cte_problem
+
+    out = []
+    for lm in models:
+        prob, bounder, _, _ = cte_problem(spec, net, lm, cond, CteOptions(pieces=pieces, method=method,
+                                                                          grid=pieces + 1))
+        if refine_rounds:
+            prob.refine(bounder, budget=budget, rounds=refine_rounds)
+        out.append((lm, prob.triangle()))
+    return out
+
+
 def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, method="fast",
-                parts=None) -> dict:
+                refine_rounds=12, parts=None) -> dict:
     """One point of the sweep (see the module note); a JSON-ready record."""
-    from ..bounds import PieceSet, bound_family
-    from ..criterion.cte import CteProblem
-    from ..witness import evaluate
-    from .cte import drive_witness, tick_family
+    from .cte import drive_witness
     from .vehicle import cte_budget
 
     t0 = time.perf_counter()
@@ -105,20 +115,7 @@ def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, 
     budget = cte_budget(params=spec.params)
     models = _models(built, student, parts)
     lap_mean = _lap_mean(built, net, cond, lap_pieces, method)
-    per = []
-    for lm in models:
-        fam = tick_family(spec, lm.lap, cond)
-        pb = bound_family(net, fam, pieces=cte_pieces, method=method)
-        grid = np.linspace(0.0, 1.0, cte_pieces + 1)
-        dgrid = evaluate(net.forward, fam, np.broadcast_to(grid, (fam.P, grid.size)).copy()) - pb.f0[:, None]
-
-        def dev(profile, fam=fam, f0=pb.f0):
-            return evaluate(net.forward, fam, np.clip(profile, 0, 1)[:, None])[:, 0] - f0
-
-        env = np.abs(lm.model.H) @ lm.feedback.residual
-        prob = CteProblem(lm.model.H, lm.model.cte0, env, PieceSet.from_bounds(pb), (grid, dgrid), dev,
-                          ticks_per_pose=spec.capture_every)
-        per.append((lm, prob.triangle()))
+    per = cte_part(spec, net, models, cond, cte_pieces, method, budget, refine_rounds)
     driven = []
     for lm, _ in per:
         r = drive_witness(spec, net, lm.lap, cond, np.ones(lm.lap.K))
@@ -136,9 +133,12 @@ def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, 
         "student": student, "kind": kind, "parameter": param, "value": value,
         "lap_mean": lap_mean,
         "cte": {"certified_worst_cte_m": cert, "exhibited_worst_cte_m": max(t.worst("exhibited") for _, t in per),
+                "certified_without_envelope_m": max(t.worst("model") for _, t in per),
                 "certified": bool(cert <= budget), "budget_m": budget},
         "driven": driven, "passed": all(d["passed"] for d in driven),
         "driven_worst_cte_m": max(d["worst_cte_m"] for d in driven),
+        "options": {"cte_pieces": cte_pieces, "lap_pieces": lap_pieces, "method": method,
+                    "refine_rounds": refine_rounds},
         "seconds": time.perf_counter() - t0,
     }
 
@@ -216,23 +216,23 @@ def run_sweep(built, students=None, conditions=None, parts=None, workers: int = 
         with ProcessPoolExecutor(min(workers, len(students)), mp_context=mp.get_context("spawn")) as ex:
             list(ex.map(_prebuild, [(built.config.name, s, str(parts)) for s in students]))
     jobs, records, keys = [], {}, []
-    for student in students:
-        if workers <= 1:
+    if workers <= 1:
+        for student in students:
             _models(built, student, parts)  # identified (and cached) once
-        for kind, param, value in points(conditions):
-            key = hashlib.sha256(json.dumps([built.config.name, (built.manifest or {}).get("digest"),
-                                             student, kind, param, value, opts], sort_keys=True)
-                                 .encode()).hexdigest()[:20]
-            keys.append(key)
-            path = parts / f"strength-{key}.json" if parts else None
-            if path is not None and path.exists():
-                try:
-                    records[key] = read_json(path, what="sweep part")
-                    continue
-                except ValueError:
-                    pass
-            jobs.append((key, (built.config.name, student, kind, param, value, opts,
-                               str(parts) if parts else None)))
+    for (kind, param, value), student in ((p, s) for p in points(conditions) for s in students):
+        key = hashlib.sha256(json.dumps([built.config.name, (built.manifest or {}).get("digest"),
+                                         student, kind, param, value, opts], sort_keys=True)
+                             .encode()).hexdigest()[:20]
+        keys.append(key)
+        path = parts / f"strength-{key}.json" if parts else None
+        if path is not None and path.exists():
+            try:
+                records[key] = read_json(path, what="sweep part")
+                continue
+            except ValueError:
+                pass
+        jobs.append((key, (built.config.name, student, kind, param, value, opts,
+                           str(parts) if parts else None)))
 
     def done(key, rec):
         records[key] = rec
