@@ -205,7 +205,7 @@ def format_cte(cases: list) -> str:
     out.append("CTE criterion: worst |cross-track error| over the lap (the clear lap's own CTE "
                "included, tick by tick) through the closed-loop error model, no T_cl; certified = "
                "sound deviation bounds on every tick through the validated (fitted) model plus its "
-               "residual envelope; exhibited = a class member's real deviations through the model.")
+               "measured model error; exhibited = a class member's real deviations through the model.")
     return "\n".join(out)
 
 

@@ -113,7 +113,7 @@ def test_error_model_matches_the_world_for_a_smooth_policy_on_straights_and_curv
 def test_error_model_of_a_camera_policy_is_a_model_with_an_error(world):
     """The handmade student sees renders: its command is rough in the pose (pixels, texture
     cells), so the driven laps wander from the model by a third of the bias's effect; the
-    criterion carries the fit's residual as an envelope for that."""
+    criterion carries the validated error (or the fit's residual, an envelope) for that."""
     built, net, lap, fb, model = world
     assert compare(built.config.spec, net, lap, model, 0.5) < 0.5
     assert np.all(np.abs(model.H) @ fb.residual >= 0)
@@ -123,8 +123,9 @@ def test_every_class_certified_at_least_exhibited_and_the_verdict_follows_its_ru
     from sensopt.world.cte import CteOptions, LapModel, certify_cte
 
     built, _, lap, fb, model = world
-    rec = certify_cte(built, "handmade", "fog", CteOptions(pieces=2, grid=5),
+    rec = certify_cte(built, "handmade", "fog", CteOptions(pieces=2, grid=5, model_error="envelope"),
                       [LapModel(lap, fb, model, None)])
+    assert rec["model_error"]["rule"] == "envelope"
     tri = rec["classes"]["triangle"]
     for name, k in rec["classes"].items():
         assert k["certified_worst_cte_m"] >= k["exhibited_worst_cte_m"] - 1e-12, name
@@ -161,6 +162,7 @@ def test_certify_cte_cli_joins_both_criteria_and_window_prints_the_margin(study,
     doc = json.loads(out.read_text())
     case = doc["cases"][0]
     assert case["cte"]["verdict"] in ("certified", "violated", "inconclusive")
+    assert case["cte"]["model_error"]["validated_margin_m"] >= 0  # measured on the driven bias laps
     assert "lap_mean_calibrated" in case  # None here: the tiny lap leaves the lane unbiased
     rc = main(["window", str(out), "--models", "linear"])
     assert rc == 0

@@ -5,9 +5,9 @@ The model (:class:`sensopt.world.errormodel.ErrorModel`) says the CTE at tick k 
     CTE_k = cte0_k + sum_j H[k, j] D_j(s_j) (+ a model-error term, |.| <= env_k),
 
 with ``D_j`` the deviation of the command at tick j (bounded on pieces of s by a
-:class:`~sensopt.bounds.PieceSet` over the per-tick family) and ``env`` the envelope of the
-fitted feedback's residual (``|H| @ residual``: the command may differ from the fit by up to
-the residual at every tick). The certified upper side is max_k of cte0_k + env_k plus the
+:class:`~sensopt.bounds.PieceSet` over the per-tick family) and ``env`` the model-error allowance per
+tick (the caller's rule: a validated constant, or ``|H| @ residual``, the fitted feedback's
+residual at every tick). The certified upper side is max_k of cte0_k + env_k plus the
 largest ``sum_j H[k, j] D_j(s_j)`` over the class, which is a road-weighted version of the
 lap-mean criterion: the weights are the impulse response's row ``H[k]``, of either sign.
 A weight ``h < 0`` turns an upper bound on ``-D`` into one on ``h D`` (``|h| * upper(-1)``).
@@ -27,7 +27,7 @@ Per class:
 A class's rate R is per captured pose step, so per tick it is R / ``ticks_per_pose``.
 Every value is for one direction's lap; the caller takes the worse direction. The exhibited
 side is a real profile's modelled CTE: a member of the class whose deviations are the
-network's own (evaluated, not bounded), driven through the same model without the envelope.
+network's own (evaluated, not bounded), driven through the same model without the allowance.
 """
 from __future__ import annotations
 
@@ -52,7 +52,7 @@ class CteSide:
     exhibited_tick: int
     witness: np.ndarray  # (K,) the member's strength per tick
     solves: int = 0
-    model_only: float = float("nan")  # the certified bound without the model-error envelope
+    model_only: float = float("nan")  # the certified bound without the model-error allowance
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ class CteOutcome:
     info: dict = field(default_factory=dict)
 
     def worst(self, which: str = "certified") -> float:
-        """``certified``, ``exhibited`` or ``model`` (certified without the envelope)."""
+        """``certified``, ``exhibited`` or ``model`` (certified without the allowance)."""
         if which == "certified":
             return max(self.hi.certified, -self.lo.certified)
         if which == "model":
@@ -104,7 +104,7 @@ def _weighted(gp, gm, h: np.ndarray, poses: np.ndarray):
 class CteProblem:
     """The worst CTE of one lap's model over profile classes.
 
-    ``H`` (K + 1, K), ``cte0`` (K + 1,), ``env`` (K + 1,) the model-error envelope,
+    ``H`` (K + 1, K), ``cte0`` (K + 1,), ``env`` (K + 1,) the model-error allowance,
     ``pieces`` a PieceSet over the K ticks' family, ``samples`` (grid (M,), D values (K, M))
     of the real network's deviations on a grid of strengths (for the exhibited side), and
     ``evaluate(profile (K,)) -> D (K,)`` the real deviations at any profile.

@@ -10,16 +10,19 @@ For one student of a world study and one condition, per direction of the tour:
    deviation ``D_t(s) = f(x_t(s)) - f(x_t(0))`` is bounded soundly at every tick by the
    bound engine (``pieces`` pieces of [0, 1]); nothing between ticks is interpolated;
 3. the certified and exhibited worst CTE per profile class
-   (:class:`sensopt.criterion.cte.CteProblem`), with the model-error envelope ``|H| @ rho``
-   (``rho``: the feedback fit's residual per tick, taken as a bounded extra command error);
+   (:class:`sensopt.criterion.cte.CteProblem`), plus a model-error allowance: by default the
+   model's largest error on a lap's worst |CTE| against the driven bias laps (``validated``);
+   or the envelope ``|H| @ rho`` (``rho``: the feedback fit's residual per tick, every tick's
+   residual taken adversarially at once, which the driven laps never approach);
 4. the worse side's witness driven round the lap in the world (pixel blend, the same loop),
    and replayed through the nonlinear vehicle in CasADi (:mod:`.nonlinear`).
 
 What is sound and what is not: the deviation bounds are sound (the bound engine on the
-frames the student sees). The error model (linear, with fitted feedback, the disturbance
-taken at the nominal pose) is a model; the envelope covers the fit's residual on its
-stencil, not the linearisation of the plant or the cross term. The verdict therefore reads
-*certified (on the validated model)*; ``violated`` needs a driven lap that leaves the lane.
+frames the student sees) and the maximisation over each class is exact or sound for the
+model. The error model (linear, with fitted feedback, the disturbance taken at the nominal
+pose) is a model, and its allowance is measured on driven laps, not proved. The verdict
+therefore reads *certified on the validated model*; ``violated`` needs a driven lap that
+leaves the lane.
 
 Verdict words: ``certified`` when the certified worst |CTE| (the clear lap's own CTE
 included, tick by tick) is within the budget; ``violated`` when a driven witness leaves
@@ -49,14 +52,35 @@ class CteOptions:
     method: str = "fast"  # the bound engine's method
     grid: int = 17  # strengths sampled per tick for the exhibited side
     classes: str = CTE_CLASSES
-    envelope: bool = True  # add |H| @ residual (the fitted feedback's residual)
+    # the model-error allowance added to the certified CTE: "validated" (the largest error of
+    # the model's worst |CTE| against the driven bias laps, per student), "envelope" (|H| @ the
+    # feedback fit's residual: every tick's residual adversarial at once), or "none"
+    model_error: str = "validated"
     drive: bool = True  # drive the witnesses in the world
     nonlinear: bool = True  # replay the worst case through the CasADi vehicle
     budget_m: float | None = None  # default: (lane - vehicle width) / 2
     refine_rounds: int = 12  # rounds of targeted piece splitting for the triangle (0: none)
 
+    def __post_init__(self):
+        if self.model_error not in MODEL_ERRORS:
+            raise ValueError(f"model_error must be one of {', '.join(MODEL_ERRORS)}, got {self.model_error!r}")
+
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+MODEL_ERRORS = ("validated", "envelope", "none")
+
+
+def validated_margin(models) -> float:
+    """The model's largest error on a lap's worst |CTE| over the validation laps of every
+    direction (m): the allowance the ``validated`` rule adds."""
+    from .errormodel import lap_worst_error
+
+    vals = [m.validation for m in models]
+    if any(v is None for v in vals):
+        raise ValueError("the validated model-error rule needs the driven validation laps")
+    return max(lap_worst_error(v["laps"]) for v in vals)
 
 
 # ------------------------------------------------------------------------------ models
@@ -200,9 +224,11 @@ def drive_witness(spec, net, lap, condition, witness) -> dict:
             "steps": int(r.steps), "cte_m": np.round(r.cte, 4).tolist()}
 
 
-def cte_problem(spec, net, lm, condition, options: CteOptions = CteOptions(), clear=None):
+def cte_problem(spec, net, lm, condition, options: CteOptions = CteOptions(), margin: float = 0.0,
+                clear=None):
     """(CteProblem, its SegmentBounder, the uniform PiecewiseBounds, bound seconds) of one
-    direction's lap model ``lm`` under ``condition``; (None, ...) when the family is vacuous."""
+    direction's lap model ``lm`` under ``condition``; (None, ...) when the family is vacuous.
+    ``margin``: the validated model error (m), used when ``options.model_error`` says so."""
     from ..bounds import PieceSet, bound_family
     from ..bounds.piecewise import SegmentBounder
     from ..criterion.cte import CteProblem
@@ -223,7 +249,9 @@ def cte_problem(spec, net, lm, condition, options: CteOptions = CteOptions(), cl
         s = np.clip(np.asarray(profile, dtype=np.float64), 0.0, 1.0)
         return evaluate(net.forward, fam, s[:, None])[:, 0] - f0
 
-    env = (np.abs(lm.model.H) @ lm.feedback.residual) if options.envelope else np.zeros(lm.model.K + 1)
+    env = {"validated": np.full(lm.model.K + 1, float(margin)),
+           "envelope": np.abs(lm.model.H) @ lm.feedback.residual,
+           "none": np.zeros(lm.model.K + 1)}[options.model_error]
     prob = CteProblem(lm.model.H, lm.model.cte0, env, PieceSet.from_bounds(pb), (grid, dgrid), deviations,
                       ticks_per_pose=spec.capture_every)
     return prob, bounder, pb, t_bounds
@@ -241,10 +269,11 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
     budget = options.budget_m if options.budget_m is not None else cte_budget(params=spec.params)
     models = models if models is not None else lap_models(built, student, parts, log=log)
     classes = [c for c in parse_profiles(options.classes) if c.window is None]
+    margin = validated_margin(models) if options.model_error == "validated" else 0.0
     per_dir = []
     for lm in models:
         lap, model, fb = lm.lap, lm.model, lm.feedback
-        prob, bounder, pb, t_bounds = cte_problem(spec, net, lm, condition, options)
+        prob, bounder, pb, t_bounds = cte_problem(spec, net, lm, condition, options, margin)
         if prob is None:
             return {"vacuous": True, "condition": _condition_name(condition), "student": student}
         first = [c for c in classes if c.kind in ("circle", "single")]  # on the uniform pieces
@@ -270,7 +299,7 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
         exs = o.hi if ex_side == "hi" else o.lo
         rec = {
             "certified_worst_cte_m": o.worst(), "exhibited_worst_cte_m": o.worst("exhibited"),
-            "certified_without_envelope_m": o.worst("model"),
+            "certified_without_model_error_m": o.worst("model"),
             "gap_m": o.worst() - o.worst("exhibited"),
             "direction": best["lap"].direction, "side": side, "tick": sd.tick,
             "station_m": float(best["lap"].station[sd.tick]),
@@ -307,9 +336,12 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
         "driven_worst_cte_m": max((r["worst_cte_m"] for r in driven), default=None),
         "driven_leaves_lane": bool(leaves), "margin_m": budget - cert_worst,
         "classes": classes_out, "nonlinear": nonlinear,
+        "model_error": {"rule": options.model_error, "validated_margin_m": margin if options.model_error == "validated"
+                        else None, "residual_envelope_max_m": max(float((np.abs(d["model"].H) @ d["fb"].residual).max())
+                                                                  for d in per_dir)},
         "laps": [{"direction": d["lap"].direction, "ticks": d["lap"].K, "refined": d["refined"],
                   "clear_worst_cte_m": float(np.abs(d["lap"].cte).max()),
-                  "envelope_max_m": float(d["problem"].env.max()),
+                  "model_error_max_m": float(d["problem"].env.max()),
                   "bound_margin": d["margin"], "bounds_seconds": d["bounds_s"],
                   "feedback": d["fb"].summary(),
                   "feedback_per_tick": {"k_e_per_m": np.round(d["fb"].k_e, 6).tolist(),
@@ -413,5 +445,5 @@ def cte_columns() -> dict:
             "witness driven (m)": driven}
 
 
-__all__ = ["CTE_CLASSES", "CteOptions", "LapModel", "calibrated_t_cl", "certify_cte", "cte_cases", "cte_columns", "cte_problem",
+__all__ = ["CTE_CLASSES", "CteOptions", "LapModel", "calibrated_t_cl", "certify_cte", "cte_cases", "cte_columns", "cte_problem", "validated_margin",
            "drive_witness", "lap_models", "tick_family"]

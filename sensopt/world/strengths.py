@@ -88,14 +88,16 @@ def _lap_mean(built, net, cond, pieces, method):
 
 
 def cte_part(spec, net, models, cond, pieces, method, budget, refine_rounds):
-    """Per direction (lap model, triangle CteOutcome), refined until the verdict against
-    ``budget`` is decided (or ``refine_rounds`` are spent)."""
-    from .cte import CteOptions, cte_problem
+    """Per direction (lap model, triangle CteOutcome) with the validated model-error
+    allowance, refined until the verdict against ``budget`` is decided (or
+    ``refine_rounds`` are spent)."""
+    from .cte import CteOptions, cte_problem, validated_margin
 
     out = []
+    margin = validated_margin(models)
     for lm in models:
         prob, bounder, _, _ = cte_problem(spec, net, lm, cond, CteOptions(pieces=pieces, method=method,
-                                                                          grid=pieces + 1))
+                                                                          grid=pieces + 1), margin)
         if refine_rounds:
             prob.refine(bounder, budget=budget, rounds=refine_rounds)
         out.append((lm, prob.triangle()))
@@ -105,7 +107,7 @@ def cte_part(spec, net, models, cond, pieces, method, budget, refine_rounds):
 def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, method="fast",
                 refine_rounds=12, parts=None) -> dict:
     """One point of the sweep (see the module note); a JSON-ready record."""
-    from .cte import drive_witness
+    from .cte import drive_witness, validated_margin
     from .vehicle import cte_budget
 
     t0 = time.perf_counter()
@@ -133,7 +135,8 @@ def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, 
         "student": student, "kind": kind, "parameter": param, "value": value,
         "lap_mean": lap_mean,
         "cte": {"certified_worst_cte_m": cert, "exhibited_worst_cte_m": max(t.worst("exhibited") for _, t in per),
-                "certified_without_envelope_m": max(t.worst("model") for _, t in per),
+                "certified_without_model_error_m": max(t.worst("model") for _, t in per),
+                "model_error_m": validated_margin(models),
                 "certified": bool(cert <= budget), "budget_m": budget},
         "driven": driven, "passed": all(d["passed"] for d in driven),
         "driven_worst_cte_m": max(d["worst_cte_m"] for d in driven),
