@@ -397,13 +397,13 @@ def _case_in_worker(job):
 def _in_workers(network, pending, segment, tol, options, workers):
     """((name, part), record) for every pending case, as the workers finish them; the
     conditions other than clear (the long ones) are started first."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
+
+    from .workers import one_thread_pool
 
     order = sorted(pending, key=lambda item: item[0] == "clear")
     net = network.to(device="cpu")
-    with ProcessPoolExecutor(max_workers=min(workers, len(order)),
-                             mp_context=multiprocessing.get_context("spawn")) as pool:
+    with one_thread_pool(min(workers, len(order))) as pool:
         futures = {pool.submit(_case_in_worker, (net, name, *segment(name), tol, options)): (name, part)
                    for name, part in order}
         for fut in as_completed(futures):

@@ -212,11 +212,10 @@ def run_sweep(built, students=None, conditions=None, parts=None, workers: int = 
 
     students = list(students or [s for s, _, _ in built.students])
     parts = Path(parts) if parts else None
-    if workers > 1 and parts is not None and len(students) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+    from ..workers import one_thread_pool
 
-        with ProcessPoolExecutor(min(workers, len(students)), mp_context=mp.get_context("spawn")) as ex:
+    if workers > 1 and parts is not None and len(students) > 1:
+        with one_thread_pool(min(workers, len(students))) as ex:
             list(ex.map(_prebuild, [(built.config.name, s, str(parts)) for s in students]))
     jobs, records, keys = [], {}, []
     if workers <= 1:
@@ -248,13 +247,10 @@ def run_sweep(built, students=None, conditions=None, parts=None, workers: int = 
                 f"{rec['lap_mean']['certified_worst']:.5f} [{rec['seconds']:.0f} s]")
 
     if workers > 1 and len(jobs) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import as_completed
 
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+        with one_thread_pool(workers) as ex:
             futs = {ex.submit(_job, j): k for k, j in jobs}
-            from concurrent.futures import as_completed
-
             for f in as_completed(futs):
                 done(futs[f], f.result())
     else:

@@ -1,0 +1,39 @@
+"""Process pools of one-thread workers (``certify --workers``, the strength sweep).
+
+A spawned worker starts numpy's BLAS and OpenMP thread pools at import, one thread per core
+by default; with one worker per core those threads oversubscribe the machine, and BLAS
+threads spin while they wait. Measured on 2 cores with 4 workers running: a batch of crops
+renders in 183 ms a frame with the default pools and in 23 ms with one thread each. The
+pool therefore sets ``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS`` and ``MKL_NUM_THREADS``
+to 1 for as long as it may spawn (children copy the environment when they start), and
+each job sets torch's own thread count.
+"""
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextmanager
+def one_thread_pool(workers: int):
+    """A ``ProcessPoolExecutor`` of ``workers`` spawned processes whose thread pools are one
+    thread each; the caller's environment is restored afterwards."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    saved = {k: os.environ.get(k) for k in THREAD_VARIABLES}
+    os.environ.update({k: "1" for k in THREAD_VARIABLES})
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            yield pool
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+__all__ = ["THREAD_VARIABLES", "one_thread_pool"]
