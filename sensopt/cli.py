@@ -163,6 +163,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a world study whose student --model is and whose captures --captures are: "
                         "also certify the cross-track error of every case through the study's closed "
                         "loop (no T_cl; minutes a case)")
+    c.add_argument("--cte-model-error", choices=("validated", "envelope", "none"), default="validated",
+                   help="the CTE criterion's model-error allowance (default validated: the model's "
+                        "measured error on a lap's worst |CTE| against driven bias laps; docs/cte.md)")
 
     b = sub.add_parser("bounds", help="write per-pose, per-piece bounds to an .npz")
     _input_args(b)
@@ -178,6 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--cte", action="store_true",
                    help="also certify the cross-track error of every case through the closed loop "
                         "(world studies; no T_cl; 1-3 minutes a case, the models cached)")
+    d.add_argument("--cte-model-error", choices=("validated", "envelope", "none"), default="validated",
+                   help="the CTE criterion's model-error allowance (default validated; docs/cte.md)")
     _sensitivity_parsers(sub)
     w = sub.add_parser("world", help="the built-in lane-keeping world")
     wsub = w.add_subparsers(dest="world_command", required=True)
@@ -376,7 +381,7 @@ def _cte(built, cases, out, args, student=None) -> dict:
     from .world.cte import CteOptions, cte_columns, cte_cases
 
     parts = cache_root() / "cte"  # the identified models are a cache, kept between runs
-    cte_cases(built, cases, CteOptions(), parts, _log(args), student)
+    cte_cases(built, cases, CteOptions(model_error=args.cte_model_error), parts, _log(args), student)
     return cte_columns()
 
 
