@@ -220,8 +220,10 @@ def build_parser() -> argparse.ArgumentParser:
     ws.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
     ws.add_argument("--students", help="comma-separated student names (default all)")
     ws.add_argument("--conditions", help="comma-separated condition kinds (default fog,low_sun,night)")
-    ws.add_argument("--cte-pieces", type=int, default=8, help="pieces of [0, 1] per tick (default 8)")
-    ws.add_argument("--lap-pieces", type=int, default=8, help="pieces per captured pose (default 8)")
+    ws.add_argument("--cte-pieces", type=int, default=4, help="pieces of [0, 1] per tick (default 4)")
+    ws.add_argument("--lap-pieces", type=int, default=4, help="pieces per captured pose (default 4)")
+    ws.add_argument("--refine-rounds", type=int, default=4,
+                    help="rounds of targeted refinement of the CTE bound, until the verdict is decided (default 4)")
     ws.add_argument("--workers", type=int, default=1, help="processes, one thread each (default 1)")
     ws.add_argument("--out", help="write the JSON record (with provenance) here")
     ws.add_argument("--quiet", action="store_true")
@@ -861,7 +863,9 @@ def _strengths(config, args) -> int:
     for flag, v in (("--cte-pieces", args.cte_pieces), ("--lap-pieces", args.lap_pieces), ("--workers", args.workers)):
         if v < 1:
             raise ValueError(f"{flag} must be at least 1, got {v}")
-    opts = {"cte_pieces": args.cte_pieces, "lap_pieces": args.lap_pieces}
+    if args.refine_rounds < 0:
+        raise ValueError(f"--refine-rounds must be at least 0, got {args.refine_rounds}")
+    opts = {"cte_pieces": args.cte_pieces, "lap_pieces": args.lap_pieces, "refine_rounds": args.refine_rounds}
     res = run_sweep(built, students, conditions, cache_root() / "cte", args.workers, log, **opts)
     sm = res["summary"]
     print(f"{config.name}: {sm['points']} points, {sm['driven_pass']} drive clean")

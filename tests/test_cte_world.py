@@ -167,3 +167,27 @@ def test_certify_cte_cli_joins_both_criteria_and_window_prints_the_margin(study,
     rc = main(["window", str(out), "--models", "linear"])
     assert rc == 0
     assert "CTE criterion (no T_cl): margin" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--students", "nobody"], "--students: study highway has"),
+    (["--conditions", "rain"], "--conditions: choose from"),
+    (["--cte-pieces", "0"], "--cte-pieces must be at least 1"),
+    (["--refine-rounds", "-1"], "--refine-rounds must be at least 0"),
+])
+def test_strength_sweep_refuses_bad_options_in_one_line(argv, needle, capsys):
+    from sensopt.cli import main
+
+    assert main(["world", "strengths", "highway", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and "\n" not in err
+
+
+def test_sweep_points_interleave_kinds_and_cover_the_studies_own_strengths():
+    from sensopt.world.conditions import get_condition
+    from sensopt.world.strengths import SWEEP, points
+
+    pts = points()
+    assert len(pts) == 18 and [p[0] for p in pts[:3]] == list(SWEEP)
+    for kind, (param, values) in SWEEP.items():
+        assert len(values) >= 6 and getattr(get_condition(kind), param) in values
