@@ -196,22 +196,24 @@ def test_linearised_ideal_step_is_the_kinematic_closed_form():
     assert np.allclose(B[:, 2], eps, rtol=1e-6)
 
 
-def test_open_loop_impulse_response_is_the_closed_form():
-    """No feedback, ideal loop, straight: a unit command at tick j turns the car by eps,
-    so CTE_k = v dt eps (k - j - 1/2) for k > j."""
+def straight_model(K, loop=None, k_e=0.0, k_psi=0.0):
+    """The error model of :func:`straight_lap` under constant gains: (model, lap, plant, params)."""
+    from types import SimpleNamespace
+
     from sensopt.world.errormodel import error_model
     from sensopt.world.feedback import Feedback
 
-    K = 10
-    lap, plant, p = straight_lap(K)
+    lap, plant, p = straight_lap(K, loop)
     z = np.zeros(K)
-    fb = Feedback(z, z, z, z, z, ())
+    fb = Feedback(np.full(K, k_e), np.full(K, k_psi), z, z, z, ())
+    return error_model(SimpleNamespace(loop=plant.loop, params=p), lap, fb), lap, plant, p
 
-    class Spec:
-        loop = plant.loop
-        params = p
 
-    m = error_model(Spec, lap, fb)
+def test_open_loop_impulse_response_is_the_closed_form():
+    """No feedback, ideal loop, straight: a unit command at tick j turns the car by eps,
+    so CTE_k = v dt eps (k - j - 1/2) for k > j."""
+    K = 10
+    m, _, _, p = straight_model(K)
     vdt, eps = p.speed * p.dt, p.speed * p.dt * p.delta_max / p.wheelbase
     k, j = np.meshgrid(np.arange(K + 1), np.arange(K), indexing="ij")
     want = np.where(k > j, vdt * eps * (k - j - 0.5), 0.0)
@@ -222,21 +224,12 @@ def test_closed_loop_response_matches_a_direct_simulation_of_the_linear_loop():
     """With constant gains and the world's default loop (latency, actuator, tyres) the
     impulse response is the linear recursion driven tick by tick, and a stabilising gain
     brings a constant bias to a finite steady CTE."""
-    from sensopt.world.errormodel import error_model, linearize
-    from sensopt.world.feedback import Feedback
+    from sensopt.world.errormodel import linearize
     from sensopt.world.plant import LoopSpec
 
     K = 20
-    lap, plant, p = straight_lap(K, LoopSpec())
+    m, lap, plant, _ = straight_model(K, LoopSpec(), -0.05, -0.5)
     ke, kp = np.full(K, -0.05), np.full(K, -0.5)
-    z = np.zeros(K)
-    fb = Feedback(ke, kp, z, z, z, ())
-
-    class Spec:
-        loop = plant.loop
-        params = p
-
-    m = error_model(Spec, lap, fb)
     A, B = linearize(plant, lap)
     d = np.random.default_rng(0).normal(size=K)
     x = np.zeros(A.shape[1])

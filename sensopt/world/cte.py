@@ -99,6 +99,22 @@ def _student_sha(built, student):
     raise ValueError(f"study {built.config.name!r} has no student {student!r}")
 
 
+def _cached(path: Path | None, what: str, compute):
+    """The sealed record at ``path`` when it reads back, else ``compute()`` written there."""
+    from ..storage import read_json, write_json
+
+    if path is not None and path.exists():
+        try:
+            return read_json(path, what=what)
+        except ValueError:
+            pass
+    rec = compute()
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json(path, rec)
+    return rec
+
+
 @dataclass(frozen=True)
 class LapModel:
     """One direction: the nominal lap, its feedback, its error model and validation."""
@@ -147,17 +163,8 @@ def lap_models(built, student: str, parts: Path | None = None, validate_laps: bo
         model = error_model(spec, lap, fb)
         val = None
         if validate_laps:
-            vkey = _key("validation", key)
-            vpath = Path(parts) / f"validation-{vkey}.json" if parts else None
-            if vpath is not None and vpath.exists():
-                try:
-                    val = read_json(vpath, what="validation part")
-                except ValueError:
-                    val = None
-            if val is None:
-                val = validate(spec, net, lap, model)
-                if vpath is not None:
-                    write_json(vpath, val)
+            val = _cached(Path(parts) / f"validation-{_key('validation', key)}.json" if parts else None,
+                          "validation part", lambda: validate(spec, net, lap, model))
         if log:
             log(f"{student} {direction}: nominal lap {lap.K} ticks, worst |CTE| {np.abs(lap.cte).max():.3f} m; "
                 f"feedback k_e median {np.median(fb.k_e):.4f}/m, residual median {np.median(fb.residual):.2e}"
@@ -390,7 +397,6 @@ def cte_cases(built, cases: list, options: CteOptions = CteOptions(), parts: Pat
     """:func:`certify_cte` for every non-vacuous certify case (``model/condition``); each case
     gains ``cte`` (its record) and ``lap_mean_calibrated`` (the lap-mean verdict at the
     model-calibrated T_cl). Each case's record is kept in ``parts`` (resumed)."""
-    from ..storage import read_json, write_json
 
     models = {}
     for c in cases:
@@ -402,17 +408,8 @@ def cte_cases(built, cases: list, options: CteOptions = CteOptions(), parts: Pat
             models[name] = lap_models(built, name, parts, log=log)
         key = _key("cte", built.config.name, (built.manifest or {}).get("digest"), _student_sha(built, name),
                    c["condition"], options.as_dict())
-        path = Path(parts) / f"cte-{key}.json" if parts else None
-        rec = None
-        if path is not None and path.exists():
-            try:
-                rec = read_json(path, what="CTE part")
-            except ValueError:
-                rec = None
-        if rec is None:
-            rec = certify_cte(built, name, c["condition"], options, models[name], parts, log)
-            if path is not None:
-                write_json(path, rec)
+        rec = _cached(Path(parts) / f"cte-{key}.json" if parts else None, "CTE part",
+                      lambda: certify_cte(built, name, c["condition"], options, models[name], parts, log))
         cal = calibrated_t_cl(built, models[name])
         rec["calibrated_t_cl"] = cal
         c["cte"] = rec
