@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .confirm import _student_sha  # the student's file digest, as the drive parts key it
 from .vehicle import cte_budget
 
 CTE_CLASSES = "circle,square,triangle,rate:0.1,segments:3,monotone"
@@ -88,15 +89,6 @@ def validated_margin(models) -> float:
 
 def _key(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:20]
-
-
-def _student_sha(built, student):
-    from ..provenance import file_sha256
-
-    for name, path, _ in built.students:
-        if name == student:
-            return file_sha256(path)
-    raise ValueError(f"study {built.config.name!r} has no student {student!r}")
 
 
 def _cached(path: Path | None, what: str, compute):

@@ -52,7 +52,7 @@ def _cond(kind, param, value):
     return replace(get_condition(kind), **{param: value})
 
 
-_MODELS = {}
+_MODELS, _CLEAR, _CAPTURES = {}, {}, {}  # per process: what every point of a study shares
 
 
 def _models(built, student, parts):
@@ -64,6 +64,24 @@ def _models(built, student, parts):
     return _MODELS[key]
 
 
+def _clear_frames(built, student, models) -> list:
+    """The clear crops at every tick of each direction's nominal lap (rendered once)."""
+    from .conditions import get_condition
+    from .render import render_crop
+
+    key = (built.config.name, student)
+    if key not in _CLEAR:
+        _CLEAR[key] = [render_crop(lm.lap.route, lm.lap.pose[: lm.lap.K], get_condition("clear"),
+                                   built.config.spec.crop) for lm in models]
+    return _CLEAR[key]
+
+
+def _captures(built):
+    if built.config.name not in _CAPTURES:
+        _CAPTURES[built.config.name] = built.captures()
+    return _CAPTURES[built.config.name]
+
+
 def _lap_mean(built, net, cond, pieces, method):
     from ..bounds import bound_family
     from ..criterion import certified
@@ -71,7 +89,7 @@ def _lap_mean(built, net, cond, pieces, method):
     from .render import render_crop
 
     spec = built.config.spec
-    caps = built.captures()
+    caps = _captures(built)
     tour = spec.tour
     k, st = tour.split(np.asarray(caps.station))
     frames = np.empty_like(caps.clear)
@@ -87,17 +105,16 @@ def _lap_mean(built, net, cond, pieces, method):
             "circle_mean": float((pb.f1 - pb.f0).mean())}
 
 
-def cte_part(spec, net, models, cond, pieces, method, budget, refine_rounds):
+def cte_part(spec, net, models, cond, pieces, method, budget, refine_rounds, margin, clear=None):
     """Per direction (lap model, triangle CteOutcome) with the validated model-error
-    allowance, refined until the verdict against ``budget`` is decided (or
-    ``refine_rounds`` are spent)."""
-    from .cte import CteOptions, cte_problem, validated_margin
+    allowance ``margin``, refined until the verdict against ``budget`` is decided (or
+    ``refine_rounds`` are spent); ``clear``: each direction's clear tick crops, if at hand."""
+    from .cte import CteOptions, cte_problem
 
     out = []
-    margin = validated_margin(models)
-    for lm in models:
+    for lm, cl in zip(models, clear or [None] * len(models)):
         prob, bounder, _, _ = cte_problem(spec, net, lm, cond, CteOptions(pieces=pieces, method=method,
-                                                                          grid=pieces + 1), margin)
+                                                                          grid=pieces + 1), margin, cl)
         if refine_rounds:
             prob.refine(bounder, budget=budget, rounds=refine_rounds)
         out.append((lm, prob.triangle()))
@@ -117,7 +134,9 @@ def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, 
     budget = cte_budget(params=spec.params)
     models = _models(built, student, parts)
     lap_mean = _lap_mean(built, net, cond, lap_pieces, method)
-    per = cte_part(spec, net, models, cond, cte_pieces, method, budget, refine_rounds)
+    margin = validated_margin(models)
+    per = cte_part(spec, net, models, cond, cte_pieces, method, budget, refine_rounds, margin,
+                   _clear_frames(built, student, models))
     driven = []
     for lm, _ in per:
         r = drive_witness(spec, net, lm.lap, cond, np.ones(lm.lap.K))
@@ -136,7 +155,7 @@ def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, 
         "lap_mean": lap_mean,
         "cte": {"certified_worst_cte_m": cert, "exhibited_worst_cte_m": max(t.worst("exhibited") for _, t in per),
                 "certified_without_model_error_m": max(t.worst("model") for _, t in per),
-                "model_error_m": validated_margin(models),
+                "model_error_m": margin,
                 "certified": bool(cert <= budget), "budget_m": budget},
         "driven": driven, "passed": all(d["passed"] for d in driven),
         "driven_worst_cte_m": max(d["worst_cte_m"] for d in driven),
