@@ -24,13 +24,7 @@ import torch
 
 from .network import Conv2d, Flatten, Linear, Network, NetworkError, ReLU
 
-try:  # Python 3.11+
-    import tomllib
-except ImportError:  # pragma: no cover - Python 3.10 with the tomli backport, if present
-    try:
-        import tomli as tomllib
-    except ImportError:
-        tomllib = None
+from ._compat import tomllib
 
 __all__ = ["StudentArch", "PRESETS", "parse_arch", "parse_arch_string", "load_arch_toml"]
 
@@ -253,8 +247,6 @@ _TOML_KEYS = {"channels", "kernels", "strides", "fc", "input"}
 def load_arch_toml(path: Union[str, os.PathLike]) -> StudentArch:
     """Read a ``[student]`` table (channels, kernels, strides, fc, input) from a TOML file."""
     path = Path(path)
-    if tomllib is None:  # pragma: no cover
-        raise NetworkError("reading a .toml architecture needs Python 3.11+ (or the tomli package)")
     try:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)

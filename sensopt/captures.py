@@ -491,13 +491,8 @@ class Preprocess:
     def from_toml(cls, path: PathLike) -> "Preprocess":
         """From a TOML file with top-level keys crop_rows, crop_cols, size."""
         where = str(path)
-        try:
-            import tomllib  # Python >= 3.11
-        except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-            try:
-                import tomli as tomllib
-            except ModuleNotFoundError:
-                raise CapturesError(where, "reading TOML needs Python 3.11+ or the tomli package") from None
+        from ._compat import tomllib
+
         try:
             with open(path, "rb") as f:
                 data = tomllib.load(f)

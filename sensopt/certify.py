@@ -21,10 +21,11 @@ from .branch import Budget, Refinement, window_mean
 from .criterion.profile import ProfileClass, maximise, parse_profile, parse_profiles
 from .family import Family, make_family
 from .network import Network
+from .options import CertifyOptions
 from .provenance import provenance
-from .tolerance import ToleranceInputs, linear_tolerance
+from .tolerance import linear_tolerance
 from .verdict import SoundnessError, decide
-from solvers import SolverError
+from .solvers import SolverError
 from .witness import search
 
 
@@ -268,41 +269,42 @@ def _case_key(parameters: dict, inputs: dict, condition: str) -> str:
     content = {k: {f: v for f, v in (d.items() if isinstance(d, dict) else [("value", d)])
                    if f not in ("path", "source", "config")}
                for k, d in inputs.items()}
-    parameters = {k: v for k, v in parameters.items() if k != "workers"}  # how, not what
+    # how, not what: the workers, and the options record (its verdict-changing fields are
+    # in the parameters already; device and batch change only the rounding, inside the margin)
+    parameters = {k: v for k, v in parameters.items() if k not in ("workers", "options")}
     blob = json.dumps({"parameters": parameters, "inputs": content, "condition": condition},
                       sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None = None,
-                  conditions=None, pieces: int = 16, stride: int = 1, method: str = "crown",
-                  device: str = "cpu", batch: int | None = None, progress: bool = False,
-                  inputs: dict | None = None, checkpoint=None, include_clear: bool = True,
-                  log=None, profiles=None, gap: float = 1e-3, max_pieces: int | None = None,
-                  time_limit: float | None = 600.0, solver: str = "dp", check=(),
-                  window="auto", refine: bool = True, exact: bool = False,
-                  workers: int = 1) -> dict:
-    """Certify every condition of a capture set; returns the JSON-ready study record.
+def certify_study(network: Network, captures, options: CertifyOptions | None = None, *,
+                  conditions=None, inputs: dict | None = None, checkpoint=None,
+                  include_clear: bool = True, log=None, progress: bool = False) -> dict:
+    """Certify every condition of a capture set under ``options`` (a
+    :class:`~sensopt.options.CertifyOptions`, default its defaults); returns the JSON-ready
+    study record.
 
-    ``gap`` is relative to tol (default 0.1%); ``max_pieces`` (default 64 per pose) and
-    ``time_limit`` (seconds) are per case. ``window``: "auto" (poses covering speed * T_cl,
-    from the captures' stations; skipped without stations), a number of poses, or None.
+    ``conditions``: the condition names (default all, plus the vacuous clear row when
+    ``include_clear``). ``inputs``: provenance of the inputs (hashes), recorded with the
+    parameters. With ``checkpoint`` (a folder), every finished case is saved there at once
+    and a rerun with the same inputs and parameters takes it from there instead of
+    recomputing it. ``log``: a function of one message line; ``progress``: bars on stderr.
 
-    With ``checkpoint`` (a folder), every finished case is saved there at once and a rerun
-    with the same inputs and parameters takes it from there instead of recomputing it.
-
-    ``workers`` > 1 certifies the conditions in that many processes of one thread each (on
-    CPU): the bound engine is bound by memory traffic, and on 2 cores two one-thread
-    processes do a quarter more work than one process with two threads. Each case's result
-    is the same as in process up to the rounding of a different summation order (inside
-    the margin); the record says how many workers ran.
+    ``options.workers`` > 1 certifies the conditions in that many processes of one thread
+    each (on CPU): the bound engine is bound by memory traffic, and one-thread processes
+    side by side do more work than one process with many threads. Each case's result is the
+    same as in process up to the rounding of a different summation order (inside the
+    margin); the record says how many workers ran.
     """
     from .names import safe_text
     from .report import case_to_dict, write_json
 
     from . import params
 
-    tol_inputs = tol_inputs or ToleranceInputs()
+    o = options if options is not None else CertifyOptions()
+    if not isinstance(o, CertifyOptions):
+        raise params.ParameterError(f"options must be a CertifyOptions, got {type(o).__name__}")
+    tol_inputs = o.tolerance
     tol = linear_tolerance(tol_inputs)
     names = list(captures.condition_names) if conditions is None else list(conditions)
     if not names:
@@ -311,20 +313,19 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
     if include_clear and conditions is None:
         names = ["clear"] + names
     wanted = [n for n in names if n != "clear"]
-    stride = params.whole("stride", stride, 1)
-    gap = params.positive("gap", gap, "tol")
-    workers = params.whole("workers", workers, 1)
+    stride, gap, workers, method, solver, check = o.stride, o.gap, o.workers, o.method, o.solver, o.check_solvers
     caps = captures.select(stride=stride, conditions=wanted or None)
-    pieces = params.pieces(pieces, caps.P)
-    dev = torch.device(params.device(device))
+    pieces = params.pieces(o.pieces, caps.P)
+    dev = torch.device(params.device(o.device))
     net = network.to(device=dev)
     prep = PreparedNetwork.of(net)
-    batch = params.batch(batch, max(b.size for b in prep.compiled.blocks))
-    classes = parse_profiles(profiles) if isinstance(profiles, str) or profiles is None else list(profiles)
-    W, window_note = _window(window, caps, tol_inputs)
-    if log and W is None and window not in (None, "off", "none", 0):
+    batch = params.batch(o.batch, max(b.size for b in prep.compiled.blocks))
+    classes = parse_profiles(",".join(o.profiles))
+    W, window_note = _window(o.window, caps, tol_inputs)
+    if log and W is None and o.window != "off":
         log(f"windowed criterion {window_note}")
-    budget = Budget(gap=gap * tol, max_pieces=max_pieces, time_limit=time_limit, refine=refine)
+    budget = o.budget(tol)
+    exact = o.exact
     parameters = {
         "pieces": int(pieces), "stride": int(stride), "method": method, "dtype": "float64",
         "tolerance_inputs": tol_inputs.as_dict(), "tol": tol, "tolerance_model": "linear kinematic bicycle",
@@ -335,6 +336,7 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
         "profiles": [c.name for c in classes], "gap_rel": gap, "budget": budget.as_dict(),
         "criterion_solver": solver, "cross_check": list(check), "window_poses": W,
         "window_rule": window_note, "exact_restriction": bool(exact), "workers": int(workers),
+        "options": o.as_dict(),
     }
     inputs = dict(inputs or {})
     inputs.setdefault("network", {"fingerprint": network.fingerprint(), "name": network.name})
@@ -352,7 +354,7 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
                 cases[name] = d
                 continue
         pending.append((name, part))
-    options = dict(pieces=pieces, method=method, progress=progress, batch=batch, profiles=classes,
+    case_kw = dict(pieces=pieces, method=method, progress=progress, batch=batch, profiles=classes,
                    budget=budget, solver=solver, check=check, window=W, exact=exact)
 
     def finished(name, part, d):
@@ -366,13 +368,13 @@ def certify_study(network: Network, captures, tol_inputs: ToleranceInputs | None
         return (caps.clear, caps.clear) if name == "clear" else caps.segment(name)
 
     if workers > 1 and len(pending) > 1 and dev.type == "cpu":
-        for (name, part), d in _in_workers(net, pending, segment, tol, options, workers):
+        for (name, part), d in _in_workers(net, pending, segment, tol, case_kw, workers):
             finished(name, part, d)
     else:
         for name, part in pending:
             clear, cond = segment(name)
             family = make_family(clear, cond, name, device=dev)
-            case = certify_case(net, family, tol, prepared=prep, **options)
+            case = certify_case(net, family, tol, prepared=prep, **case_kw)
             finished(name, part, case_to_dict(case))
     cases = [cases[name] for name in names]
     return {

@@ -14,69 +14,98 @@ from . import __version__
 
 
 def _tolerance_args(p: argparse.ArgumentParser) -> None:
+    from . import defaults as d
+
     g = p.add_argument_group("tolerance inputs (defaults: the seed paper's Tesla Model 3 at 20 mph)")
-    g.add_argument("--wheelbase", type=float, default=3.005, help="m (default 3.005)")
-    g.add_argument("--vehicle-width", type=float, default=2.164, help="m, mirrors included (default 2.164)")
-    g.add_argument("--lane-width", type=float, default=3.5, help="m (default 3.5)")
-    g.add_argument("--speed", type=float, default=8.9408, help="m/s (default 8.9408 = 20 mph)")
-    g.add_argument("--t-cl", type=float, default=1.85, help="closed-loop reaction horizon, s (default 1.85)")
-    g.add_argument("--delta-max-deg", type=float, default=70.0, help="steering limit, deg (default 70)")
+    g.add_argument("--wheelbase", type=float, help=f"m (default {d.WHEELBASE_M})")
+    g.add_argument("--vehicle-width", type=float, help=f"m, mirrors included (default {d.VEHICLE_WIDTH_M})")
+    g.add_argument("--lane-width", type=float, help=f"m (default {d.LANE_WIDTH_M})")
+    g.add_argument("--speed", type=float, help=f"m/s (default {d.SPEED_MS} = 20 mph)")
+    g.add_argument("--t-cl", type=float, help=f"closed-loop reaction horizon, s (default {d.T_CL_S})")
+    g.add_argument("--delta-max-deg", type=float, help=f"steering limit, deg (default {d.DELTA_MAX_DEG:g})")
+
+
+def _defaults():
+    from .options import DEFAULTS
+
+    return DEFAULTS
 
 
 def _bound_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--pieces", type=int, default=16, help="equal pieces of s in [0,1] per pose (default 16)")
-    p.add_argument("--method", choices=["crown", "forward", "alpha", "fast"], default="crown",
+    D = _defaults()
+    p.add_argument("--pieces", type=int, help=f"equal pieces of s in [0,1] per pose (default {D.pieces})")
+    p.add_argument("--method", choices=["crown", "forward", "alpha", "fast"],
                    help="crown: backward bounds (tight); forward: cheaper forward-only bounds; "
                         "fast: forward's hidden-layer bounds with crown's output pass (for wide "
                         "networks; never looser than forward); "
-                        "alpha: crown with the output's lower ReLU slopes optimised (never looser)")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
-    p.add_argument("--batch", type=int, default=None,
+                        f"alpha: crown with the output's lower ReLU slopes optimised (never looser) "
+                        f"(default {D.method})")
+    p.add_argument("--device", help=f"cpu, cuda, cuda:N or auto (default {D.device})")
+    p.add_argument("--batch", type=int,
                    help="(pose, piece) pairs bounded together (default: sized to the network)")
     p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
 
 
 def _criterion_args(p: argparse.ArgumentParser) -> None:
-    from .criterion.profile import DEFAULT_PROFILES, SOLVERS
+    from .criterion.profile import SOLVERS
 
+    D = _defaults()
     g = p.add_argument_group("criterion: profile classes and branch and bound")
-    g.add_argument("--profiles", default=DEFAULT_PROFILES,
+    g.add_argument("--profiles",
                    help="comma-separated profile classes: circle, square, triangle, rate:R, "
-                        f"segments:K, monotone, onset, clearing, CLASS@windowW (default {DEFAULT_PROFILES})")
-    g.add_argument("--gap", type=float, default=1e-3,
+                        f"segments:K, monotone, onset, clearing, CLASS@windowW (default {','.join(D.profiles)})")
+    g.add_argument("--gap", type=float,
                    help="stop refining a class when certified minus exhibited is below this "
-                        "fraction of tol (default 0.001)")
-    g.add_argument("--window", default="auto",
+                        f"fraction of tol (default {D.gap:g})")
+    g.add_argument("--window",
                    help="localised criterion: worst mean over W consecutive poses; 'auto' (poses "
-                        "covering speed x T_cl, from the captures' stations), a number, or 'off'")
+                        "covering speed x T_cl, from the captures' stations), a number, or 'off' "
+                        f"(default {D.window})")
     g.add_argument("--max-pieces", type=int, help="pieces per case, all poses (default 64 per pose)")
-    g.add_argument("--time-limit", type=float, default=600.0,
-                   help="seconds of branch and bound per case (default 600)")
-    g.add_argument("--solver", choices=SOLVERS, default="dp",
+    g.add_argument("--time-limit", type=float,
+                   help=f"seconds of branch and bound per case (default {D.time_limit:g})")
+    g.add_argument("--solver", choices=SOLVERS,
                    help="criterion back end: dp (exact programme), highs (MILP, dual bound), "
-                        "clarabel (LP relaxation via cvxpy)")
-    g.add_argument("--check-solvers", default="",
+                        f"clarabel (LP relaxation via cvxpy) (default {D.solver})")
+    g.add_argument("--check-solvers",
                    help="comma-separated back ends also run on the final pieces as a cross-check")
-    g.add_argument("--exact", action="store_true",
+    g.add_argument("--exact", action="store_true", default=None,
                    help="also compute the exact line restriction (every linear region of D_p) and "
                         "replay each class's exact optimum as a witness; slow on real networks")
-    g.add_argument("--no-refine", action="store_true",
+    g.add_argument("--no-refine", action="store_true", default=None,
                    help="no branch and bound: certify on the uniform pieces only (the seed paper's method)")
 
 
-def _criterion_options(args) -> dict:
-    window = args.window
-    if isinstance(window, str) and window not in ("auto", "off", "none"):
+#: command-line flag (argparse dest) -> CertifyOptions field
+_OPTION_FLAGS = ("pieces", "stride", "method", "device", "batch", "workers", "profiles", "gap",
+                 "window", "max_pieces", "time_limit", "solver", "check_solvers", "exact")
+_TOLERANCE_FLAGS = ("wheelbase", "vehicle_width", "lane_width", "speed", "t_cl", "delta_max_deg")
+
+
+def _options(args, base=None):
+    """The run's CertifyOptions: ``base`` (the defaults, or a study's [certify] table), then
+    ``--config``, then every flag given on the command line; a bad value names its flag."""
+    from .options import CertifyOptions
+    from .params import ParameterError
+
+    o = base if base is not None else CertifyOptions()
+    if getattr(args, "config", None):
+        o = CertifyOptions.from_toml(args.config, o)
+    changes = {name: getattr(args, name) for name in _OPTION_FLAGS if getattr(args, name, None) is not None}
+    if getattr(args, "no_refine", None):
+        changes["refine"] = False
+    for name, v in changes.items():
         try:
-            window = int(window)
-        except ValueError:
-            raise ValueError(f"--window {args.window!r}: use auto, off or a number of poses") from None
-    if not args.gap > 0:
-        raise ValueError(f"--gap must be a positive fraction of tol, got {args.gap}")
-    check = tuple(s.strip() for s in args.check_solvers.split(",") if s.strip())
-    return {"profiles": args.profiles, "gap": args.gap, "window": window,
-            "max_pieces": args.max_pieces, "time_limit": args.time_limit, "solver": args.solver,
-            "check": check, "refine": not args.no_refine, "exact": args.exact}
+            o = o.replace(**{name: v})
+        except ParameterError as exc:
+            raise ParameterError(f"--{name.replace('_', '-')}: {exc}") from None
+    tol = {k: getattr(args, k) for k in _TOLERANCE_FLAGS if getattr(args, k, None) is not None}
+    if tol:
+        try:
+            o = o.replace(tolerance=tol)
+        except ParameterError as exc:
+            raise ParameterError(f"tolerance flags: {exc}") from None
+    return o
 
 
 def _input_args(p: argparse.ArgumentParser) -> None:
@@ -87,7 +116,7 @@ def _input_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--captures", required=True, help="an .npz or a folder of PNGs (see README)")
     p.add_argument("--preprocess", help="a preprocess .toml for PNG folders (crop_rows, crop_cols, size)")
     p.add_argument("--conditions", help="comma-separated condition names (default: all, plus the vacuous clear row)")
-    p.add_argument("--stride", type=int, default=1, help="use every stride-th pose (default 1)")
+    p.add_argument("--stride", type=int, help="use every stride-th pose (default 1)")
 
 
 def _source_args(p: argparse.ArgumentParser) -> None:
@@ -152,6 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="processes certifying conditions side by side, one thread each (default 1)")
     _criterion_args(c)
     _tolerance_args(c)
+    c.add_argument("--config", metavar="RUN.toml",
+                   help="a run file with a [certify] table (any option; [certify.tolerance] for the "
+                        "tolerance inputs); flags given on the command line override it")
     c.add_argument("--out", help="write the result JSON here (finished cases are kept in OUT.parts/ "
                                  "so an interrupted run resumes)")
     c.add_argument("--closed-loop", help="a world study's closedloop.json: joined to the table by "
@@ -227,8 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
     ws.add_argument("--workers", type=int, default=1, help="processes, one thread each (default 1)")
     ws.add_argument("--out", help="write the JSON record (with provenance) here")
     ws.add_argument("--quiet", action="store_true")
-    d.add_argument("--out", default="results/demo.json", help="result JSON (default results/demo.json)")
-    d.add_argument("--device", default="cpu")
+    d.add_argument("--out", help="result JSON (default: demo-STUDY.json in the results folder, "
+                                 "$SENSOPT_RESULTS or ~/.local/share/sensopt/results)")
+    d.add_argument("--device", help="cpu, cuda, cuda:N or auto (default: the study's, else cpu)")
     d.add_argument("--workers", type=int, default=None,
                    help="processes certifying conditions side by side, one thread each "
                         "(default: the CPU cores, at most one per condition)")
@@ -240,13 +273,6 @@ def _device(name: str) -> str:
     from .params import device
 
     return device(name)
-
-
-def _tolerance(args):
-    from .tolerance import ToleranceInputs
-
-    return ToleranceInputs(args.wheelbase, args.vehicle_width, args.lane_width, args.speed,
-                           args.t_cl, args.delta_max_deg)
 
 
 def _load_inputs(args):
@@ -275,8 +301,6 @@ def _load_inputs(args):
         if not conditions:
             raise ValueError(f"--conditions {args.conditions!r} names no condition "
                              f"(leave it out for all of them)")
-    if args.stride < 1:
-        raise ValueError(f"--stride must be at least 1, got {args.stride}")
     return network, captures, inputs, conditions
 
 
@@ -286,18 +310,12 @@ def _log(args):
     return lambda msg: print(msg, file=sys.stderr)
 
 
-def _certify(network, captures, inputs, conditions, tol_inputs, args, pieces, stride, method,
-             parts: Path | None, criterion: dict | None = None):
+def _certify(network, captures, inputs, conditions, options, args, parts: Path | None):
     from .certify import certify_study
 
-    criterion = criterion if criterion is not None else _criterion_options(args)
-    return certify_study(
-        network, captures, tol_inputs, conditions=conditions, pieces=pieces, stride=stride,
-        method=method, device=_device(args.device), batch=getattr(args, "batch", None),
-        progress=not args.quiet and sys.stderr.isatty(), inputs=inputs, checkpoint=parts,
-        log=_log(args), workers=1 if getattr(args, "workers", None) is None else args.workers,
-        **criterion,
-    )
+    return certify_study(network, captures, options, conditions=conditions, inputs=inputs,
+                         checkpoint=parts, log=_log(args),
+                         progress=not args.quiet and sys.stderr.isatty())
 
 
 def _finish(out: Path | None, payload: dict, parts: list) -> None:
@@ -399,6 +417,7 @@ def cmd_certify(args) -> int:
 
     from .report import format_classes, format_table
 
+    options = _options(args)
     network, captures, inputs, conditions = _load_inputs(args)
     out = Path(args.out) if args.out else None
     loop = None
@@ -409,15 +428,14 @@ def cmd_certify(args) -> int:
         except (OSError, ValueError, KeyError, TypeError):
             raise ValueError(f"--closed-loop {args.closed_loop}: not a closed-loop record "
                              f"(closedloop.json of a world study)") from None
-    built, student = _drive_study(args.drive, network, captures, args.stride) if args.drive else (None, None)
-    cte_built, cte_student = (_drive_study(args.cte, network, captures, args.stride, "--cte") if args.cte
+    built, student = _drive_study(args.drive, network, captures, options.stride) if args.drive else (None, None)
+    cte_built, cte_student = (_drive_study(args.cte, network, captures, options.stride, "--cte") if args.cte
                               else (None, None))
     if built is not None and loop is None:
         loop = built.closed_loop
     if cte_built is not None and loop is None:
         loop = cte_built.closed_loop
-    payload = _certify(network, captures, inputs, conditions, _tolerance(args), args, args.pieces,
-                       args.stride, args.method, _parts(out))
+    payload = _certify(network, captures, inputs, conditions, options, args, _parts(out))
     extra = _join_closed_loop(loop, payload["cases"])
     if built is not None:
         extra.update(_confirm(built, payload["cases"], out, args, student))
@@ -451,25 +469,26 @@ def cmd_bounds(args) -> int:
     from .storage import OutputError, write_npz
 
     out = Path(args.out)
+    o = _options(args)
     network, captures, inputs, conditions = _load_inputs(args)
-    caps = captures.select(stride=args.stride, conditions=conditions)
-    dev = _device(args.device)
+    caps = captures.select(stride=o.stride, conditions=conditions)
+    dev = _device(o.device)
     net = network.to(device=dev)
     prep = PreparedNetwork.of(net)
-    params.pieces(args.pieces, caps.P)
-    params.batch(args.batch, max(b.size for b in prep.compiled.blocks))
+    params.pieces(o.pieces, caps.P)
+    params.batch(o.batch, max(b.size for b in prep.compiled.blocks))
     arrays = {}
     for name in caps.condition_names:
         family = make_family(*caps.segment(name), name, device=dev)
         t0 = time.perf_counter()
-        pb = bound_family(net, family, args.pieces, args.method, batch=args.batch,
+        pb = bound_family(net, family, o.pieces, o.method, batch=o.batch,
                           progress=not args.quiet and sys.stderr.isatty(), prepared=prep)
         for k, v in pb.to_arrays().items():
             arrays[f"{name}/{k}"] = v
         if not args.quiet:
-            print(f"{safe_text(name)}: {caps.P} poses x {args.pieces} pieces in "
+            print(f"{safe_text(name)}: {caps.P} poses x {o.pieces} pieces in "
                   f"{time.perf_counter() - t0:.2f} s", file=sys.stderr)
-    parameters = {"pieces": args.pieces, "stride": args.stride, "method": args.method,
+    parameters = {"pieces": o.pieces, "stride": o.stride, "method": o.method,
                   "margin": MARGIN_RULE, "margin_a_priori": prep.margin, "dtype": "float64", "conditions": list(caps.condition_names),
                   "layout": "per condition: a, b (piece ends), lo, hi (bounds on f), lin_lo, lin_hi "
                             "(slope, intercept in s), f0, f1, dev_lo, dev_hi (bounds on D = f - f0)"}
@@ -497,23 +516,16 @@ def cmd_demo(args) -> int:
     from .provenance import file_sha256
     from .report import format_classes, format_table
     from .study import build_study, load_study
-    from .tolerance import ToleranceInputs
+
+    from .study import results_root
 
     config = load_study(args.study)
+    options = _options(args, config.certify)  # the study's [certify] table, then the flags
     built = build_study(config, log=_log(args) or (lambda m: None))
     captures = built.captures()
-    out = Path(args.out) if args.out else None
-    cert = config.certify
-    args.batch = None
-    if getattr(args, "workers", None) is None:
-        args.workers = max(1, min(os.cpu_count() or 1, len(captures.condition_names) + 1))
-    from .criterion.profile import DEFAULT_PROFILES
-
-    criterion = {"profiles": cert.get("profiles", DEFAULT_PROFILES),
-                 "gap": float(cert.get("gap", 1e-3)), "window": cert.get("window", "auto"),
-                 "max_pieces": cert.get("max_pieces"), "time_limit": float(cert.get("time_limit", 600)),
-                 "solver": cert.get("solver", "dp"), "check": tuple(cert.get("check_solvers", ())),
-                 "refine": bool(cert.get("refine", True)), "exact": bool(cert.get("exact", False))}
+    out = Path(args.out) if args.out else results_root() / f"demo-{config.name}.json"
+    if args.workers is None and options.workers == _defaults().workers:  # the cores, one a condition
+        options = options.replace(workers=max(1, min(os.cpu_count() or 1, len(captures.condition_names) + 1)))
     kind = ("synthetic stand-in for the built-in world; see README" if config.kind == "synthetic"
             else f"built-in world, route {config.spec.route}")
     print(f"study {config.name}: {captures.P} poses ({kind})")
@@ -528,9 +540,7 @@ def cmd_demo(args) -> int:
             "captures": {"path": str(built.captures_path), "sha256": captures.sha256},
         }
         part = _parts(out, f".{name}" if name else "")
-        payload = _certify(network, captures, inputs, None, ToleranceInputs(), args,
-                           int(cert.get("pieces", 16)), int(cert.get("stride", 1)),
-                           cert.get("method", "crown"), part, criterion)
+        payload = _certify(network, captures, inputs, None, options, args, part)
         cases += payload["cases"]
         runs.append(payload)
         parts.append(part)
@@ -577,7 +587,9 @@ def _sensitivity_inputs(args):
         if args.source not in available_studies() and not args.source.endswith(".toml"):
             raise ValueError(f"{args.source}: neither a file nor a study name "
                              f"(studies: {', '.join(available_studies())})")
-        src = Path("results") / f"{Path(args.source).stem}-certificate.json"
+        from .study import results_root
+
+        src = results_root() / f"{Path(args.source).stem}-certificate.json"
         if _certificate_current(src, args.source):
             if not args.quiet:
                 print(f"using {src}: its inputs' hashes match the study (delete it to certify again)",
@@ -927,7 +939,7 @@ def main(argv=None) -> int:
     from .names import safe_text
     from .storage import OutputError, check_target
     from .world.calibrate import CalibrationError
-    from solvers import SolverError
+    from .solvers import SolverError
 
     args = build_parser().parse_args(argv)
     handlers = {"certify": cmd_certify, "bounds": cmd_bounds, "demo": cmd_demo, "world": cmd_world,

@@ -17,9 +17,10 @@ from pathlib import Path
 
 import torch
 
-import studies
+from . import studies
 
-from .bounds import METHODS
+from .options import CertifyOptions
+from .params import ParameterError
 from .captures import read_captures, write_captures
 from .names import check_name
 from .network import load_network
@@ -38,7 +39,7 @@ class StudyError(ValueError):
 class StudyConfig:
     name: str
     spec: object  # SyntheticSpec or sensopt.world.build.WorldSpec
-    certify: dict
+    certify: CertifyOptions  # the study's [certify] table over the defaults
     path: Path
 
     @property
@@ -72,7 +73,7 @@ def available_studies() -> list[str]:
 
 
 def load_study(name_or_path) -> StudyConfig:
-    import tomllib
+    from ._compat import tomllib
 
     path = Path(name_or_path)
     if not path.suffix:
@@ -84,8 +85,7 @@ def load_study(name_or_path) -> StudyConfig:
     except tomllib.TOMLDecodeError as exc:
         raise StudyError(f"{path}: not valid TOML ({exc})") from None
     for table, allowed in (("", {"study", "synthetic", "world", "students", "certify"}),
-                           ("study", {"name", "kind"}),
-                           ("certify", {"pieces", "stride", "method", "gap"})):
+                           ("study", {"name", "kind"})):
         keys = doc if not table else doc.get(table, {})
         if not isinstance(keys, dict):
             raise StudyError(f"{path}: [{table}] must be a table")
@@ -119,18 +119,12 @@ def load_study(name_or_path) -> StudyConfig:
                        _certify_table(path, doc), path)
 
 
-def _certify_table(path, doc) -> dict:
-    certify = dict(doc.get("certify", {}))
-    for key in ("pieces", "stride"):
-        v = certify.get(key, 1)
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise StudyError(f"{path}: [certify] {key} must be a positive integer, got {v!r}")
-    if certify.get("method", "crown") not in METHODS:
-        raise StudyError(f"{path}: [certify] method must be one of {', '.join(METHODS)}")
-    gap = certify.get("gap", 1e-3)
-    if isinstance(gap, bool) or not isinstance(gap, (int, float)) or not 0 < gap < 1:
-        raise StudyError(f"{path}: [certify] gap must be a fraction of tol in (0, 1), got {gap!r}")
-    return certify
+def _certify_table(path, doc) -> CertifyOptions:
+    """The study's ``[certify]`` table: any option of :class:`CertifyOptions`."""
+    try:
+        return CertifyOptions.from_mapping(doc.get("certify", {}), f"{path}: [certify]")
+    except ParameterError as exc:
+        raise StudyError(str(exc)) from None
 
 
 def _load_world(path: Path, doc: dict) -> StudyConfig:
@@ -179,7 +173,25 @@ def _load_world(path: Path, doc: dict) -> StudyConfig:
 
 
 def cache_root() -> Path:
-    return Path(os.environ.get("SENSOPT_CACHE", ".sensopt-cache"))
+    """Where built studies and identified models are kept: ``$SENSOPT_CACHE``, else the
+    user's cache folder (``~/.cache/sensopt`` on Linux)."""
+    env = os.environ.get("SENSOPT_CACHE")
+    if env:
+        return Path(env)
+    from platformdirs import user_cache_dir
+
+    return Path(user_cache_dir("sensopt", appauthor=False))
+
+
+def results_root() -> Path:
+    """Where commands write results nobody named: ``$SENSOPT_RESULTS``, else ``results``
+    under the user's data folder (``~/.local/share/sensopt/results`` on Linux)."""
+    env = os.environ.get("SENSOPT_RESULTS")
+    if env:
+        return Path(env)
+    from platformdirs import user_data_dir
+
+    return Path(user_data_dir("sensopt", appauthor=False)) / "results"
 
 
 def build_study(config: StudyConfig, cache: Path | None = None, log=None, into: Path | None = None) -> BuiltStudy:

@@ -12,6 +12,8 @@ import math
 import numbers
 from dataclasses import asdict, dataclass
 
+from . import defaults as _d
+
 
 class ToleranceError(ValueError):
     """Parameters that do not describe a vehicle in a lane (one-line message)."""
@@ -21,12 +23,12 @@ class ToleranceError(ValueError):
 class ToleranceInputs:
     """Every number the tolerance depends on; defaults are the seed paper's Tesla Model 3."""
 
-    wheelbase: float = 3.005  # m
-    vehicle_width: float = 2.164  # m, mirrors included
-    lane_width: float = 3.5  # m
-    speed: float = 8.9408  # m/s (20 mph)
-    t_cl: float = 1.85  # s, closed-loop reaction horizon
-    delta_max_deg: float = 70.0  # steering limit, degrees
+    wheelbase: float = _d.WHEELBASE_M  # m
+    vehicle_width: float = _d.VEHICLE_WIDTH_M  # m, mirrors included
+    lane_width: float = _d.LANE_WIDTH_M  # m
+    speed: float = _d.SPEED_MS  # m/s
+    t_cl: float = _d.T_CL_S  # s, closed-loop reaction horizon
+    delta_max_deg: float = _d.DELTA_MAX_DEG  # steering limit, degrees
 
     def __post_init__(self):
         for name in ("wheelbase", "vehicle_width", "lane_width", "speed", "t_cl", "delta_max_deg"):

@@ -43,3 +43,11 @@ def pytest_configure(config):
     # a profile named on the command line is Hypothesis's own to load; otherwise ours
     if not config.getoption("hypothesis_profile", default=None):
         settings.load_profile(_profile())
+
+
+def pytest_sessionstart(session):
+    # results a test writes without naming a file go to a session folder, never the user's
+    if "SENSOPT_RESULTS" not in os.environ:
+        import tempfile
+
+        os.environ["SENSOPT_RESULTS"] = tempfile.mkdtemp(prefix="sensopt-test-results-")

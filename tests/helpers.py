@@ -4,6 +4,35 @@ from __future__ import annotations
 import pytest
 
 
+#: the tiny student and capture set the command-line tests certify (3 poses, 2 conditions)
+CLI_ARCH = "student:c=2,2;k=3,3;s=2,2;fc=4;in=3x9x11"
+
+
+def cli_inputs(folder) -> dict:
+    """A random tiny student (``CLI_ARCH``) and 3 poses of fog and night captures in
+    ``folder``: ``{"model", "captures", "dir", "arch"}``."""
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    from sensopt.architecture import parse_arch
+    from sensopt.captures import captures_from_arrays, write_captures
+
+    folder = Path(folder)
+    rng = np.random.default_rng(3)
+    clear = rng.uniform(size=(3, 3, 9, 11))
+    conds = {"fog": np.clip(0.6 * clear + 0.4 * 0.8, 0, 1),
+             "night": np.clip(0.2 * clear + rng.normal(0, 0.02, clear.shape), 0, 1)}
+    caps = folder / "caps.npz"
+    write_captures(caps, captures_from_arrays(clear, conds, station=np.arange(3) * 5.0))
+    model = folder / "student.pt"
+    gen = torch.Generator().manual_seed(0)
+    torch.save({k: torch.randn(shape, generator=gen) * 0.6
+                for k, shape in parse_arch(CLI_ARCH).state_dict_layout().items()}, model)
+    return {"model": model, "captures": caps, "dir": folder, "arch": CLI_ARCH}
+
+
 def one_line_error(match: str, fn, *args, exc=ValueError, **kwargs) -> str:
     """``fn(*args, **kwargs)`` raises ``exc`` with a one-line message containing ``match``."""
     with pytest.raises(exc) as info:

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 import sensopt.certify
 from sensopt import cli
@@ -16,8 +15,9 @@ from sensopt.architecture import parse_arch
 from sensopt.captures import captures_from_arrays, read_captures, write_captures
 from sensopt.certify import certify_study
 from sensopt.tolerance import ToleranceInputs, linear_tolerance
+from helpers import CLI_ARCH, cli_inputs
 
-ARCH = "student:c=2,2;k=3,3;s=2,2;fc=4;in=3x9x11"
+ARCH = CLI_ARCH
 CONDITIONS = ("fog", "night")
 P = 3
 
@@ -26,23 +26,9 @@ def sha256(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def state_dict(arch: str, seed: int = 0) -> dict:
-    gen = torch.Generator().manual_seed(seed)
-    return {k: torch.randn(shape, generator=gen) * 0.6
-            for k, shape in parse_arch(arch).state_dict_layout().items()}
-
-
 @pytest.fixture
 def files(tmp_path):
-    rng = np.random.default_rng(3)
-    clear = rng.uniform(size=(P, 3, 9, 11))
-    conds = {"fog": np.clip(0.6 * clear + 0.4 * 0.8, 0, 1),
-             "night": np.clip(0.2 * clear + rng.normal(0, 0.02, clear.shape), 0, 1)}
-    caps = tmp_path / "caps.npz"
-    write_captures(caps, captures_from_arrays(clear, conds, station=np.arange(P) * 5.0))
-    model = tmp_path / "student.pt"
-    torch.save(state_dict(ARCH), model)
-    return {"model": model, "captures": caps, "dir": tmp_path}
+    return cli_inputs(tmp_path)
 
 
 def base(files, command="certify", *extra):
@@ -257,9 +243,8 @@ def _study_from_cli_args(argv, checkpoint):
     """What an interrupted `certify --out` leaves behind: finished cases in OUT.parts/."""
     args = cli.build_parser().parse_args(argv)
     network, captures, inputs, conditions = cli._load_inputs(args)
-    return certify_study(network, captures, cli._tolerance(args), conditions=conditions,
-                         pieces=args.pieces, stride=args.stride, inputs=inputs,
-                         checkpoint=checkpoint)
+    return certify_study(network, captures, cli._options(args), conditions=conditions,
+                         inputs=inputs, checkpoint=checkpoint)
 
 
 def test_resume_takes_finished_cases_from_the_parts_folder(files, capsys, monkeypatch):
@@ -406,10 +391,10 @@ def test_workers_certify_the_conditions_in_processes(files, capsys):
     argv = base(files)
     args = cli.build_parser().parse_args(argv)
     network, captures, inputs, conditions = cli._load_inputs(args)
-    one = certify_study(network, captures, cli._tolerance(args), pieces=3, inputs=inputs)
+    opts = cli._options(args).replace(pieces=3)
+    one = certify_study(network, captures, opts, inputs=inputs)
     parts = files["dir"] / "w.parts"
-    two = certify_study(network, captures, cli._tolerance(args), pieces=3, inputs=inputs,
-                        checkpoint=parts, workers=2)
+    two = certify_study(network, captures, opts.replace(workers=2), inputs=inputs, checkpoint=parts)
     assert two["provenance"]["parameters"]["workers"] == 2
     assert [c["condition"] for c in two["cases"]] == [c["condition"] for c in one["cases"]]
     gap = one["provenance"]["parameters"]["budget"]["gap"]
@@ -420,8 +405,8 @@ def test_workers_certify_the_conditions_in_processes(files, capsys):
             assert np.allclose(cls["certified"], other["certified"], atol=2 * gap)
             assert np.allclose(cls["exhibited"], other["exhibited"], atol=2 * gap)
     assert len(list(parts.glob("*.json"))) == len(one["cases"])
-    again = certify_study(network, captures, cli._tolerance(args), pieces=3, inputs=inputs,
-                          checkpoint=parts, workers=1)  # workers is how, not what: resumed
+    again = certify_study(network, captures, opts, inputs=inputs,
+                          checkpoint=parts)  # workers is how, not what: resumed
     assert [c["classes"] for c in again["cases"]] == [c["classes"] for c in two["cases"]]
 
 

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import solvers
+import sensopt.solvers as solvers
 from sensopt.criterion.profile import ProfileClass, maximise, parse_profile, parse_profiles
-from solvers import dp
-from solvers.dp import PiecewiseUpper
+from sensopt.solvers import dp
+from sensopt.solvers.dp import PiecewiseUpper
 
 GRID = 8  # breakpoints, kinks and rate limits on multiples of 1/8: brute force is exact
 CLASSES = ["square", "triangle", "rate:0.125", "rate:0.25", "rate:0.5", "segments:2",

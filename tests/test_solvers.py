@@ -15,8 +15,8 @@ from typing import Optional
 import numpy as np
 import pytest
 
-import solvers
-from solvers import Problem, SolverError, coo, solve
+import sensopt.solvers as solvers
+from sensopt.solvers import Problem, SolverError, coo, solve
 
 INF = math.inf
 
@@ -267,7 +267,7 @@ def test_missing_package_says_what_to_install(monkeypatch, solver, module, hint)
     with pytest.raises(SolverError, match=hint) as err:
         solve(Problem(**GOOD), solver)
     assert "\n" not in str(err.value)
-    backend = __import__(f"solvers.{solver}", fromlist=["solve"])
+    backend = __import__(f"sensopt.solvers.{solver}", fromlist=["solve"])
     with pytest.raises(SolverError, match=hint):   # the back end's own import check
         backend.solve(Problem(**GOOD).validate())
 

@@ -12,6 +12,7 @@ import sensopt.study
 from sensopt import cli
 from sensopt.captures import read_captures
 from sensopt.provenance import file_sha256
+from sensopt.options import CertifyOptions
 from sensopt.study import StudyError, available_studies, build_study, cache_root, load_study
 from sensopt.synthetic import CONDITIONS, SyntheticSpec, build_captures, render, route_scenes
 
@@ -80,7 +81,7 @@ def test_load_the_shipped_synthetic_study():
     assert spec.train_frames == 1536 and spec.train_epochs == 12
     assert spec.arch == "s_clear_84x28"
     assert spec.size == (84, 28)
-    assert config.certify == {"pieces": 16, "stride": 1, "method": "crown"}
+    assert config.certify == CertifyOptions(pieces=16, stride=1, method="crown")
     assert load_study(config.path).spec == spec  # by path as well as by name
 
 
@@ -90,7 +91,7 @@ def test_load_a_custom_study(tiny):
     assert (s.poses, s.seed, s.size, s.train_frames, s.train_epochs) == (4, 3, (11, 9), 64, 1)
     assert s.arch == TINY_ARCH
     assert s.conditions == CONDITIONS  # default
-    assert tiny.certify["pieces"] == 3
+    assert tiny.certify.pieces == 3
 
 
 def test_study_name_defaults_to_the_file_stem(tmp_path):

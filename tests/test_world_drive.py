@@ -23,6 +23,7 @@ import torch
 from helpers import build_tiny_study, one_line_error
 from sensopt.cli import main
 from sensopt.storage import read_json, write_json
+from sensopt.options import CertifyOptions
 from sensopt.study import load_study
 from sensopt.world import drive as wd
 from sensopt.world.closedloop import LAP_OFFSETS, drive, start_states, student_policy
@@ -229,9 +230,9 @@ def result_json(study):
     caps = built.captures()
     inputs = {"captures": {"path": str(built.captures_path), "sha256": caps.sha256},
               "model": {"sha256": file_sha256(built.model_path)}}
-    payload = certify_study(built.network(STUDENT), caps, ToleranceInputs(), conditions=["fog"],
-                            pieces=2, profiles="square,triangle", inputs=inputs, window=None,
-                            max_pieces=4 * caps.P, time_limit=20)
+    opts = CertifyOptions(pieces=2, profiles="square,triangle", window="off",
+                          max_pieces=4 * caps.P, time_limit=20)
+    payload = certify_study(built.network(STUDENT), caps, opts, conditions=["fog"], inputs=inputs)
     out = root / "result.json"
     write_json(out, payload)
     return out, payload
@@ -449,10 +450,10 @@ def tight_result(study):
 
     built, _ = study
     caps = built.captures()
-    return certify_study(built.network(STUDENT), caps, ToleranceInputs(t_cl=float(TIGHT_T_CL)),
-                         conditions=["fog"], pieces=2, profiles="square,triangle",
-                         inputs={"captures": {"sha256": caps.sha256}}, window=None,
-                         max_pieces=4 * caps.P, time_limit=20)
+    opts = CertifyOptions(pieces=2, profiles="square,triangle", window="off", max_pieces=4 * caps.P,
+                          time_limit=20, tolerance=ToleranceInputs(t_cl=float(TIGHT_T_CL)))
+    return certify_study(built.network(STUDENT), caps, opts, conditions=["fog"],
+                         inputs={"captures": {"sha256": caps.sha256}})
 
 
 def test_confirm_drives_every_witness_of_a_case_that_is_not_certified(study, tight_result, tmp_path, monkeypatch):

@@ -56,7 +56,7 @@ from .first_relu import FirstRelu, sparse_operator
 from .margin import rounding_model
 from .relu import ReluRelaxation, relax_step
 
-METHODS = ("crown", "forward", "alpha", "fast")
+from ..options import METHODS  # noqa: E402 (the vocabulary lives with the options)
 
 
 @dataclass

@@ -221,7 +221,7 @@ def line_restriction(network_or_compiled, family: Family, batch: int = 2048,
 def as_upper(lr: LineRestriction, sign: float = 1.0):
     """sign * D_p(s) as the criterion's piecewise-linear input (pieces between breakpoints,
     no cap), so every profile class can be maximised exactly on the true deviation."""
-    from solvers.dp import PiecewiseUpper
+    from ..solvers.dp import PiecewiseUpper
 
     pose, a, b, slope, icpt = [], [], [], [], []
     for p in range(lr.P):

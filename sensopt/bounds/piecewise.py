@@ -308,7 +308,7 @@ class PieceSet:
     def upper(self, sign: float):
         """sign * D_p(s) <= g_p(s), as :class:`solvers.dp.PiecewiseUpper` (the criterion's
         input): sign +1 bounds the deviation from above, -1 from below."""
-        from solvers.dp import PiecewiseUpper
+        from ..solvers.dp import PiecewiseUpper
 
         f0 = self.f0[self.pose]
         if sign > 0:

@@ -257,7 +257,7 @@ class CteProblem:
 
     def coupled(self, cls: ProfileClass) -> CteOutcome:
         """rate, segments, onset, clearing, monotone: a programme per tick (see the module)."""
-        from solvers import dp
+        from ..solvers import dp
 
         t0 = time.perf_counter()
         kinds = ("onset", "clearing") if cls.kind == "monotone" else (cls.kind,)

@@ -20,7 +20,7 @@ import numpy as np
 def class_problem(g, cls):
     """The MILP of maximising sum_p g_p(s_p) over ``cls`` (not windowed, not monotone:
     monotone is solved as onset and clearing)."""
-    from solvers import Problem
+    from ..solvers import Problem
 
     P, N = g.P, g.pose.size
     # variable layout: z (N), w (N), s (P), t (P), y (P - 1, segments only)

@@ -197,7 +197,7 @@ def _dp_kind(cls: ProfileClass):
 
 def _route_max(g, cls: ProfileClass, solver: str, options: dict) -> tuple:
     """(value of the sum, profile, status, info) over the whole chain of g."""
-    from solvers import dp
+    from ..solvers import dp
 
     if cls.kind == "monotone":
         a = _route_max(g, replace(cls, kind="onset"), solver, options)
@@ -218,7 +218,7 @@ def _route_max(g, cls: ProfileClass, solver: str, options: dict) -> tuple:
             return v, prof, status, {**info, **more}
     from .milp import class_problem, read_profile
 
-    import solvers as back
+    from .. import solvers as back
 
     prob = class_problem(g, cls)
     sol = back.solve(prob, solver, time_limit=options.get("time_limit"),

@@ -33,6 +33,7 @@ import math
 import numbers
 from dataclasses import asdict, dataclass
 
+from .. import defaults as _d
 from ..tolerance import ToleranceError, ToleranceInputs
 
 DYNAMIC_FIELDS = ("mass", "yaw_inertia", "cg_to_front", "cornering_front", "cornering_rear")
@@ -75,7 +76,8 @@ class Vehicle:
                                           - self.cg_to_front / self.cornering_rear)
         return math.degrees(k * 9.81)
 
-    def inputs(self, lane_width: float = 3.5, speed: float = 8.9408, t_cl: float = 1.85) -> ToleranceInputs:
+    def inputs(self, lane_width: float = _d.LANE_WIDTH_M, speed: float = _d.SPEED_MS,
+               t_cl: float = _d.T_CL_S) -> ToleranceInputs:
         """The tolerance inputs of this vehicle in a lane at a speed and horizon."""
         return ToleranceInputs(self.wheelbase, self.width, lane_width, speed, t_cl, self.delta_max_deg)
 
@@ -89,7 +91,7 @@ _ESTIMATE_C_CAR = ("estimate: 0.20/deg (front) and 0.25/deg (rear) of the static
 
 PRESETS: dict = {
     "tesla_model_3": Vehicle(
-        "tesla_model_3", wheelbase=3.005, width=2.164, delta_max_deg=70.0,
+        "tesla_model_3", wheelbase=_d.WHEELBASE_M, width=_d.VEHICLE_WIDTH_M, delta_max_deg=_d.DELTA_MAX_DEG,
         mass=1830.0, yaw_inertia=3920.0, cg_to_front=1.563, cornering_front=9.87e4,
         cornering_rear=1.337e5,
         source="wheelbase, width with mirrors, steering limit: the seed paper (CARLA's "

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-LANE_WIDTH = 3.5
+from ..defaults import LANE_WIDTH_M as LANE_WIDTH
 
 
 class RouteError(ValueError):

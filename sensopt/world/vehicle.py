@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import defaults as _d
 from .roads import LANE_WIDTH
 
 
@@ -31,11 +32,11 @@ class VehicleError(ValueError):
 
 @dataclass(frozen=True)
 class VehicleParams:
-    wheelbase: float = 3.005  # m
-    width: float = 2.164  # m, mirrors included
-    speed: float = 8.9408  # m/s (20 mph)
+    wheelbase: float = _d.WHEELBASE_M  # m
+    width: float = _d.VEHICLE_WIDTH_M  # m, mirrors included
+    speed: float = _d.SPEED_MS  # m/s
     dt: float = 0.2  # s, control period
-    delta_max_deg: float = 70.0  # steering limit, degrees
+    delta_max_deg: float = _d.DELTA_MAX_DEG  # steering limit, degrees
 
     def __post_init__(self):
         for name in ("wheelbase", "width", "speed", "dt", "delta_max_deg"):
