@@ -289,6 +289,7 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
                    if tri else "") + (f" ({refined['pieces']} pieces after {refined['rounds']} rounds)" if refined else ""))
     classes_out = {}
     worst_case = None
+    driven_cte = {}  # direction -> {class: the driven witness's CTE per tick}
     for c in classes:
         best = max(per_dir, key=lambda d: d["outcomes"][c.name].worst())
         o = best["outcomes"][c.name]
@@ -310,7 +311,7 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
         }
         if options.drive and c.name in DRIVEN_CLASSES:
             rec["driven"] = drive_witness(spec, net, best["lap"], condition, exs.witness)
-            rec["driven"].pop("cte_m")
+            driven_cte.setdefault(best["lap"].direction, {})[c.name] = rec["driven"].pop("cte_m")
         classes_out[c.name] = rec
         if worst_case is None or o.worst() > worst_case[1].worst():
             worst_case = (best, o, c.name)
@@ -328,6 +329,25 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
     cert_worst = max(r["certified_worst_cte_m"] for r in classes_out.values())
     leaves = [r for r in driven if not r["passed"]]
     verdict = "certified" if cert_worst <= budget else ("violated" if leaves else "inconclusive")
+
+    def r4(a):
+        return np.round(np.asarray(a, dtype=np.float64), 4).tolist()
+
+    traces = []  # per direction, per tick k = 0 .. K (the figures' CTE traces)
+    for d in per_dir:
+        p = d["problem"]  # its pieces are the refined ones the triangle was solved on
+        tri = d["outcomes"].get("triangle") or max(d["outcomes"].values(), key=lambda o: o.worst("exhibited"))
+        ex_side = tri.worse_side("exhibited")
+        traces.append({
+            "station_m": r4(d["lap"].station), "clear_cte_m": r4(d["lap"].cte),
+            # the triangle's certified CTE per tick, the model-error allowance included (as
+            # the verdict reads it): a bound on every class at every tick
+            "certified_hi_m": r4(p.cte0 + p.free_bound(1.0) + p.env),
+            "certified_lo_m": r4(p.cte0 - p.free_bound(-1.0) - p.env),
+            "exhibited_m": r4(p.response(p.evaluate((tri.hi if ex_side == "hi" else tri.lo).witness))),
+            "exhibited_class": tri.profile_class, "exhibited_side": ex_side,
+            "driven_cte_m": driven_cte.get(d["lap"].direction, {}),  # per class, the driven lap's ticks
+        })
     return {
         "student": student, "condition": condition, "vacuous": False, "verdict": verdict,
         "budget_m": budget, "certified_worst_cte_m": cert_worst,
@@ -348,7 +368,7 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
                                         "residual": np.round(d["fb"].residual, 7).tolist(),
                                         "station_m": np.round(d["lap"].station[: d["lap"].K], 3).tolist()},
                   "model": {k: v for k, v in d["model"].info.items() if k != "feedback"},
-                  "validation": d["val"]} for d in per_dir],
+                  "validation": d["val"], "trace": tr} for d, tr in zip(per_dir, traces)],
         "options": options.as_dict(), "loop": spec.loop.as_dict(), "tail_m": TAIL_M, "max_solves": MAX_SOLVES,
         "ticks_captured": "every command tick of the nominal lap",
         "sound": "deviation bounds only; the error model is fitted and validated (see laps.validation)",
@@ -410,29 +430,5 @@ def cte_cases(built, cases: list, options: CteOptions = CteOptions(), parts: Pat
                                      "verdict": _lap_mean_at(c, cal["b_crit"])})
 
 
-def cte_columns() -> dict:
-    """Table columns of cases after :func:`cte_cases`."""
-    def lm(c):
-        k = c.get("lap_mean_calibrated")
-        return "" if not k else f"{k['verdict']} ({k['t_cl_s']:.2f} s)"
-
-    def cert(c):
-        k = c.get("cte")
-        return "" if not k else f"{k['certified_worst_cte_m']:.3f} / {k['exhibited_worst_cte_m']:.3f}"
-
-    def verdict(c):
-        k = c.get("cte")
-        return "" if not k else k["verdict"]
-
-    def driven(c):
-        k = c.get("cte")
-        if not k or k.get("driven_worst_cte_m") is None:
-            return ""
-        return f"{'leaves' if k['driven_leaves_lane'] else 'keeps'} ({k['driven_worst_cte_m']:.3f})"
-
-    return {"lap mean @ T_cl*": lm, "CTE cert / exh (m)": cert, "CTE verdict": verdict,
-            "witness driven (m)": driven}
-
-
-__all__ = ["CTE_CLASSES", "CteOptions", "LapModel", "calibrated_t_cl", "certify_cte", "cte_cases", "cte_columns", "cte_problem", "validated_margin",
+__all__ = ["CTE_CLASSES", "CteOptions", "LapModel", "calibrated_t_cl", "certify_cte", "cte_cases", "cte_problem", "validated_margin",
            "drive_witness", "lap_models", "tick_family"]
