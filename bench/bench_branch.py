@@ -38,81 +38,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import sensopt.branch as _branch
-import sensopt.certify as _certify
 from sensopt.bounds import PieceSet, SegmentBounder, bound_family
 from sensopt.branch import Budget
-from sensopt.certify import certify_case
+from sensopt.certification import certify_case
 from sensopt.criterion.profile import maximise, parse_profile
 from sensopt.family import make_family
 from sensopt.network import load_network
 from sensopt.synthetic import SyntheticSpec, render, route_scenes
+from sensopt.timing import stage_times
 from sensopt.tolerance import linear_tolerance
 
 NETS = [("S_clear_84x28.pth", "s_clear_84x28"), ("S_mixed_84x28_w3.pth", "s_mixed_84x28")]
 CONDITIONS = ("fog", "night", "low_sun")
 MILP_CLASSES = ("rate:0.02", "rate:0.1", "rate:0.3", "segments:3", "monotone")
-
-
-class Meter:
-    """Wall time and calls of a library function, by wrapping the name a module looks up."""
-
-    def __init__(self):
-        self.seconds = 0.0
-        self.calls = 0
-
-    def wrap(self, fn):
-        def timed_fn(*args, **kw):
-            t0 = time.perf_counter()
-            try:
-                return fn(*args, **kw)
-            finally:
-                self.seconds += time.perf_counter() - t0
-                self.calls += 1
-        return timed_fn
-
-    def reset(self):
-        self.seconds, self.calls = 0.0, 0
-
-
-METERS = {"criterion": Meter(), "replay": Meter(), "replay_refine": Meter()}
-_SPLIT = {"seconds": 0.0, "calls": 0, "pieces": 0}
-
-
-def _instrument():
-    """Count the refinement's time without touching the library: the criterion's maximise
-    (as sensopt.branch and sensopt.certify look it up), the float64 replays, and the
-    bounder calls made by PieceSet.split."""
-    _branch.maximise = METERS["criterion"].wrap(_branch.maximise)
-    _certify.maximise = METERS["criterion"].wrap(_certify.maximise)
-    plain_replay = _branch.Refinement._replay
-    all_replays = METERS["replay"].wrap(plain_replay)
-    refine_replays = METERS["replay_refine"].wrap(all_replays)
-
-    def replay(*args, **kw):
-        # certify_case maximises nothing before its witness phase ends, so a replay after
-        # the first maximise belongs to the refinement (only poses not evaluated before run)
-        return (refine_replays if METERS["criterion"].calls else all_replays)(*args, **kw)
-
-    _branch.Refinement._replay = replay
-    original_split = PieceSet.split
-
-    def split(self, index, bounder, parts=2):
-        t0 = time.perf_counter()
-        try:
-            return original_split(self, index, bounder, parts)
-        finally:
-            _SPLIT["seconds"] += time.perf_counter() - t0
-            _SPLIT["calls"] += 1
-            _SPLIT["pieces"] += int(np.unique(np.asarray(index)).size) * parts
-
-    PieceSet.split = split
-
-
-def _reset_meters():
-    for m in METERS.values():
-        m.reset()
-    _SPLIT.update(seconds=0.0, calls=0, pieces=0)
 
 
 def worst(lo: float, hi: float) -> float:
@@ -188,7 +126,6 @@ def main():
     if bad:
         ap.error(f"unknown condition(s) {bad}; choose from {', '.join(CONDITIONS)}")
 
-    _instrument()
     tol = linear_tolerance()
     gap = 1e-3 * tol
     spec = SyntheticSpec(poses=args.poses)
@@ -215,19 +152,21 @@ def main():
             fam = make_family(clear, cond, cname)
             t16, t16_bounds, seed = seed_certificate(net, fam)
             log(f"[{arch} {cname}] t16 = {t16:.2f} s (bounds {t16_bounds:.2f} s)")
-            _reset_meters()
             t0 = time.perf_counter()
             try:
-                case = certify_case(net, fam, tol, pieces=16, profiles=profiles,
-                                    budget=Budget(gap=gap, time_limit=600))
+                with stage_times() as st:
+                    case = certify_case(net, fam, tol, pieces=16, profiles=profiles,
+                                        budget=Budget(gap=gap, time_limit=600))
                 err = None
             except Exception:
                 import traceback
 
                 case, err = None, traceback.format_exc()
             tbb = time.perf_counter() - t0
-            meters = {k: (m.seconds, m.calls) for k, m in METERS.items()}
-            split = dict(_SPLIT)
+            meters = {"criterion": (st.seconds["criterion"], st.calls["criterion"]),
+                      "replay_refine": st.since("refine", "replay")}
+            split = {"seconds": st.seconds["split"], "calls": st.calls["split"],
+                     "pieces": st.counts["split_pieces"]}
             r = {"arch": arch, "cond": cname, "t16": t16, "t16_bounds": t16_bounds,
                  "seed": seed, "tbb": tbb, "err": err, "meters": meters, "split": split}
             if err is not None:

@@ -1,3 +1,50 @@
-"""sensopt: certify, or refute with a witness, a steering network over a disturbance family."""
+"""sensopt: certify, or refute with a witness, a steering network over a disturbance family.
+
+The public surface (imported on first use, so ``import sensopt`` stays light)::
+
+    net = sensopt.load_network("student.pt", "s_clear_84x28")    # weights_only, checked
+    caps = sensopt.read_captures("captures.npz")                   # clear + condition frames
+    result = sensopt.certify(net, caps, sensopt.CertifyOptions(pieces=8))
+    result.case("student/fog").classes["triangle"].certified      # (lo, hi), steering units
+    sensopt.window(result).format()                                # the T_cl window
+    sensopt.write_report(result, "report/")                         # Markdown, HTML, figures
+
+``CertifyOptions`` holds every setting (defaults stated once); results are
+``StudyResult`` records (``read_result`` reads a file, ``StudyResult.write`` writes one);
+every error sensopt explains is a ``SensoptError``. Lower levels: ``sensopt.bounds``
+(the bound engine), ``sensopt.criterion`` (profile classes), ``sensopt.solvers`` (LP/MILP/DP
+back ends), ``sensopt.world`` (the built-in lane-keeping world).
+"""
 
 __version__ = "0.1.0"
+
+_EXPORTS = {
+    "load_network": "network", "Network": "network", "read_captures": "captures",
+    "Captures": "captures", "make_family": "family", "CertifyOptions": "options",
+    "ToleranceInputs": "tolerance", "linear_tolerance": "tolerance", "StudyResult": "results",
+    "read_result": "results", "ResultError": "results", "SensoptError": "errors",
+    "certify": "api", "window": "api", "write_report": "api", "load_study": "study", "build_study": "study",
+    "stage_times": "timing",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+_SUBPACKAGES = ("bounds", "criterion", "solvers", "vehicle", "world")
+
+
+def __getattr__(name):
+    import importlib
+
+    if name in _SUBPACKAGES:
+        return importlib.import_module(f".{name}", __name__)
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'sensopt' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

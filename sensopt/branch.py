@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from .bounds import PieceSet, SegmentBounder
+from .timing import timed
 from .criterion.profile import Maximum, ProfileClass, maximise
 from .verdict import SoundnessError
 from .witness import Replay
@@ -122,6 +123,7 @@ class Refinement:
                 at[better] = profile[better]
         return r
 
+    @timed("replay")
     def _replay(self, profile: np.ndarray) -> Replay:
         """A float64 replay on the original network; D_p depends on (p, s_p) alone, so only
         the poses whose strength has not been evaluated before are run again."""

@@ -40,6 +40,7 @@ import numpy as np
 
 from . import params
 from .names import SAFE_NAME, one_line
+from .errors import SensoptError
 
 __all__ = [
     "CONDITION_NAME_RE",
@@ -74,7 +75,7 @@ _INDEX_STEM = re.compile(r"[0-9]+")  # used with fullmatch: "$" would pass a tra
 _PLAIN_FILE_NAME = re.compile(r"[A-Za-z0-9_.+-]{1,128}")
 
 
-class CapturesError(ValueError):
+class CapturesError(SensoptError, ValueError):
     """Captures that sensopt cannot use. The message is one line naming the file.
 
     Whitespace runs (newlines included) become one space and any other non-printable

@@ -22,6 +22,7 @@ from .criterion.profile import ProfileClass, maximise, parse_profile, parse_prof
 from .family import Family, make_family
 from .network import Network
 from .options import CertifyOptions
+from . import timing
 from .provenance import provenance
 from .tolerance import linear_tolerance
 from .verdict import SoundnessError, decide
@@ -161,6 +162,7 @@ def certify_case(network: Network, family: Family, tol: float, pieces=16,
     if exact and not family.vacuous:
         exact_stats = _exact_witnesses(network, family, classes, ref)
     t2 = time.perf_counter()
+    timing.mark("refine")
     initial = {}
     for cls in classes:
         if cls.kind != "circle":
@@ -377,13 +379,15 @@ def certify_study(network: Network, captures, options: CertifyOptions | None = N
             case = certify_case(net, family, tol, prepared=prep, **case_kw)
             finished(name, part, case_to_dict(case))
     cases = [cases[name] for name in names]
-    return {
+    from .results import stamp
+
+    return stamp({
         "what": "sensopt certificate: certified and exhibited road-averaged steering deviation",
         "notes": _notes(),
         "provenance": provenance(inputs, parameters),
         "tol": tol,
         "cases": cases,
-    }
+    })
 
 
 def _case_in_worker(job):

@@ -145,7 +145,7 @@ def _override_args(p: argparse.ArgumentParser) -> None:
 
 
 def _sensitivity_parsers(sub) -> None:
-    from .vehicle import MODELS
+    from .defaults import TOLERANCE_MODELS as MODELS
 
     models = ",".join(MODELS)
     w = sub.add_parser("window", help="T_cl robustness window: where every verdict equals the truth")
@@ -185,7 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a run file with a [certify] table (any option; [certify.tolerance] for the "
                         "tolerance inputs); flags given on the command line override it")
     c.add_argument("--out", help="write the result JSON here (finished cases are kept in OUT.parts/ "
-                                 "so an interrupted run resumes)")
+                                 "so an interrupted run resumes); - writes it to standard output")
+    _result_args(c)
     c.add_argument("--closed-loop", help="a world study's closedloop.json: joined to the table by "
                                          "model (checkpoint file name) and condition")
     c.add_argument("--drive", metavar="STUDY",
@@ -266,7 +267,35 @@ def build_parser() -> argparse.ArgumentParser:
                    help="processes certifying conditions side by side, one thread each "
                         "(default: the CPU cores, at most one per condition)")
     d.add_argument("--quiet", action="store_true")
+    d.add_argument("--config", metavar="RUN.toml",
+                   help="a run file with a [certify] table, over the study's own [certify] table")
+    _result_args(d)
+    r = sub.add_parser("report", help="a report folder: Markdown, a self-contained HTML page and the "
+                                      "seed paper's figures, drawn from a result's own data")
+    r.add_argument("source", help="a result JSON, or a study name (its certificate, certified first if needed)")
+    r.add_argument("--to", help="the folder to write (default: RESULT-report next to the result)")
+    r.add_argument("--trust-edited", action="store_true",
+                   help="read a result that does not match its integrity digest")
+    r.add_argument("--quiet", action="store_true")
+    s = sub.add_parser("show", help="reprint a saved result: Table 1, the class table, the CTE table")
+    s.add_argument("result", help="a result JSON (certify --out, demo)")
+    s.add_argument("--csv", help="also write the flat table (one row per case and class) here")
+    s.add_argument("--json", action="store_true", help="print the result's JSON (verified) instead of tables")
+    s.add_argument("--trust-edited", action="store_true",
+                   help="read a result that does not match its integrity digest")
+    s.add_argument("--fail-on", choices=FAIL_ON, default="inconclusive",
+                   help="exit code from the saved verdicts, as certify's (default inconclusive)")
     return parser
+
+
+FAIL_ON = ("inconclusive", "violated", "never")
+
+
+def _result_args(p) -> None:
+    p.add_argument("--csv", help="also write the flat table (one row per case and class; pandas reads it as is)")
+    p.add_argument("--fail-on", choices=FAIL_ON, default="inconclusive",
+                   help="exit 1 on a violated case and 3 on an inconclusive or timed-out one (inconclusive, "
+                        "the default), only 1 (violated), or always 0 (never); bad input exits 2")
 
 
 def _device(name: str) -> str:
@@ -311,54 +340,24 @@ def _log(args):
 
 
 def _certify(network, captures, inputs, conditions, options, args, parts: Path | None):
-    from .certify import certify_study
+    from .certification import certify_study
 
     return certify_study(network, captures, options, conditions=conditions, inputs=inputs,
                          checkpoint=parts, log=_log(args),
                          progress=not args.quiet and sys.stderr.isatty())
 
 
-def _finish(out: Path | None, payload: dict, parts: list) -> None:
-    from .report import write_json
-
-    if out:
-        write_json(out, payload)
-        for p in parts:
-            if p and p.exists():
-                shutil.rmtree(p)
-        print(f"wrote {out}")
-
-
 def _parts(out: Path | None, tag: str = "") -> Path | None:
     return out.with_name(out.name + tag + ".parts") if out else None
 
 
-def _join_closed_loop(loop: dict | None, cases: list) -> dict:
-    """Add each case's closed-loop record (keyed model/condition) and return table columns."""
+def _join_closed_loop(loop: dict | None, cases: list) -> None:
+    """Add each case's closed-loop record (keyed model/condition), without its traces."""
     if not loop:
-        return {}
-    from .world.build import FEET
-
-    def case(c):
-        return loop["cases"].get(f"{c['model']}/{c['condition']}")
-
-    def passed(c):
-        k = case(c)
-        return "" if k is None else ("PASS" if k["passed"] else "FAIL")
-
-    def worst(c):
-        # after the first second: before it, the laps' 0.15 m start offsets dominate
-        k = case(c)
-        if k is None:
-            return ""
-        if not k["passed"]:
-            return "exceeds"
-        w = k.get("worst_cte_after_1s_m")
-        return "" if w is None else f"{w / FEET:.2f}"
-
+        return
     for c in cases:
-        c["closed_loop"] = case(c) and {k: v for k, v in case(c).items() if k != "traces"}
-    return {"closed loop": passed, "worst CTE after 1 s (ft)": worst}
+        k = loop["cases"].get(f"{c['model']}/{c['condition']}")
+        c["closed_loop"] = k and {f: v for f, v in k.items() if f != "traces"}
 
 
 def _drive_study(name, network, captures, stride, flag="--drive"):
@@ -384,42 +383,31 @@ def _drive_study(name, network, captures, stride, flag="--drive"):
                      f"({', '.join(s for s, _, _ in built.students)})")
 
 
-def _confirm(built, cases, out, args, student=None) -> dict:
-    """Drive the witnesses of the cases that are not certified; the table's column."""
+def _confirm(built, cases, out, args, student=None) -> None:
+    """Drive the witnesses of the cases that are not certified (``case['driven']``)."""
     import tempfile
 
-    from .world.confirm import confirm_cases, driven_column
+    from .world.confirm import confirm_cases
 
     parts = _parts(out, ".drive") or Path(tempfile.gettempdir()) / f"sensopt-drive-{built.config.name}"
     confirm_cases(built, cases, parts, _log(args), student)
-    return {"driven witnesses": driven_column}
 
 
-def _cte(built, cases, out, args, student=None) -> dict:
-    """Certify the CTE of every non-vacuous case (``case['cte']``); the table's columns."""
+def _cte(built, cases, out, args, student=None) -> None:
+    """Certify the CTE of every non-vacuous case (``case['cte']``)."""
     from .study import cache_root
-    from .world.cte import CteOptions, cte_columns, cte_cases
+    from .world.cte import CteOptions, cte_cases
 
     parts = cache_root() / "cte"  # the identified models are a cache, kept between runs
     cte_cases(built, cases, CteOptions(model_error=args.cte_model_error), parts, _log(args), student)
-    return cte_columns()
-
-
-def _between_note(cases) -> None:
-    from .world.confirm import BETWEEN_NOTE
-
-    if any((c.get("driven") or {}).get("between_test_cases") for c in cases):
-        print(BETWEEN_NOTE)
 
 
 def cmd_certify(args) -> int:
     import json
 
-    from .report import format_classes, format_table
-
     options = _options(args)
     network, captures, inputs, conditions = _load_inputs(args)
-    out = Path(args.out) if args.out else None
+    out = _out_path(args)
     loop = None
     if args.closed_loop:
         try:
@@ -436,22 +424,93 @@ def cmd_certify(args) -> int:
     if cte_built is not None and loop is None:
         loop = cte_built.closed_loop
     payload = _certify(network, captures, inputs, conditions, options, args, _parts(out))
-    extra = _join_closed_loop(loop, payload["cases"])
+    _join_closed_loop(loop, payload["cases"])
     if built is not None:
-        extra.update(_confirm(built, payload["cases"], out, args, student))
+        _confirm(built, payload["cases"], out, args, student)
     if cte_built is not None:
-        extra.update(_cte(cte_built, payload["cases"], out, args, cte_student))
-    print(format_table(payload["cases"], extra))
-    if built is not None:
-        _between_note(payload["cases"])
-    print()
-    print(format_classes(payload["cases"]))
-    if cte_built is not None:
-        from .report import format_cte
+        _cte(cte_built, payload["cases"], out, args, cte_student)
+    with _tables_to(args):
+        _print_tables(payload["cases"], classes=True)
+    return _finish(args, out, payload, [_parts(out), _parts(out, ".drive")])
 
+
+def _print_tables(cases: list, classes: bool) -> None:
+    """Table 1 with the columns the cases support, then the summary or the class table."""
+    from .report import BETWEEN_NOTE, columns, format_classes, format_cte, format_table, summary
+
+    print(format_table(cases, columns(cases)))
+    if any((c.get("driven") or {}).get("between_test_cases") for c in cases):
+        print(BETWEEN_NOTE)
+    print()
+    if classes:
+        print(format_classes(cases))
+    else:
+        print(summary(cases))
+    if any(c.get("cte") for c in cases):
         print()
-        print(format_cte(payload["cases"]))
-    _finish(out, payload, [_parts(out), _parts(out, ".drive")])
+        print(format_cte(cases))
+
+
+def _out_path(args) -> Path | None:
+    """``--out`` as a path; None for none or ``-`` (standard output, no resume parts)."""
+    return Path(args.out) if args.out and args.out != "-" else None
+
+
+def _tables_to(args):
+    """Tables go to stdout, or to stderr when the JSON does (``--out -``)."""
+    return _stdout_to_stderr() if getattr(args, "out", None) == "-" else _nothing()
+
+
+class _nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _finish(args, out: Path | None, payload: dict, parts: list) -> int:
+    """Write the result (a file, or stdout for ``--out -``) and ``--csv``; the exit code."""
+    from .storage import json_text, write_json
+
+    if args.out == "-":
+        sys.stdout.write(json_text(payload))
+    elif out:
+        write_json(out, payload)
+        for p in parts:
+            if p and p.exists():
+                shutil.rmtree(p)
+        print(f"wrote {out}")
+    if getattr(args, "csv", None):
+        _write_csv(args.csv, payload)
+    return exit_code(payload["cases"], getattr(args, "fail_on", "inconclusive"))
+
+
+def _write_csv(path, payload: dict) -> None:
+    from .results import StudyResult
+    from .storage import write_text
+
+    write_text(path, StudyResult.from_dict(payload, "result").to_csv())
+    print(f"wrote {path}", file=sys.stderr)
+
+
+def exit_code(cases: list, fail_on: str = "inconclusive") -> int:
+    """0 certified, 1 a case violated, 3 a case inconclusive or timed out (see EXIT_CODES);
+    a case's CTE verdict counts as well as its lap-mean one. ``fail_on``: ``inconclusive``
+    (1 and 3), ``violated`` (only 1), ``never`` (always 0)."""
+    if fail_on == "never":
+        return 0
+    verdicts = set()
+    for c in cases:
+        if c.get("vacuous"):
+            continue
+        verdicts.add(c["verdict"])
+        if c.get("cte"):
+            verdicts.add(c["cte"]["verdict"])
+    if "violated" in verdicts:
+        return 1
+    if fail_on == "inconclusive" and verdicts & {"inconclusive", "timeout"}:
+        return 3
     return 0
 
 
@@ -514,7 +573,6 @@ def cmd_bounds(args) -> int:
 def cmd_demo(args) -> int:
     """Build or reuse a study, certify every student on its captures, print Table 1."""
     from .provenance import file_sha256
-    from .report import format_classes, format_table
     from .study import build_study, load_study
 
     from .study import results_root
@@ -523,7 +581,7 @@ def cmd_demo(args) -> int:
     options = _options(args, config.certify)  # the study's [certify] table, then the flags
     built = build_study(config, log=_log(args) or (lambda m: None))
     captures = built.captures()
-    out = Path(args.out) if args.out else results_root() / f"demo-{config.name}.json"
+    out = _out_path(args) if args.out else results_root() / f"demo-{config.name}.json"
     if args.workers is None and options.workers == _defaults().workers:  # the cores, one a condition
         options = options.replace(workers=max(1, min(os.cpu_count() or 1, len(captures.condition_names) + 1)))
     kind = ("synthetic stand-in for the built-in world; see README" if config.kind == "synthetic"
@@ -544,34 +602,48 @@ def cmd_demo(args) -> int:
         cases += payload["cases"]
         runs.append(payload)
         parts.append(part)
-    extra = _join_closed_loop(built.closed_loop, cases)
+    _join_closed_loop(built.closed_loop, cases)
     if args.drive:
         if config.kind != "world":
             raise ValueError(f"--drive needs a world study; {config.name} is {config.kind}")
-        extra.update(_confirm(built, cases, out, args))
+        _confirm(built, cases, out, args)
     if args.cte:
         if config.kind != "world":
             raise ValueError(f"--cte needs a world study; {config.name} is {config.kind}")
-        extra.update(_cte(built, cases, out, args))
-    print(format_table(cases, extra))
-    if args.drive:
-        _between_note(cases)
-    print()
-    print(format_classes(cases))
-    if args.cte:
-        from .report import format_cte
-
-        print()
-        print(format_cte(cases))
+        _cte(built, cases, out, args)
+    with _tables_to(args):
+        _print_tables(cases, classes=False)
     prov = runs[0]["provenance"]  # the parameters are the same for every student
     if len(runs) > 1:
         prov["inputs"]["models"] = [r["provenance"]["inputs"]["model"] for r in runs]
         prov["inputs"].pop("model")
         prov["inputs"].pop("network", None)
-    payload = {"what": runs[0]["what"], "notes": runs[0]["notes"], "tol": runs[0]["tol"],
-               "study": config.name, "cases": cases, "provenance": prov}
-    _finish(out, payload, parts + [_parts(out, ".drive")])
-    return 0
+    from .results import stamp
+
+    payload = stamp({"what": runs[0]["what"], "notes": runs[0]["notes"], "tol": runs[0]["tol"],
+                     "study": config.name, "cases": cases, "provenance": prov})
+    return _finish(args, out, payload, parts + [_parts(out, ".drive")])
+
+
+def cmd_show(args) -> int:
+    """Reprint a saved certificate; nothing is evaluated (no torch)."""
+    from .results import read_result
+
+    result = read_result(args.result, trust_edited=args.trust_edited)
+    payload = result.to_dict()
+    if args.json:
+        import json
+
+        print(json.dumps(payload, indent=1))
+    else:
+        p = result.parameters
+        print(f"{args.result}: {len(result.cases)} cases, tol {result.tol:.6g}"
+              + (f", study {result.study}" if result.study else "")
+              + (f", {p.get('pieces')} pieces, method {p.get('method')}" if p else ""))
+        _print_tables(payload["cases"], classes=True)
+    if args.csv:
+        _write_csv(args.csv, payload)
+    return exit_code(payload["cases"], args.fail_on)
 
 
 def _sensitivity_inputs(args):
@@ -580,28 +652,7 @@ def _sensitivity_inputs(args):
     from .sensitivity import read_source
     from .tolerance import ToleranceInputs
 
-    src = Path(args.source)
-    if not src.exists():
-        from .study import available_studies
-
-        if args.source not in available_studies() and not args.source.endswith(".toml"):
-            raise ValueError(f"{args.source}: neither a file nor a study name "
-                             f"(studies: {', '.join(available_studies())})")
-        from .study import results_root
-
-        src = results_root() / f"{Path(args.source).stem}-certificate.json"
-        if _certificate_current(src, args.source):
-            if not args.quiet:
-                print(f"using {src}: its inputs' hashes match the study (delete it to certify again)",
-                      file=sys.stderr)
-        else:
-            if not args.quiet:
-                print(f"certifying study {args.source} first (as `sensopt demo` does) -> {src}",
-                      file=sys.stderr)
-            demo = build_parser().parse_args(["demo", "--study", args.source, "--out", str(src)]
-                                             + (["--quiet"] if args.quiet else []))
-            with _stdout_to_stderr(discard=args.quiet):
-                cmd_demo(demo)
+    src = _source_file(args.source, args.quiet)
     cases, recorded = read_source(src, args.profile_class, trust_edited=args.trust_edited)
     nominal = recorded or ToleranceInputs()
     if args.vehicle:
@@ -613,6 +664,61 @@ def _sensitivity_inputs(args):
                                       "profile_class": args.profile_class}}
 
 
+def _source_file(source: str, quiet: bool) -> Path:
+    """A result file, or for a study name its certificate (reused while the study's files
+    and this sensopt's commit are unchanged, certified first otherwise, as demo does)."""
+    src = Path(source)
+    if src.exists():
+        return src
+    from .study import available_studies, results_root
+
+    if source not in available_studies() and not source.endswith(".toml"):
+        raise ValueError(f"{source}: neither a file nor a study name "
+                         f"(studies: {', '.join(available_studies())})")
+    src = results_root() / f"{Path(source).stem}-certificate.json"
+    if _certificate_current(src, source):
+        if not quiet:
+            print(f"using {src}: its inputs' hashes match the study (delete it to certify again)",
+                  file=sys.stderr)
+    else:
+        if not quiet:
+            print(f"certifying study {source} first (as `sensopt demo` does) -> {src}", file=sys.stderr)
+        demo = build_parser().parse_args(["demo", "--study", source, "--out", str(src), "--fail-on", "never"]
+                                         + (["--quiet"] if quiet else []))
+        with _stdout_to_stderr(discard=quiet):
+            cmd_demo(demo)
+    return src
+
+
+def cmd_report(args) -> int:
+    """The report folder of a result (or of a study's certificate)."""
+    from .pages import write_report
+    from .results import read_result
+
+    src = _source_file(args.source, args.quiet)
+    result = read_result(src, trust_edited=args.trust_edited)
+    built = _built_of(result)
+    folder = Path(args.to) if args.to else src.with_name(src.stem + "-report")
+    write_report(result.to_dict(), folder, built=built)
+    print(f"wrote {folder / 'report.md'} and {folder / 'report.html'}"
+          + ("" if built else " (no study to read frames and networks from: figures that need them are skipped)"))
+    return 0
+
+
+def _built_of(result):
+    """The built study a result certified (its captures' digest must match), or None."""
+    from .study import StudyError, available_studies, build_study, load_study
+
+    if not result.study or result.study not in available_studies():
+        return None
+    try:
+        built = build_study(load_study(result.study), log=lambda m: None)
+    except StudyError:
+        return None
+    recorded = (result.provenance.get("inputs") or {}).get("captures", {}).get("sha256")
+    return built if recorded and built.captures().sha256 == recorded else None
+
+
 def _certificate_current(path: Path, study: str) -> bool:
     """A saved study certificate is reused when the study's config, captures and every
     model file still hash to what its provenance recorded, with this sensopt's commit."""
@@ -622,10 +728,10 @@ def _certificate_current(path: Path, study: str) -> bool:
 
     if not path.exists():
         return False
-    from .storage import read_json
+    from .results import read_result
 
     try:
-        prov = read_json(path)["provenance"]
+        prov = read_result(path).provenance
         config = load_study(study)
         built = build_study(config, log=lambda m: None)
         recorded = prov["inputs"]
@@ -701,13 +807,14 @@ def cmd_window(args) -> int:
 def _cte_margins(path, args) -> list:
     """The CTE criterion's "window" of a result that has one: no T_cl, a margin in metres."""
     from .names import safe_text
-    from .storage import read_json
+    from .results import ResultError, read_result
 
     try:
-        doc = read_json(path, trust_edited=args.trust_edited)
-    except (ValueError, OSError):
+        result = read_result(path, trust_edited=args.trust_edited)
+    except ResultError:  # a CSV of bounds, say: it has no CTE records
         return []
-    rows = [c for c in doc.get("cases", []) if isinstance(c, dict) and c.get("cte")] if isinstance(doc, dict) else []
+    rows = [{"model": c.model, "condition": c.condition, "cte": c.other["cte"]}
+            for c in result.cases if c.other.get("cte")]
     if not rows:
         return []
     print("CTE criterion (no T_cl): margin = budget - certified worst |CTE|, per case")
@@ -725,7 +832,7 @@ def _cte_margins(path, args) -> list:
 
 
 def _check_model(name: str, flag: str = "--model") -> None:
-    from .vehicle import MODELS
+    from .defaults import TOLERANCE_MODELS as MODELS
 
     if name not in MODELS:
         raise ValueError(f"{flag} {name!r}: not a tolerance model; choose one of {', '.join(MODELS)}")
@@ -930,27 +1037,29 @@ def _drive(config, args) -> int:
     return 0
 
 
+EXIT_CODES = {0: "every non-vacuous case certified (or --fail-on never)",
+              1: "a case violated: a witness the network evaluates leaves tol (or the lane)",
+              2: "bad input, an unwritable output or a back end that gave no answer (one line on stderr)",
+              3: "a case inconclusive or timed out, none violated",
+              130: "interrupted (finished cases are kept; a rerun resumes)"}
+
+
 def main(argv=None) -> int:
-    from .captures import CapturesError
-    from .family import FamilyError
-    from .network import NetworkError
-    from .study import StudyError
-    from .tolerance import ToleranceError
+    """The command line; returns the exit code (see :data:`EXIT_CODES`)."""
+    from .errors import SensoptError
     from .names import safe_text
-    from .storage import OutputError, check_target
-    from .world.calibrate import CalibrationError
-    from .solvers import SolverError
+    from .storage import check_target
 
     args = build_parser().parse_args(argv)
     handlers = {"certify": cmd_certify, "bounds": cmd_bounds, "demo": cmd_demo, "world": cmd_world,
-                "window": cmd_window, "sweep": cmd_sweep, "whatif": cmd_whatif}
+                "window": cmd_window, "sweep": cmd_sweep, "whatif": cmd_whatif, "show": cmd_show,
+                "report": cmd_report}
     try:
         for target in ("out", "csv", "plot"):  # refuse an unwritable output before any work
-            if getattr(args, target, None):
+            if getattr(args, target, None) not in (None, "-"):
                 check_target(getattr(args, target))
         return handlers[args.command](args)
-    except (CapturesError, NetworkError, ToleranceError, FamilyError, StudyError, ValueError,
-            FileNotFoundError, SolverError, CalibrationError, OutputError) as exc:
+    except (SensoptError, ValueError, FileNotFoundError) as exc:
         print(f"sensopt: error: {safe_text(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

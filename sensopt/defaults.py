@@ -12,4 +12,8 @@ LANE_WIDTH_M = 3.5
 SPEED_MS = 8.9408  # 20 mph
 T_CL_S = 1.85  # the seed paper's fitted closed-loop horizon
 
-__all__ = ["DELTA_MAX_DEG", "LANE_WIDTH_M", "SPEED_MS", "T_CL_S", "VEHICLE_WIDTH_M", "WHEELBASE_M"]
+#: the tolerance models of sensopt.vehicle (tol from the linear, kinematic or dynamic bicycle)
+TOLERANCE_MODELS = ("linear", "kinematic", "dynamic")
+
+__all__ = ["DELTA_MAX_DEG", "LANE_WIDTH_M", "SPEED_MS", "TOLERANCE_MODELS", "T_CL_S", "VEHICLE_WIDTH_M",
+           "WHEELBASE_M"]

@@ -5,9 +5,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from .errors import SensoptError
 
 
-class FamilyError(ValueError):
+class FamilyError(SensoptError, ValueError):
     """A family that cannot be formed (one-line message)."""
 
 
@@ -64,6 +65,8 @@ def require_frames_match(frame_shape, network) -> None:
 
 
 def make_family(clear, cond, condition: str = "cond", device=None) -> Family:
+    """The family x_p(s) = clear_p + s (cond_p - clear_p) of ``condition`` over P poses
+    (arrays (P, C, H, W) in [0, 1], checked), in float64 on ``device``."""
     clear_t = torch.tensor(np.asarray(clear, dtype=np.float64), device=device)
     cond_t = torch.tensor(np.asarray(cond, dtype=np.float64), device=device)
     if clear_t.dim() != 4 or clear_t.shape != cond_t.shape:

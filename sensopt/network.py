@@ -12,9 +12,10 @@ from typing import Sequence, Union
 
 import torch
 import torch.nn.functional as F
+from .errors import SensoptError
 
 
-class NetworkError(ValueError):
+class NetworkError(SensoptError, ValueError):
     """A network, architecture or checkpoint that sensopt cannot use (one-line message).
 
     Whitespace runs (newlines included) become one space and any other non-printable

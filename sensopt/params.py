@@ -11,9 +11,10 @@ import os
 import re
 from numbers import Integral, Real
 from typing import Optional
+from .errors import SensoptError
 
 
-class ParameterError(ValueError):
+class ParameterError(SensoptError, ValueError):
     """A parameter outside its domain: one line naming it."""
 
 

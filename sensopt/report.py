@@ -9,8 +9,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .certify import CaseResult
+from typing import TYPE_CHECKING
+
 from .names import safe_text
+
+if TYPE_CHECKING:  # the report reads records; it needs no network (nor torch) to print them
+    from .certification import CaseResult
+
+FEET = 0.3048
+BETWEEN_NOTE = ("\u2021 a failure between the test cases: a driven witness leaves the lane while "
+                "the rendered condition (s = 1) keeps it")
 
 NOTES = {
     "certified": "every strength profile of the class keeps the road-averaged bias within tol (sound bound)",
@@ -30,7 +38,7 @@ def _f(x) -> float:
     return float(x)
 
 
-def case_to_dict(case: CaseResult) -> dict:
+def case_to_dict(case: "CaseResult") -> dict:
     tol = case.tol
     pb = case.bounds
     classes = {}
@@ -217,3 +225,90 @@ def write_json(path, payload: dict) -> Path:
 
 
 __all__ = ["NOTES", "case_to_dict", "format_classes", "format_table", "safe_text", "write_json"]
+
+
+# ----- the columns a case record supports beyond Table 1 ------------------------------------
+def driven_column(c: dict) -> str:
+    """The driven-witness cell of a case (after :func:`sensopt.world.confirm.confirm_cases`)."""
+    d = c.get("driven")
+    if d is None:
+        return ""
+    return d["summary"] + (" \u2021" if d["between_test_cases"] else "")
+
+
+def _closed_loop(c):
+    k = c.get("closed_loop")
+    return "" if k is None else ("PASS" if k["passed"] else "FAIL")
+
+
+def _closed_loop_worst(c):
+    # after the first second: before it, the laps' 0.15 m start offsets dominate
+    k = c.get("closed_loop")
+    if k is None:
+        return ""
+    if not k["passed"]:
+        return "exceeds"
+    w = k.get("worst_cte_after_1s_m")
+    return "" if w is None else f"{w / FEET:.2f}"
+
+
+def _lap_mean_calibrated(c):
+    k = c.get("lap_mean_calibrated")
+    return "" if not k else f"{k['verdict']} ({k['t_cl_s']:.2f} s)"
+
+
+def _cte_cert(c):
+    k = c.get("cte")
+    return "" if not k else f"{k['certified_worst_cte_m']:.3f} / {k['exhibited_worst_cte_m']:.3f}"
+
+
+def _cte_verdict(c):
+    k = c.get("cte")
+    return "" if not k else k["verdict"]
+
+
+def _cte_driven(c):
+    k = c.get("cte")
+    if not k or k.get("driven_worst_cte_m") is None:
+        return ""
+    return f"{'leaves' if k['driven_leaves_lane'] else 'keeps'} ({k['driven_worst_cte_m']:.3f})"
+
+
+def columns(cases: list) -> dict:
+    """Table 1's extra columns that these case records support: the closed-loop laps, the
+    driven witnesses, the CTE criterion (heading -> function of a case dict)."""
+    has = lambda key: any(c.get(key) for c in cases)  # noqa: E731
+    out = {}
+    if has("closed_loop"):
+        out.update({"closed loop": _closed_loop, "worst CTE after 1 s (ft)": _closed_loop_worst})
+    if has("driven"):
+        out["driven witnesses"] = driven_column
+    if has("cte"):
+        out.update({"lap mean @ T_cl*": _lap_mean_calibrated, "CTE cert / exh (m)": _cte_cert,
+                    "CTE verdict": _cte_verdict, "witness driven (m)": _cte_driven})
+    return out
+
+
+def summary(cases: list) -> str:
+    """One paragraph: how many cases, how many of each verdict, the worst certified and
+    exhibited values, and what the other criteria add."""
+    live = [c for c in cases if not c.get("vacuous")]
+    if not live:
+        return "Every case is vacuous (clear against clear): nothing to certify."
+    count = {v: sum(c["verdict"] == v for c in live) for v in ("certified", "violated", "inconclusive", "timeout")}
+    words = ", ".join(f"{n} {v}" for v, n in count.items() if n)
+    worst = max(live, key=lambda c: abs(_worst(c["classes"]["triangle"]["certified_rel"])))
+    w = worst["classes"]["triangle"]
+    text = (f"{len(live)} cases (free strength per pose, the seed paper's criterion): {words}. "
+            f"The largest certified road-averaged deviation is {_worst(w['certified_rel']):+.2f} tol "
+            f"({safe_text(worst['model'])}/{safe_text(worst['condition'])}), against "
+            f"{_worst(w['exhibited_rel']):+.2f} tol exhibited by a witness the network evaluates.")
+    gaps = [c["classes"]["triangle"]["gap_rel"] for c in live]
+    text += f" The gap between proved and shown is at most {max(gaps):.2g} tol."
+    if any(c.get("cte") for c in live):
+        k = [c["cte"] for c in live if c.get("cte")]
+        n = {v: sum(x["verdict"] == v for x in k) for v in ("certified", "violated", "inconclusive")}
+        text += (" The CTE criterion (no T_cl): " + ", ".join(f"{m} {v}" for v, m in n.items() if m) + ".")
+    if any(c.get("driven") for c in live):
+        text += " Witnesses of the cases not certified were driven round the study's laps (see 'driven witnesses')."
+    return text

@@ -54,8 +54,10 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .names import safe_text
+from .results import ResultError
 from .tolerance import ToleranceError, ToleranceInputs
 from .verdict import CERTIFIED, INCONCLUSIVE, VIOLATED, decide
+from .errors import SensoptError
 
 T_MIN = 1e-3  # s: the shortest horizon looked at; a window reaching it is reported as open (lo = 0)
 T_MAX = 60.0  # s: the longest horizon looked at
@@ -67,7 +69,7 @@ TRUTH_WORDS = {"pass": True, "passed": True, "true": True, "1": True,
                "fail": False, "failed": False, "false": False, "0": False, "": None}
 
 
-class SensitivityError(ValueError):
+class SensitivityError(SensoptError, ValueError):
     """A case table, a grid or a question that cannot be answered (one-line message)."""
 
 
@@ -176,9 +178,13 @@ def _read(path, profile_class: str, trust_edited: bool, inputs: bool):
         raise SensitivityError(f"{path}: cannot read (not UTF-8 text)") from None
     nominal = None
     if path.suffix.lower() == ".json" or (path.suffix.lower() != ".csv" and text.lstrip().startswith("{")):
-        payload = _load_json(path, text, trust_edited)
-        cases = _read_json(path, payload, profile_class)
-        nominal = _recorded_inputs(path, payload) if inputs else None
+        result = _load_result(path, text, trust_edited)
+        cases = case_bounds(result, profile_class, path)
+        if inputs:
+            try:
+                nominal = result.tolerance_inputs()
+            except ResultError as e:
+                raise SensitivityError(f"{path}: {e}") from None
     else:
         cases = _read_csv(path, text)
     if not cases:
@@ -186,7 +192,9 @@ def _read(path, profile_class: str, trust_edited: bool, inputs: bool):
     return cases, nominal
 
 
-def _load_json(path: Path, text: str, trust_edited: bool):
+def _load_result(path: Path, text: str, trust_edited: bool):
+    """The typed certificate in ``text`` (see :mod:`sensopt.results`)."""
+    from .results import StudyResult
     from .storage import IntegrityError, verify
 
     try:
@@ -198,51 +206,25 @@ def _load_json(path: Path, text: str, trust_edited: bool):
             verify(payload, str(path))
         except IntegrityError as e:
             raise SensitivityError(f"{e}; pass --trust-edited to read it anyway") from None
-    return payload
-
-
-def _recorded_inputs(path: Path, payload: dict) -> ToleranceInputs:
-    """The tolerance inputs a result was certified with, validated."""
     try:
-        rec = payload["provenance"]["parameters"]["tolerance_inputs"]
-    except (KeyError, TypeError):
-        raise SensitivityError(f"{path}: no provenance.parameters.tolerance_inputs: the inputs "
-                               f"its verdicts were judged with are unknown") from None
-    if not isinstance(rec, dict):
-        raise SensitivityError(f"{path}: provenance.parameters.tolerance_inputs is not a record")
-    try:
-        return ToleranceInputs(**rec)
-    except (TypeError, ToleranceError) as e:
-        raise SensitivityError(f"{path}: provenance.parameters.tolerance_inputs: {e}") from None
+        return StudyResult.from_dict(payload, str(path))
+    except ResultError as e:
+        raise SensitivityError(str(e)) from None
 
 
-def _read_json(path: Path, payload, profile_class: str) -> list[CaseBounds]:
-    if not isinstance(payload, dict) or not isinstance(payload.get("cases"), list):
-        raise SensitivityError(f"{path}: not a sensopt result (no list of cases)")
+def case_bounds(result, profile_class: str = "triangle", path="result") -> list[CaseBounds]:
+    """The non-vacuous cases of a :class:`~sensopt.results.StudyResult` as CaseBounds (one
+    class's certified and exhibited bounds, the truth from ``closed_loop.passed``)."""
     out, seen = [], set()
-    for i, c in enumerate(payload["cases"]):
-        where = f"{path}: case {i + 1}"
-        if not isinstance(c, dict):
-            raise SensitivityError(f"{where}: not a case record")
-        if "model" in c and "condition" in c:
-            where = f"{path}: case {i + 1} ({safe_text(c['model'])}/{safe_text(c['condition'])})"
-        try:
-            if c.get("vacuous", False):
-                continue
-            name = f"{safe_text(c['model'])}/{safe_text(c['condition'])}"
-            classes = c["classes"]
-        except (KeyError, TypeError) as e:
-            raise SensitivityError(f"{where}: missing {e}") from None
-        if not isinstance(classes, dict) or profile_class not in classes:
-            have = ", ".join(classes) if isinstance(classes, dict) else "none"
-            raise SensitivityError(f"{where}: no profile class {profile_class!r} (has: {have})")
-        k = classes[profile_class]
-        try:
-            lo, hi = _pair(k["certified"])
-            exh = _pair(k["exhibited"]) if k.get("exhibited") is not None else (None, None)
-        except (KeyError, TypeError, ValueError) as e:
-            raise SensitivityError(f"{where}: class {profile_class!r}: bad bounds ({e})") from None
-        loop = c.get("closed_loop")
+    for i, c in enumerate(result.cases):
+        if c.vacuous:
+            continue
+        where = f"{path}: case {i + 1} ({safe_text(c.model)}/{safe_text(c.condition)})"
+        name = f"{safe_text(c.model)}/{safe_text(c.condition)}"
+        if profile_class not in c.classes:
+            raise SensitivityError(f"{where}: no profile class {profile_class!r} (has: {', '.join(c.classes) or 'none'})")
+        k = c.classes[profile_class]
+        loop = c.other.get("closed_loop")
         truth = None
         if isinstance(loop, dict) and loop.get("passed") is not None:
             if not isinstance(loop["passed"], bool):
@@ -254,16 +236,10 @@ def _read_json(path: Path, payload, profile_class: str) -> list[CaseBounds]:
             raise SensitivityError(f"{where}: case {name} appears twice")
         seen.add(name)
         try:
-            out.append(CaseBounds(name, lo, hi, exh[0], exh[1], truth))
+            out.append(CaseBounds(name, *k.certified, *k.exhibited, truth))
         except SensitivityError as e:
             raise SensitivityError(f"{where}: {e}") from None
     return out
-
-
-def _pair(v) -> tuple:
-    if not isinstance(v, (list, tuple)) or len(v) != 2:
-        raise ValueError(f"expected [lo, hi], got {v!r}")
-    return v[0], v[1]
 
 
 CSV_REQUIRED = ("case", "lo", "hi")
@@ -1055,7 +1031,7 @@ def whatif(cases: Sequence[CaseBounds], nominal_inputs: ToleranceInputs | None =
 
 
 __all__ = [
-    "CaseBounds", "FlipHorizons", "SensitivityError", "SweepResult", "WhatIfCase", "WhatIfResult",
+    "CaseBounds", "FlipHorizons", "case_bounds", "SensitivityError", "SweepResult", "WhatIfCase", "WhatIfResult",
     "WindowEnd", "WindowResult", "expected_verdict", "flip_horizons", "plot_sweep", "read_cases",
     "sweep", "tcl_window", "tol_function", "tol_of_param", "tol_of_tcl", "verdict_at", "verdicts_at",
     "whatif",

@@ -24,11 +24,12 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from .errors import SensoptError
 
 INTEGRITY = "integrity"
 
 
-class OutputError(Exception):
+class OutputError(SensoptError):
     """A file could not be written: one line naming the path and the reason."""
 
 
@@ -171,11 +172,15 @@ def seal(payload: dict) -> dict:
     return plain
 
 
+def json_text(payload: dict, *, sealed: bool = True) -> str:
+    """The text :func:`write_json` writes: the record, sealed with its digest."""
+    record = seal(payload) if sealed else payload
+    return json.dumps(record, indent=1, allow_nan=True, default=_json_default) + "\n"
+
+
 def write_json(path, payload: dict, *, sealed: bool = True) -> Path:
     """Write a JSON record atomically, sealed with its digest (``sealed=False``: as is)."""
-    record = seal(payload) if sealed else payload
-    text = json.dumps(record, indent=1, allow_nan=True, default=_json_default) + "\n"
-    return write_text(path, text)
+    return write_text(path, json_text(payload, sealed=sealed))
 
 
 def verify(payload, where: str) -> dict:

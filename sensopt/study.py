@@ -27,11 +27,12 @@ from .network import load_network
 from .provenance import file_sha256, spec_digest
 from .storage import write_atomic, write_text
 from .synthetic import SyntheticSpec, build_captures, train_student
+from .errors import SensoptError
 
 STUDIES_DIR = Path(studies.__file__).resolve().parent
 
 
-class StudyError(ValueError):
+class StudyError(SensoptError, ValueError):
     """A study that cannot be found, read or built (one-line message)."""
 
 
@@ -73,6 +74,8 @@ def available_studies() -> list[str]:
 
 
 def load_study(name_or_path) -> StudyConfig:
+    """A study's definition: a name from ``studies/`` (highway, arterial, synthetic) or a
+    ``.toml`` path; every table and key checked (one-line :class:`StudyError`)."""
     from ._compat import tomllib
 
     path = Path(name_or_path)
@@ -195,6 +198,9 @@ def results_root() -> Path:
 
 
 def build_study(config: StudyConfig, cache: Path | None = None, log=None, into: Path | None = None) -> BuiltStudy:
+    """The study's captures and students: the shipped copy when it matches the definition,
+    else the cache's (``cache``, default :func:`cache_root`), built there (or finished from
+    what an interrupted build left) when missing. ``into``: also copy the build there."""
     log = log or (lambda msg: print(msg, file=sys.stderr))
     if config.kind == "world":
         return _build_world(config, cache, log, into)

@@ -13,9 +13,10 @@ import numbers
 from dataclasses import asdict, dataclass
 
 from . import defaults as _d
+from .errors import SensoptError
 
 
-class ToleranceError(ValueError):
+class ToleranceError(SensoptError, ValueError):
     """Parameters that do not describe a vehicle in a lane (one-line message)."""
 
 

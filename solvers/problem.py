@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import numpy as np
+from ..errors import SensoptError
 
 __all__ = ["STATUSES", "SolverError", "Problem", "Solution", "coo"]
 
@@ -32,7 +33,7 @@ __all__ = ["STATUSES", "SolverError", "Problem", "Solution", "coo"]
 STATUSES = ("optimal", "infeasible", "unbounded", "time_limit", "iteration_limit", "error")
 
 
-class SolverError(RuntimeError):
+class SolverError(SensoptError, RuntimeError):
     """A back end is missing, unknown, or cannot take this problem."""
 
 

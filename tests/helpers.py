@@ -8,6 +8,17 @@ import pytest
 CLI_ARCH = "student:c=2,2;k=3,3;s=2,2;fc=4;in=3x9x11"
 
 
+def state_dict(arch: str, seed: int = 0) -> dict:
+    """Random weights of the layout of ``arch`` (a student spec), reproducible by ``seed``."""
+    import torch
+
+    from sensopt.architecture import parse_arch
+
+    gen = torch.Generator().manual_seed(seed)
+    return {k: torch.randn(shape, generator=gen) * 0.6
+            for k, shape in parse_arch(arch).state_dict_layout().items()}
+
+
 def cli_inputs(folder) -> dict:
     """A random tiny student (``CLI_ARCH``) and 3 poses of fog and night captures in
     ``folder``: ``{"model", "captures", "dir", "arch"}``."""
@@ -16,7 +27,6 @@ def cli_inputs(folder) -> dict:
     import numpy as np
     import torch
 
-    from sensopt.architecture import parse_arch
     from sensopt.captures import captures_from_arrays, write_captures
 
     folder = Path(folder)
@@ -27,9 +37,7 @@ def cli_inputs(folder) -> dict:
     caps = folder / "caps.npz"
     write_captures(caps, captures_from_arrays(clear, conds, station=np.arange(3) * 5.0))
     model = folder / "student.pt"
-    gen = torch.Generator().manual_seed(0)
-    torch.save({k: torch.randn(shape, generator=gen) * 0.6
-                for k, shape in parse_arch(CLI_ARCH).state_dict_layout().items()}, model)
+    torch.save(state_dict(CLI_ARCH), model)
     return {"model": model, "captures": caps, "dir": folder, "arch": CLI_ARCH}
 
 

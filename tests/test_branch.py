@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from sensopt.bounds import PieceSet, SegmentBounder, bound_family
 from sensopt.bounds.exact import as_upper, line_restriction
 from sensopt.branch import Budget
-from sensopt.certify import certify_case
+from sensopt.certification import certify_case
 from sensopt.criterion.profile import maximise, parse_profile, parse_profiles
 from sensopt.family import make_family
 from sensopt.verdict import CERTIFIED, INCONCLUSIVE, TIMEOUT, VIOLATED

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from sensopt.bounds import bound_family
-from sensopt.cli import main
+from sensopt.cli import exit_code, main
 from sensopt.family import make_family
 from sensopt.network import load_network
 from sensopt.verdict import VERDICTS
@@ -29,7 +29,6 @@ def test_real_checkpoint_certifies_from_the_cli(tmp_path, capsys, fname, arch):
     out = tmp_path / "result.json"
     rc = main(["certify", "--model", str(CKPT / fname), "--arch", arch, "--captures", str(CAPTURES),
                "--out", str(out), "--quiet"])
-    assert rc == 0
     table = capsys.readouterr().out
     assert "fog" in table and "clear" in table and "\u2020" in table
     d = json.loads(out.read_text())
@@ -45,6 +44,7 @@ def test_real_checkpoint_certifies_from_the_cli(tmp_path, capsys, fname, arch):
     assert fog["verdict"] == fog["classes"]["triangle"]["verdict"]
     assert d["provenance"]["inputs"]["model"]["sha256"]
     assert d["cases"][0]["vacuous"] and d["cases"][0]["verdict"] == "certified"
+    assert rc == exit_code(d["cases"])  # the verdicts decide the exit code
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

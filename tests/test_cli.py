@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sensopt.certify
+import sensopt.certification
 from sensopt import cli
 from sensopt.architecture import parse_arch
 from sensopt.captures import captures_from_arrays, read_captures, write_captures
-from sensopt.certify import certify_study
+from sensopt.certification import certify_study
 from sensopt.tolerance import ToleranceInputs, linear_tolerance
 from helpers import CLI_ARCH, cli_inputs
 
@@ -32,8 +32,12 @@ def files(tmp_path):
 
 
 def base(files, command="certify", *extra):
+    """A command on the tiny inputs; certify exits 0 whatever its verdicts (``--fail-on
+    never``) so that a test reads the exit code as "did the work": the verdict codes have
+    their own tests (``test_exit_code_follows_the_verdicts``)."""
+    verdicts = ["--fail-on", "never"] if command == "certify" else []
     return [command, "--model", str(files["model"]), "--arch", ARCH,
-            "--captures", str(files["captures"]), "--pieces", "3", "--quiet", *extra]
+            "--captures", str(files["captures"]), "--pieces", "3", "--quiet", *verdicts, *extra]
 
 
 def run(argv, capsys):
@@ -264,7 +268,7 @@ def test_resume_takes_finished_cases_from_the_parts_folder(files, capsys, monkey
     def boom(*a, **k):
         raise AssertionError("certify_case called although the case was finished")
 
-    monkeypatch.setattr(sensopt.certify, "certify_case", boom)
+    monkeypatch.setattr(sensopt.certification, "certify_case", boom)
     rc, stdout, err = run(argv, capsys)
     assert rc == 0, err
     resumed = [line for line in err.splitlines() if "resumed" in line]
@@ -304,13 +308,13 @@ def _part_of(parts, condition):
 def _count_cases(monkeypatch) -> list:
     """Record the condition of every case that is computed (not resumed)."""
     calls = []
-    real = sensopt.certify.certify_case
+    real = sensopt.certification.certify_case
 
     def counting(network, family, *a, **k):
         calls.append(family.condition)
         return real(network, family, *a, **k)
 
-    monkeypatch.setattr(sensopt.certify, "certify_case", counting)
+    monkeypatch.setattr(sensopt.certification, "certify_case", counting)
     return calls
 
 

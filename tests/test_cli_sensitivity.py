@@ -9,6 +9,7 @@ import pytest
 
 from sensopt import cli
 from sensopt.report import write_json
+from sensopt.results import stamp
 from sensopt.tolerance import linear_tolerance
 
 TOL = linear_tolerance()
@@ -80,12 +81,13 @@ def test_whatif_marks_changes_and_unchanged_inputs_change_nothing(table, tmp_pat
 
 
 def test_whatif_reads_a_result_file(tmp_path, capsys):
-    result = {"provenance": {"parameters": {"tolerance_inputs": {
+    result = stamp({"tol": TOL, "provenance": {"parameters": {"tolerance_inputs": {
         "wheelbase": 3.005, "vehicle_width": 2.164, "lane_width": 3.5, "speed": 8.9408,
         "t_cl": 1.85, "delta_max_deg": 70.0}}},
         "cases": [{"model": "m", "condition": "fog", "vacuous": False, "closed_loop": {"passed": True},
+                   "verdict": "certified", "tol": TOL,
                    "classes": {"triangle": {"certified": [-0.5 * TOL, 0.5 * TOL],
-                                            "exhibited": [-0.4 * TOL, 0.4 * TOL]}}}]}
+                                            "exhibited": [-0.4 * TOL, 0.4 * TOL], "verdict": "certified"}}}]})
     p = tmp_path / "r.json"
     write_json(p, result)
     rc, text, err = run(["whatif", str(p), "--vehicle", "suv", "--model", "dynamic"], capsys)

@@ -18,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sensopt.bounds import bound_family
-from sensopt.certify import CaseResult, Outcome, certify_case
+from sensopt.certification import CaseResult, Outcome, certify_case
 from sensopt.criterion import PROFILE_CLASSES, certified
 from sensopt.family import make_family
 from sensopt.network import Conv2d, Flatten, Linear, ReLU, network_from_layers

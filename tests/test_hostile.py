@@ -85,8 +85,9 @@ def refuses(argv, *needles) -> str:
 
 
 def succeeds(argv) -> tuple[str, str]:
+    """The command did its work: exit 0, or a verdict's code (1 violated, 3 inconclusive)."""
     rc, out, err = call(argv)
-    assert rc == 0, f"exit {rc}; stderr {err!r}"
+    assert rc in (0, 1, 3), f"exit {rc}; stderr {err!r}"
     return out, err
 
 
@@ -290,7 +291,7 @@ def test_bounds_bad_parameter_one_line(corpus, tmp_path, extra, needle):
 # (torch is imported once) and prints one JSON line per finished job.
 _PROBE = textwrap.dedent("""
     import contextlib, io, json, resource, signal, sys, tracemalloc
-    import sensopt.cli, sensopt.certify, sensopt.bounds, sensopt.report, torch, numpy
+    import sensopt.cli, sensopt.certification, sensopt.bounds, sensopt.report, torch, numpy
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit fail with EFBIG
     for name, job in json.loads(sys.argv[1]).items():
         limit = getattr(resource, job["limit"])

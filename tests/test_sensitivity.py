@@ -14,6 +14,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from sensopt.report import write_json
+from sensopt.results import KIND, SCHEMA_VERSION
 from sensopt.sensitivity import (
     INVALID, T_MAX, CaseBounds, SensitivityError, SweepResult, flip_horizons, plot_sweep, read_cases,
     sweep, tcl_window, tol_of_tcl, verdict_at, whatif,
@@ -335,7 +336,8 @@ def result_json(tmp_path):
     def cls(cert, exh, verdict):
         return {"certified": cert, "exhibited": exh, "verdict": verdict}
 
-    payload = {"what": "sensopt certificate", "tol": 0.012, "cases": [
+    payload = {"schema_version": SCHEMA_VERSION, "kind": KIND, "provenance": {},
+               "what": "sensopt certificate", "tol": 0.012, "cases": [
         {"model": "m1", "condition": "clear", "vacuous": True, "tol": 0.012, "verdict": "certified",
          "classes": {"triangle": cls([0.0, 0.0], [0.0, 0.0], "certified")}, "closed_loop": {"passed": True}},
         {"model": "m1", "condition": "fog", "vacuous": False, "tol": 0.012, "verdict": "violated",
@@ -409,7 +411,10 @@ def test_bad_csv_rejected_with_a_clear_error(tmp_path, text, msg):
 
 def test_bad_json_rejected(tmp_path):
     p = tmp_path / "r.json"
-    p.write_text('{"cases": [\n{"model": "m", "condition": "c", "classes": {"triangle": {"certified": [0.2, 0.1]}}}]}')
+    head = f'"schema_version": {SCHEMA_VERSION}, "kind": "{KIND}", "tol": 0.01, "provenance": {{}}'
+    p.write_text('{' + head + ', "cases": [\n{"model": "m", "condition": "c", "verdict": "violated", '
+                 '"vacuous": false, "tol": 0.01, "classes": {"triangle": {"certified": [0.2, 0.1], '
+                 '"exhibited": [0.15, 0.1], "verdict": "violated"}}}]}')
     with pytest.raises(SensitivityError, match=r"r\.json: has no integrity digest"):
         read_cases(p)
     with pytest.raises(SensitivityError, match=r"r\.json: case 1 \(m/c\): .*lo 0.2 exceeds hi 0.1"):
@@ -417,7 +422,9 @@ def test_bad_json_rejected(tmp_path):
     p.write_text('{"cases": [\n{"model": "m",, }]}')
     with pytest.raises(SensitivityError, match=r"r\.json:2: not JSON"):
         read_cases(p)
-    write_json(p, {"cases": [{"model": "m", "condition": "c", "vacuous": True, "classes": {}}]})
+    write_json(p, {"schema_version": SCHEMA_VERSION, "kind": KIND, "tol": 0.01, "provenance": {},
+                   "cases": [{"model": "m", "condition": "c", "vacuous": True, "verdict": "certified",
+                              "tol": 0.01, "classes": {}}]})
     with pytest.raises(SensitivityError, match="every case is vacuous"):
         read_cases(p)
     with pytest.raises(SensitivityError, match="cannot read"):

@@ -9,7 +9,7 @@ import pytest
 
 from helpers import build_tiny_study
 from sensopt.captures import read_captures
-from sensopt.cli import main
+from sensopt.cli import exit_code, main
 from sensopt.study import StudyError, build_study, load_study
 from sensopt.world.conditions import get_condition
 from sensopt.world.render import render_crop
@@ -199,22 +199,19 @@ def test_a_drive_covers_both_directions_and_s0_is_the_clear_lap_bit_for_bit(buil
 
 
 def test_demo_drive_adds_the_driven_witness_column(built, capsys, monkeypatch):
-    import functools
-
-    import sensopt.tolerance
-
     config, b, root = built
     monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
     # a horizon so long that the band (tol ~ 4e-8) holds no real deviation: fog is not certified
-    tight = functools.partial(sensopt.tolerance.ToleranceInputs, t_cl=1000.0)
-    monkeypatch.setattr(sensopt.tolerance, "ToleranceInputs", tight)
+    run = root / "tight.toml"
+    run.write_text("[certify.tolerance]\nt_cl = 1000.0\n")
     out = root / "demo-drive.json"
-    argv = ["demo", "--study", str(config.path), "--drive", "--out", str(out), "--quiet"]
-    assert main(argv) == 0
+    argv = ["demo", "--study", str(config.path), "--drive", "--out", str(out), "--quiet", "--config", str(run)]
+    rc = main(argv)
     table = capsys.readouterr().out
     assert "driven witnesses" in table
     cases = json.loads(out.read_text())["cases"]
     assert any(c["verdict"] != "certified" for c in cases)
+    assert rc == exit_code(cases) != 0  # a case that is not certified fails the run
     for c in cases:
         if c["vacuous"]:
             assert c["driven"] is None

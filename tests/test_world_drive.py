@@ -222,9 +222,8 @@ def test_csv_profile_interpolates_along_station_and_wraps(study, tmp_path):
 @pytest.fixture(scope="module")
 def result_json(study):
     """A real certify result on the study's captures (small: two classes, two pieces)."""
-    from sensopt.certify import certify_study
+    from sensopt.certification import certify_study
     from sensopt.provenance import file_sha256
-    from sensopt.tolerance import ToleranceInputs
 
     built, root = study
     caps = built.captures()
@@ -366,7 +365,7 @@ def test_every_bad_profile_spec_is_one_line(study, result_json, tmp_path):
     bad(f"{path}:{STUDENT}/fog:square:mid", "unknown side 'mid'")
     bad(f"{path}:{STUDENT}/fog", "RESULT.json:MODEL/CONDITION:CLASS")
     # an edited result is refused unless trusted
-    edited = _edit(path, tmp_path, lambda d: d["cases"][0]["classes"]["square"].update(verdict="edited by hand"))
+    edited = _edit(path, tmp_path, lambda d: d["cases"][0]["classes"]["square"].update(description="edited by hand"))
     bad(f"{edited}:{STUDENT}/fog:square", "--trust-edited")
     assert wd.parse_profile_spec(f"{edited}:{STUDENT}/fog:square", built, trust_edited=True).kind == "witness"
     # another study's captures: fewer poses, or another captures digest
@@ -385,7 +384,7 @@ def test_every_bad_profile_spec_is_one_line(study, result_json, tmp_path):
     bad(f"{outside}:{STUDENT}/fog:square", "outside [0, 1]")
     nocases = tmp_path / "nocases.json"
     write_json(nocases, {"what": "not a result"})
-    bad(f"{nocases}:{STUDENT}/fog:square", "no 'cases'")
+    bad(f"{nocases}:{STUDENT}/fog:square", "no schema_version")
 
 
 def test_bad_student_condition_and_study_are_one_line(study):
@@ -445,7 +444,7 @@ TIGHT_T_CL = "60"  # a horizon so long that the band (tol ~ 1e-5) holds no real 
 
 @pytest.fixture(scope="module")
 def tight_result(study):
-    from sensopt.certify import certify_study
+    from sensopt.certification import certify_study
     from sensopt.tolerance import ToleranceInputs
 
     built, _ = study
@@ -515,7 +514,7 @@ def test_certify_drive_puts_the_driven_witnesses_beside_the_certificate(study, t
     argv = ["certify", "--model", str(built.model_path), "--arch", ARCH, "--captures",
             str(built.captures_path), "--conditions", "fog", "--pieces", "2", "--profiles",
             "square,triangle", "--t-cl", TIGHT_T_CL, "--drive", str(built.config.path), "--out", str(out),
-            "--quiet"]
+            "--quiet", "--fail-on", "never"]
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "driven witnesses" in text and "closed loop" in text

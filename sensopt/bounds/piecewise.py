@@ -18,6 +18,7 @@ from .compiled import compile_network
 from .crown import METHODS, propagate
 from .margin import point_error, safety_factor, safety_margin
 from .simplify import simplify
+from ..timing import count, timed
 
 
 @dataclass(frozen=True)
@@ -227,6 +228,7 @@ class SegmentBounder:
                 "lin_lo": lin_lo, "lin_hi": lin_hi}
 
 
+@timed("bounds")
 def bound_family(network, family: Family, pieces=16, method: str = "crown",
                  batch: int | None = None, progress=None, prepared: PreparedNetwork | None = None,
                  max_elems: int = 1 << 22, bounder: SegmentBounder | None = None) -> PiecewiseBounds:
@@ -317,11 +319,13 @@ class PieceSet:
             slope, icpt, cap = -self.lin_lo[:, 0], f0 - self.lin_lo[:, 1], f0 - self.lo
         return PiecewiseUpper(self.P, self.pose, self.a, self.b, slope, icpt, cap)
 
+    @timed("split")
     def split(self, index, bounder: "SegmentBounder", parts: int = 2) -> "PieceSet":
         """Cut the pieces ``index`` into ``parts`` equal children each and bound them."""
         index = np.unique(np.asarray(index, dtype=np.int64))
         if index.size == 0:
             return self
+        count("split_pieces", index.size * parts)
         t = np.linspace(0.0, 1.0, parts + 1)
         pa, pb_ = self.a[index], self.b[index]
         ca = (pa[:, None] + (pb_ - pa)[:, None] * t[None, :-1]).reshape(-1)

@@ -27,6 +27,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..timing import timed
+
 SOLVERS = ("dp", "highs", "clarabel")
 DEFAULT_PROFILES = "circle,square,triangle,rate:0.1,segments:3,monotone"
 
@@ -237,6 +239,7 @@ def _route_max(g, cls: ProfileClass, solver: str, options: dict) -> tuple:
     return sol.bound + pad, prof, sol.status, info
 
 
+@timed("criterion")
 def maximise(g, cls: ProfileClass, solver: str = "dp", **options) -> Maximum:
     """Upper bound on max over ``cls`` of mean_p g_p(s_p) (whole route) or of the worst mean
     over ``cls.window`` consecutive poses, with the profile that attains it.

@@ -44,10 +44,11 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from ..defaults import TOLERANCE_MODELS
 from ..tolerance import ToleranceError, ToleranceInputs, linear_tolerance
 from .presets import DYNAMIC_FIELDS, Vehicle, get_vehicle
 
-MODELS = ("linear", "kinematic", "dynamic")
+MODELS = TOLERANCE_MODELS
 PARAMETERS = tuple(f.name for f in fields(ToleranceInputs))
 DYNAMIC_PARAMETERS = DYNAMIC_FIELDS
 DEFAULT_VEHICLE = "tesla_model_3"

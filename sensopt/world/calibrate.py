@@ -40,13 +40,14 @@ import numpy as np
 from .closedloop import LAP_OFFSETS, default_max_steps, drive, expert_policy, start_states, student_policy
 from .roads import LANE_WIDTH, Route, get_route
 from .vehicle import VehicleParams, cte_budget
+from ..errors import SensoptError
 
 SIGNS = (("+", 1.0), ("-", -1.0))
 T_MIN, T_MAX = 1e-6, 1e6  # s, the range searched for an implied T_cl
 T_REL_TOL = 1e-12  # relative precision of the implied T_cl
 
 
-class CalibrationError(ValueError):
+class CalibrationError(SensoptError, ValueError):
     """Calibration inputs that cannot be used (one-line message)."""
 
 

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from ..errors import SensoptError
 
 __all__ = [
     "CONDITIONS",
@@ -55,7 +56,7 @@ __all__ = [
 ]
 
 
-class ConditionError(ValueError):
+class ConditionError(SensoptError, ValueError):
     """An unknown condition or parameter, or a parameter out of range (one line)."""
 
     def __init__(self, message: str):

@@ -203,16 +203,7 @@ def confirm_cases(built, cases: list, parts=None, log=None, student=None) -> dic
     return out
 
 
-def driven_column(c: dict) -> str:
-    """The table's driven-witness cell of a case dict (after :func:`confirm_cases`)."""
-    d = c.get("driven")
-    if d is None:
-        return ""
-    return d["summary"] + (" \u2021" if d["between_test_cases"] else "")
-
-
-BETWEEN_NOTE = ("\u2021 a failure between the test cases: a driven witness leaves the lane while "
-                "the rendered condition (s = 1) keeps it")
+from ..report import BETWEEN_NOTE, driven_column  # noqa: E402 (the table's cells live in the report)
 
 __all__ = ["BETWEEN_NOTE", "Confirmation", "DrivenWitness", "confirm_case", "confirm_cases",
            "driven_column"]

@@ -57,6 +57,7 @@ from .closedloop import LAP_OFFSETS, _where, drive, start_states, ticks_within, 
 from .conditions import CONDITIONS, Clear, ConditionError, Fog, LowSun, Night, get_condition
 from .render import Camera, render_crop
 from .vehicle import cte_budget
+from ..errors import SensoptError
 
 __all__ = [
     "DriveError",
@@ -79,7 +80,7 @@ OVERHEAD_DEG = 90.0  # the sun altitude of a low sun at strength 0: overhead, no
 DAYLIGHT = 1.0  # the ambient light of a night at strength 0
 
 
-class DriveError(ValueError):
+class DriveError(SensoptError, ValueError):
     """A profile, student, condition or study that cannot be driven (one line)."""
 
     def __init__(self, message: str):
@@ -281,35 +282,26 @@ def _read_csv_profile(spec: str, path: Path, tour) -> Profile:
                    loops=tour.lengths if len(tour.routes) > 1 else ())
 
 
-def _case_key(c) -> str:
-    return f"{c.get('model')}/{c.get('condition')}" if isinstance(c, dict) else "?"
-
-
 def _read_witness_profile(spec: str, path_text: str, rest: str, built, trust_edited: bool) -> Profile:
     from ..names import safe_text
-    from ..storage import read_json
+    from ..results import ResultError, read_result
 
     path = Path(path_text)
     where = str(path)
     if not path.is_file():
         raise DriveError(f"profile {spec!r}: no such result file {where!r}")
     try:
-        result = read_json(path, trust_edited=trust_edited, what="result file")
-    except ValueError as exc:
+        result = read_result(path, trust_edited=trust_edited)
+    except ResultError as exc:
         raise DriveError(f"profile: {exc}") from None
-    cases = result.get("cases") if isinstance(result, dict) else None
-    if not isinstance(cases, list):
-        raise DriveError(f"profile {where}: not a sensopt certify result (no 'cases' list)")
     case_name, sep, cls_text = rest.partition(":")
     if not sep or not case_name or not cls_text:
         raise DriveError(f"profile {spec!r}: a result profile is RESULT.json:MODEL/CONDITION:CLASS[:lo|:hi]")
-    case = next((c for c in cases if _case_key(c) == case_name), None)
+    case = next((c for c in result.cases if c.name == case_name), None)
     if case is None:
-        have = ", ".join(safe_text(_case_key(c)) for c in cases) or "none"
+        have = ", ".join(safe_text(c.name) for c in result.cases) or "none"
         raise DriveError(f"profile {where}: no case {case_name!r} (cases: {have})")
-    classes = case.get("classes")
-    if not isinstance(classes, dict):
-        raise DriveError(f"profile {where}: case {case_name!r} has no classes")
+    classes = case.classes
     side = None
     if cls_text in classes:
         cls = cls_text
@@ -323,25 +315,21 @@ def _read_witness_profile(spec: str, path_text: str, rest: str, built, trust_edi
             have = ", ".join(safe_text(k) for k in classes) or "none"
             raise DriveError(f"profile {where}: case {case_name!r} has no class {cls_text!r} (classes: {have})")
     k = classes[cls]
-    try:
-        exh_lo, exh_hi = (float(x) for x in k["exhibited"])
-        if side is None:
-            side = "hi" if abs(exh_hi) >= abs(exh_lo) else "lo"
-        witness = [float(v) for v in k[f"witness_{side}"]]
-    except (KeyError, TypeError, ValueError):
-        raise DriveError(f"profile {where}: class {cls!r} of case {case_name!r} has no readable "
-                         f"exhibited values and witnesses") from None
-    for i, v in enumerate(witness):
-        _strength(v, f"profile {where}: class {cls!r} witness_{side}[{i}]")
-    if case.get("poses", len(witness)) != len(witness):
-        raise DriveError(f"profile {where}: case {case_name!r} records {case.get('poses')} poses but its "
+    exh_lo, exh_hi = k.exhibited
+    if side is None:
+        side = "hi" if abs(exh_hi) >= abs(exh_lo) else "lo"
+    witness = list(k.witness_hi if side == "hi" else k.witness_lo)
+    if not witness:
+        raise DriveError(f"profile {where}: class {cls!r} of case {case_name!r} has no witness_{side}")
+    if (case.poses if case.poses is not None else len(witness)) != len(witness):
+        raise DriveError(f"profile {where}: case {case_name!r} records {case.poses} poses but its "
                          f"witness has {len(witness)}")
-    recorded = result
-    for key in ("provenance", "inputs", "captures", "sha256"):
+    recorded = dict(result.provenance)
+    for key in ("inputs", "captures", "sha256"):
         recorded = recorded.get(key) if isinstance(recorded, dict) else None
     return witness_profile(built, witness, spec, recorded, {
         "path": where, "sha256": _file_sha256(path), "case": case_name, "class": cls, "side": side,
-        "exhibited": [exh_lo, exh_hi], "verdict": k.get("verdict"), "trusted_edited": bool(trust_edited)})
+        "exhibited": [exh_lo, exh_hi], "verdict": k.verdict, "trusted_edited": bool(trust_edited)})
 
 
 def witness_profile(built, witness, spec: str, captures_sha256=None, source=None, captures=None) -> Profile:

@@ -35,6 +35,7 @@ from .closedloop import LAP_OFFSETS, drive, start_states
 from .conditions import get_condition
 from .render import render_crop
 from .vehicle import cte_budget
+from ..errors import SensoptError
 
 # the offset stencil: (lateral m, heading rad, longitudinal m), the centre first
 DE, DPSI, DL = 0.15, math.radians(1.5), 0.5
@@ -42,7 +43,7 @@ STENCIL = ((0.0, 0.0, 0.0), (-DE, 0.0, 0.0), (DE, 0.0, 0.0), (0.0, -DPSI, 0.0), 
            (0.0, 0.0, -DL), (0.0, 0.0, DL))
 
 
-class FeedbackError(ValueError):
+class FeedbackError(SensoptError, ValueError):
     """A lap or stencil that cannot be identified (one line)."""
 
 

@@ -43,6 +43,7 @@ import numpy as np
 from sensopt.captures import area_weights
 from sensopt.world.conditions import Clear, ConditionError, Fog, LowSun, Night, get_condition
 from sensopt.world.roads import Route, Straight, get_route
+from ..errors import SensoptError
 
 __all__ = [
     "BAND",
@@ -90,7 +91,7 @@ _CLEARING_BLOCK = 60.0  # m
 _TREE_PRESENT, _CLEARING = 0.85, 0.3  # probability of a tree in a cell, of a clearing in a block
 
 
-class RenderError(ValueError):
+class RenderError(SensoptError, ValueError):
     """Bad camera, crop or pose (one line)."""
 
     def __init__(self, message: str):

@@ -18,10 +18,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..defaults import LANE_WIDTH_M as LANE_WIDTH
+from ..defaults import LANE_WIDTH_M as LANE_WIDTH  # noqa: F401 (the lane of every route)
+from ..errors import SensoptError
 
 
-class RouteError(ValueError):
+class RouteError(SensoptError, ValueError):
     """A route that cannot be built or is unknown (one-line message)."""
 
 

@@ -24,9 +24,10 @@ import numpy as np
 
 from .. import defaults as _d
 from .roads import LANE_WIDTH
+from ..errors import SensoptError
 
 
-class VehicleError(ValueError):
+class VehicleError(SensoptError, ValueError):
     """Vehicle parameters or inputs that cannot be simulated (one-line message)."""
 
 

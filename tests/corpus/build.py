@@ -30,10 +30,12 @@ import numpy as np
 import torch
 
 _TESTS = Path(__file__).resolve().parents[1]
-if str(_TESTS) not in sys.path:  # run as a script: reuse the CLI tests' tiny student
+if str(_TESTS) not in sys.path:  # run as a script: reuse the tests' helpers
     sys.path.insert(0, str(_TESTS))
 
-from test_cli import ARCH, P, state_dict  # noqa: E402  (the tiny student and its layout)
+from helpers import CLI_ARCH as ARCH, state_dict  # noqa: E402  (the CLI tests' tiny student)
+
+P = 3  # poses of the CLI tests' captures
 
 from sensopt.captures import captures_from_arrays, write_captures  # noqa: E402
 

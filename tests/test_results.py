@@ -1,0 +1,136 @@
+"""Typed, versioned results: one reader, a shipped JSON Schema, exit codes, show, --csv, --out -."""
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import pytest
+
+from helpers import CLI_ARCH, cli_inputs
+from sensopt import cli
+from sensopt.results import (KIND, SCHEMA_VERSION, ResultError, StudyResult, json_schema, read_result,
+                             schema_path)
+from sensopt.storage import write_json
+
+
+@pytest.fixture(scope="module")
+def certified(tmp_path_factory):
+    """A real certificate of the tiny student (2 pieces, three classes and a rate class)."""
+    folder = tmp_path_factory.mktemp("results")
+    files = cli_inputs(folder)
+    out = folder / "r.json"
+    argv = ["certify", "--model", str(files["model"]), "--arch", CLI_ARCH, "--captures", str(files["captures"]),
+            "--pieces", "2", "--profiles", "square,triangle,rate:0.5", "--window", "off", "--quiet",
+            "--out", str(out), "--csv", str(folder / "r.csv")]
+    rc = cli.main(argv)
+    return {"path": out, "csv": folder / "r.csv", "rc": rc, "argv": argv, "dir": folder, "files": files}
+
+
+def test_a_written_result_reads_back_typed_and_loses_nothing(certified):
+    doc = json.loads(certified["path"].read_text())
+    assert doc["schema_version"] == SCHEMA_VERSION and doc["kind"] == KIND
+    r = read_result(certified["path"])
+    assert [c.name for c in r.cases] == [f"student/{k}" for k in ("clear", "fog", "night")]
+    fog = r.case("student/fog")
+    assert set(fog.classes) >= {"circle", "square", "triangle", "rate:0.5"}
+    t = fog.classes["triangle"]
+    assert t.certified[0] <= t.exhibited[0] <= t.exhibited[1] <= t.certified[1]
+    assert len(t.witness_lo) == fog.poses == 3 and t.gap >= 0
+    assert r.tolerance_inputs().t_cl == 1.85
+    doc.pop("integrity")
+    again = r.to_dict()
+    for case, back in zip(doc["cases"], again["cases"]):  # every field kept, in value
+        assert json.loads(json.dumps(back)) == json.loads(json.dumps(case))
+    assert StudyResult.from_dict(again).to_dict() == again
+
+
+def test_the_shipped_schema_is_the_generated_one_and_a_real_result_validates(certified):
+    jsonschema = pytest.importorskip("jsonschema")
+    shipped = json.loads(schema_path().read_text())
+    assert shipped == json_schema(), "regenerate: python -m sensopt.results > sensopt/schema/result-v1.json"
+    doc = json.loads(certified["path"].read_text())
+    jsonschema.validate(doc, shipped)
+    doc["cases"][1]["classes"]["triangle"]["certified"] = [0.1]
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(doc, shipped)
+
+
+@pytest.mark.parametrize("change, needle", [
+    (lambda d: d.pop("schema_version"), "no schema_version"),
+    (lambda d: d.update(schema_version=0), "schema_version 0"),
+    (lambda d: d.update(schema_version=SCHEMA_VERSION + 1), "newer sensopt"),
+    (lambda d: d.update(kind="sensopt.window"), "not a certificate"),
+    (lambda d: d["cases"][1].pop("verdict"), "case 2 (student/fog): no field 'verdict'"),
+    (lambda d: d["cases"][1]["classes"]["triangle"].update(certified="wide"), "class 'triangle': certified"),
+    (lambda d: d["cases"][1]["classes"]["square"].update(witness_hi=[0.5, 2.0, 0.1]), "witness_hi"),
+    (lambda d: d["cases"][2].update(tol=float("nan")), "tol must be a finite number"),
+])
+def test_every_reader_refuses_a_foreign_result_in_one_line(certified, tmp_path, capsys, change, needle):
+    doc = json.loads(certified["path"].read_text())
+    doc.pop("integrity")
+    change(doc)
+    bad = write_json(tmp_path / "bad.json", doc)  # sealed: only the content is foreign
+    with pytest.raises(ResultError, match=needle.replace("(", r"\(").replace(")", r"\)")):
+        read_result(bad)
+    for argv in (["show", str(bad)], ["window", str(bad)], ["whatif", str(bad), "--t-cl", "2"],
+                 ["sweep", str(bad), "--grid", "t_cl=1:2:3"]):
+        rc = cli.main(argv)
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and needle.split(":")[0] in err, (argv, err)
+
+
+def test_exit_code_follows_the_verdicts(certified, capsys):
+    r = read_result(certified["path"])
+    verdicts = {c.verdict for c in r.cases if not c.vacuous}
+    expect = 1 if "violated" in verdicts else 3 if verdicts & {"inconclusive", "timeout"} else 0
+    assert certified["rc"] == expect
+    assert cli.main(["show", str(certified["path"])]) == expect
+    assert cli.main(["show", str(certified["path"]), "--fail-on", "never"]) == 0
+    cases = [c.to_dict() for c in r.cases]
+    assert cli.exit_code(cases, "violated") == (1 if "violated" in verdicts else 0)
+    fake = [{"vacuous": True, "verdict": "violated"}, {"vacuous": False, "verdict": "certified"}]
+    assert cli.exit_code(fake) == 0  # a vacuous row never decides
+    fake.append({"vacuous": False, "verdict": "timeout"})
+    assert cli.exit_code(fake) == 3 and cli.exit_code(fake, "violated") == 0
+    fake[1]["cte"] = {"verdict": "violated"}  # the CTE criterion counts too
+    assert cli.exit_code(fake) == 1
+    capsys.readouterr()
+
+
+def test_show_reprints_the_tables_without_torch(certified):
+    import subprocess
+    import sys
+
+    code = ("import sys; from sensopt.cli import main; rc = main(['show', sys.argv[1]]); "
+            "assert 'torch' not in sys.modules, 'show imported torch'; sys.exit(rc)")
+    p = subprocess.run([sys.executable, "-c", code, str(certified["path"])], capture_output=True, text=True)
+    assert p.returncode == certified["rc"], p.stderr
+    assert "student" in p.stdout and "triangle" in p.stdout and "rate:0.5" in p.stdout
+
+
+def test_csv_is_one_row_per_case_and_class(certified):
+    rows = list(csv.DictReader(io.StringIO(certified["csv"].read_text())))
+    r = read_result(certified["path"])
+    assert len(rows) == sum(len(c.classes) for c in r.cases)
+    assert list(rows[0]) == list(StudyResult.COLUMNS)
+    fog = next(x for x in rows if x["condition"] == "fog" and x["class"] == "triangle")
+    t = r.case("student/fog").classes["triangle"]
+    assert float(fog["certified_lo"]) == t.certified[0] and float(fog["exhibited_hi"]) == t.exhibited[1]
+    assert float(fog["certified_lo_rel"]) == pytest.approx(t.certified[0] / r.tol)
+
+
+def test_out_dash_writes_the_json_to_stdout_and_tables_to_stderr(certified, capsys):
+    argv = [a for a in certified["argv"]]
+    i = argv.index("--out")
+    argv[i + 1] = "-"
+    del argv[argv.index("--csv"):argv.index("--csv") + 2]
+    rc = cli.main(argv)
+    out, err = capsys.readouterr()
+    assert rc == certified["rc"]
+    doc = json.loads(out)  # nothing but the JSON on stdout
+    assert doc["schema_version"] == SCHEMA_VERSION and "triangle" in err
+    assert not (certified["dir"] / "-").exists()
+    from sensopt.storage import verify
+
+    verify(doc, "stdout")  # sealed like a file
