@@ -78,6 +78,13 @@ class Side:
     info: dict = field(default_factory=dict)
 
 
+def _bar(desc: str):
+    """A progress bar of branch-and-bound rounds (tqdm on stderr, removed when done)."""
+    from tqdm import tqdm
+
+    return tqdm(desc=desc, unit=" rounds", leave=False, dynamic_ncols=True)
+
+
 def window_mean(dev: np.ndarray, W: int | None):
     """(worst, start) of the mean of dev over W consecutive poses (W None: all)."""
     if W is None or W >= dev.size:
@@ -108,6 +115,7 @@ class Refinement:
         self.best = {1.0: (np.full(P, -np.inf), np.zeros(P)), -1.0: (np.full(P, -np.inf), np.zeros(P))}
         self.t0 = time.perf_counter()
         self.max_pieces = budget.max_pieces or 64 * P
+        self.progress = False  # a bar per class and side on stderr (certify_case's progress)
 
     # -- exhibited values ---------------------------------------------------------------
     def exhibit(self, profile) -> Replay:
@@ -198,6 +206,7 @@ class Refinement:
         gap = self.budget.gap
         U, it, status, initial = np.inf, 0, None, None
         m_best = None
+        bar = _bar(f"{cls.name} {'hi' if sign > 0 else 'lo'}") if self.progress and self.budget.refine else None
         while True:
             g = self.pieces.upper(sign)
             m = self._max(cls, sign, g)
@@ -207,6 +216,9 @@ class Refinement:
                 U, m_best = m.value, m
             r = self.exhibit(self._member(cls, m))
             L, _, _ = self.exhibited(cls, sign)
+            if bar is not None:
+                bar.update()
+                bar.set_postfix_str(f"gap {(U - L) / gap:.3g} x target, {self.pieces.N} pieces")
             if U - L <= gap:
                 status = CONVERGED
                 break
@@ -243,6 +255,8 @@ class Refinement:
                 status = STALLED if not wide.any() else BUDGET
                 break
             self.pieces = self.pieces.split(idx, self.bounder, self.budget.parts)
+        if bar is not None:
+            bar.close()
         L, prof, window = self.exhibited(cls, sign)
         if L > U:
             raise SoundnessError(f"{cls.name}: exhibited {sign * L:.9g} escapes certified {sign * U:.9g}")

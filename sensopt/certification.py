@@ -149,6 +149,7 @@ def certify_case(network: Network, family: Family, tol: float, pieces=16,
 
     P = family.P
     ref = Refinement(network, family, bounder, PieceSet.from_bounds(pb), budget, solver)
+    ref.progress = progress
     ref.exhibit(np.zeros(P))
     ref.exhibit(np.ones(P))
     # with branch and bound the witnesses come from replaying each round's maximiser, which

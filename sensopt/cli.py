@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import shutil
 import sys
@@ -172,6 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Prove, or refute with a witness, that a steering network keeps its lane "
                     "under a clear-to-condition disturbance family.")
     parser.add_argument("--version", action="version", version=f"sensopt {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more log lines (-vv: debugging detail); before the command")
+    parser.add_argument("-q", dest="log_quiet", action="store_true",
+                        help="warnings and errors only (as every command's --quiet); before the command")
     sub = parser.add_subparsers(dest="command", required=True)
 
     c = sub.add_parser("certify", help="certified and exhibited road-averaged bias per condition")
@@ -334,9 +339,38 @@ def _load_inputs(args):
 
 
 def _log(args):
+    """The stage log of a command: lines on stderr through the ``sensopt`` logger (INFO),
+    None when quiet."""
     if args.quiet:
         return None
-    return lambda msg: print(msg, file=sys.stderr)
+    return logging.getLogger("sensopt").info
+
+
+def _configure_logging(args) -> None:
+    """``sensopt`` logger to stderr, message only: INFO by default, DEBUG with -vv,
+    WARNING with -q or a command's --quiet (warnings are never silenced)."""
+    if getattr(args, "log_quiet", False):
+        args.quiet = True
+    level = logging.WARNING if getattr(args, "quiet", False) else logging.DEBUG if args.verbose > 1 else logging.INFO
+    log = logging.getLogger("sensopt")
+    log.setLevel(level)
+    if not any(isinstance(h, _Stderr) for h in log.handlers):
+        h = _Stderr()
+        h.setFormatter(logging.Formatter("%(message)s"))
+        log.addHandler(h)
+        log.propagate = False
+
+
+class _Stderr(logging.StreamHandler):
+    """A log handler that writes to whatever sys.stderr is when a line is written."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):
+        pass
 
 
 def _certify(network, captures, inputs, conditions, options, args, parts: Path | None):
@@ -1051,6 +1085,7 @@ def main(argv=None) -> int:
     from .storage import check_target
 
     args = build_parser().parse_args(argv)
+    _configure_logging(args)
     handlers = {"certify": cmd_certify, "bounds": cmd_bounds, "demo": cmd_demo, "world": cmd_world,
                 "window": cmd_window, "sweep": cmd_sweep, "whatif": cmd_whatif, "show": cmd_show,
                 "report": cmd_report}

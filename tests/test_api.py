@@ -83,3 +83,18 @@ def test_window_of_a_result(tmp_path):
     assert "T_cl" in w.format()
     path = result.write(tmp_path / "r.json")
     assert sensopt.read_result(path).to_dict() == result.to_dict()
+
+
+def test_branch_and_bound_shows_a_progress_bar_per_class_and_side(capsys):
+    from test_criterion import random_network
+
+    from sensopt.branch import Budget
+    from sensopt.certification import certify_case
+    from sensopt.family import make_family
+
+    rng = np.random.default_rng(1)
+    net = random_network(rng, 0)
+    fam = make_family(rng.uniform(size=(3,) + net.input_shape), rng.uniform(size=(3,) + net.input_shape), "c")
+    certify_case(net, fam, 1e-2, pieces=1, progress=True, budget=Budget(gap=1e-9, max_pieces=12))
+    err = capsys.readouterr().err
+    assert "triangle hi" in err and "triangle lo" in err and "rounds" in err

@@ -416,3 +416,13 @@ def test_workers_certify_the_conditions_in_processes(files, capsys):
 
 def test_workers_must_be_a_positive_whole_number(files, capsys):
     fails(base(files, "certify", "--workers", "0"), capsys, "workers")
+
+
+def test_log_level_flags(files, capsys):
+    """Stage lines go to stderr through the sensopt logger: on by default, off with -q."""
+    argv = [a for a in base(files, "certify", "--conditions", "fog", "--profiles", "square,triangle",
+                            "--window", "off", "--no-refine") if a != "--quiet"]
+    rc, out, err = run(argv, capsys)
+    assert rc == 0 and "fog:" in err and "in " in err
+    rc, out, err = run(["-q"] + argv, capsys)
+    assert rc == 0 and err == "" and "fog" in out  # the table still prints
