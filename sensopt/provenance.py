@@ -9,7 +9,6 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from . import __version__
 
@@ -58,13 +57,29 @@ def git_commit() -> dict:
 OPTIONAL = ("highspy", "casadi", "cvxpy", "clarabel")  # back ends whose version can matter
 
 
+def _torch_version() -> str | None:
+    """The torch that runs (its own version string, local build tag included) when it is
+    loaded; else the installed distribution's, so a record of a run that needed no network
+    does not import torch to say which one is installed."""
+    import sys
+
+    if "torch" in sys.modules:
+        return sys.modules["torch"].__version__
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("torch")
+    except PackageNotFoundError:
+        return None
+
+
 def versions() -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
     out = {
         "sensopt": __version__,
         "python": platform.python_version(),
-        "torch": torch.__version__,
+        "torch": _torch_version(),
         "numpy": np.__version__,
         "platform": platform.platform(),
     }

@@ -35,7 +35,7 @@ def run(argv, capsys):
 
 def test_window_on_a_csv_matches_the_closed_form(table, tmp_path, capsys):
     out = tmp_path / "w.json"
-    rc, text, err = run(["window", str(table), "--models", "linear", "--out", str(out)], capsys)
+    rc, text, err = run(["window", str(table), "--tolerance-models", "linear", "--out", str(out)], capsys)
     assert rc == 0, err
     rec = json.loads(out.read_text())
     w = rec["windows"]["linear"]
@@ -90,7 +90,7 @@ def test_whatif_reads_a_result_file(tmp_path, capsys):
                                             "exhibited": [-0.4 * TOL, 0.4 * TOL], "verdict": "certified"}}}]})
     p = tmp_path / "r.json"
     write_json(p, result)
-    rc, text, err = run(["whatif", str(p), "--vehicle", "suv", "--model", "dynamic"], capsys)
+    rc, text, err = run(["whatif", str(p), "--vehicle", "suv", "--tolerance-model", "dynamic"], capsys)
     assert rc == 0, err
     assert "m/fog" in text
     # a result edited after it was written, or never sealed, is refused unless trusted
@@ -110,7 +110,7 @@ def test_whatif_reads_a_result_file(tmp_path, capsys):
     (("--lane-width", "2.0"), "lane_width"),
     (("--t-cl", "0"), "t_cl"),
     (("--vehicle", "tractor"), "tractor"),
-    (("--model", "quantum"), "quantum"),
+    (("--tolerance-model", "quantum"), "quantum"),
 ])
 def test_bad_parameters_get_one_line_errors(table, capsys, extra, needle):
     rc, out, err = run(["whatif", str(table), *extra], capsys)

@@ -164,7 +164,7 @@ def test_certify_cte_cli_joins_both_criteria_and_window_prints_the_margin(study,
     assert case["cte"]["verdict"] in ("certified", "violated", "inconclusive")
     assert case["cte"]["model_error"]["validated_margin_m"] >= 0  # measured on the driven bias laps
     assert "lap_mean_calibrated" in case  # None here: the tiny lap leaves the lane unbiased
-    rc = main(["window", str(out), "--models", "linear"])
+    rc = main(["window", str(out), "--tolerance-models", "linear"])
     assert rc == 0
     assert "CTE criterion (no T_cl): margin" in capsys.readouterr().out
 

@@ -388,7 +388,7 @@ def result(corpus, tmp_path_factory) -> dict:
 
 
 def _sensitivity_argv(command, source, *extra):
-    more = {"window": ["--models", "linear"], "sweep": ["--grid", "t_cl=0.5:3:5"], "whatif": []}
+    more = {"window": ["--tolerance-models", "linear"], "sweep": ["--grid", "t_cl=0.5:3:5"], "whatif": []}
     return [command, str(source), *more[command], "--quiet", *extra]
 
 
@@ -425,7 +425,7 @@ def test_unedited_result_is_accepted(result, command):
 
 
 def test_sweep_unknown_model(result):
-    refuses(["sweep", result["json"], "--grid", "t_cl=0.5:3:5", "--model", "bogus", "--quiet"], "bogus")
+    refuses(["sweep", result["json"], "--grid", "t_cl=0.5:3:5", "--tolerance-model", "bogus", "--quiet"], "bogus")
 
 
 def test_sweep_repeated_grid_parameter(result):

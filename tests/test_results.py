@@ -109,6 +109,19 @@ def test_show_reprints_the_tables_without_torch(certified):
     assert "student" in p.stdout and "triangle" in p.stdout and "rate:0.5" in p.stdout
 
 
+@pytest.mark.parametrize("command", [["window", "--tolerance-models", "linear"], ["whatif", "--t-cl", "2"],
+                                     ["sweep", "--grid", "t_cl=1:2:3"]])
+def test_commands_on_a_result_evaluate_no_network_and_import_no_torch(certified, command):
+    import subprocess
+    import sys
+
+    code = ("import sys; from sensopt.cli import main; rc = main([sys.argv[1], sys.argv[2]] + sys.argv[3:]); "
+            "assert 'torch' not in sys.modules, 'imported torch'; sys.exit(rc)")
+    p = subprocess.run([sys.executable, "-c", code, command[0], str(certified["path"]), *command[1:]],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+
+
 def test_csv_is_one_row_per_case_and_class(certified):
     rows = list(csv.DictReader(io.StringIO(certified["csv"].read_text())))
     r = read_result(certified["path"])

@@ -265,7 +265,7 @@ def test_cli_drives_a_witness_and_writes_a_sealed_record(study, result_json, tmp
     path, _ = result_json
     out = tmp_path / "run.json"
     spec = f"{path}:{STUDENT}/fog:triangle"
-    assert main(["world", "drive", str(built.config.path), "--model", STUDENT, "--condition", "fog",
+    assert main(["world", "drive", str(built.config.path), "--student", STUDENT, "--condition", "fog",
                  "--profile", spec, "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "worst |CTE| after 1 s" in text and "lap" in text and f"wrote {out}" in text
@@ -399,13 +399,13 @@ def test_bad_student_condition_and_study_are_one_line(study):
 @pytest.mark.parametrize("argv,needle", [
     (["--profile", "2"], "outside [0, 1]"),
     (["--profile", "nope.csv"], "no such file"),
-    (["--model", "nobody"], "no student 'nobody'"),
+    (["--student", "nobody"], "no student 'nobody'"),
     (["--condition", "rain"], "unknown condition 'rain'"),
 ])
 def test_cli_errors_are_one_line_exit_2(study, capsys, monkeypatch, argv, needle):
     built, root = study
     monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
-    args = {"--model": STUDENT, "--condition": "fog", "--profile": "0.5"}
+    args = {"--student": STUDENT, "--condition": "fog", "--profile": "0.5"}
     args.update(dict(zip(argv[::2], argv[1::2])))
     cmd = ["world", "drive", str(built.config.path)] + [x for kv in args.items() for x in kv] + ["--quiet"]
     assert main(cmd) == 2
@@ -414,7 +414,7 @@ def test_cli_errors_are_one_line_exit_2(study, capsys, monkeypatch, argv, needle
 
 
 def test_cli_refuses_a_study_that_is_not_a_world_study(capsys):
-    assert main(["world", "drive", "synthetic", "--model", "x", "--condition", "fog", "--profile", "0"]) == 2
+    assert main(["world", "drive", "synthetic", "--student", "x", "--condition", "fog", "--profile", "0"]) == 2
     assert "not a world study" in capsys.readouterr().err
 
 

@@ -1,0 +1,273 @@
+"""Commands that certify: ``certify`` (a network on captures), ``bounds`` (per-piece bounds to
+an .npz) and ``demo`` (every student of a study)."""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .common import _bound_args, _criterion_args, _defaults, _device, _finish, _input_args, _load_inputs, _log, _options, _out_path, _parts, _print_tables, _result_args, _tables_to, _tolerance_args
+
+
+def add_parsers(sub) -> None:
+    """certify, bounds, demo."""
+    c = sub.add_parser("certify", help="certified and exhibited road-averaged bias per condition")
+    _input_args(c)
+    _bound_args(c)
+    c.add_argument("--workers", type=int, default=None,
+                   help="processes certifying conditions side by side, one thread each (default 1)")
+    _criterion_args(c)
+    _tolerance_args(c)
+    c.add_argument("--config", metavar="RUN.toml",
+                   help="a run file with a [certify] table (any option; [certify.tolerance] for the "
+                        "tolerance inputs); flags given on the command line override it")
+    c.add_argument("--out", help="write the result JSON here (finished cases are kept in OUT.parts/ "
+                                 "so an interrupted run resumes); - writes it to standard output")
+    _result_args(c)
+    c.add_argument("--closed-loop", help="a world study's closedloop.json: joined to the table by "
+                                         "model (checkpoint file name) and condition")
+    c.add_argument("--drive", metavar="STUDY",
+                   help="a world study whose student --model is and whose captures --captures are: "
+                        "drive the witnesses of every case that is not certified round its laps")
+    c.add_argument("--cte", metavar="STUDY",
+                   help="a world study whose student --model is and whose captures --captures are: "
+                        "also certify the cross-track error of every case through the study's closed "
+                        "loop (no T_cl; minutes a case)")
+    c.add_argument("--cte-model-error", choices=("validated", "envelope", "none"), default="validated",
+                   help="the CTE criterion's model-error allowance (default validated: the model's "
+                        "measured error on a lap's worst |CTE| against driven bias laps; docs/cte.md)")
+
+    b = sub.add_parser("bounds", help="write per-pose, per-piece bounds to an .npz")
+    _input_args(b)
+    _bound_args(b)
+    b.add_argument("--out", required=True, help="the .npz to write")
+
+    d = sub.add_parser("demo", help="build (or reuse) the default study and print its table")
+    d.add_argument("--study", default="highway", help="a study name from studies/ or a .toml path "
+                   "(default highway, which ships pre-built; synthetic is the analytic stand-in)")
+    d.add_argument("--drive", action="store_true",
+                   help="drive the witnesses of every case that is not certified (world studies; "
+                        "about a minute per witness on the highway)")
+    d.add_argument("--cte", action="store_true",
+                   help="also certify the cross-track error of every case through the closed loop "
+                        "(world studies; no T_cl; 1-3 minutes a case, the models cached)")
+    d.add_argument("--cte-model-error", choices=("validated", "envelope", "none"), default="validated",
+                   help="the CTE criterion's model-error allowance (default validated; docs/cte.md)")
+    d.add_argument("--out", help="result JSON (default: demo-STUDY.json in the results folder, "
+                                 "$SENSOPT_RESULTS or ~/.local/share/sensopt/results)")
+    d.add_argument("--device", help="cpu, cuda, cuda:N or auto (default: the study's, else cpu)")
+    d.add_argument("--workers", type=int, default=None,
+                   help="processes certifying conditions side by side, one thread each "
+                        "(default: the CPU cores, at most one per condition)")
+    d.add_argument("--quiet", action="store_true")
+    d.add_argument("--config", metavar="RUN.toml",
+                   help="a run file with a [certify] table, over the study's own [certify] table")
+    _result_args(d)
+    c.set_defaults(func=cmd_certify)
+    b.set_defaults(func=cmd_bounds)
+    d.set_defaults(func=cmd_demo)
+
+
+def _certify(network, captures, inputs, conditions, options, args, parts: Path | None):
+    from ..certification import certify_study
+
+    return certify_study(network, captures, options, conditions=conditions, inputs=inputs,
+                         checkpoint=parts, log=_log(args),
+                         progress=not args.quiet and sys.stderr.isatty())
+
+
+def _join_closed_loop(loop: dict | None, cases: list) -> None:
+    """Add each case's closed-loop record (keyed model/condition), without its traces."""
+    if not loop:
+        return
+    for c in cases:
+        k = loop["cases"].get(f"{c['model']}/{c['condition']}")
+        c["closed_loop"] = k and {f: v for f, v in k.items() if f != "traces"}
+
+
+def _drive_study(name, network, captures, stride, flag="--drive"):
+    """The built world study ``name`` whose student ``network`` is and whose captures are
+    ``captures`` (for ``certify --drive`` and ``--cte``); a one-line error otherwise."""
+    from ..study import build_study, load_study
+
+    if stride != 1:
+        raise ValueError(f"{flag} needs every captured pose (--stride 1): a witness is placed "
+                         "at the study's captured poses")
+    config = load_study(name)
+    if config.kind != "world":
+        raise ValueError(f"{flag} {name}: not a world study ({config.kind}); no closed loop")
+    built = build_study(config)
+    if captures.sha256 != built.captures().sha256:
+        raise ValueError(f"{flag} {name}: --captures are not the study's captures "
+                         f"({built.captures_path})")
+    mine = network.fingerprint()
+    for student, _, _ in built.students:
+        if built.network(student).fingerprint() == mine:
+            return built, student
+    raise ValueError(f"{flag} {name}: --model is none of the study's students "
+                     f"({', '.join(s for s, _, _ in built.students)})")
+
+
+def _confirm(built, cases, out, args, student=None) -> None:
+    """Drive the witnesses of the cases that are not certified (``case['driven']``)."""
+    import tempfile
+
+    from ..world.confirm import confirm_cases
+
+    parts = _parts(out, ".drive") or Path(tempfile.gettempdir()) / f"sensopt-drive-{built.config.name}"
+    confirm_cases(built, cases, parts, _log(args), student)
+
+
+def _cte(built, cases, out, args, student=None) -> None:
+    """Certify the CTE of every non-vacuous case (``case['cte']``)."""
+    from ..study import cache_root
+    from ..world.cte import CteOptions, cte_cases
+
+    parts = cache_root() / "cte"  # the identified models are a cache, kept between runs
+    cte_cases(built, cases, CteOptions(model_error=args.cte_model_error), parts, _log(args), student)
+
+
+def cmd_certify(args) -> int:
+    import json
+
+    options = _options(args)
+    network, captures, inputs, conditions = _load_inputs(args)
+    out = _out_path(args)
+    loop = None
+    if args.closed_loop:
+        try:
+            loop = json.loads(Path(args.closed_loop).read_text())
+            loop["cases"]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise ValueError(f"--closed-loop {args.closed_loop}: not a closed-loop record "
+                             f"(closedloop.json of a world study)") from None
+    built, student = _drive_study(args.drive, network, captures, options.stride) if args.drive else (None, None)
+    cte_built, cte_student = (_drive_study(args.cte, network, captures, options.stride, "--cte") if args.cte
+                              else (None, None))
+    if built is not None and loop is None:
+        loop = built.closed_loop
+    if cte_built is not None and loop is None:
+        loop = cte_built.closed_loop
+    payload = _certify(network, captures, inputs, conditions, options, args, _parts(out))
+    _join_closed_loop(loop, payload["cases"])
+    if built is not None:
+        _confirm(built, payload["cases"], out, args, student)
+    if cte_built is not None:
+        _cte(cte_built, payload["cases"], out, args, cte_student)
+    with _tables_to(args):
+        _print_tables(payload["cases"], classes=True)
+    return _finish(args, out, payload, [_parts(out), _parts(out, ".drive")])
+
+
+def cmd_bounds(args) -> int:
+    import json
+
+    from ..bounds import bound_family
+    from ..bounds.margin import MARGIN_RULE
+    from ..bounds.piecewise import PreparedNetwork
+    from ..family import make_family
+    from ..names import safe_text
+    from ..provenance import provenance
+
+    from .. import params
+    from ..storage import OutputError, write_npz
+
+    out = Path(args.out)
+    o = _options(args)
+    network, captures, inputs, conditions = _load_inputs(args)
+    caps = captures.select(stride=o.stride, conditions=conditions)
+    dev = _device(o.device)
+    net = network.to(device=dev)
+    prep = PreparedNetwork.of(net)
+    params.pieces(o.pieces, caps.P)
+    params.batch(o.batch, max(b.size for b in prep.compiled.blocks))
+    arrays = {}
+    for name in caps.condition_names:
+        family = make_family(*caps.segment(name), name, device=dev)
+        t0 = time.perf_counter()
+        pb = bound_family(net, family, o.pieces, o.method, batch=o.batch,
+                          progress=not args.quiet and sys.stderr.isatty(), prepared=prep)
+        for k, v in pb.to_arrays().items():
+            arrays[f"{name}/{k}"] = v
+        if not args.quiet:
+            print(f"{safe_text(name)}: {caps.P} poses x {o.pieces} pieces in "
+                  f"{time.perf_counter() - t0:.2f} s", file=sys.stderr)
+    parameters = {"pieces": o.pieces, "stride": o.stride, "method": o.method,
+                  "margin": MARGIN_RULE, "margin_a_priori": prep.margin, "dtype": "float64", "conditions": list(caps.condition_names),
+                  "layout": "per condition: a, b (piece ends), lo, hi (bounds on f), lin_lo, lin_hi "
+                            "(slope, intercept in s), f0, f1, dev_lo, dev_hi (bounds on D = f - f0)"}
+    record = json.dumps(provenance(inputs, parameters))
+    arrays["provenance_json"] = np.array(record)
+    try:
+        write_npz(out, **arrays)
+    except OutputError as exc:  # the bounds are computed: keep them
+        import hashlib
+        import tempfile
+
+        tag = hashlib.sha256(record.encode()).hexdigest()[:12]
+        fallback = Path(tempfile.gettempdir()) / f"sensopt-bounds-{tag}.npz"
+        try:
+            write_npz(fallback, **arrays)
+        except OutputError as again:
+            raise OutputError(f"{exc}; keeping the bounds failed too ({again})") from None
+        raise OutputError(f"{exc}; the computed bounds were saved to {fallback} instead") from None
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    """Build or reuse a study, certify every student on its captures, print Table 1."""
+    from ..provenance import file_sha256
+    from ..study import build_study, load_study
+
+    from ..study import results_root
+
+    config = load_study(args.study)
+    options = _options(args, config.certify)  # the study's [certify] table, then the flags
+    built = build_study(config, log=_log(args) or (lambda m: None))
+    captures = built.captures()
+    out = _out_path(args) if args.out else results_root() / f"demo-{config.name}.json"
+    if args.workers is None and options.workers == _defaults().workers:  # the cores, one a condition
+        options = options.replace(workers=max(1, min(os.cpu_count() or 1, len(captures.condition_names) + 1)))
+    kind = ("synthetic stand-in for the built-in world; see README" if config.kind == "synthetic"
+            else f"built-in world, route {config.spec.route}")
+    print(f"study {config.name}: {captures.P} poses ({kind})")
+    cases, parts, runs = [], [], []
+    for name, path, arch in built.students or (("", built.model_path, built.arch),):
+        network = built.network(name or None)
+        inputs = {
+            "study": {"name": config.name, "config": str(config.path),
+                      "config_sha256": file_sha256(config.path)},
+            "model": {"path": str(path), "sha256": file_sha256(path),
+                      "fingerprint": network.fingerprint(), "arch": arch},
+            "captures": {"path": str(built.captures_path), "sha256": captures.sha256},
+        }
+        part = _parts(out, f".{name}" if name else "")
+        payload = _certify(network, captures, inputs, None, options, args, part)
+        cases += payload["cases"]
+        runs.append(payload)
+        parts.append(part)
+    _join_closed_loop(built.closed_loop, cases)
+    if args.drive:
+        if config.kind != "world":
+            raise ValueError(f"--drive needs a world study; {config.name} is {config.kind}")
+        _confirm(built, cases, out, args)
+    if args.cte:
+        if config.kind != "world":
+            raise ValueError(f"--cte needs a world study; {config.name} is {config.kind}")
+        _cte(built, cases, out, args)
+    with _tables_to(args):
+        _print_tables(cases, classes=False)
+    prov = runs[0]["provenance"]  # the parameters are the same for every student
+    if len(runs) > 1:
+        prov["inputs"]["models"] = [r["provenance"]["inputs"]["model"] for r in runs]
+        prov["inputs"].pop("model")
+        prov["inputs"].pop("network", None)
+    from ..results import stamp
+
+    payload = stamp({"what": runs[0]["what"], "notes": runs[0]["notes"], "tol": runs[0]["tol"],
+                     "study": config.name, "cases": cases, "provenance": prov})
+    return _finish(args, out, payload, parts + [_parts(out, ".drive")])

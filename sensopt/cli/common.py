@@ -1,0 +1,313 @@
+"""What every command shares: the option flags and the one options record they build, the
+input loaders, logging, where results are written and the exit codes."""
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+
+def _tolerance_args(p: argparse.ArgumentParser) -> None:
+    from .. import defaults as d
+
+    g = p.add_argument_group("tolerance inputs (defaults: the seed paper's Tesla Model 3 at 20 mph)")
+    g.add_argument("--wheelbase", type=float, help=f"m (default {d.WHEELBASE_M})")
+    g.add_argument("--vehicle-width", type=float, help=f"m, mirrors included (default {d.VEHICLE_WIDTH_M})")
+    g.add_argument("--lane-width", type=float, help=f"m (default {d.LANE_WIDTH_M})")
+    g.add_argument("--speed", type=float, help=f"m/s (default {d.SPEED_MS} = 20 mph)")
+    g.add_argument("--t-cl", type=float, help=f"closed-loop reaction horizon, s (default {d.T_CL_S})")
+    g.add_argument("--delta-max-deg", type=float, help=f"steering limit, deg (default {d.DELTA_MAX_DEG:g})")
+
+
+def _defaults():
+    from ..options import DEFAULTS
+
+    return DEFAULTS
+
+
+def _bound_args(p: argparse.ArgumentParser) -> None:
+    D = _defaults()
+    p.add_argument("--pieces", type=int, help=f"equal pieces of s in [0,1] per pose (default {D.pieces})")
+    p.add_argument("--method", choices=["crown", "forward", "alpha", "fast"],
+                   help="crown: backward bounds (tight); forward: cheaper forward-only bounds; "
+                        "fast: forward's hidden-layer bounds with crown's output pass (for wide "
+                        "networks; never looser than forward); "
+                        f"alpha: crown with the output's lower ReLU slopes optimised (never looser) "
+                        f"(default {D.method})")
+    p.add_argument("--device", help=f"cpu, cuda, cuda:N or auto (default {D.device})")
+    p.add_argument("--batch", type=int,
+                   help="(pose, piece) pairs bounded together (default: sized to the network)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
+
+
+def _criterion_args(p: argparse.ArgumentParser) -> None:
+    from ..criterion.profile import SOLVERS
+
+    D = _defaults()
+    g = p.add_argument_group("criterion: profile classes and branch and bound")
+    g.add_argument("--profiles",
+                   help="comma-separated profile classes: circle, square, triangle, rate:R, "
+                        f"segments:K, monotone, onset, clearing, CLASS@windowW (default {','.join(D.profiles)})")
+    g.add_argument("--gap", type=float,
+                   help="stop refining a class when certified minus exhibited is below this "
+                        f"fraction of tol (default {D.gap:g})")
+    g.add_argument("--window",
+                   help="localised criterion: worst mean over W consecutive poses; 'auto' (poses "
+                        "covering speed x T_cl, from the captures' stations), a number, or 'off' "
+                        f"(default {D.window})")
+    g.add_argument("--max-pieces", type=int, help="pieces per case, all poses (default 64 per pose)")
+    g.add_argument("--time-limit", type=float,
+                   help=f"seconds of branch and bound per case (default {D.time_limit:g})")
+    g.add_argument("--solver", choices=SOLVERS,
+                   help="criterion back end: dp (exact programme), highs (MILP, dual bound), "
+                        f"clarabel (LP relaxation via cvxpy) (default {D.solver})")
+    g.add_argument("--check-solvers",
+                   help="comma-separated back ends also run on the final pieces as a cross-check")
+    g.add_argument("--exact", action="store_true", default=None,
+                   help="also compute the exact line restriction (every linear region of D_p) and "
+                        "replay each class's exact optimum as a witness; slow on real networks")
+    g.add_argument("--no-refine", action="store_true", default=None,
+                   help="no branch and bound: certify on the uniform pieces only (the seed paper's method)")
+
+
+#: command-line flag (argparse dest) -> CertifyOptions field
+_OPTION_FLAGS = ("pieces", "stride", "method", "device", "batch", "workers", "profiles", "gap",
+                 "window", "max_pieces", "time_limit", "solver", "check_solvers", "exact")
+
+
+_TOLERANCE_FLAGS = ("wheelbase", "vehicle_width", "lane_width", "speed", "t_cl", "delta_max_deg")
+
+
+def _options(args, base=None):
+    """The run's CertifyOptions: ``base`` (the defaults, or a study's [certify] table), then
+    ``--config``, then every flag given on the command line; a bad value names its flag."""
+    from ..options import CertifyOptions
+    from ..params import ParameterError
+
+    o = base if base is not None else CertifyOptions()
+    if getattr(args, "config", None):
+        o = CertifyOptions.from_toml(args.config, o)
+    changes = {name: getattr(args, name) for name in _OPTION_FLAGS if getattr(args, name, None) is not None}
+    if getattr(args, "no_refine", None):
+        changes["refine"] = False
+    for name, v in changes.items():
+        try:
+            o = o.replace(**{name: v})
+        except ParameterError as exc:
+            raise ParameterError(f"--{name.replace('_', '-')}: {exc}") from None
+    tol = {k: getattr(args, k) for k in _TOLERANCE_FLAGS if getattr(args, k, None) is not None}
+    if tol:
+        try:
+            o = o.replace(tolerance=tol)
+        except ParameterError as exc:
+            raise ParameterError(f"tolerance flags: {exc}") from None
+    return o
+
+
+def _input_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, help="a state dict (.pth/.pt), read with weights_only=True")
+    p.add_argument("--arch", required=True,
+                   help="architecture: a preset (s_clear_84x28, s_mixed_84x28, ...), "
+                        "'student:c=8,16,16;fc=32[;k=5,5,3;s=2,2,2;in=3x28x84]' or a .toml file")
+    p.add_argument("--captures", required=True, help="an .npz or a folder of PNGs (see README)")
+    p.add_argument("--preprocess", help="a preprocess .toml for PNG folders (crop_rows, crop_cols, size)")
+    p.add_argument("--conditions", help="comma-separated condition names (default: all, plus the vacuous clear row)")
+    p.add_argument("--stride", type=int, help="use every stride-th pose (default 1)")
+
+
+FAIL_ON = ("inconclusive", "violated", "never")
+
+
+def _result_args(p) -> None:
+    p.add_argument("--csv", help="also write the flat table (one row per case and class; pandas reads it as is)")
+    p.add_argument("--fail-on", choices=FAIL_ON, default="inconclusive",
+                   help="exit 1 on a violated case and 3 on an inconclusive or timed-out one (inconclusive, "
+                        "the default), only 1 (violated), or always 0 (never); bad input exits 2")
+
+
+def _device(name: str) -> str:
+    from ..params import device
+
+    return device(name)
+
+
+def _load_inputs(args):
+    from ..architecture import parse_arch
+    from ..captures import Preprocess, read_captures
+    from ..family import require_frames_match
+    from ..network import load_network
+    from ..provenance import file_sha256
+
+    arch = parse_arch(args.arch)
+    network = load_network(args.model, arch)
+    pre = Preprocess.from_toml(args.preprocess) if args.preprocess else None
+    captures = read_captures(args.captures, preprocess=pre)
+    require_frames_match(captures.frame_shape, network)
+    inputs = {
+        "model": {"path": str(args.model), "sha256": file_sha256(args.model),
+                  "fingerprint": network.fingerprint(), "arch": arch.spec()},
+        "captures": {"path": str(args.captures), "sha256": captures.sha256,
+                     "preprocess": None if pre is None else repr(pre)},
+    }
+    if args.preprocess:
+        inputs["preprocess"] = {"path": str(args.preprocess), "sha256": file_sha256(args.preprocess)}
+    conditions = None
+    if args.conditions is not None:
+        conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
+        if not conditions:
+            raise ValueError(f"--conditions {args.conditions!r} names no condition "
+                             f"(leave it out for all of them)")
+    return network, captures, inputs, conditions
+
+
+def _log(args):
+    """The stage log of a command: lines on stderr through the ``sensopt`` logger (INFO),
+    None when quiet."""
+    if args.quiet:
+        return None
+    return logging.getLogger("sensopt").info
+
+
+def _configure_logging(args) -> None:
+    """``sensopt`` logger to stderr, message only: INFO by default, DEBUG with -vv,
+    WARNING with -q or a command's --quiet (warnings are never silenced)."""
+    if getattr(args, "log_quiet", False):
+        args.quiet = True
+    level = logging.WARNING if getattr(args, "quiet", False) else logging.DEBUG if args.verbose > 1 else logging.INFO
+    log = logging.getLogger("sensopt")
+    log.setLevel(level)
+    if not any(isinstance(h, _Stderr) for h in log.handlers):
+        h = _Stderr()
+        h.setFormatter(logging.Formatter("%(message)s"))
+        log.addHandler(h)
+        log.propagate = False
+
+
+class _Stderr(logging.StreamHandler):
+    """A log handler that writes to whatever sys.stderr is when a line is written."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):
+        pass
+
+
+def _parts(out: Path | None, tag: str = "") -> Path | None:
+    return out.with_name(out.name + tag + ".parts") if out else None
+
+
+def _print_tables(cases: list, classes: bool) -> None:
+    """Table 1 with the columns the cases support, then the summary or the class table."""
+    from ..report import BETWEEN_NOTE, columns, format_classes, format_cte, format_table, summary
+
+    print(format_table(cases, columns(cases)))
+    if any((c.get("driven") or {}).get("between_test_cases") for c in cases):
+        print(BETWEEN_NOTE)
+    print()
+    if classes:
+        print(format_classes(cases))
+    else:
+        print(summary(cases))
+    if any(c.get("cte") for c in cases):
+        print()
+        print(format_cte(cases))
+
+
+def _out_path(args) -> Path | None:
+    """``--out`` as a path; None for none or ``-`` (standard output, no resume parts)."""
+    return Path(args.out) if args.out and args.out != "-" else None
+
+
+def _tables_to(args):
+    """Tables go to stdout, or to stderr when the JSON does (``--out -``)."""
+    return _stdout_to_stderr() if getattr(args, "out", None) == "-" else _nothing()
+
+
+class _nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _finish(args, out: Path | None, payload: dict, parts: list) -> int:
+    """Write the result (a file, or stdout for ``--out -``) and ``--csv``; the exit code."""
+    from ..storage import json_text, write_json
+
+    if args.out == "-":
+        sys.stdout.write(json_text(payload))
+    elif out:
+        write_json(out, payload)
+        for p in parts:
+            if p and p.exists():
+                shutil.rmtree(p)
+        print(f"wrote {out}")
+    if getattr(args, "csv", None):
+        _write_csv(args.csv, payload)
+    return exit_code(payload["cases"], getattr(args, "fail_on", "inconclusive"))
+
+
+def _write_csv(path, payload: dict) -> None:
+    from ..results import StudyResult
+    from ..storage import write_text
+
+    write_text(path, StudyResult.from_dict(payload, "result").to_csv())
+    print(f"wrote {path}", file=sys.stderr)
+
+
+def exit_code(cases: list, fail_on: str = "inconclusive") -> int:
+    """0 certified, 1 a case violated, 3 a case inconclusive or timed out (see EXIT_CODES);
+    a case's CTE verdict counts as well as its lap-mean one. ``fail_on``: ``inconclusive``
+    (1 and 3), ``violated`` (only 1), ``never`` (always 0)."""
+    if fail_on == "never":
+        return 0
+    verdicts = set()
+    for c in cases:
+        if c.get("vacuous"):
+            continue
+        verdicts.add(c["verdict"])
+        if c.get("cte"):
+            verdicts.add(c["cte"]["verdict"])
+    if "violated" in verdicts:
+        return 1
+    if fail_on == "inconclusive" and verdicts & {"inconclusive", "timeout"}:
+        return 3
+    return 0
+
+
+class _stdout_to_stderr:
+    """Keep a nested command's printed tables off this command's stdout (or drop them)."""
+
+    def __init__(self, discard: bool = False):
+        self.discard = discard
+
+    def __enter__(self):
+        import io
+
+        self.saved = sys.stdout
+        sys.stdout = io.StringIO() if self.discard else sys.stderr
+
+    def __exit__(self, *exc):
+        sys.stdout = self.saved
+
+
+def _write_record(args, what: str, record: dict, inputs: dict, parameters: dict) -> None:
+    from ..provenance import provenance
+    from ..report import write_json
+
+    if args.out:
+        write_json(args.out, {"what": what, **record, "provenance": provenance(inputs, parameters)})
+        print(f"wrote {args.out}")
+
+
+EXIT_CODES = {0: "every non-vacuous case certified (or --fail-on never)",
+              1: "a case violated: a witness the network evaluates leaves tol (or the lane)",
+              2: "bad input, an unwritable output or a back end that gave no answer (one line on stderr)",
+              3: "a case inconclusive or timed out, none violated",
+              130: "interrupted (finished cases are kept; a rerun resumes)"}

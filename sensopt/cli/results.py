@@ -1,0 +1,136 @@
+"""Commands that read a saved certificate: ``show`` (its tables again) and ``report`` (the
+report folder with its figures); a study name stands for its certificate."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from .common import FAIL_ON, _print_tables, _stdout_to_stderr, _write_csv, exit_code
+from .certify import cmd_demo
+
+
+def add_parsers(sub) -> None:
+    """report, show."""
+    r = sub.add_parser("report", help="a report folder: Markdown, a self-contained HTML page and the "
+                                      "seed paper's figures, drawn from a result's own data")
+    r.add_argument("source", help="a result JSON, or a study name (its certificate, certified first if needed)")
+    r.add_argument("--to", help="the folder to write (default: RESULT-report next to the result)")
+    r.add_argument("--trust-edited", action="store_true",
+                   help="read a result that does not match its integrity digest")
+    r.add_argument("--quiet", action="store_true")
+    s = sub.add_parser("show", help="reprint a saved result: Table 1, the class table, the CTE table")
+    s.add_argument("result", help="a result JSON (certify --out, demo)")
+    s.add_argument("--csv", help="also write the flat table (one row per case and class) here")
+    s.add_argument("--json", action="store_true", help="print the result's JSON (verified) instead of tables")
+    s.add_argument("--trust-edited", action="store_true",
+                   help="read a result that does not match its integrity digest")
+    s.add_argument("--fail-on", choices=FAIL_ON, default="inconclusive",
+                   help="exit code from the saved verdicts, as certify's (default inconclusive)")
+    r.set_defaults(func=cmd_report)
+    s.set_defaults(func=cmd_show)
+
+
+def cmd_show(args) -> int:
+    """Reprint a saved certificate; nothing is evaluated (no torch)."""
+    from ..results import read_result
+
+    result = read_result(args.result, trust_edited=args.trust_edited)
+    payload = result.to_dict()
+    if args.json:
+        import json
+
+        print(json.dumps(payload, indent=1))
+    else:
+        p = result.parameters
+        print(f"{args.result}: {len(result.cases)} cases, tol {result.tol:.6g}"
+              + (f", study {result.study}" if result.study else "")
+              + (f", {p.get('pieces')} pieces, method {p.get('method')}" if p else ""))
+        _print_tables(payload["cases"], classes=True)
+    if args.csv:
+        _write_csv(args.csv, payload)
+    return exit_code(payload["cases"], args.fail_on)
+
+
+def cmd_report(args) -> int:
+    """The report folder of a result (or of a study's certificate)."""
+    from ..pages import write_report
+    from ..results import read_result
+
+    src = _source_file(args.source, args.quiet)
+    result = read_result(src, trust_edited=args.trust_edited)
+    built = _built_of(result)
+    folder = Path(args.to) if args.to else src.with_name(src.stem + "-report")
+    write_report(result.to_dict(), folder, built=built)
+    print(f"wrote {folder / 'report.md'} and {folder / 'report.html'}"
+          + ("" if built else " (no study to read frames and networks from: figures that need them are skipped)"))
+    return 0
+
+
+def _source_file(source: str, quiet: bool) -> Path:
+    """A result file, or for a study name its certificate (reused while the study's files
+    and this sensopt's commit are unchanged, certified first otherwise, as demo does)."""
+    src = Path(source)
+    if src.exists():
+        return src
+    from ..study import available_studies, results_root
+
+    if source not in available_studies() and not source.endswith(".toml"):
+        raise ValueError(f"{source}: neither a file nor a study name "
+                         f"(studies: {', '.join(available_studies())})")
+    src = results_root() / f"{Path(source).stem}-certificate.json"
+    if _certificate_current(src, source):
+        if not quiet:
+            print(f"using {src}: its inputs' hashes match the study (delete it to certify again)",
+                  file=sys.stderr)
+    else:
+        if not quiet:
+            print(f"certifying study {source} first (as `sensopt demo` does) -> {src}", file=sys.stderr)
+        from . import build_parser
+
+        demo = build_parser().parse_args(["demo", "--study", source, "--out", str(src), "--fail-on", "never"]
+                                         + (["--quiet"] if quiet else []))
+        with _stdout_to_stderr(discard=quiet):
+            cmd_demo(demo)
+    return src
+
+
+def _built_of(result):
+    """The built study a result certified (its captures' digest must match), or None."""
+    from ..study import StudyError, available_studies, build_study, load_study
+
+    if not result.study or result.study not in available_studies():
+        return None
+    try:
+        built = build_study(load_study(result.study), log=lambda m: None)
+    except StudyError:
+        return None
+    recorded = (result.provenance.get("inputs") or {}).get("captures", {}).get("sha256")
+    return built if recorded and built.captures().sha256 == recorded else None
+
+
+def _certificate_current(path: Path, study: str) -> bool:
+    """A saved study certificate is reused when the study's config, captures and every
+    model file still hash to what its provenance recorded, with this sensopt's commit."""
+
+    from ..provenance import file_sha256, git_commit
+    from ..study import build_study, load_study
+
+    if not path.exists():
+        return False
+    from ..results import read_result
+
+    try:
+        prov = read_result(path).provenance
+        config = load_study(study)
+        built = build_study(config, log=lambda m: None)
+        recorded = prov["inputs"]
+        models = recorded.get("models") or [recorded["model"]]
+        files = [(config.path, recorded["study"]["config_sha256"]),
+                 (built.captures_path, recorded["captures"]["sha256"])]
+        files += [(p, m["sha256"]) for (_, p, _), m in zip(built.students, models)]
+        now = git_commit()
+        same_code = prov.get("git") == now and now.get("commit") and not now.get("dirty")
+        return same_code and len(models) == len(built.students or [1]) and all(
+            file_sha256(p) == h for p, h in files)
+    except (OSError, ValueError, KeyError, TypeError):
+        return False

@@ -1,0 +1,187 @@
+"""The built-in lane-keeping world: ``world build``, ``world calibrate``, ``world drive`` and
+``world strengths``."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from .common import _log
+
+
+def add_parsers(sub) -> None:
+    """world build, calibrate, drive, strengths."""
+    w = sub.add_parser("world", help="the built-in lane-keeping world")
+    wsub = w.add_subparsers(dest="world_command", required=True)
+    wb = wsub.add_parser("build", help="build a world study (renders, trains, drives, captures)")
+    wb.add_argument("name", help="a study name from studies/ (highway, arterial) or a .toml path")
+    wb.add_argument("--into", help="also copy the built study here (studies/NAME refreshes the copy that ships)")
+    wb.add_argument("--quiet", action="store_true")
+    wc = wsub.add_parser("calibrate", help="the smallest constant steering bias that leaves the lane, "
+                                           "and the T_cl it implies under each tolerance model")
+    wc.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
+    wc.add_argument("--which", default="expert",
+                    help="comma-separated policies: expert and/or student names, or 'all' "
+                         "(default expert; a student takes minutes: it renders a crop per tick)")
+    wc.add_argument("--condition", default="clear", help="the condition students drive in (default clear)")
+    wc.add_argument("--precision", type=float, default=1e-4, help="bisection width on the bias (default 1e-4)")
+    wc.add_argument("--out", help="write the JSON record (with provenance) here")
+    wc.add_argument("--quiet", action="store_true")
+    wd = wsub.add_parser("drive", help="drive a student round the study's laps through a disturbance "
+                                       "strength profile (a constant, a certify witness or a CSV)")
+    wd.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
+    wd.add_argument("--student", dest="model", required=True, help="the student that drives (a student name of the study)")
+    wd.add_argument("--condition", required=True, help="the condition blended in (fog, night, low_sun)")
+    wd.add_argument("--profile", required=True,
+                    help="the strength s along the route: a number in [0, 1], RESULT.json:MODEL/CONDITION:CLASS"
+                         "[:lo|:hi] (a certify witness, worse side by default) or a CSV 'station,s'")
+    wd.add_argument("--physical", action="store_true",
+                    help="render the condition's physical parameter at strength s instead of blending "
+                         "(1 - s) * clear + s * cond pixels")
+    wd.add_argument("--trust-edited", action="store_true",
+                    help="read a result file that does not verify against its digest")
+    wd.add_argument("--out", help="write the JSON record (with provenance) here")
+    wd.add_argument("--quiet", action="store_true")
+    ws = wsub.add_parser("strengths", help="a sweep of condition strength: the lap-mean and the CTE "
+                                           "verdicts against driven laps, with agreement counts")
+    ws.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
+    ws.add_argument("--students", help="comma-separated student names (default all)")
+    ws.add_argument("--conditions", help="comma-separated condition kinds (default fog,low_sun,night)")
+    ws.add_argument("--cte-pieces", type=int, default=4, help="pieces of [0, 1] per tick (default 4)")
+    ws.add_argument("--lap-pieces", type=int, default=4, help="pieces per captured pose (default 4)")
+    ws.add_argument("--refine-rounds", type=int, default=4,
+                    help="rounds of targeted refinement of the CTE bound, until the verdict is decided (default 4)")
+    ws.add_argument("--workers", type=int, default=1, help="processes, one thread each (default 1)")
+    ws.add_argument("--out", help="write the JSON record (with provenance) here")
+    ws.add_argument("--quiet", action="store_true")
+    w.set_defaults(func=cmd_world)
+
+
+def cmd_world(args) -> int:
+    from ..study import build_study, load_study
+
+    config = load_study(args.name)
+    if config.kind != "world":
+        raise ValueError(f"study {args.name!r} is not a world study")
+    if args.world_command == "calibrate":
+        return _calibrate(config, args)
+    if args.world_command == "drive":
+        return _drive(config, args)
+    if args.world_command == "strengths":
+        return _strengths(config, args)
+    t0 = time.perf_counter()
+    built = build_study(config, log=_log(args) or (lambda m: None),
+                        into=Path(args.into) if args.into else None)
+    print(f"study {config.name} built in {built.folder} ({time.perf_counter() - t0:.0f} s this run)")
+    from ..world.build import FEET
+
+    for key, c in built.closed_loop["cases"].items():
+        worst = f"{c['worst_cte_m'] / FEET:.2f} ft" if c["passed"] else "exceeds"
+        print(f"  {key:32s} {'PASS' if c['passed'] else 'FAIL'}  worst |CTE| {worst}")
+    return 0
+
+
+def _calibrate(config, args) -> int:
+    from ..provenance import provenance
+    from ..report import write_json
+    from ..study import build_study
+    from ..world.calibrate import calibrate_study
+
+    log = _log(args) or (lambda m: None)
+    built = build_study(config, log=log)
+    which = None if args.which == "all" else [w.strip() for w in args.which.split(",") if w.strip()]
+    if not args.precision > 0:
+        raise ValueError(f"--precision must be positive, got {args.precision}")
+    rec = calibrate_study(built, which, log=log, condition=args.condition, tol=args.precision)
+    print(f"T_cl calibration on {config.name} ({rec['route']} {'+'.join(rec['directions'])}, {rec['route_length_m']:.0f} m a loop, "
+          f"budget {rec['budget_m']:.3f} m, {len(rec['offsets']) * len(rec['directions'])} laps per bias)")
+    for name, p in rec["policies"].items():
+        for sign, r in p.get("signs", {}).items():
+            if r.get("status") != "found":
+                print(f"  {name:16s} {sign}  {r.get('status')}: {r.get('note', '')}")
+                continue
+            t = "  ".join(f"{m} {v['t_cl_s']:.3f} s" if v.get("t_cl_s") is not None else f"{m} n/a"
+                          for m, v in r["t_cl"].items())
+            print(f"  {name:16s} {sign}  b_crit {r['b_crit']:.5f}  implied T_cl: {t}")
+        if not p.get("passes_at_zero", True):
+            print(f"  {name:16s} {p.get('note', 'fails without a bias')}")
+    if args.out:
+        inputs = {"study": {"name": config.name, "digest": rec.get("digest")},
+                  "students": {k: v.get("sha256") for k, v in rec["policies"].items() if v.get("kind") == "student"}}
+        params = {k: rec[k] for k in ("route", "offsets", "params", "lane_width_m", "budget_m", "tol", "condition")}
+        write_json(args.out, {"what": "sensopt T_cl calibration: the bias that leaves the lane",
+                              "calibration": rec, "provenance": provenance(inputs, params)})
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _strengths(config, args) -> int:
+    from ..provenance import provenance
+    from ..report import write_json
+    from ..study import build_study, cache_root
+    from ..world.strengths import SWEEP, run_sweep
+
+    log = _log(args)
+    built = build_study(config, log=log or (lambda m: None))
+    students = [s.strip() for s in args.students.split(",")] if args.students else None
+    names = [s for s, _, _ in built.students]
+    if students and set(students) - set(names):
+        raise ValueError(f"--students: study {config.name} has {', '.join(names)}")
+    conditions = [c.strip() for c in args.conditions.split(",")] if args.conditions else None
+    if conditions and set(conditions) - set(SWEEP):
+        raise ValueError(f"--conditions: choose from {', '.join(SWEEP)}")
+    for flag, v in (("--cte-pieces", args.cte_pieces), ("--lap-pieces", args.lap_pieces), ("--workers", args.workers)):
+        if v < 1:
+            raise ValueError(f"{flag} must be at least 1, got {v}")
+    if args.refine_rounds < 0:
+        raise ValueError(f"--refine-rounds must be at least 0, got {args.refine_rounds}")
+    opts = {"cte_pieces": args.cte_pieces, "lap_pieces": args.lap_pieces, "refine_rounds": args.refine_rounds}
+    res = run_sweep(built, students, conditions, cache_root() / "cte", args.workers, log, **opts)
+    sm = res["summary"]
+    print(f"{config.name}: {sm['points']} points, {sm['driven_pass']} drive clean")
+    print(f"  CTE verdict agrees with the driven laps at {sm['cte_agrees']} of {sm['points']}")
+    print(f"  lap mean at its best single T_cl ({sm['lap_mean_best_t_cl_s'] or float('nan'):.2f} s) agrees at "
+          f"{sm['lap_mean_best_agrees']}; at 1.85 s at {sm['lap_mean_1.85s_agrees']}")
+    print(f"  certified worst CTE below the driven worst CTE at {sm['certified_below_driven']} points"
+          + (f": {', '.join(sm['certified_below_driven_points'])}" if sm["certified_below_driven"] else ""))
+    if args.out:
+        inputs = {"study": {"name": config.name, "digest": built.manifest.get("digest")},
+                  "students": {s: built.manifest.get("files", {}).get(f"{s}.pt") for s in students or names}}
+        write_json(args.out, {"what": "sensopt strength sweep: lap-mean and CTE verdicts against driven laps",
+                              **res, "provenance": provenance(inputs, {**opts, "sweep": {k: list(v[1]) for k, v in SWEEP.items()},
+                                                                       "loop": config.spec.loop.as_dict()})})
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _drive(config, args) -> int:
+    from ..provenance import provenance
+    from ..storage import write_json
+    from ..study import build_study
+    from ..world.drive import check_condition, check_student, drive_profile, format_drive, parse_profile_spec
+
+    check_student(config, args.model)  # before any build
+    check_condition(args.condition)
+    log = _log(args) or (lambda m: None)
+    built = build_study(config, log=log)
+    profile = parse_profile_spec(args.profile, built, trust_edited=args.trust_edited)
+    result = drive_profile(built, args.model, args.condition, profile, physical=args.physical, log=log)
+    print(format_drive(result))
+    if args.out:
+        files = built.manifest.get("files", {})
+        inputs = {"study": {"name": config.name, "digest": built.manifest.get("digest")},
+                  "student": {"name": args.model, "file": f"{args.model}.pt",
+                              "sha256": files.get(f"{args.model}.pt")},
+                  "captures": {"sha256": files.get("captures.npz")}}
+        if profile.kind == "witness":
+            inputs["result"] = {k: profile.source.get(k) for k in ("path", "sha256", "case", "class", "side")}
+        elif profile.kind == "csv":
+            inputs["profile_csv"] = {k: profile.source.get(k) for k in ("path", "sha256")}
+        spec = config.spec
+        params = {"profile": args.profile, "condition": args.condition, "physical": bool(args.physical),
+                  "trust_edited": bool(args.trust_edited), "route": spec.route, "loop": spec.loop.as_dict(),
+                  "laps": spec.laps, "budget_m": result.budget_m, "crop": {
+                      "rows": list(spec.crop_rows), "size": list(spec.size), "supersample": spec.supersample}}
+        write_json(args.out, {"what": "sensopt world drive: a student's laps through a disturbance profile",
+                              "drive": result.as_dict(), "provenance": provenance(inputs, params)})
+        print(f"wrote {args.out}")
+    return 0
