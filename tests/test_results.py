@@ -147,3 +147,17 @@ def test_out_dash_writes_the_json_to_stdout_and_tables_to_stderr(certified, caps
     from sensopt.storage import verify
 
     verify(doc, "stdout")  # sealed like a file
+
+
+def test_report_writes_the_folder_from_a_result(certified, tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    folder = tmp_path / "rep"
+    assert cli.main(["report", str(certified["path"]), "--to", str(folder), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert (folder / "report.md").exists() and (folder / "report.html").exists()
+    assert (folder / "figures" / "certificates.png").exists()
+    md = (folder / "report.md").read_text()
+    assert "Table 1" in md and "Skipped figures" in md  # no study: the frames are not at hand
+    assert "no study to read frames" in out
+    html = (folder / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == len(list((folder / "figures").glob("*.png")))

@@ -17,6 +17,9 @@ def add_parsers(sub) -> None:
     r.add_argument("--to", help="the folder to write (default: RESULT-report next to the result)")
     r.add_argument("--trust-edited", action="store_true",
                    help="read a result that does not match its integrity digest")
+    r.add_argument("--cte", action="store_true",
+                   help="for a study name: certify with the CTE criterion too (demo --cte; minutes a case), "
+                        "so the report draws the CTE along the lap")
     r.add_argument("--quiet", action="store_true")
     s = sub.add_parser("show", help="reprint a saved result: Table 1, the class table, the CTE table")
     s.add_argument("result", help="a result JSON (certify --out, demo)")
@@ -56,7 +59,7 @@ def cmd_report(args) -> int:
     from ..pages import write_report
     from ..results import read_result
 
-    src = _source_file(args.source, args.quiet)
+    src = _source_file(args.source, args.quiet, cte=args.cte)
     result = read_result(src, trust_edited=args.trust_edited)
     built = _built_of(result)
     folder = Path(args.to) if args.to else src.with_name(src.stem + "-report")
@@ -66,9 +69,10 @@ def cmd_report(args) -> int:
     return 0
 
 
-def _source_file(source: str, quiet: bool) -> Path:
+def _source_file(source: str, quiet: bool, cte: bool = False) -> Path:
     """A result file, or for a study name its certificate (reused while the study's files
-    and this sensopt's commit are unchanged, certified first otherwise, as demo does)."""
+    and this sensopt's commit are unchanged, certified first otherwise, as demo does; with
+    ``cte``, demo --cte: the CTE criterion too)."""
     src = Path(source)
     if src.exists():
         return src
@@ -77,7 +81,7 @@ def _source_file(source: str, quiet: bool) -> Path:
     if source not in available_studies() and not source.endswith(".toml"):
         raise ValueError(f"{source}: neither a file nor a study name "
                          f"(studies: {', '.join(available_studies())})")
-    src = results_root() / f"{Path(source).stem}-certificate.json"
+    src = results_root() / f"{Path(source).stem}-certificate{'-cte' if cte else ''}.json"
     if _certificate_current(src, source):
         if not quiet:
             print(f"using {src}: its inputs' hashes match the study (delete it to certify again)",
@@ -88,7 +92,7 @@ def _source_file(source: str, quiet: bool) -> Path:
         from . import build_parser
 
         demo = build_parser().parse_args(["demo", "--study", source, "--out", str(src), "--fail-on", "never"]
-                                         + (["--quiet"] if quiet else []))
+                                         + (["--quiet"] if quiet else []) + (["--cte"] if cte else []))
         with _stdout_to_stderr(discard=quiet):
             cmd_demo(demo)
     return src
