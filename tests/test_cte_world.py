@@ -148,7 +148,7 @@ def study(tmp_path_factory):
 
 
 def test_certify_cte_cli_joins_both_criteria_and_window_prints_the_margin(study, tmp_path, capsys, monkeypatch):
-    from sensopt.cli import main
+    from sensopt.cli import exit_code, main
 
     built, root = study
     monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
@@ -156,10 +156,10 @@ def test_certify_cte_cli_joins_both_criteria_and_window_prints_the_margin(study,
     rc = main(["certify", "--model", str(built.model_path), "--arch", built.arch, "--captures",
                str(built.captures_path), "--pieces", "2", "--conditions", "fog", "--cte", str(root / "tinydrive.toml"),
                "--out", str(out), "--quiet"])
-    assert rc == 0
     text = capsys.readouterr().out
     assert "CTE verdict" in text and "lap mean @ T_cl*" in text
     doc = json.loads(out.read_text())
+    assert rc == exit_code(doc["cases"])  # the verdicts, the CTE one included, decide it
     case = doc["cases"][0]
     assert case["cte"]["verdict"] in ("certified", "violated", "inconclusive")
     assert case["cte"]["model_error"]["validated_margin_m"] >= 0  # measured on the driven bias laps

@@ -152,6 +152,9 @@ def cmd_certify(args) -> int:
     if cte_built is not None and loop is None:
         loop = cte_built.closed_loop
     payload = _certify(network, captures, inputs, conditions, options, args, _parts(out))
+    study = built or cte_built
+    if study is not None:  # the world study the network and captures belong to (report reads it)
+        payload["study"] = study.config.name
     _join_closed_loop(loop, payload["cases"])
     if built is not None:
         _confirm(built, payload["cases"], out, args, student)
