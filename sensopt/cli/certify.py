@@ -12,6 +12,12 @@ import numpy as np
 from .common import _bound_args, _criterion_args, _defaults, _device, _finish, _input_args, _load_inputs, _log, _options, _out_path, _parts, _print_tables, _result_args, _tables_to, _tolerance_args
 
 
+def _cte_model_error_arg(p) -> None:
+    p.add_argument("--cte-model-error", choices=("validated", "envelope", "none"), default="validated",
+                   help="the CTE criterion's model-error allowance (default validated: the model's "
+                        "measured error on a lap's worst |CTE| against driven bias laps; docs/cte.md)")
+
+
 def add_parsers(sub) -> None:
     """certify, bounds, demo."""
     c = sub.add_parser("certify", help="certified and exhibited road-averaged bias per condition")
@@ -36,9 +42,7 @@ def add_parsers(sub) -> None:
                    help="a world study whose student --model is and whose captures --captures are: "
                         "also certify the cross-track error of every case through the study's closed "
                         "loop (no T_cl; minutes a case)")
-    c.add_argument("--cte-model-error", choices=("validated", "envelope", "none"), default="validated",
-                   help="the CTE criterion's model-error allowance (default validated: the model's "
-                        "measured error on a lap's worst |CTE| against driven bias laps; docs/cte.md)")
+    _cte_model_error_arg(c)
 
     b = sub.add_parser("bounds", help="write per-pose, per-piece bounds to an .npz")
     _input_args(b)
@@ -54,8 +58,7 @@ def add_parsers(sub) -> None:
     d.add_argument("--cte", action="store_true",
                    help="also certify the cross-track error of every case through the closed loop "
                         "(world studies; no T_cl; 1-3 minutes a case, the models cached)")
-    d.add_argument("--cte-model-error", choices=("validated", "envelope", "none"), default="validated",
-                   help="the CTE criterion's model-error allowance (default validated; docs/cte.md)")
+    _cte_model_error_arg(d)
     d.add_argument("--out", help="result JSON (default: demo-STUDY.json in the results folder, "
                                  "$SENSOPT_RESULTS or ~/.local/share/sensopt/results)")
     d.add_argument("--device", help="cpu, cuda, cuda:N or auto (default: the study's, else cpu)")
