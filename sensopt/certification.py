@@ -446,10 +446,11 @@ def _resumed(part: Path, name: str, log) -> dict | None:
 
 
 def _window(window, caps, tol_inputs):
-    """(W, how it was chosen) for the localised criterion."""
+    """(W, how it was chosen) for the localised criterion; ``window`` as CertifyOptions
+    normalised it: "off", "auto" or a whole number of poses."""
     from .tolerance import window_poses
 
-    if window in (None, "off", "none", 0):
+    if window == "off":
         return None, "off"
     if window == "auto":
         if caps.station is None or caps.P < 2:
@@ -458,10 +459,7 @@ def _window(window, caps, tol_inputs):
         W = window_poses(tol_inputs, spacing)
         return W, (f"auto: ceil(speed {tol_inputs.speed:g} m/s x T_cl {tol_inputs.t_cl:g} s / "
                    f"pose spacing {spacing:.3f} m) = {W}")
-    W = int(window)
-    if W < 1 or W != window:
-        raise ValueError(f"window must be 'auto', 'off' or a whole number of poses, got {window!r}")
-    return W, "set by the user"
+    return int(window), "set by the user"
 
 
 def _notes() -> dict:

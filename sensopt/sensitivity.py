@@ -44,7 +44,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import json
 import math
 import numbers
 from dataclasses import dataclass, field
@@ -195,20 +194,11 @@ def _read(path, profile_class: str, trust_edited: bool, inputs: bool):
 def _load_result(path: Path, text: str, trust_edited: bool):
     """The typed certificate in ``text`` (see :mod:`sensopt.results`)."""
     from .results import StudyResult
-    from .storage import IntegrityError, verify
+    from .storage import IntegrityError, parse_json
 
     try:
-        payload = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise SensitivityError(f"{path}:{e.lineno}: not JSON ({e.msg})") from None
-    if not trust_edited:
-        try:
-            verify(payload, str(path))
-        except IntegrityError as e:
-            raise SensitivityError(f"{e}; pass --trust-edited to read it anyway") from None
-    try:
-        return StudyResult.from_dict(payload, str(path))
-    except ResultError as e:
+        return StudyResult.from_dict(parse_json(text, str(path), trust_edited=trust_edited), str(path))
+    except (IntegrityError, ResultError) as e:
         raise SensitivityError(str(e)) from None
 
 

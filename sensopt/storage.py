@@ -209,17 +209,22 @@ def read_json(path, *, trust_edited: bool = False, what: str = "file") -> dict:
     except (OSError, UnicodeDecodeError) as exc:
         reason = _reason(exc) if isinstance(exc, OSError) else "not UTF-8 text"
         raise IntegrityError(str(path), f"cannot read ({reason})") from None
+    return parse_json(text, str(path), trust_edited=trust_edited)
+
+
+def parse_json(text: str, where: str, *, trust_edited: bool = False) -> dict:
+    """A sealed JSON record from its text (read by the caller); the checks of :func:`read_json`."""
     try:
         payload = json.loads(text)
     except json.JSONDecodeError as e:
-        raise IntegrityError(f"{path}:{e.lineno}", f"not JSON ({e.msg})") from None
+        raise IntegrityError(f"{where}:{e.lineno}", f"not JSON ({e.msg})") from None
     if not trust_edited:
         try:
-            verify(payload, str(path))
+            verify(payload, where)
         except IntegrityError as exc:
             raise IntegrityError(exc.where, exc.reason, "pass --trust-edited to read it anyway") from None
     return payload
 
 
-__all__ = ["IntegrityError", "OutputError", "check_target", "code_version", "digest_of", "read_json", "seal",
+__all__ = ["IntegrityError", "OutputError", "check_target", "code_version", "digest_of", "parse_json", "read_json", "seal",
            "verify", "write_atomic", "write_bytes", "write_json", "write_npz", "write_text"]

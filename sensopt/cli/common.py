@@ -225,15 +225,9 @@ def _out_path(args) -> Path | None:
 
 def _tables_to(args):
     """Tables go to stdout, or to stderr when the JSON does (``--out -``)."""
-    return _stdout_to_stderr() if getattr(args, "out", None) == "-" else _nothing()
+    from contextlib import nullcontext
 
-
-class _nothing:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
+    return _stdout_to_stderr() if getattr(args, "out", None) == "-" else nullcontext()
 
 
 def _finish(args, out: Path | None, payload: dict, parts: list) -> int:
