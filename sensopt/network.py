@@ -114,7 +114,34 @@ class AvgPool2d:
         return (c, ho, wo)
 
 
-Layer = Union[Conv2d, Linear, ReLU, Flatten, AvgPool2d]
+@dataclass(frozen=True)
+class MaxPool2d:
+    """Max over windows (no dilation, floor mode); padding counts as -inf, as in torch."""
+
+    kernel: tuple[int, int]
+    stride: tuple[int, int]
+    padding: tuple[int, int] = (0, 0)
+
+    def __post_init__(self):
+        if 2 * self.padding[0] > self.kernel[0] or 2 * self.padding[1] > self.kernel[1]:
+            raise NetworkError(
+                f"MaxPool2d padding {self.padding} is more than half its kernel {self.kernel}"
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.max_pool2d(x, self.kernel, self.stride, self.padding)
+
+    def out_shape(self, shape):
+        c, h, w = shape
+        ho = (h + 2 * self.padding[0] - self.kernel[0]) // self.stride[0] + 1
+        wo = (w + 2 * self.padding[1] - self.kernel[1]) // self.stride[1] + 1
+        if ho < 1 or wo < 1:
+            raise NetworkError(f"MaxPool2d kernel {self.kernel} does not fit a {h}x{w} input")
+        return (c, ho, wo)
+
+
+Layer = Union[Conv2d, Linear, ReLU, Flatten, AvgPool2d, MaxPool2d]
+LAYER_TYPES = (Conv2d, Linear, ReLU, Flatten, AvgPool2d, MaxPool2d)
 AFFINE = (Conv2d, Linear, AvgPool2d, Flatten)
 
 
@@ -135,11 +162,11 @@ class Network:
             raise NetworkError(f"input_shape must be (C,H,W), got {self.input_shape}")
         shapes = [shape]
         for i, layer in enumerate(self.layers):
-            if not isinstance(layer, (Conv2d, Linear, ReLU, Flatten, AvgPool2d)):
+            if not isinstance(layer, LAYER_TYPES):
                 kind = type(layer)
                 raise NetworkError(
                     f"unsupported layer {kind.__name__} at {i} ({kind.__module__}.{kind.__qualname__}); "
-                    "a Network holds sensopt.network Conv2d, Linear, ReLU, Flatten and AvgPool2d records"
+                    "a Network holds sensopt.network Conv2d, Linear, ReLU, Flatten, AvgPool2d and MaxPool2d records"
                 )
             shape = layer.out_shape(shape)
             shapes.append(shape)
@@ -544,6 +571,22 @@ def _pool_record(m: nn.AvgPool2d, where: str) -> AvgPool2d:
     return AvgPool2d(kernel, stride, _pair(m.padding))
 
 
+def _maxpool_record(m: nn.MaxPool2d, where: str) -> MaxPool2d:
+    label = f"MaxPool2d at {where}"
+    if m.ceil_mode:
+        raise NetworkError(f"{label}: ceil_mode=True is not supported")
+    if _pair(m.dilation) != (1, 1):
+        raise NetworkError(f"{label}: dilation={m.dilation} is not supported (only 1)")
+    if m.return_indices:
+        raise NetworkError(f"{label}: return_indices=True is not supported")
+    kernel = _pair(m.kernel_size)
+    stride = _pair(m.stride) if m.stride is not None else kernel
+    try:
+        return MaxPool2d(kernel, stride, _pair(m.padding))
+    except NetworkError as exc:
+        raise NetworkError(f"{label}: {exc}") from None
+
+
 def _fold_batchnorm(prev, m, kind: str, where: str):
     label = f"{kind} at {where}"
     target = Conv2d if kind == "BatchNorm2d" else Linear
@@ -603,6 +646,8 @@ def _walk(module: nn.Module, where: str, out: list) -> None:
         out.append(Flatten())
     elif _plain(module, nn.AvgPool2d):
         out.append(_pool_record(module, at))
+    elif _plain(module, nn.MaxPool2d):
+        out.append(_maxpool_record(module, at))
     elif any(_plain(module, base) for base in _DROPPED_PLAIN):
         return
     elif _plain(module, nn.BatchNorm2d) or _plain(module, nn.BatchNorm1d):
@@ -617,7 +662,8 @@ def from_module(module: nn.Module, input_shape, name: str = "") -> Network:
     """Convert a (possibly nested) ``nn.Sequential`` to a float64 Network, in eval semantics.
 
     Accepted: Conv2d (dilation 1, groups 1, zero padding), Linear, ReLU, Flatten (from
-    dim 1), AvgPool2d (count_include_pad=True, ceil_mode=False), Identity and Dropout
+    dim 1), AvgPool2d (count_include_pad=True, ceil_mode=False), MaxPool2d (ceil_mode=False,
+    dilation 1), Identity and Dropout
     (dropped), BatchNorm2d / BatchNorm1d (folded into the Conv2d / Linear right before
     them, with their running statistics). The module itself is not modified.
     """
@@ -646,6 +692,11 @@ def _layer_signature(layer) -> str:
         )
     if isinstance(layer, Linear):
         return f"Linear(out={layer.weight.shape[0]},in={layer.weight.shape[1]})"
+    if isinstance(layer, MaxPool2d):
+        return (
+            f"MaxPool2d(k={tuple(layer.kernel)},"
+            f"stride={tuple(layer.stride)},padding={tuple(layer.padding)})"
+        )
     if isinstance(layer, AvgPool2d):
         return (
             f"AvgPool2d(k={tuple(layer.kernel)},"
