@@ -30,6 +30,7 @@ from sensopt.network import (
     Conv2d,
     Flatten,
     Linear,
+    MaxPool2d,
     ReLU,
     load_network,
     network_from_layers,
@@ -151,8 +152,9 @@ def _out_hw(h, w, k, s, p):
 
 
 def build_conv(seed, in_shape, convs, pool=None, fc=(), scale=1.0, mix=Mix(), P=2, length=1.0):
-    """convs: [(out, k, stride, pad)]; pool: None or (k, stride, pad, before_relu), after
-    the first conv; then Flatten, (Linear, ReLU) per fc width, Linear(., 1)."""
+    """convs: [(out, k, stride, pad)]; pool: None or (k, stride, pad, before_relu[, kind]),
+    after the first conv, kind "avg" (the default) or "max"; then Flatten, (Linear, ReLU)
+    per fc width, Linear(., 1)."""
     rng = np.random.default_rng(seed)
     clear, cond = _segments(rng, P, in_shape, length)
     h = _probe(clear, cond)
@@ -167,8 +169,9 @@ def build_conv(seed, in_shape, convs, pool=None, fc=(), scale=1.0, mix=Mix(), P=
         c, (hh, ww) = o, _out_hw(hh, ww, k, s, p)
         pool_layer = None
         if i == 0 and pool is not None and min(hh, ww) + 2 * pool[2] >= pool[0]:
-            pk, ps, pp, before = pool
-            pool_layer = AvgPool2d((pk, pk), (ps, ps), (pp, pp))
+            pk, ps, pp, before = pool[:4]
+            kind = AvgPool2d if pool[4:] in ((), ("avg",)) else MaxPool2d
+            pool_layer = kind((pk, pk), (ps, ps), (pp, pp))
             hh, ww = _out_hw(hh, ww, pk, ps, pp)
         b = _biases(rng, z, tiny, scale, mix)
         conv = Conv2d(conv.weight, _t(b), (s, s), (p, p))
@@ -224,13 +227,14 @@ def mlp_cases(draw):
 
 
 @st.composite
-def conv_cases(draw):
+def conv_cases(draw, max_pool=True):
     seed = draw(st.integers(0, 2**32 - 1))
     in_shape = (draw(st.integers(1, 2)), draw(st.integers(5, 7)), draw(st.integers(5, 7)))
     conv = st.tuples(st.integers(1, 3), st.integers(2, 3), st.integers(1, 2), st.integers(0, 1))
     convs = draw(st.lists(conv, min_size=1, max_size=2))
-    pool = draw(st.none() | st.tuples(st.just(2), st.integers(1, 2), st.integers(0, 1),
-                                      st.booleans()))
+    kinds = st.sampled_from(("avg", "max") if max_pool else ("avg",))
+    pool = draw(st.none() | st.tuples(st.sampled_from((2, 2, 3)), st.integers(1, 2),
+                                      st.integers(0, 1), st.booleans(), kinds))
     fc = draw(st.lists(st.integers(2, 8), max_size=1))
     net, clear, cond = build_conv(seed, in_shape, convs, pool, fc, draw(_scales), draw(_mixes),
                                   draw(st.integers(1, 2)), draw(_lengths))
@@ -238,6 +242,8 @@ def conv_cases(draw):
 
 
 any_case = mlp_cases() | conv_cases()
+# the dense oracle (reference_crown.py) writes every layer as a matrix: no max pools
+oracle_case = mlp_cases() | conv_cases(max_pool=False)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -295,7 +301,7 @@ def exact_table(case, pb):
 
 
 @SMALLER
-@given(any_case)
+@given(oracle_case)
 def test_oracle_exact_extremes_match_dense_sampling(case):
     net = case.network
     blocks = ref.dense_blocks(net)
@@ -315,7 +321,7 @@ def test_oracle_exact_extremes_match_dense_sampling(case):
 
 
 @SMALLER
-@given(any_case)
+@given(oracle_case)
 def test_oracle_crown_contains_exact_extremes(case):
     pb = bound_family(case.network, case.family, case.pieces, "forward")
     rlo, rhi = reference_table(case, pb)
@@ -415,7 +421,7 @@ def test_crown_no_looser_than_forward_where_the_issue_found_it_looser(seed):
 
 
 @PROPERTY
-@given(any_case)
+@given(oracle_case)
 def test_crown_no_looser_than_dense_reference(case):
     crown = bound_family(case.network, case.family, case.pieces, "crown")
     rlo, rhi = reference_table(case, crown)
@@ -544,7 +550,7 @@ def test_clear_against_clear_is_a_point(case):
 
 
 @SMALLER
-@given(any_case)
+@given(oracle_case)
 def test_bounds_contain_exact_extremes(case):
     for method in METHODS:
         pb = bound_family(case.network, case.family, case.pieces, method)

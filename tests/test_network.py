@@ -460,8 +460,8 @@ class SneakyConv(nn.Conv2d):
     [
         (nn.Sequential(nn.Flatten(), nn.Sigmoid()), "unsupported layer Sigmoid at 1"),
         (
-            nn.Sequential(nn.Sequential(nn.Conv2d(1, 1, 1), nn.MaxPool2d(2))),
-            "unsupported layer MaxPool2d at 0.1",
+            nn.Sequential(nn.Sequential(nn.Conv2d(1, 1, 1), nn.Tanh())),
+            "unsupported layer Tanh at 0.1",
         ),
         (
             nn.Sequential(OrderedDict(body=nn.Sequential(Custom()))),

@@ -77,7 +77,11 @@ class BoundAffine(ABC):
 
 
 class BoundConv2d(BoundAffine):
-    def __init__(self, layer: Conv2d, in_shape, out_shape):
+    """A convolution; ``groups`` > 1 only for the max pool's lowering (``maxpool.py``),
+    whose operators never reach ``taps``, ``scatter`` or ``gather``."""
+
+    def __init__(self, layer: Conv2d, in_shape, out_shape, groups: int = 1):
+        self.groups = int(groups)
         self.weight = layer.weight
         self.bias = layer.bias
         self.abs_weight = layer.weight.abs()
@@ -89,17 +93,17 @@ class BoundConv2d(BoundAffine):
                                               tuple(self.weight.shape[2:]), self.stride, self.padding)
 
     def apply(self, x):
-        return F.conv2d(x, self.weight, self.bias, self.stride, self.padding)
+        return F.conv2d(x, self.weight, self.bias, self.stride, self.padding, 1, self.groups)
 
     def apply_linear(self, x):
-        return F.conv2d(x, self.weight, None, self.stride, self.padding)
+        return F.conv2d(x, self.weight, None, self.stride, self.padding, 1, self.groups)
 
     def apply_abs(self, x):
-        return F.conv2d(x, self.abs_weight, None, self.stride, self.padding)
+        return F.conv2d(x, self.abs_weight, None, self.stride, self.padding, 1, self.groups)
 
     def vjp(self, lam):
         return F.conv_transpose2d(
-            lam, self.weight, None, self.stride, self.padding, self.output_padding
+            lam, self.weight, None, self.stride, self.padding, self.output_padding, self.groups
         )
 
     def bias_dot(self, lam):
@@ -107,7 +111,7 @@ class BoundConv2d(BoundAffine):
 
     def vjp_window(self, lam, window):
         return _window_transpose(lam, window, self.weight, self.stride, self.padding,
-                                 self.in_shape, groups=1)
+                                 self.in_shape, groups=self.groups)
 
     def fan_in(self):
         return int(self.weight[0].numel()) + 1

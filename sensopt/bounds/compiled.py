@@ -4,15 +4,23 @@
 ``z_1 = A_1 x``, ``z_k = A_k relu(z_{k-1})``, the output being ``z_K``. Each block is a
 chain of bounded affine operators (``affine.py``); consecutive affine layers belong to one
 block, so the first block is exact on a segment: ``z_1(s) = A_1 clear + s A_1' (cond - clear)``.
+A max pool becomes affine operators and ReLUs computing the same function (``maxpool.py``).
+
+Each block after the first also knows which of its outputs are nonnegative whatever its
+input (``Block.nonneg``): its input is a ReLU's output, so a unit that combines it with
+nonnegative weights and a nonnegative bias is nonnegative, and the engine may raise that
+unit's lower bound to zero. The max pool's carried values are such units.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
-from ..network import AFFINE, Network, NetworkError, ReLU
-from .affine import BoundAffine, BoundAvgPool2d, BoundConv2d, BoundFlatten, bound_affine
+from ..network import AFFINE, MaxPool2d, Network, NetworkError, ReLU
+from .affine import BoundAffine, BoundAvgPool2d, BoundConv2d, BoundFlatten, BoundLinear, bound_affine
+from . import maxpool
 
 
 @dataclass
@@ -20,6 +28,7 @@ class Block:
     ops: list  # list[BoundAffine]
     in_shape: tuple
     out_shape: tuple
+    nonneg: torch.Tensor | None = None  # (size,) bool: outputs >= 0 for every input >= 0
 
     @property
     def size(self) -> int:
@@ -95,20 +104,63 @@ class CompiledNetwork:
         return x.reshape(x.shape[0])
 
 
+def _nonneg_units(ops, in_shape, device, dtype) -> torch.Tensor | None:
+    """Which outputs of ``ops`` are nonnegative for every nonnegative input, or None when
+    none is (or an operator is of a kind this does not know)."""
+    bad = torch.zeros((1,) + tuple(in_shape), device=device, dtype=dtype)  # inputs that can be < 0
+    for op in ops:
+        if isinstance(op, (BoundConv2d, BoundLinear)):
+            # an output can be negative if it reaches a possibly negative input, has a
+            # negative weight, or a negative bias; each term is nonnegative, so the sum is
+            # zero exactly when every term is
+            neg = (-op.weight).clamp(min=0)
+            ones = torch.ones_like(bad)
+            if isinstance(op, BoundConv2d):
+                reach = op.apply_abs(bad) + F.conv2d(ones, neg, None, op.stride, op.padding,
+                                                     groups=op.groups)
+                reach = reach + (-op.bias).clamp(min=0).reshape(1, -1, 1, 1)
+            else:
+                reach = op.apply_abs(bad) + F.linear(ones, neg) + (-op.bias).clamp(min=0)
+        elif isinstance(op, (BoundAvgPool2d, BoundFlatten)):
+            reach = op.apply(bad)
+        else:
+            return None
+        bad = (reach != 0).to(dtype)
+    mask = bad.reshape(-1) == 0
+    return mask if bool(mask.any()) else None
+
+
 def compile_network(network: Network) -> CompiledNetwork:
     device, dtype = network.device, network.dtype
+    layers = maxpool.relu_first(network.layers)
+    if layers != list(network.layers):
+        network = Network(tuple(layers), network.input_shape, network.name)
     blocks: list[Block] = []
     ops: list[BoundAffine] = []
     block_in = network.shapes[0]
+    nonneg = False  # the current layer's input is known to be >= 0
+
+    def close(out_shape):
+        mask = _nonneg_units(ops, block_in, device, dtype) if blocks else None
+        blocks.append(Block(ops, block_in, out_shape, mask))
+
     for layer, in_shape, out_shape in zip(network.layers, network.shapes[:-1], network.shapes[1:]):
         if isinstance(layer, ReLU):
+            nonneg = True
             if not ops and blocks:
                 continue  # relu(relu(z)) = relu(z)
-            blocks.append(Block(ops, block_in, in_shape))
+            close(in_shape)
             ops, block_in = [], in_shape
+        elif isinstance(layer, MaxPool2d):
+            stages = maxpool.lower(layer, in_shape, out_shape, nonneg, device, dtype)
+            ops.extend(stages[0])
+            for stage in stages[1:]:
+                close(ops[-1].out_shape)
+                ops, block_in = list(stage), ops[-1].out_shape
         elif isinstance(layer, AFFINE):
+            nonneg = nonneg and not hasattr(layer, "weight")  # pooling and flatten keep signs
             ops.append(bound_affine(layer, in_shape, out_shape, device, dtype))
         else:  # Network already refuses these; keep the engine honest anyway
             raise NetworkError(f"unsupported layer {type(layer).__name__}")
-    blocks.append(Block(ops, block_in, network.shapes[-1]))
+    close(network.shapes[-1])
     return CompiledNetwork(blocks, network.shapes[0], device, dtype)

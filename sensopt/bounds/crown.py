@@ -301,6 +301,14 @@ def _tighter_linear(w, k, w2, k2, sign: float):
     return torch.where(better, w2, w), torch.where(better, k2, k)
 
 
+def _floor(block, l, u):
+    """(l, u) with the lower bounds of ``block``'s known-nonnegative outputs raised to 0."""
+    if block.nonneg is None:
+        return l, u
+    l = torch.where(block.nonneg, l.clamp(min=0), l)
+    return l, torch.maximum(u, l)
+
+
 def _mag(l, u):
     """Largest magnitude of a value in [l, u], elementwise."""
     return torch.maximum(l.abs(), u.abs())
@@ -352,6 +360,7 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
     shared = True  # the pure forward chain is the fed one until a backward bound tightens l, u
     for idx in range(1, K):
         block = net.blocks[idx]
+        l, u = _floor(net.blocks[idx - 1], l, u)
         if idx == 1 and sparse is not None:
             eng.relax.append(None)
             stats["unstable"].append(sparse.unstable)
@@ -367,7 +376,7 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
             pure = chain
             y = None if last else _mag(l, u)
         else:
-            pure = pure.step(ReluRelaxation.from_bounds(*pure.interval()), block)
+            pure = pure.step(ReluRelaxation.from_bounds(*_floor(net.blocks[idx - 1], *pure.interval())), block)
             lf, uf = pure.interval()
             y = None if last else torch.maximum(_mag(l, u), _mag(lf, uf))
             l, u = torch.maximum(l, lf), torch.minimum(u, uf)

@@ -31,7 +31,7 @@ def sparse_operator(block):
     if len(ops) != 1:
         return None
     op = ops[0]
-    if isinstance(op, BoundConv2d) and block.ops[0] is op:
+    if isinstance(op, BoundConv2d) and op.groups == 1 and block.ops[0] is op:
         return op
     if isinstance(op, BoundLinear):
         return op

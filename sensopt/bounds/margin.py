@@ -136,7 +136,7 @@ def _abs_vjp(op, a):
     """|W|^T a for one operator, a (1, *out_shape) -> (1, *in_shape)."""
     if isinstance(op, BoundConv2d):
         return torch.nn.functional.conv_transpose2d(a, op.abs_weight, None, op.stride,
-                                                    op.padding, op.output_padding)
+                                                    op.padding, op.output_padding, op.groups)
     if isinstance(op, BoundLinear):
         return a @ op.abs_weight
     return op.vjp(a)  # average pooling (positive weights), flatten

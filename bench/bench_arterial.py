@@ -1,0 +1,148 @@
+"""Benchmark: the arterial-size students (the seed paper's Table 2) at 133 poses, side by side.
+
+For each student of the shipped arterial study (168x56 input; clear-trained 50,944 ReLUs,
+mixed-trained 101,888), on deterministic synthetic 168x56 pose-paired crops (P = 133), one
+condition at a time:
+
+* infer32: one float32 forward pass over the P x 17 piece ends (the floor: what evaluating
+  the network where the certificate's pieces meet costs);
+* t16: the seed paper's 16-piece certificate: bounds on 16 uniform pieces of every pose,
+  then the exact programme for square and triangle, both signs (target: under 30 s);
+* texact: the exact criterion, branch and bound until certified minus exhibited is below
+  0.1% of tol for circle, square and triangle (``certify_case``, gap 1e-3 tol; target:
+  under 2 minutes);
+* the ratios t16 / infer32 and texact / infer32;
+* when auto_LiRPA is importable: its CROWN on ``--lirpa-poses`` poses x 16 pieces against
+  ours (``crown``) on the same pieces, both float64 (``sensopt.bounds.auto_lirpa``).
+
+``--method`` is the bound method of t16 and texact (default: the arterial study's ``fast``).
+``--device cuda`` runs the bounds on a GPU where one is lent; its bounds are compared with
+the CPU's in the same run (largest difference against the margin).
+
+Usage: python bench/bench_arterial.py [--poses 133] [--conditions fog] [--method fast]
+       [--students clear-trained,mixed-trained] [--lirpa-poses 2] [--device cpu|cuda]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sensopt.architecture import parse_arch
+from sensopt.bounds import PieceSet, PreparedNetwork, SegmentBounder, bound_family
+from sensopt.branch import Budget
+from sensopt.certification import certify_case
+from sensopt.criterion.profile import maximise, parse_profile
+from sensopt.family import make_family
+from sensopt.network import load_network
+from sensopt.synthetic import SyntheticSpec, render, route_scenes
+from sensopt.tolerance import linear_tolerance
+from sensopt.witness import evaluate
+
+STUDY = Path(__file__).resolve().parents[1] / "studies" / "arterial"
+STUDENTS = {"clear-trained": "s_clear_168x56", "mixed-trained": "s_mixed_168x56"}
+
+
+def _seconds(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t0, out
+
+
+def certificate16(net, fam, method, prep):
+    pb = bound_family(net, fam, 16, method, prepared=prep,
+                      bounder=SegmentBounder(net, fam, method=method, prepared=prep))
+    ps = PieceSet.from_bounds(pb)
+    worst = {}
+    for name in ("square", "triangle"):
+        cls = parse_profile(name)
+        hi = maximise(ps.upper(1.0), cls, "dp").value
+        lo = -maximise(ps.upper(-1.0), cls, "dp").value
+        worst[name] = hi if abs(hi) >= abs(lo) else lo
+    return pb, worst
+
+
+def lirpa_rows(net, fam, poses):
+    try:
+        from sensopt.bounds import auto_lirpa
+    except ImportError:
+        return None
+    if not auto_lirpa.available():
+        return None
+    few = make_family(fam.clear[:poses].cpu().numpy(), fam.cond[:poses].cpu().numpy(), fam.condition)
+    t_ours, ours = _seconds(lambda: bound_family(net, few, 16, "crown"))
+    t_lirpa, theirs = _seconds(lambda: bound_family(net, few, 16, "auto_lirpa_crown"))
+    looser = float(np.max(np.maximum(ours.hi - theirs.hi, theirs.lo - ours.lo)))
+    return t_ours, t_lirpa, looser
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--poses", type=int, default=133)
+    ap.add_argument("--conditions", default="fog")
+    ap.add_argument("--method", default="fast")
+    ap.add_argument("--students", default=",".join(STUDENTS))
+    ap.add_argument("--lirpa-poses", type=int, default=2)
+    ap.add_argument("--no-exact", action="store_true", help="skip the branch and bound column")
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args()
+    tol = linear_tolerance()
+    spec = SyntheticSpec(poses=args.poses, size=(168, 56))
+    scene = route_scenes(args.poses, np.random.default_rng(7))
+    clear = render(scene, spec, "clear")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, P = {args.poses}, "
+          f"method {args.method}, device {args.device}, tol = {tol:.6f}, float64 bounds")
+    rows = []
+    for name in [s.strip() for s in args.students.split(",") if s.strip()]:
+        arch = parse_arch(STUDENTS[name])
+        net = load_network(STUDY / f"{name}.pt", arch)
+        prep = PreparedNetwork.of(net)
+        if args.device != "cpu":
+            net, prep = net.to(device=args.device), PreparedNetwork.of(net.to(device=args.device))
+        warm = make_family(clear[:2], clear[1::-1].copy(), "warm-up")
+        bound_family(net, warm, 2, args.method, prepared=prep)  # one-time costs, not timed
+        for cname in [c.strip() for c in args.conditions.split(",") if c.strip()]:
+            fam = make_family(clear, render(scene, spec, cname), cname)
+            ends = np.tile(np.linspace(0, 1, 17), (fam.P, 1))
+            net32 = prep.search
+            t_inf, _ = _seconds(lambda: evaluate(lambda x: net32.forward(x.float()), fam, ends))
+            t16, (pb, worst) = _seconds(lambda: certificate16(net, fam, args.method, prep))
+            row = {"student": name, "relus": net.relu_count(), "cond": cname, "infer32": t_inf,
+                   "t16": t16, "worst16": {k: v / tol for k, v in worst.items()}}
+            if not args.no_exact:
+                t_ex, case = _seconds(lambda: certify_case(
+                    net, fam, tol, pieces=16, method=args.method, prepared=prep,
+                    budget=Budget(gap=1e-3 * tol, time_limit=600)))
+                row.update(texact=t_ex, pieces=case.pieces.N,
+                           gaps={k: o.gap / tol for k, o in case.outcomes.items()},
+                           verdict=case.verdict)
+            if args.device == "cpu":
+                row["lirpa"] = lirpa_rows(net, fam, args.lirpa_poses)
+            rows.append(row)
+            print(f"[{name} {cname}] " + ", ".join(
+                f"{k} {v:.2f}" for k, v in row.items() if isinstance(v, float)), flush=True)
+    print()
+    print(f"{'student':14s} {'ReLUs':>7s} {'cond':8s} {'infer32 s':>9s} {'t16 s':>7s} {'t16/inf':>8s} "
+          f"{'texact s':>8s} {'tex/inf':>8s} {'pieces':>7s} {'verdict':>12s}")
+    for r in rows:
+        ex = (f"{r['texact']:8.2f} {r['texact'] / r['infer32']:8.0f} {r['pieces']:7d} {r['verdict']:>12s}"
+              if "texact" in r else "")
+        print(f"{r['student']:14s} {r['relus']:7d} {r['cond']:8s} {r['infer32']:9.3f} {r['t16']:7.2f} "
+              f"{r['t16'] / r['infer32']:8.0f} {ex}")
+    lirpa = [r for r in rows if r.get("lirpa")]
+    if lirpa:
+        print()
+        print(f"auto_LiRPA CROWN against ours (crown), {args.lirpa_poses} poses x 16 pieces, float64:")
+        for r in lirpa:
+            t_ours, t_lirpa, looser = r["lirpa"]
+            print(f"  {r['student']:14s} {r['cond']:8s} ours {t_ours:6.2f} s, auto_LiRPA {t_lirpa:6.2f} s "
+                  f"(ratio {t_lirpa / t_ours:.1f}); ours looser by at most {looser:.2e}")
+    else:
+        print("auto_LiRPA not importable (or its back end absent): no comparison column")
+
+
+if __name__ == "__main__":
+    main()
