@@ -1,6 +1,7 @@
 """Sound bounds on a network over segments of its input space.
 
 One module per idea: ``affine.py`` and ``relu.py`` are the bounded operators,
+``maxpool.py`` rewrites max pooling as affine operators and ReLUs (the same function),
 ``first_relu.py`` relaxes the first ReLU of a piece only where it is unstable,
 ``compiled.py`` splits a network into blocks, ``crown.py`` propagates bounds (methods
 ``forward``, ``crown`` and ``alpha``, each never looser than the one before, and ``fast``
