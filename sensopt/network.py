@@ -475,12 +475,187 @@ def from_state_dict(state_dict: Mapping[str, torch.Tensor], arch, name: str = ""
     return arch._assemble(tensors, name)
 
 
-def load_network(path: Union[str, os.PathLike], arch) -> Network:
-    """Load a checkpoint file and build it with ``arch``; the name is the file's stem."""
+def load_network(path: Union[str, os.PathLike], arch=None) -> Network:
+    """Load a network file (see :func:`load_model`); the name is the file's stem."""
+    return load_model(path, arch)[0]
+
+
+_ARCH_HELP = ("a preset such as s_clear_84x28, a 'student:...' spec, a .toml file, or a torch "
+              "class as 'package.module:Class' or 'file.py:Class' (with '@CxHxW' unless the "
+              "class has an input_shape attribute)")
+
+
+def load_model(path: Union[str, os.PathLike], arch=None) -> tuple[Network, dict]:
+    """Load a network file: ``(network, source)``, ``source`` saying how, for provenance
+    (``{"format": "onnx" | "state_dict", "arch": str | None}``).
+
+    - ``*.onnx``: read by :func:`sensopt.onnx_reader.read_onnx`; ``arch`` must be None.
+    - anything else is a state dict, read with ``weights_only=True``, and ``arch`` says
+      what it holds: a student architecture (a preset, a ``student:`` spec, a ``.toml``
+      file or a StudentArch), or a torch class ``package.module:Class`` or
+      ``path/to/file.py:Class``, optionally ``...:Class@CxHxW``. The class is imported,
+      built with no arguments, given the state dict (every key, no other) and converted
+      by :func:`from_module` (traced with torch.fx unless it is a plain nn.Sequential);
+      its input shape is its ``input_shape`` attribute or the ``@CxHxW`` suffix.
+    """
     path = Path(path)
+    if path.suffix.lower() == ".onnx":
+        if arch is not None:
+            raise NetworkError(
+                f"{path.name} is an ONNX file, which holds its own architecture: give no arch (--arch)"
+            )
+        from .onnx_reader import read_onnx
+
+        return read_onnx(path), {"format": "onnx", "arch": None}
+    if arch is None:
+        raise NetworkError(
+            f"{path.name} is read as a state dict, which does not say its architecture: "
+            f"give it (--arch): {_ARCH_HELP}"
+        )
+    ref = _class_ref(arch)
+    if ref is not None:
+        return _load_class_checkpoint(path, ref), {"format": "state_dict", "arch": ref.text}
+    from .architecture import parse_arch
+
+    arch = parse_arch(arch)
     state_dict = load_state_dict_file(path)
     try:
-        return from_state_dict(state_dict, arch, name=path.stem)
+        network = from_state_dict(state_dict, arch, name=path.stem)
+    except NetworkError as exc:
+        raise NetworkError(f"{path.name}: {exc}") from None
+    return network, {"format": "state_dict", "arch": arch.spec()}
+
+
+# -- torch classes named by --arch ----------------------------------------------------------
+
+_CLASS_REF = re.compile(
+    r"(?P<where>[^@]+?):(?P<cls>[A-Za-z_][A-Za-z0-9_]*)(?:@(?P<shape>[0-9]+x[0-9]+x[0-9]+))?"
+)
+_DOTTED = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*")
+
+
+@dataclass(frozen=True)
+class _ClassRef:
+    text: str  # as given
+    where: str  # a dotted module name or a .py path
+    name: str  # the class
+    shape: tuple | None  # from '@CxHxW'
+
+
+def _class_ref(arch) -> _ClassRef | None:
+    """``arch`` as a torch class reference, or None when it names a student architecture."""
+    if not isinstance(arch, str):
+        return None
+    text = arch.strip()
+    if text.lower().startswith("student:"):
+        return None
+    found = _CLASS_REF.fullmatch(text)
+    if found is None:
+        return None
+    shape = found.group("shape")
+    shape = tuple(int(d) for d in shape.split("x")) if shape else None
+    return _ClassRef(text, found.group("where"), found.group("cls"), shape)
+
+
+def _import_class(ref: _ClassRef) -> type:
+    """The class ``ref`` names: from a .py file (imported under a private name) or a module."""
+    import importlib
+    import importlib.util
+    import sys
+
+    label = f"arch {_key_text(ref.text)}"
+    if ref.where.endswith(".py"):
+        file = Path(ref.where)
+        if not file.is_file():
+            raise NetworkError(f"{label}: {file} is not a file")
+        key = hashlib.sha256(str(file.resolve()).encode()).hexdigest()[:16]
+        mod_name = f"sensopt_arch_{key}"
+        try:
+            spec = importlib.util.spec_from_file_location(mod_name, file)
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[mod_name] = module
+            spec.loader.exec_module(module)
+        except Exception as exc:  # the user's file: report whatever it raised as one line
+            sys.modules.pop(mod_name, None)
+            raise NetworkError(f"{label}: importing {file} failed: {type(exc).__name__}: "
+                               f"{_one_line(exc)}") from None
+    else:
+        if not _DOTTED.fullmatch(ref.where):
+            raise NetworkError(f"{label}: {_key_text(ref.where)} is neither a .py file nor a module name")
+        try:
+            module = importlib.import_module(ref.where)
+        except Exception as exc:
+            raise NetworkError(f"{label}: importing {ref.where} failed: {type(exc).__name__}: "
+                               f"{_one_line(exc)}") from None
+    cls = getattr(module, ref.name, None)
+    if cls is None:
+        raise NetworkError(f"{label}: {ref.where} has no {ref.name}")
+    if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
+        raise NetworkError(f"{label}: {ref.name} is not a torch.nn.Module subclass")
+    return cls
+
+
+def _class_input_shape(cls: type, ref: _ClassRef) -> tuple:
+    label = f"arch {_key_text(ref.text)}"
+    declared = getattr(cls, "input_shape", None)
+    if declared is not None:
+        try:
+            declared = tuple(int(d) for d in declared)
+        except (TypeError, ValueError):
+            declared = ()
+        if len(declared) != 3 or min(declared) < 1:
+            raise NetworkError(f"{label}: {ref.name}.input_shape must be (C, H, W) of positive ints")
+    if declared is not None and ref.shape is not None and declared != ref.shape:
+        raise NetworkError(
+            f"{label}: the input {'x'.join(map(str, ref.shape))} differs from "
+            f"{ref.name}.input_shape {_shape_str(declared)}"
+        )
+    shape = ref.shape or declared
+    if shape is None:
+        raise NetworkError(
+            f"{label}: give the input shape, as {ref.text}@CxHxW (e.g. @3x66x200) or as a "
+            f"class attribute {ref.name}.input_shape"
+        )
+    if min(shape) < 1:
+        raise NetworkError(f"{label}: the input shape must be positive, got {shape}")
+    return shape
+
+
+def _load_class_checkpoint(path: Path, ref: _ClassRef) -> Network:
+    cls = _import_class(ref)
+    shape = _class_input_shape(cls, ref)
+    try:
+        module = cls()
+    except Exception as exc:
+        raise NetworkError(f"arch {_key_text(ref.text)}: {ref.name}() with no arguments failed: "
+                           f"{type(exc).__name__}: {_one_line(exc)}") from None
+    if not isinstance(module, nn.Module):
+        raise NetworkError(f"arch {_key_text(ref.text)}: {ref.name}() is not a torch.nn.Module")
+    state_dict = load_state_dict_file(path)
+    expected = module.state_dict()
+    missing = [k for k in expected if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in expected]
+    if missing or unexpected:
+        parts = (["missing " + _key_list(missing)] if missing else []) + (
+            ["unexpected " + _key_list(unexpected)] if unexpected else [])
+        raise NetworkError(f"{path.name}: state dict does not match {ref.name}: " + "; ".join(parts))
+    for key, want in expected.items():
+        value = state_dict[key]
+        if want.is_floating_point():
+            _checked_kind(f"{path.name}: tensor {key}", value)
+        if tuple(value.shape) != tuple(want.shape):
+            raise NetworkError(
+                f"{path.name}: tensor {key}: expected shape {_shape_str(want.shape)}, found "
+                f"{_shape_str(value.shape)} for {ref.name}"
+            )
+    try:
+        with torch.no_grad():
+            module.load_state_dict(state_dict, strict=True)
+    except Exception as exc:
+        raise NetworkError(f"{path.name}: loading it into {ref.name} failed: {type(exc).__name__}: "
+                           f"{_one_line(exc)}") from None
+    try:
+        return from_module(module, shape, name=path.stem)
     except NetworkError as exc:
         raise NetworkError(f"{path.name}: {exc}") from None
 
@@ -587,36 +762,59 @@ def _maxpool_record(m: nn.MaxPool2d, where: str) -> MaxPool2d:
         raise NetworkError(f"{label}: {exc}") from None
 
 
-def _fold_batchnorm(prev, m, kind: str, where: str):
-    label = f"{kind} at {where}"
-    target = Conv2d if kind == "BatchNorm2d" else Linear
-    if not isinstance(prev, target):
-        after = "nothing" if prev is None else type(prev).__name__
-        raise NetworkError(
-            f"{label} has no preceding {target.__name__} to fold into (it follows {after})"
-        )
+def _batchnorm_stats(m, label: str):
+    """A BatchNorm module's running mean and variance, scale, shift and eps (float64)."""
     if m.running_mean is None or m.running_var is None:
         raise NetworkError(f"{label} has no running statistics (track_running_stats=False)")
-    n = prev.weight.shape[0]
-    if m.num_features != n:
-        raise NetworkError(f"{label} has {m.num_features} features, the layer before has {n}")
     mean = _tensor(f"{label} running_mean", m.running_mean)
     var = _tensor(f"{label} running_var", m.running_var)
     if m.affine:
         gamma = _tensor(f"{label} weight", m.weight)
         beta = _tensor(f"{label} bias", m.bias)
     else:
-        gamma = torch.ones(n, dtype=torch.float64)
-        beta = torch.zeros(n, dtype=torch.float64)
-    scale = gamma / torch.sqrt(var + float(m.eps))
+        gamma = torch.ones_like(mean)
+        beta = torch.zeros_like(mean)
+    return mean, var, gamma, beta, float(m.eps)
+
+
+def _batchnorm_affine(mean, var, gamma, beta, eps: float, label: str):
+    """BatchNorm in eval semantics as y = scale * x + shift, per feature."""
+    scale = gamma / torch.sqrt(var + eps)
     if not torch.isfinite(scale).all():
         raise NetworkError(f"{label}: running_var + eps is not positive")
+    return scale, beta - mean * scale
+
+
+def _fold_bn(prev, target: type, stats, label: str):
+    """BatchNorm (``stats`` from _batchnorm_stats) folded into ``prev``, a ``target`` record."""
+    if not isinstance(prev, target):
+        after = "nothing" if prev is None else type(prev).__name__
+        raise NetworkError(
+            f"{label} has no preceding {target.__name__} to fold into (it follows {after})"
+        )
+    mean, var, gamma, beta, eps = stats
+    n = prev.weight.shape[0]
+    if mean.numel() != n:
+        raise NetworkError(f"{label} has {mean.numel()} features, the layer before has {n}")
+    scale, _ = _batchnorm_affine(mean, var, gamma, beta, eps, label)
     shape = (n,) + (1,) * (prev.weight.dim() - 1)
     weight = prev.weight * scale.reshape(shape)
     bias = (prev.bias - mean) * scale + beta
     if isinstance(prev, Conv2d):
         return Conv2d(weight, bias, prev.stride, prev.padding)
     return Linear(weight, bias)
+
+
+def _fold_batchnorm(prev, m, kind: str, where: str):
+    label = f"{kind} at {where}"
+    target = Conv2d if kind == "BatchNorm2d" else Linear
+    if not isinstance(prev, target):
+        _fold_bn(prev, target, None, label)  # raises, naming what it follows
+    if m.num_features != prev.weight.shape[0]:
+        raise NetworkError(
+            f"{label} has {m.num_features} features, the layer before has {prev.weight.shape[0]}"
+        )
+    return _fold_bn(prev, target, _batchnorm_stats(m, label), label)
 
 
 def _walk(module: nn.Module, where: str, out: list) -> None:
@@ -659,16 +857,22 @@ def _walk(module: nn.Module, where: str, out: list) -> None:
 
 
 def from_module(module: nn.Module, input_shape, name: str = "") -> Network:
-    """Convert a (possibly nested) ``nn.Sequential`` to a float64 Network, in eval semantics.
+    """Convert a torch module to a float64 Network, in eval semantics.
 
-    Accepted: Conv2d (dilation 1, groups 1, zero padding), Linear, ReLU, Flatten (from
-    dim 1), AvgPool2d (count_include_pad=True, ceil_mode=False), MaxPool2d (ceil_mode=False,
-    dilation 1), Identity and Dropout
-    (dropped), BatchNorm2d / BatchNorm1d (folded into the Conv2d / Linear right before
-    them, with their running statistics). The module itself is not modified.
+    A (possibly nested) ``nn.Sequential`` is walked module by module. Accepted: Conv2d
+    (dilation 1, groups 1, zero padding), Linear, ReLU, Flatten (from dim 1), AvgPool2d
+    (count_include_pad=True, ceil_mode=False), MaxPool2d (ceil_mode=False, dilation 1),
+    Identity and Dropout (dropped), BatchNorm2d / BatchNorm1d (folded into the Conv2d /
+    Linear right before them, with their running statistics). Any other module (one with
+    its own ``forward``) is traced with torch.fx (:func:`sensopt.tracing.from_traced`).
+    The module itself is not modified.
     """
     if not isinstance(module, nn.Module):
         raise NetworkError(f"from_module needs a torch.nn.Module, got {type(module).__name__}")
+    if not _plain(module, nn.Sequential):
+        from .tracing import from_traced
+
+        return from_traced(module, input_shape, name)
     layers: list = []
     with torch.no_grad():
         _walk(module, "", layers)
@@ -678,6 +882,236 @@ def from_module(module: nn.Module, input_shape, name: str = "") -> Network:
         return Network(tuple(layers), tuple(input_shape), name)
     except NetworkError as exc:
         raise NetworkError(f"module does not fit input {tuple(input_shape)}: {exc}") from None
+
+
+# -- graphs read as a chain (sensopt.onnx_reader, sensopt.tracing) ------------------------
+
+#: the batch entry of a reshape target (the readers translate theirs to it)
+BATCH = "batch"
+
+
+def _numel(shape) -> int:
+    n = 1
+    for d in shape:
+        n *= int(d)
+    return n
+
+
+class LayerChain:
+    """Layer records gathered from a graph read node by node, in order, with the shape of
+    one sample of the live tensor; ``finish`` makes the Network. Both graph readers
+    (ONNX files and torch.fx traces) build their networks here, so every fold is written
+    once:
+
+    - arithmetic with a constant (add, sub, mul, div; a scalar, per channel or per
+      element) before the first Conv2d/Linear is the input normalisation x -> a*x + b,
+      kept pending and folded into that layer exactly: into a Linear always, into a
+      Conv2d when a and b are per channel and, if the Conv2d pads, b is 0 (the zero
+      padding of the normalised input is not a zero of the raw input, so a shift would
+      change the border outputs: that is refused, never approximated);
+    - the same arithmetic right after a Conv2d/Linear is folded into its weight and bias;
+    - BatchNorm is folded into the Conv2d/Linear right before it, or is a normalisation
+      when it comes before the first one.
+
+    ``where`` names the node in every message (its op type and position).
+    """
+
+    def __init__(self, input_shape):
+        self.input_shape = tuple(int(d) for d in input_shape)
+        if len(self.input_shape) != 3 or min(self.input_shape) < 1:
+            raise NetworkError(f"input_shape must be (C,H,W) of positive sizes, got {input_shape}")
+        self.shape = self.input_shape  # one sample of the live tensor
+        self.layers: list = []
+        self.pending = None  # (a, b), tensors of self.shape: the input normalisation so far
+        self.squeezed = None  # where the output was squeezed to (batch,): nothing may follow
+
+    def _open(self, where: str) -> None:
+        if self.squeezed is not None:
+            raise NetworkError(f"{where} comes after the output was squeezed ({self.squeezed})")
+
+    def _before_layers(self) -> bool:
+        return all(isinstance(layer, Flatten) for layer in self.layers)
+
+    def _constant(self, value, where: str) -> torch.Tensor:
+        """``value`` (a number or a tensor) broadcast to one sample, float64."""
+        if isinstance(value, bool) or not isinstance(value, (int, float, torch.Tensor)):
+            raise NetworkError(f"{where}: a constant of type {type(value).__name__} is not supported")
+        if isinstance(value, torch.Tensor):
+            if value.dtype == torch.bool or value.is_complex():
+                raise NetworkError(f"{where}: a constant of dtype {value.dtype} is not supported")
+            if not value.is_floating_point():
+                value = value.to(torch.float64)
+            value = _checked_float64(f"{where}: constant", value)
+        else:
+            value = torch.tensor(float(value), dtype=torch.float64)
+            if not torch.isfinite(value):
+                raise NetworkError(f"{where}: the constant {float(value)} is not finite")
+        target = (1,) + self.shape
+        try:
+            ok = torch.broadcast_shapes(value.shape, target) == torch.Size(target)
+        except RuntimeError:
+            ok = False
+        if not ok:
+            raise NetworkError(
+                f"{where}: a constant of shape {_shape_str(value.shape)} does not broadcast "
+                f"over one sample of shape {_shape_str(self.shape)}"
+            )
+        return value.expand(target)[0].clone()
+
+    def arithmetic(self, op: str, value, where: str, constant_first: bool = False) -> None:
+        """The live tensor ``op`` (add, sub, mul, div) a constant (``constant_first``:
+        the constant ``op`` the tensor)."""
+        self._open(where)
+        c = self._constant(value, where)
+        one, zero = torch.ones_like(c), torch.zeros_like(c)
+        if op == "add":
+            a, b = one, c
+        elif op == "sub":
+            a, b = (-one, c) if constant_first else (one, -c)
+        elif op == "mul":
+            a, b = c, zero
+        elif op == "div":
+            if constant_first:
+                raise NetworkError(f"{where}: a constant divided by the tensor is not affine")
+            if (c == 0).any():
+                raise NetworkError(f"{where}: divides by zero")
+            a, b = 1.0 / c, zero
+        else:
+            raise NetworkError(f"{where}: unsupported arithmetic {op!r}")
+        self._affine(a, b, where)
+
+    def _affine(self, a: torch.Tensor, b: torch.Tensor, where: str) -> None:
+        """x -> a*x + b on the live tensor (a, b of its per-sample shape)."""
+        if self._before_layers():
+            if self.pending is not None:
+                pa, pb = self.pending
+                a, b = a * pa, a * pb + b
+            if not (torch.isfinite(a).all() and torch.isfinite(b).all()):
+                raise NetworkError(f"{where}: the input normalisation overflows")
+            self.pending = (a, b)
+            return
+        last = self.layers[-1]
+        if isinstance(last, Linear):
+            record = Linear(a[:, None] * last.weight, a * last.bias + b)
+        elif isinstance(last, Conv2d):
+            ac = self._per_channel(a, where, "scale")
+            bc = self._per_channel(b, where, "shift")
+            record = Conv2d(ac[:, None, None, None] * last.weight, ac * last.bias + bc,
+                            last.stride, last.padding)
+        else:
+            raise NetworkError(
+                f"{where}: arithmetic with a constant after {type(last).__name__} is not supported "
+                "(only on the input, before the first Conv/Linear, or right after a Conv/Linear)"
+            )
+        if not (torch.isfinite(record.weight).all() and torch.isfinite(record.bias).all()):
+            raise NetworkError(f"{where}: folding the constant into the layer before overflows")
+        self.layers[-1] = record
+
+    @staticmethod
+    def _per_channel(t: torch.Tensor, where: str, what: str) -> torch.Tensor:
+        """``t`` of shape (C,H,W) as (C,) when it is constant over each channel."""
+        per = t[:, :1, :1]
+        if not torch.equal(t, per.expand_as(t)):
+            raise NetworkError(
+                f"{where}: the {what} varies across pixels; only a scalar or per-channel "
+                "constant folds into a Conv"
+            )
+        return per.reshape(-1).clone()
+
+    def _fold_input(self, record, where: str):
+        """The pending normalisation folded into ``record``, the first Conv2d/Linear."""
+        a, b = self.pending
+        if isinstance(record, Linear):
+            a, b = a.reshape(-1), b.reshape(-1)
+            return Linear(record.weight * a[None, :], record.bias + record.weight @ b)
+        a = self._per_channel(a, where, "input normalisation's scale")
+        b = self._per_channel(b, where, "input normalisation's shift")
+        if tuple(record.padding) != (0, 0) and (b != 0).any():
+            raise NetworkError(
+                f"{where}: the input normalisation shifts the input and this Conv pads it with "
+                f"zeros (padding {tuple(record.padding)}); folding the shift into the Conv would "
+                "change its border outputs, so it is refused (normalise before the network, "
+                "or use padding 0)"
+            )
+        weight = record.weight * a[None, :, None, None]
+        bias = record.bias + (record.weight * b[None, :, None, None]).sum(dim=(1, 2, 3))
+        return Conv2d(weight, bias, record.stride, record.padding)
+
+    def layer(self, record, where: str) -> None:
+        """Append a layer record (float64 tensors)."""
+        self._open(where)
+        if self.pending is not None and not isinstance(record, (Conv2d, Linear, Flatten)):
+            raise NetworkError(
+                f"{where}: the input normalisation must be followed by the first Conv or "
+                f"Linear layer, not by {type(record).__name__}"
+            )
+        try:
+            shape = record.out_shape(self.shape)
+        except NetworkError as exc:
+            raise NetworkError(f"{where}: {exc}") from None
+        if self.pending is not None:
+            if isinstance(record, Flatten):
+                self.pending = (self.pending[0].reshape(-1), self.pending[1].reshape(-1))
+            else:
+                record = self._fold_input(record, where)
+                self.pending = None
+                if not (torch.isfinite(record.weight).all() and torch.isfinite(record.bias).all()):
+                    raise NetworkError(f"{where}: folding the input normalisation overflows")
+        self.layers.append(record)
+        self.shape = shape
+
+    def batchnorm(self, stats, where: str) -> None:
+        """BatchNorm in eval semantics (``stats``: mean, var, gamma, beta, eps)."""
+        self._open(where)
+        mean = stats[0]
+        features = self.shape[0]
+        if self._before_layers():
+            if mean.numel() != features:
+                raise NetworkError(
+                    f"{where} has {mean.numel()} features, its input has {features}"
+                )
+            scale, shift = _batchnorm_affine(*stats, label=where)
+            view = (-1,) + (1,) * (len(self.shape) - 1)
+            a = scale.reshape(view).expand(self.shape).clone()
+            self._affine(a, shift.reshape(view).expand(self.shape).clone(), where)
+            return
+        target = Conv2d if len(self.shape) == 3 else Linear
+        self.layers[-1] = _fold_bn(self.layers[-1], target, stats, where)
+
+    def reshape(self, dims, where: str) -> None:
+        """A reshape to ``dims`` (ints, -1 and BATCH): a flatten to (batch, -1), or the one
+        output per sample to (batch,)."""
+        self._open(where)
+        dims = list(dims)
+        n = _numel(self.shape)
+        if n == 1 and len(dims) == 1 and dims[0] in (-1, BATCH):
+            self.squeeze(where)
+            return
+        first_ok = len(dims) == 2 and (dims[0] == BATCH or (dims[0] == -1 and dims[1] == n))
+        if not (first_ok and dims[1] in (-1, n)):
+            shown = "(" + ", ".join(str(d) for d in dims) + ")"
+            raise NetworkError(
+                f"{where}: a reshape to {shown} is not supported; only a flatten of one sample "
+                f"of shape {_shape_str(self.shape)} to (batch, -1) or (batch, {n})"
+            )
+        self.layer(Flatten(), where)
+
+    def squeeze(self, where: str) -> None:
+        """The one output per sample squeezed to (batch,); nothing may follow it."""
+        self._open(where)
+        if _numel(self.shape) != 1:
+            raise NetworkError(
+                f"{where}: squeezes one sample of shape {_shape_str(self.shape)}; only the "
+                "single output may be squeezed"
+            )
+        self.squeezed = where
+
+    def finish(self, name: str = "") -> Network:
+        if self.pending is not None:
+            raise NetworkError("the input normalisation is not followed by a Conv or Linear layer")
+        if self._before_layers():
+            raise NetworkError("there is no Conv or Linear layer between the input and the output")
+        return Network(tuple(self.layers), self.input_shape, name)
 
 
 # -- provenance -----------------------------------------------------------------------------

@@ -460,16 +460,17 @@ class SneakyConv(nn.Conv2d):
     [
         (nn.Sequential(nn.Flatten(), nn.Sigmoid()), "unsupported layer Sigmoid at 1"),
         (
-            nn.Sequential(nn.Sequential(nn.Conv2d(1, 1, 1), nn.MaxPool2d(2))),
-            "unsupported layer MaxPool2d at 0.1",
+            nn.Sequential(nn.Sequential(nn.Conv2d(1, 1, 1), nn.Tanh())),
+            "unsupported layer Tanh at 0.1",
         ),
         (
             nn.Sequential(OrderedDict(body=nn.Sequential(Custom()))),
             "unsupported layer Custom at body.0",
         ),
         (nn.Sequential(SneakyConv(1, 1, 1)), "unsupported layer SneakyConv at 0"),
-        (Custom(), "unsupported layer Custom at <root>"),
-        (nn.ModuleList([nn.ReLU()]), "unsupported layer ModuleList at <root>"),
+        # not a plain nn.Sequential: traced with torch.fx (tests/test_tracing.py)
+        (Custom(), "Custom traced with torch.fx: there is no Conv or Linear layer"),
+        (nn.ModuleList([nn.ReLU()]), "ModuleList traced with torch.fx: torch.fx cannot trace it"),
         (nn.Sequential(nn.Conv2d(1, 1, 3, dilation=2)), "Conv2d at 0: dilation=(2, 2) is not"),
         (nn.Sequential(nn.Conv2d(2, 2, 3, groups=2)), "Conv2d at 0: groups=2 is not supported"),
         (

@@ -107,10 +107,14 @@ def _options(args, base=None):
 
 
 def _input_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", required=True, help="a state dict (.pth/.pt), read with weights_only=True")
-    p.add_argument("--arch", required=True,
-                   help="architecture: a preset (s_clear_84x28, s_mixed_84x28, ...), "
-                        "'student:c=8,16,16;fc=32[;k=5,5,3;s=2,2,2;in=3x28x84]' or a .toml file")
+    p.add_argument("--model", required=True,
+                   help="an ONNX file (.onnx, needs no --arch) or a state dict (.pth/.pt, read "
+                        "with weights_only=True)")
+    p.add_argument("--arch",
+                   help="a state dict's architecture: a preset (s_clear_84x28, s_mixed_84x28, ...), "
+                        "'student:c=8,16,16;fc=32[;k=5,5,3;s=2,2,2;in=3x28x84]', a .toml file, or a "
+                        "torch class 'package.module:Class' or 'file.py:Class[@CxHxW]' (imported, "
+                        "built with no arguments and traced; @CxHxW unless it has input_shape)")
     p.add_argument("--captures", required=True, help="an .npz or a folder of PNGs (see README)")
     p.add_argument("--preprocess", help="a preprocess .toml for PNG folders (crop_rows, crop_cols, size)")
     p.add_argument("--conditions", help="comma-separated condition names (default: all, plus the vacuous clear row)")
@@ -134,20 +138,18 @@ def _device(name: str) -> str:
 
 
 def _load_inputs(args):
-    from ..architecture import parse_arch
     from ..captures import Preprocess, read_captures
     from ..family import require_frames_match
-    from ..network import load_network
+    from ..network import load_model
     from ..provenance import file_sha256
 
-    arch = parse_arch(args.arch)
-    network = load_network(args.model, arch)
+    network, source = load_model(args.model, args.arch)
     pre = Preprocess.from_toml(args.preprocess) if args.preprocess else None
     captures = read_captures(args.captures, preprocess=pre)
     require_frames_match(captures.frame_shape, network)
     inputs = {
         "model": {"path": str(args.model), "sha256": file_sha256(args.model),
-                  "fingerprint": network.fingerprint(), "arch": arch.spec()},
+                  "fingerprint": network.fingerprint(), **source},
         "captures": {"path": str(args.captures), "sha256": captures.sha256,
                      "preprocess": None if pre is None else repr(pre)},
     }
