@@ -276,7 +276,7 @@ class _Reader:
 
         found = []
         fx.node.map_arg((node.args, node.kwargs), lambda n: found.append(n) or n)
-        return [n for n in dict.fromkeys(found) if self.kind.get(n) == "data"]
+        return [n for n in found if self.kind.get(n) == "data"]  # x * x reads x twice
 
     def _call(self, node, i: int, where: str) -> None:
         if node.op == "call_module":

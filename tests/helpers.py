@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
 
 
 #: the tiny student and capture set the command-line tests certify (3 poses, 2 conditions)
@@ -66,3 +69,60 @@ def build_tiny_study(root, name: str, text: str, train=None):
         if train is not None:
             mp.setattr(wb, "train_student", train)
         return config, build_study(config, cache=root / "cache", log=lambda m: None)
+
+
+class PilotNet(nn.Module):
+    """A PilotNet-shaped steering network (NVIDIA's end-to-end driving CNN) written the way
+    such models usually are: an nn.Module subclass with its own forward that normalises
+    its input itself (x / 127.5 - 1), then five convolutions (24, 36, 48 5x5 stride 2;
+    64, 64 3x3 stride 1), a flatten and FC layers of 100, 50, 10 and 1, input 3x66x200.
+    ``channels`` and ``fc`` make narrower stand-ins of the same shape (``SmallPilotNet``)."""
+
+    input_shape = (3, 66, 200)
+    channels = (24, 36, 48, 64, 64)
+    fc = (100, 50, 10)
+
+    def __init__(self):
+        super().__init__()
+        kernels, strides = (5, 5, 5, 3, 3), (2, 2, 2, 1, 1)
+        c, h, w = self.input_shape
+        convs = []
+        for out, k, s in zip(self.channels, kernels, strides):
+            convs.append(nn.Conv2d(c, out, k, stride=s))
+            c, h, w = out, (h - k) // s + 1, (w - k) // s + 1
+        self.convs = nn.ModuleList(convs)
+        widths = (c * h * w,) + tuple(self.fc)
+        self.fcs = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths, widths[1:]))
+        self.out = nn.Linear(widths[-1], 1)
+
+    def forward(self, x):
+        x = x / 127.5 - 1.0
+        for conv in self.convs:
+            x = F.relu(conv(x))
+        x = x.view(x.size(0), -1)
+        for fc in self.fcs:
+            x = torch.relu(fc(x))
+        return self.out(x)
+
+
+class SmallPilotNet(PilotNet):
+    """PilotNet's layers and input, 4 channels and FC widths 8, 8, 4: quick to bound."""
+
+    channels = (4, 4, 4, 4, 4)
+    fc = (8, 8, 4)
+
+
+def export_onnx(module, input_shape, path, dynamic_batch: bool = False) -> None:
+    """``module`` to an ONNX file with torch's TorchScript exporter (``dynamo=False``; its
+    deprecation warning silenced here), batch 1 or a symbolic batch."""
+    import warnings
+
+    module.eval()
+    axes = {"x": {0: "batch"}, "y": {0: "batch"}} if dynamic_batch else None
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*legacy TorchScript-based ONNX export",
+                                category=DeprecationWarning)
+        warnings.filterwarnings("ignore", message="The feature will be removed",
+                                category=DeprecationWarning)
+        torch.onnx.export(module, (torch.rand(1, *input_shape),), str(path), dynamo=False,
+                          input_names=["x"], output_names=["y"], dynamic_axes=axes)
