@@ -82,6 +82,10 @@ def _sig_dropout(input, p=0.5, training=True, inplace=False):
     pass
 
 
+def _sig_alpha_dropout(input, p=0.5, training=False, inplace=False):
+    pass
+
+
 def _sig_binary(input, other, *, alpha=1, rounding_mode=None):
     pass
 
@@ -92,7 +96,8 @@ _FUNCTIONS = {
     F.max_pool2d: "max_pool2d", torch.max_pool2d: "max_pool2d",
     F.avg_pool2d: "avg_pool2d",
     F.dropout: "dropout", F.dropout1d: "dropout", F.dropout2d: "dropout",
-    F.dropout3d: "dropout", F.alpha_dropout: "dropout", F.feature_alpha_dropout: "dropout",
+    F.dropout3d: "dropout", F.alpha_dropout: "alpha_dropout",
+    F.feature_alpha_dropout: "alpha_dropout",
     operator.add: "add", torch.add: "add", operator.sub: "sub", torch.sub: "sub",
     operator.mul: "mul", torch.mul: "mul", operator.truediv: "div", torch.div: "div",
     torch.true_divide: "div",
@@ -474,8 +479,9 @@ class _Reader:
             except Exception as exc:
                 raise NetworkError(f"{where}: {_one_line(exc)}") from None
             chain.layer(_pool_record(m, where), where)
-        elif op == "dropout":
-            if _bind(_sig_dropout, args, kwargs, where)["training"] is not False:
+        elif op in ("dropout", "alpha_dropout"):
+            sig = _sig_dropout if op == "dropout" else _sig_alpha_dropout
+            if _bind(sig, args, kwargs, where)["training"] is not False:
                 raise NetworkError(
                     f"{where}: dropout with training=True drops units at random even in eval "
                     "mode (pass training=self.training)"
