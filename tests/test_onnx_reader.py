@@ -24,7 +24,8 @@ from sensopt.network import (  # noqa: E402
 from sensopt.onnx_reader import read_onnx  # noqa: E402
 from sensopt.provenance import file_sha256  # noqa: E402
 from sensopt.tracing import from_traced  # noqa: E402
-from helpers import PilotNet, SmallPilotNet, export_onnx, one_line_error, state_dict  # noqa: E402
+from helpers import (NORMALISATIONS, Normalised, PilotNet, SmallPilotNet, export_onnx,  # noqa: E402
+                     one_line_error, state_dict)  # noqa: E402
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "shared" / "peer-checkpoints"
 
@@ -99,6 +100,22 @@ def test_pilotnet_traced_and_exported_agree(dynamic_batch, tmp_path):
     for net in (from_onnx, traced):
         assert torch.allclose(net(x), expected, rtol=0, atol=1e-12)
     assert from_onnx.fingerprint() == traced.fingerprint()  # the same folds, in one place
+
+
+@pytest.mark.parametrize("how", NORMALISATIONS)
+def test_both_readers_fold_the_same_normalisations(how, tmp_path):
+    """The module exported (BatchNorm after the Conv fused by the exporter, a BatchNorm on
+    the input kept as a BatchNormalization node) and traced: the same function, up to the
+    float32 rounding of the exporter's fused Conv weights."""
+    torch.manual_seed(9)
+    module = Normalised(how).eval()
+    path = tmp_path / "n.onnx"
+    export_onnx(module, (3, 7, 9), path)
+    a, b = read_onnx(path), from_traced(module, (3, 7, 9))
+    x = torch.rand(6, 3, 7, 9, dtype=torch.float64) * 255
+    assert torch.allclose(a(x), b(x), rtol=1e-5, atol=1e-6)
+    if how == "bn":
+        assert any(n.op_type == "BatchNormalization" for n in onnx.load(str(path)).graph.node)
 
 
 def test_onnxruntime_agrees_with_the_network_read(tmp_path):

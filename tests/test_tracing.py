@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from torch import nn
 
 import helpers
-from helpers import PilotNet, SmallPilotNet, one_line_error, state_dict
+from helpers import NORMALISATIONS, Normalised, PilotNet, SmallPilotNet, one_line_error, state_dict
 from sensopt import cli
 from sensopt.architecture import parse_arch
 from sensopt.bounds import bound_family
@@ -77,47 +77,7 @@ def test_the_student_module_traces_to_the_state_dict_network_and_its_bounds(pres
         assert np.array_equal(getattr(a, key), getattr(b, key)), key
 
 
-class Normalised(nn.Module):
-    """A small CNN whose forward normalises in one of several ways."""
-
-    def __init__(self, how: str, padding: int = 0):
-        super().__init__()
-        self.how = how
-        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
-        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(3, 1, 1))
-        self.scale = nn.Parameter(torch.tensor(0.5))
-        self.bn_in = nn.BatchNorm2d(3)
-        self.conv = nn.Conv2d(3, 4, 3, stride=2, padding=padding)
-        self.bn = nn.BatchNorm2d(4)
-        self.fc = nn.Linear(4 * 3 * 4 if padding == 0 else 4 * 4 * 5, 6)
-        self.head = nn.Linear(6, 1)
-        with torch.no_grad():
-            for bn in (self.bn_in, self.bn):
-                bn.running_mean.uniform_(-0.5, 0.5)
-                bn.running_var.uniform_(0.5, 2.0)
-                bn.weight.uniform_(0.5, 1.5)
-                bn.bias.uniform_(-0.2, 0.2)
-
-    def forward(self, x):
-        if self.how == "255":
-            x = x / 255
-        elif self.how == "127.5":
-            x = x / 127.5 - 1
-        elif self.how == "meanstd":
-            x = (x - self.mean) / self.std
-        elif self.how == "methods":
-            x = x.sub(self.mean).div(self.std.view(1, 3, 1, 1)) * self.scale
-        elif self.how == "rsub":
-            x = 1 - x
-        elif self.how == "bn":
-            x = self.bn_in(x)
-        x = F.relu(self.bn(self.conv(x)), inplace=True)
-        x = torch.flatten(x, 1)
-        x = self.fc(x).relu()
-        return self.head(x) * 0.5 + 0.25  # an output scale and offset, folded into the head
-
-
-@pytest.mark.parametrize("how", ["255", "127.5", "meanstd", "methods", "rsub", "bn"])
+@pytest.mark.parametrize("how", NORMALISATIONS)
 def test_input_normalisations_fold_exactly(how):
     torch.manual_seed(3)
     net = _agrees(Normalised(how), (3, 7, 9), scale=255 if how in ("255", "127.5") else 1)
