@@ -114,3 +114,40 @@ def test_a_pool_record_round_trips_through_network_from_layers():
     again = network_from_layers(net.layers, net.input_shape)
     assert again.fingerprint() == net.fingerprint()
     assert "MaxPool2d" in net.describe()
+
+
+def test_a_pooled_network_from_onnx_and_from_a_traced_module_bounds_soundly(tmp_path):
+    pytest.importorskip("onnx")
+    try:
+        from .helpers import export_onnx
+    except ImportError:
+        from helpers import export_onnx
+    from sensopt.onnx_reader import read_onnx
+
+    class Pooled(nn.Module):  # its own forward, so from_module traces it
+        def __init__(self):
+            super().__init__()
+            self.conv = nn.Conv2d(3, 4, 3)
+            self.head = nn.Linear(4 * 4 * 4, 1)
+
+        def forward(self, x):
+            x = torch.nn.functional.max_pool2d(torch.relu(self.conv(x / 255.0 * 255.0)), 2)
+            return self.head(torch.flatten(x, 1))
+
+    torch.manual_seed(5)
+    module = Pooled().eval()
+    traced = from_module(module, (3, 10, 10))
+    export_onnx(module, (3, 10, 10), tmp_path / "pooled.onnx")
+    read = read_onnx(tmp_path / "pooled.onnx")
+    assert "MaxPool2d" in read.describe() and "MaxPool2d" in traced.describe()
+    rng = np.random.default_rng(0)
+    clear, cond = rng.random((2, 3, 10, 10)), rng.random((2, 3, 10, 10))
+    fam = make_family(clear, cond, "cond")
+    x = fam.images(np.tile(np.linspace(0, 1, 9), (2, 1)))
+    with torch.no_grad():
+        want = module.double()(x).reshape(-1)
+    for net in (traced, read):
+        assert torch.allclose(net(x), want, atol=1e-6)  # the exporter rounds to float32
+        pb = bound_family(net, fam, 4, "crown")
+        s, f = sample(net, fam, pb, per_piece=33)
+        assert_contains_samples(pb, s, f, net.describe())
