@@ -99,9 +99,11 @@ def main():
     for name in [s.strip() for s in args.students.split(",") if s.strip()]:
         arch = parse_arch(STUDENTS[name])
         net = load_network(STUDY / f"{name}.pt", arch)
-        prep = PreparedNetwork.of(net)
+        cpu_net, cpu_prep = net, PreparedNetwork.of(net)
+        net, prep = cpu_net, cpu_prep
         if args.device != "cpu":
-            net, prep = net.to(device=args.device), PreparedNetwork.of(net.to(device=args.device))
+            net = cpu_net.to(device=args.device)
+            prep = PreparedNetwork.of(net)
         warm = make_family(clear[:2], clear[1::-1].copy(), "warm-up")
         bound_family(net, warm, 2, args.method, prepared=prep)  # one-time costs, not timed
         for cname in [c.strip() for c in args.conditions.split(",") if c.strip()]:
@@ -121,6 +123,10 @@ def main():
                            verdict=case.verdict)
             if args.device == "cpu":
                 row["lirpa"] = lirpa_rows(net, fam, args.lirpa_poses)
+            else:  # the same pieces on the CPU: the difference against the margin
+                t_cpu, (ref, _) = _seconds(lambda: certificate16(cpu_net, fam, args.method, cpu_prep))
+                diff = float(np.max(np.maximum(np.abs(pb.lo - ref.lo), np.abs(pb.hi - ref.hi))))
+                row.update(t16_cpu=t_cpu, cpu_diff=diff, margin=float(np.max(ref.margin)))
             rows.append(row)
             print(f"[{name} {cname}] " + ", ".join(
                 f"{k} {v:.2f}" for k, v in row.items() if isinstance(v, float)), flush=True)
@@ -132,6 +138,11 @@ def main():
               if "texact" in r else "")
         print(f"{r['student']:14s} {r['relus']:7d} {r['cond']:8s} {r['infer32']:9.3f} {r['t16']:7.2f} "
               f"{r['t16'] / r['infer32']:8.0f} {ex}")
+    for r in rows:
+        if "cpu_diff" in r:
+            print(f"{r['student']:14s} {r['cond']:8s} {args.device} against cpu: t16 {r['t16']:.2f} s "
+                  f"against {r['t16_cpu']:.2f} s; bounds differ by at most {r['cpu_diff']:.2e} "
+                  f"(margin {r['margin']:.2e})")
     lirpa = [r for r in rows if r.get("lirpa")]
     if lirpa:
         print()
