@@ -12,6 +12,7 @@ import numpy as np
 from typing import TYPE_CHECKING
 
 from .names import safe_text
+from .verdict import vnncomp_status
 
 if TYPE_CHECKING:  # the report reads records; it needs no network (nor torch) to print them
     from .certification import CaseResult
@@ -51,6 +52,7 @@ def case_to_dict(case: "CaseResult") -> dict:
             "gap": _f(o.gap),
             "gap_rel": _f(o.gap / tol),
             "verdict": o.verdict,
+            "vnncomp_status": vnncomp_status(o.verdict),
             "exact": bool(o.exact),
             "description": o.description,
             "status": list(o.status),
@@ -78,6 +80,7 @@ def case_to_dict(case: "CaseResult") -> dict:
         "poses": int(pb.P),
         "vacuous": bool(case.vacuous),
         "verdict": case.verdict,
+        "vnncomp_status": vnncomp_status(case.verdict),
         "tol": _f(tol),
         "classes": classes,
         "bounds": {
@@ -153,7 +156,7 @@ def format_table(cases: list, extra_columns: dict | None = None) -> str:
 def format_classes(cases: list) -> str:
     """Every profile class of every case: certified U, exhibited L and the gap, in units of tol."""
     head = ["model", "condition", "class", "certified [lo, hi]", "exhibited [lo, hi]", "gap",
-            "initial cert", "pieces", "verdict"]
+            "initial cert", "pieces", "verdict", "vnn-comp"]
     rows = []
     for c in cases:
         for name, k in c["classes"].items():
@@ -163,7 +166,8 @@ def format_classes(cases: list) -> str:
             status = "" if set(k.get("status", [])) <= {"converged"} else " (" + "/".join(k["status"]) + ")"
             rows.append([safe_text(c["model"]), safe_text(c["condition"]), safe_text(name), f"[{cl:+.4f}, {ch:+.4f}]",
                          f"[{el:+.4f}, {eh:+.4f}]", f"{k['gap_rel']:.1e}",
-                         _rel(_worst((il, ih))), str(k.get("pieces", "")), k["verdict"] + status])
+                         _rel(_worst((il, ih))), str(k.get("pieces", "")), k["verdict"] + status,
+                         vnncomp_status(k["verdict"])])
     widths = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
     line = "  ".join(h.ljust(w) for h, w in zip(head, widths))
     out = [line, "-" * len(line)]
@@ -172,7 +176,8 @@ def format_classes(cases: list) -> str:
     gap = cases[0].get("gap_target_rel") if cases else None
     out.append(f"values / tol (tol = {tol:.6f}); gap = certified minus exhibited, worse side"
                + (f" (target {gap:.1e})" if gap else "") + "; initial cert = the worse side "
-               "on the uniform pieces, before branch and bound; pieces = all poses' pieces when the class was solved.")
+               "on the uniform pieces, before branch and bound; pieces = all poses' pieces when the class was solved; "
+               "vnn-comp = the verdict in VNN-COMP's words (unsat = no profile of the class leaves tol).")
     return "\n".join(out)
 
 

@@ -5,8 +5,13 @@ A result file (``certify --out``, ``demo``) is the JSON of a :class:`StudyResult
     StudyResult  schema_version, kind, what, tol, study, notes, provenance, cases
       CaseRecord   model, condition, verdict, vacuous, tol, poses, classes, ... (bounds,
                    timings, closed_loop, driven, cte: kept as written)
-        ClassOutcome  certified [lo, hi], exhibited [lo, hi], verdict, witness_lo,
-                      witness_hi, s_star, status, description, ... (kept as written)
+        ClassOutcome  certified [lo, hi], exhibited [lo, hi], verdict, vnncomp_status,
+                      witness_lo, witness_hi, s_star, status, description, ... (kept as written)
+
+``vnncomp_status`` (class and case) is the verdict in VNN-COMP's words (certified ->
+unsat, violated -> sat, inconclusive -> unknown, timeout -> timeout; sensopt.verdict); it
+is derived from the verdict (recomputed on reading, as gap is), so files written before it
+was recorded read the same.
 
 Every number is in steering units (a fraction of the steering limit) unless its key ends
 in ``_rel`` (divided by tol) or ``_m`` (metres). Each record's declared fields are checked
@@ -32,6 +37,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Mapping
 from .errors import SensoptError
+from .verdict import VERDICTS, VNNCOMP
 
 SCHEMA_VERSION = 1
 KIND = "sensopt.certificate"
@@ -47,18 +53,29 @@ CLASS_FIELDS = {
     "certified": (_PAIR, True), "exhibited": (_PAIR, True), "verdict": ("string", True),
     "witness_lo": (_PROFILE, False), "witness_hi": (_PROFILE, False), "s_star": ("number|null", False),
     "status": ("array", False), "description": ("string", False), "gap": (_NUM, False),
+    "vnncomp_status": ("string", False),
 }
 CASE_FIELDS = {
     "model": ("string", True), "condition": ("string", True), "verdict": ("string", True),
     "vacuous": ("boolean", True), "tol": (_NUM, True), "poses": ("integer", False),
-    "classes": ("object", True),
+    "classes": ("object", True), "vnncomp_status": ("string", False),
 }
 STUDY_FIELDS = {
     "schema_version": ("integer", True), "kind": ("string", True), "tol": (_NUM, True),
     "cases": ("array", True), "provenance": ("object", True), "what": ("string", False),
     "study": ("string|null", False), "notes": ("object", False),
 }
-VERDICTS = ("certified", "violated", "inconclusive", "timeout")
+
+
+def _verdict(where: str, got: dict) -> None:
+    """The verdict is one of VERDICTS and a recorded vnncomp_status one of VNN-COMP's words;
+    the word is derived from the verdict (popped here, written back by to_dict), as gap is."""
+    v = got["verdict"]
+    if v not in VERDICTS:
+        raise ResultError(f"{where}: verdict {v!r} is none of {', '.join(VERDICTS)}")
+    word = got.pop("vnncomp_status", None)
+    if word is not None and word not in VNNCOMP.values():
+        raise ResultError(f"{where}: vnncomp_status {word!r} is none of {', '.join(VNNCOMP.values())}")
 
 
 def _check(where: str, name: str, kind: str, v):
@@ -152,6 +169,11 @@ class ClassOutcome:
         return hi if abs(hi) >= abs(lo) else lo
 
     @property
+    def vnncomp_status(self) -> str:
+        """The verdict in VNN-COMP's words: unsat, sat, unknown or timeout."""
+        return VNNCOMP[self.verdict]
+
+    @property
     def witness(self) -> tuple:
         """The witness profile of the worse exhibited side."""
         lo, hi = self.exhibited
@@ -160,15 +182,15 @@ class ClassOutcome:
     @classmethod
     def from_dict(cls, name: str, d: dict, where: str) -> "ClassOutcome":
         got, other = _fields(where, d, CLASS_FIELDS)
-        if got["verdict"] not in VERDICTS:
-            raise ResultError(f"{where}: verdict {got['verdict']!r} is none of {', '.join(VERDICTS)}")
+        _verdict(where, got)
         got.pop("gap", None)  # derived; recomputed
         status = tuple(got.pop("status", ()))
         return cls(name, status=status, other=_frozen(other), **got)
 
     def to_dict(self) -> dict:
         d = {"certified": list(self.certified), "exhibited": list(self.exhibited), "gap": self.gap,
-             "verdict": self.verdict, "description": self.description, "status": list(self.status)}
+             "verdict": self.verdict, "vnncomp_status": self.vnncomp_status,
+             "description": self.description, "status": list(self.status)}
         if self.witness_lo or self.witness_hi:
             d["witness_lo"], d["witness_hi"] = list(self.witness_lo), list(self.witness_hi)
         if self.s_star is not None:
@@ -194,11 +216,17 @@ class CaseRecord:
     def name(self) -> str:
         return f"{self.model}/{self.condition}"
 
+    @property
+    def vnncomp_status(self) -> str:
+        """The case verdict in VNN-COMP's words."""
+        return VNNCOMP[self.verdict]
+
     @classmethod
     def from_dict(cls, d: dict, where: str) -> "CaseRecord":
         if isinstance(d, dict) and isinstance(d.get("model"), str) and isinstance(d.get("condition"), str):
             where = f"{where} ({d['model']}/{d['condition']})"
         got, other = _fields(where, d, CASE_FIELDS)
+        _verdict(where, got)
         classes = {}
         for name, c in got.pop("classes").items():
             classes[name] = ClassOutcome.from_dict(name, c, f"{where}: class {name!r}")
@@ -208,7 +236,7 @@ class CaseRecord:
 
     def to_dict(self) -> dict:
         d = {"model": self.model, "condition": self.condition, "verdict": self.verdict,
-             "vacuous": self.vacuous, "tol": self.tol}
+             "vnncomp_status": self.vnncomp_status, "vacuous": self.vacuous, "tol": self.tol}
         if self.poses is not None:
             d["poses"] = self.poses
         d["classes"] = {k: c.to_dict() for k, c in self.classes.items()}
@@ -362,8 +390,9 @@ def _record_schema(declared: dict, title: str, **extra) -> dict:
 
 def json_schema() -> dict:
     """The JSON Schema (draft 2020-12) of a version-``SCHEMA_VERSION`` certificate."""
-    cls = _record_schema(CLASS_FIELDS, "ClassOutcome", verdict={"enum": list(VERDICTS)})
-    case = _record_schema(CASE_FIELDS, "CaseRecord", verdict={"enum": list(VERDICTS)},
+    words = {"enum": [VNNCOMP[v] for v in VERDICTS]}
+    cls = _record_schema(CLASS_FIELDS, "ClassOutcome", verdict={"enum": list(VERDICTS)}, vnncomp_status=words)
+    case = _record_schema(CASE_FIELDS, "CaseRecord", verdict={"enum": list(VERDICTS)}, vnncomp_status=words,
                           classes={"type": "object", "additionalProperties": {"$ref": "#/$defs/ClassOutcome"}})
     study = _record_schema(STUDY_FIELDS, "StudyResult", schema_version={"const": SCHEMA_VERSION},
                            kind={"const": KIND}, cases={"type": "array", "items": {"$ref": "#/$defs/CaseRecord"}})

@@ -9,6 +9,11 @@ and exhibited values [L_lo, L_hi] from witnesses replayed on the real network:
   proved and what is shown, within the requested gap (or the pieces cannot be split finer);
 * ``timeout``: neither, and the budget (pieces, seconds) ran out before the gap closed.
 
+Beside each verdict a result records its VNN-COMP answer (:data:`VNNCOMP`), the word a
+verifier of that competition gives for the query "is there a profile of the class that
+leaves the band?": certified -> ``unsat`` (no counterexample to the tolerance property),
+violated -> ``sat`` (the witness is one), inconclusive -> ``unknown``, timeout -> ``timeout``.
+
 A bound that merely fails to certify is never called a violation. ``vacuous`` marks a case
 whose family is a single point (clear against clear): its certificate is true but says
 nothing.
@@ -20,6 +25,12 @@ VIOLATED = "violated"
 INCONCLUSIVE = "inconclusive"
 TIMEOUT = "timeout"
 VERDICTS = (CERTIFIED, VIOLATED, INCONCLUSIVE, TIMEOUT)
+VNNCOMP = {CERTIFIED: "unsat", VIOLATED: "sat", INCONCLUSIVE: "unknown", TIMEOUT: "timeout"}
+
+
+def vnncomp_status(verdict: str) -> str:
+    """The VNN-COMP answer of a sensopt verdict (see :data:`VNNCOMP`)."""
+    return VNNCOMP[verdict]
 
 
 class SoundnessError(AssertionError):
