@@ -2,6 +2,7 @@
 
     certify.py      certify, bounds, demo            (a network or a study, certified)
     results.py      show, report                     (a saved certificate, read back)
+    export.py       export                           (a certified piece as ONNX + VNN-LIB)
     sensitivity.py  window, sweep, whatif            (verdicts under other tolerance inputs)
     world.py        world build|calibrate|drive|strengths   (the built-in world)
     common.py       the option flags and CertifyOptions they build, loaders, logging, outputs,
@@ -19,7 +20,7 @@ import argparse
 import sys
 
 from .. import __version__
-from . import certify, results, sensitivity, world
+from . import certify, export, results, sensitivity, world
 from .common import EXIT_CODES, FAIL_ON, _configure_logging, _load_inputs, _options, exit_code
 
 
@@ -35,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", dest="log_quiet", action="store_true",
                         help="warnings and errors only (as every command's --quiet); before the command")
     sub = parser.add_subparsers(dest="command", required=True)
-    for family in (certify, sensitivity, world, results):
+    for family in (certify, sensitivity, world, results, export):
         family.add_parsers(sub)
     return parser
 
