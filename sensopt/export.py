@@ -40,8 +40,9 @@ arithmetic with unit roundoff u (2^-24 for float32), gamma_k = k u / (1 - k u):
 * ReLU and max pooling are 1-Lipschitz and computed exactly (an error ``err`` stays at most
   ``err``; a ReLU whose input is provably negative even with its error outputs 0 exactly),
   flatten and reshape are exact, average pooling is an affine operator of weights 1/k;
-* |y| is bounded by interval bounds over the clamped piece, computed in float64 and
-  widened by their own rounding; every operator also adds (2n + 2) 2^-126 (1 + max|W|)
+* |y| is bounded by interval bounds over each of 256 sub-intervals of the clamped piece
+  (the largest bound wins), computed in float64 and widened by their own rounding; every
+  operator also adds (2n + 2) 2^-126 (1 + max|W|)
   (1 + max(|y| + |err|)) for underflow (flush-to-zero included).
 
 E covers any IEEE float32 evaluation of the graph (onnxruntime's CPU kernels) and the graph
@@ -113,10 +114,15 @@ def clamp_ends(a: float, b: float, dtype: str = "float32") -> tuple:
     return float(lo), float(hi)
 
 
-def evaluation_error(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "float32") -> float:
+def evaluation_error(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "float32",
+                     splits: int = 256) -> float:
     """A rigorous bound on |Y - f(x(s))| for s in [s_lo, s_hi], Y the exported graph
     evaluated in ``dtype`` (constants rounded to it), f the float64 network in exact
-    arithmetic, x(s) = clear + s delta; the argument is in this module's docstring."""
+    arithmetic, x(s) = clear + s delta; the argument is in this module's docstring.
+
+    The magnitudes come from interval bounds, which are loose on a wide piece; the bound is
+    the largest of the bounds on ``splits`` equal sub-intervals, computed side by side (on
+    the 168x56-class highway students 256 of them give a bound 30x smaller than one)."""
     import torch
     import torch.nn.functional as F
 
@@ -125,8 +131,11 @@ def evaluation_error(network, clear, delta, s_lo: float, s_hi: float, dtype: str
     _, u, tiny = _FLOAT[dtype]
     c = torch.tensor(np.array(clear, dtype=np.float64))[None]
     d = torch.tensor(np.array(delta, dtype=np.float64))[None]
-    smax = max(abs(s_lo), abs(s_hi))
-    ends = (c + s_lo * d, c + s_hi * d)
+    edges = np.linspace(s_lo, s_hi, int(splits) + 1)  # exact ends: the sub-intervals tile it
+    sl = torch.tensor(edges[:-1]).reshape(-1, 1, 1, 1)
+    sh = torch.tensor(edges[1:]).reshape(-1, 1, 1, 1)
+    smax = torch.maximum(sl.abs(), sh.abs())
+    ends = (c + sl * d, c + sh * d)
     mag = c.abs() + smax * d.abs()
     lo = torch.minimum(*ends) - 4 * _U64 * mag
     hi = torch.maximum(*ends) + 4 * _U64 * mag

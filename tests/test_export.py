@@ -293,3 +293,70 @@ def test_vnnlib_numbers_read_back_exactly():
         vnnlib.number(float("nan"))
     with pytest.raises(vnnlib.VnnlibError):
         vnnlib.read("(assert (>= X_0 0.0))\n(assert (<= X_0 1.0))\n")
+
+
+# ----- another verifier's engine on the exported file -----------------------------------------
+def _torch_of_onnx(model):
+    """The exported graph as a torch module, read node by node from the ONNX file (only the
+    operators export writes; the Clip is left out: the box given below is its own range)."""
+    from onnx import helper, numpy_helper
+
+    init = {i.name: torch.tensor(numpy_helper.to_array(i).copy()) for i in model.graph.initializer}
+    mods = []
+    for n in model.graph.node:
+        a = {x.name: helper.get_attribute_value(x) for x in n.attribute}
+        if n.op_type == "Clip":
+            continue
+        if n.op_type == "Gemm":
+            W, b = init[n.input[1]], init[n.input[2]]
+            W = W if a.get("transB") else W.T
+            lin = torch.nn.Linear(W.shape[1], W.shape[0])
+            lin.weight.data, lin.bias.data = W.clone(), b.reshape(-1).clone()
+            mods.append(lin)
+        elif n.op_type == "Reshape":
+            shape = tuple(int(v) for v in init[n.input[1]])
+            mods.append(torch.nn.Unflatten(1, shape[1:]) if len(shape) == 4 else torch.nn.Flatten())
+        elif n.op_type == "Conv":
+            W, b = init[n.input[1]], init[n.input[2]]
+            conv = torch.nn.Conv2d(W.shape[1], W.shape[0], tuple(a["kernel_shape"]), tuple(a["strides"]),
+                                   tuple(a["pads"][:2]))
+            conv.weight.data, conv.bias.data = W.clone(), b.clone()
+            mods.append(conv)
+        elif n.op_type == "Relu":
+            mods.append(torch.nn.ReLU())
+        elif n.op_type == "Flatten":
+            mods.append(torch.nn.Flatten())
+        else:
+            raise AssertionError(f"no torch form for {n.op_type} in this test")
+    return torch.nn.Sequential(*mods).float()
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::UserWarning")
+def test_auto_lirpa_re_proves_the_exported_query(exported):
+    """auto_LiRPA's CROWN (the engine under alpha-beta-CROWN) bounds the exported graph on the
+    clamp's box cut in 16 (as a verifier splits a one-input box): its bound is sound on
+    onnxruntime's samples, and inside the query's thresholds, i.e. it answers the VNN-COMP
+    query unsat, as sensopt claims. (On the whole box its textbook CROWN is looser than
+    sensopt's bound plus the widening: unknown, which would refute nothing.)"""
+    import warnings
+
+    with warnings.catch_warnings(record=True):
+        lirpa = pytest.importorskip("auto_LiRPA", reason="auto_LiRPA (optional) is not installed")
+    from auto_LiRPA.perturbations import PerturbationLpNorm
+
+    m = exported["manifest"]
+    s_lo, s_hi = m["clamp"]
+    model = onnx.load(str(exported["stem"].with_suffix(".onnx")))
+    net = _torch_of_onnx(model)
+    edges = torch.linspace(s_lo, s_hi, 17, dtype=torch.float32)
+    edges[0], edges[-1] = s_lo, s_hi  # float32 numbers both: the boxes tile the clamp's range
+    lo_s, hi_s = edges[:-1, None], edges[1:, None]
+    x0 = (lo_s + hi_s) / 2
+    bounded = lirpa.BoundedModule(net, x0, verbose=0)
+    ptb = PerturbationLpNorm(x_L=lo_s, x_U=hi_s)
+    with torch.no_grad():
+        lb, ub = bounded.compute_bounds(x=(lirpa.BoundedTensor(x0, ptb),), method="CROWN")
+    L, U = float(lb.min()), float(ub.max())
+    y = _ort(exported["session"], np.linspace(s_lo, s_hi, 101))
+    assert L - 1e-5 <= y.min() and y.max() <= U + 1e-5  # the torch reading is the ONNX file's function
+    assert m["query"]["lo"] < L and U < m["query"]["hi"], (L, U, m["query"])
