@@ -333,7 +333,7 @@ def _case(result, name: str, where: str):
     from .names import safe_text
 
     for c in result.cases:
-        if c.name == name:
+        if name in (c.name, safe_text(c.name)):  # as the result spells it, or as show prints it
             return c
     same = [c for c in result.cases if c.condition == name]
     if len(same) == 1:

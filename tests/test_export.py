@@ -360,3 +360,24 @@ def test_auto_lirpa_re_proves_the_exported_query(exported):
     y = _ort(exported["session"], np.linspace(s_lo, s_hi, 101))
     assert L - 1e-5 <= y.min() and y.max() <= U + 1e-5  # the torch reading is the ONNX file's function
     assert m["query"]["lo"] < L and U < m["query"]["hi"], (L, U, m["query"])
+
+
+def test_a_study_result_names_each_case_s_model_by_its_file(tmp_path):
+    from types import SimpleNamespace
+
+    from sensopt.export import _model_entry
+
+    inputs = {"models": [{"path": "/s/clear-trained.pt", "sha256": "a"}, {"path": "/s/mixed-trained.pt", "sha256": "b"}],
+              "captures": {}}
+    assert _model_entry(inputs, SimpleNamespace(model="mixed-trained"))["sha256"] == "b"
+    assert _model_entry(inputs, SimpleNamespace(model="other")) == {}
+    one = {"network": {"fingerprint": "f"}, "model": {"path": "/m.pt", "sha256": "c"}}
+    assert _model_entry(one, SimpleNamespace(model="m")) == {"path": "/m.pt", "sha256": "c", "fingerprint": "f"}
+
+
+def test_without_onnx_the_error_names_the_extra(certified, capsys, tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx now raises ImportError
+    _one_line_failure(["export", certified["result"], "--case", "fog", "--pose", 0, "--piece", 0,
+                       "--to", tmp_path], capsys, "sensopt[onnx]")
