@@ -28,7 +28,8 @@ network and frames. The ONNX graph holds float32 copies of the weights and frame
 evaluated in float32; :func:`evaluation_error` is a rigorous bound E on how far its output
 can be from f, so the property states ``lo - E <= Y <= hi + E`` (both ends rounded outward).
 :mod:`sensopt.bounds.margin` does not fit as it is: its RoundingModel assumes constants that
-are exact in the working precision and knows no max pooling. The argument here, in IEEE
+are exact in the working precision (here they are rounded to float32 first) and sees max
+pooling only through its lowering. The argument here, in IEEE
 arithmetic with unit roundoff u (2^-24 for float32), gamma_k = k u / (1 - k u):
 
 * an affine operator z = W y + b with n terms, its constants rounded once (W' = W(1+d)),

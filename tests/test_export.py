@@ -242,7 +242,8 @@ def _session(model):
 
 
 @settings(max_examples=12)
-@given(seed=st.integers(0, 2**31), kind=st.sampled_from(["conv", "dense"]), piece=st.integers(0, 4))
+@given(seed=st.integers(0, 2**31), kind=st.sampled_from(["conv", "maxpool", "dense"]),
+       piece=st.integers(0, 4))
 def test_the_exported_property_holds_on_random_networks(seed, kind, piece):
     rng = np.random.default_rng(seed)
     net, clear, cond = _network(rng, kind)
@@ -261,7 +262,7 @@ def test_the_exported_property_holds_on_random_networks(seed, kind, piece):
 @settings(max_examples=6)
 @given(seed=st.integers(0, 2**31))
 def test_max_pooling_graphs_agree_with_the_network_within_the_widening(seed):
-    # the bound engine does not lower max pooling yet: the graph and its error bound are checked
+    # the graph and its error bound alone (the exported property is checked above)
     rng = np.random.default_rng(seed)
     net, clear, cond = _network(rng, "maxpool")
     s_lo, s_hi = clamp_ends(0.25, 0.5)
