@@ -28,7 +28,9 @@ from .params import ParameterError, positive, whole
 from .tolerance import ToleranceError, ToleranceInputs
 
 #: bound methods of the engine (sensopt.bounds): crown, forward, alpha, fast
-METHODS = ("crown", "forward", "alpha", "fast")
+ENGINE_METHODS = ("crown", "forward", "alpha", "fast")
+#: and of auto_LiRPA, an optional back end (sensopt/bounds/auto_lirpa.py)
+METHODS = ENGINE_METHODS + ("auto_lirpa_crown", "auto_lirpa_alpha")
 WINDOW_WORDS = ("auto", "off")
 
 
@@ -45,7 +47,8 @@ class CertifyOptions:
     """How a study is certified. Every default is written here and only here.
 
     pieces: equal pieces of s in [0, 1] per pose for the initial bounds. stride: use every
-    stride-th pose. method: the bound engine's method (crown, forward, alpha, fast).
+    stride-th pose. method: the bound engine's method (crown, forward, alpha, fast), or
+    auto_LiRPA's (auto_lirpa_crown, auto_lirpa_alpha; needs auto_LiRPA installed).
     profiles: the profile classes (circle, square and triangle are always added). gap:
     branch and bound stops when certified minus exhibited is below this fraction of tol.
     window: the localised criterion's poses ("auto": speed x T_cl over the pose spacing,

@@ -54,7 +54,7 @@ def git_commit() -> dict:
         return {"commit": None, "dirty": None}
 
 
-OPTIONAL = ("highspy", "casadi", "cvxpy", "clarabel")  # back ends whose version can matter
+OPTIONAL = ("highspy", "casadi", "cvxpy", "clarabel", "auto_LiRPA")  # back ends whose version can matter
 
 
 def _torch_version() -> str | None:

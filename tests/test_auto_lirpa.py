@@ -15,10 +15,29 @@ one-number input, with t in [a, b] for each piece, as in ``../shared/reference``
 * **soundness**: ours contains dense float64 samples of the students on every piece,
   including the pieces where auto_LiRPA's float32 bounds (not outward-rounded) step
   inside the sampled range.
+
+Then the back end that runs auto_LiRPA inside sensopt (``sensopt/bounds/auto_lirpa.py``,
+methods ``auto_lirpa_crown`` and ``auto_lirpa_alpha``, float64 with our margin):
+
+* on the stored reference (``../shared/reference``: auto_LiRPA float32 CROWN and the exact
+  extremes, 4 poses x 16 pieces of the clear student): ``auto_lirpa_crown`` contains every
+  exact extreme and is the stored float32 run up to ``F32_TOL`` plus our margin; ours
+  (``crown``) contains them too where the stored float32 bounds step inside (counted);
+* on the real students (live float32 run above): ``auto_lirpa_crown`` reproduces it up to
+  ``F32_TOL`` and our margin, and contains dense samples (values and linear bounds);
+* on small random networks (dense, convolutional, pooled, with units the simplification
+  removes): both back-end methods contain the exact extremes and dense samples, ``crown``
+  is never looser than ``auto_lirpa_crown`` beyond ``F64_TOL`` (both float64, both with
+  margins, auto_LiRPA's the larger), ``auto_lirpa_alpha`` never looser than
+  ``auto_lirpa_crown``; branch and bound runs on the back end.
+
+Without auto_LiRPA only the tests of the one-line error and the vocabulary run.
 """
 from __future__ import annotations
 
 import functools
+import json
+import sys
 import warnings
 from pathlib import Path
 
@@ -34,6 +53,7 @@ from sensopt.network import load_network, load_state_dict_file
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 CHECKPOINTS = SHARED / "peer-checkpoints"
 CAPTURES = SHARED / "reference" / "captures_S_clear_fog_4poses.npz"
+REFERENCE = SHARED / "reference" / "auto_lirpa_crown_S_clear_fog_4poses.json"
 STUDENTS = [("S_clear_84x28.pth", "s_clear_84x28"), ("S_mixed_84x28_w3.pth", "s_mixed_84x28")]
 PIECES = 16
 OURS = ("crown", "alpha")
@@ -178,3 +198,155 @@ def test_ours_sound_where_auto_lirpa_float32_steps_inside(name, arch):
     for method, pb in bounds.items():
         assert np.all(pb.lo <= fmin) and np.all(pb.hi >= fmax), method
         assert np.all(pb.lo[inside] <= fmin[inside]) and np.all(pb.hi[inside] >= fmax[inside])
+
+
+# ------------------------------------------------------ the back end (sensopt/bounds/auto_lirpa.py)
+
+try:
+    from . import reference_crown as ref
+    from .test_bounds import Mix, assert_contains_samples, build_conv, build_mlp, sample
+except ImportError:  # run from tests/ directly
+    import reference_crown as ref
+    from test_bounds import Mix, assert_contains_samples, build_conv, build_mlp, sample
+
+BACK_END = ("auto_lirpa_crown", "auto_lirpa_alpha")
+
+
+@functools.lru_cache(maxsize=None)
+def back_end(name: str, arch: str, method: str = "auto_lirpa_crown"):
+    """Our back end's bounds on the 4 reference poses, PIECES pieces, with the network and
+    family (the same as ``ours`` bounds)."""
+    _lirpa()
+    _, net, fam = ours(name, arch)
+    with torch.backends.mkldnn.flags(enabled=False):
+        return bound_family(net, fam, PIECES, method, prepared=PreparedNetwork.of(net))
+
+
+def test_back_end_contains_the_reference_exact_extremes():
+    _lirpa()
+    name, arch = STUDENTS[0]
+    if not REFERENCE.exists():
+        pytest.skip("../shared/reference is absent")
+    _require(name)
+    data = json.loads(REFERENCE.read_text())
+    assert [p["pose"] for p in data["poses"]] == [0, 1, 2, 3] and data["pieces"] == PIECES
+    table = lambda key: np.array([[q[key] for q in p["pieces"]] for p in data["poses"]])  # noqa: E731
+    emin, emax, lo32, hi32 = table("exact_min"), table("exact_max"), table("lo"), table("hi")
+    pb = back_end(name, arch)
+    assert pb.method == "auto_lirpa_crown" and pb.stats["backend"].startswith("auto_LiRPA")
+    assert np.all(pb.lo <= emin) and np.all(pb.hi >= emax)
+    # the same algorithm as the stored float32 run: within float32 error and our margin
+    tol = F32_TOL * _scale(lo32, hi32) + pb.margin
+    assert np.all(np.abs(pb.lo - lo32) <= tol) and np.all(np.abs(pb.hi - hi32) <= tol)
+    # where the stored float32 bounds step inside the exact range, ours stays outside it
+    inside = (lo32 > emin) | (hi32 < emax)
+    assert 0 < inside.sum() < inside.size, inside.sum()  # 12 of 64 pieces, by up to 5.2e-7
+    crown = ours(name, arch)[0]["crown"]
+    assert np.all(crown.lo <= emin) and np.all(crown.hi >= emax)
+    assert np.all(crown.lo[inside] <= emin[inside]) and np.all(crown.hi[inside] >= emax[inside])
+
+
+@pytest.mark.parametrize("name,arch", STUDENTS, ids=[a for _, a in STUDENTS])
+def test_back_end_reproduces_auto_lirpa_and_contains_samples(name, arch):
+    _require(name)
+    lo32, hi32 = auto_lirpa_crown(name, arch, "float32")
+    pb = back_end(name, arch)
+    tol = F32_TOL * _scale(lo32, hi32) + pb.margin
+    assert np.all(np.abs(pb.lo - lo32) <= tol) and np.all(np.abs(pb.hi - hi32) <= tol)
+    bounds, net, fam = ours(name, arch)
+    # ours is never looser than the back end: both float64, its margin the larger
+    assert np.all(bounds["crown"].lo >= pb.lo - F64_TOL * _scale(pb.lo, pb.hi))
+    assert np.all(bounds["crown"].hi <= pb.hi + F64_TOL * _scale(pb.lo, pb.hi))
+    with torch.backends.mkldnn.flags(enabled=False):
+        s, f = sample(net, fam, pb, per_piece=33)
+    assert_contains_samples(pb, s, f, arch)
+
+
+def _random_cases():
+    yield "mlp", build_mlp(1, (3, 4, 5), (12, 8), P=2)
+    yield "conv", build_conv(2, (3, 8, 12), [(4, 3, 1, 0), (5, 3, 2, 1)], fc=(6,), P=2)
+    yield "pool", build_conv(3, (2, 9, 11), [(4, 3, 1, 1), (4, 3, 1, 0)], pool=(2, 2, 0, True),
+                             fc=(5,), P=2)
+    yield "dead units", build_conv(4, (3, 8, 10), [(6, 3, 1, 0), (4, 3, 1, 0)], fc=(8,),
+                                   mix=Mix(zero=0.4), P=2, length=0.3)
+
+
+RANDOM = list(_random_cases())
+
+
+@pytest.mark.parametrize("label,case", RANDOM, ids=[c[0] for c in RANDOM])
+def test_back_end_on_random_networks(label, case):
+    _lirpa()
+    net, clear, cond = case
+    fam = make_family(clear, cond, "cond")
+    prep = PreparedNetwork.of(net)
+    pieces = 4
+    pb = {m: bound_family(net, fam, pieces, m, prepared=prep) for m in ("crown",) + BACK_END}
+    crown, lc, la = pb["crown"], pb["auto_lirpa_crown"], pb["auto_lirpa_alpha"]
+    if label == "dead units":
+        assert prep.removed_units > 0  # the back end bounds the simplified network too
+    for method in BACK_END:
+        s, f = sample(net, fam, pb[method], per_piece=201)
+        assert_contains_samples(pb[method], s, f, label)
+        assert pb[method].stats["backend"].startswith("auto_LiRPA")
+    for p in range(fam.P):
+        for i in range(pieces):
+            emin, emax = ref.exact_extremes(net, clear[p], cond[p], crown.a[p, i], crown.b[p, i])
+            for method in BACK_END:
+                assert pb[method].lo[p, i] <= emin and pb[method].hi[p, i] >= emax, (method, p, i)
+    tol = F64_TOL * _scale(lc.lo, lc.hi)
+    assert np.all(crown.lo >= lc.lo - tol) and np.all(crown.hi <= lc.hi + tol)
+    assert np.all(la.lo >= lc.lo - tol) and np.all(la.hi <= lc.hi + tol)
+    assert lc.margin >= crown.margin  # the same rule, and auto_LiRPA's sums over the image
+
+
+def test_branch_and_bound_runs_on_the_back_end():
+    _lirpa()
+    from sensopt.certification import certify_case
+
+    net, clear, cond = RANDOM[0][1]
+    fam = make_family(clear, cond, "cond")
+    res = certify_case(net, fam, tol=0.05, pieces=2, method="auto_lirpa_crown")
+    ours_ = certify_case(net, fam, tol=0.05, pieces=2, method="crown")
+    assert res.outcomes.keys() == ours_.outcomes.keys()
+    for name, a in res.outcomes.items():
+        b = ours_.outcomes[name]
+        # both sound: each certified interval holds the other's exhibited values
+        for cert, exh in ((a, b), (b, a)):
+            assert cert.cert_lo <= exh.exh_lo + 1e-12 and cert.cert_hi >= exh.exh_hi - 1e-12, name
+        assert res.verdict == ours_.verdict
+
+
+def test_missing_auto_lirpa_is_a_one_line_error_naming_the_install(monkeypatch):
+    from sensopt.bounds import SegmentBounder
+    from sensopt.bounds.auto_lirpa import AutoLirpaError
+    from sensopt.errors import SensoptError
+
+    monkeypatch.setitem(sys.modules, "auto_LiRPA", None)  # import auto_LiRPA now fails
+    net, clear, cond = RANDOM[0][1]
+    fam = make_family(clear, cond, "cond")
+    for method in BACK_END:
+        with pytest.raises(AutoLirpaError) as err:
+            SegmentBounder(net, fam, method)
+        text = str(err.value)
+        assert isinstance(err.value, SensoptError) and "\n" not in text
+        assert method in text and 'pip install --no-deps "auto_LiRPA @ git+https://' in text
+
+
+def test_methods_are_one_vocabulary():
+    from sensopt.bounds import propagate
+    from sensopt.bounds.compiled import compile_network
+    from sensopt.cli import build_parser
+    from sensopt.options import METHODS, CertifyOptions
+
+    assert set(BACK_END) <= set(METHODS)
+    for method in BACK_END:
+        assert CertifyOptions(method=method).method == method
+    parser = build_parser()
+    args = parser.parse_args(["bounds", "--model", "m.pt", "--arch", "a", "--captures", "c.npz",
+                              "--method", "auto_lirpa_alpha", "--out", "b.npz"])
+    assert args.method == "auto_lirpa_alpha"
+    net, clear, _ = RANDOM[0][1]
+    with pytest.raises(ValueError, match="SegmentBounder"):  # the engine alone refuses them
+        propagate(compile_network(net), torch.as_tensor(clear), torch.as_tensor(clear),
+                  method="auto_lirpa_crown")

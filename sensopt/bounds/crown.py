@@ -56,7 +56,7 @@ from .first_relu import FirstRelu, sparse_operator
 from .margin import rounding_model
 from .relu import ReluRelaxation, relax_step
 
-from ..options import METHODS  # noqa: E402 (the vocabulary lives with the options)
+from ..options import ENGINE_METHODS, METHODS  # noqa: E402,F401 (the vocabulary lives with the options)
 
 
 @dataclass
@@ -328,8 +328,9 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
     ``input_abs`` bounds the input's entries in magnitude (1 for images in [0, 1]); with the
     magnitudes of every block met on the way it gives ``rounding`` (``margin.RoundingModel``).
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown bound method {method!r}; choose one of {', '.join(METHODS)}")
+    if method not in ENGINE_METHODS:  # auto_LiRPA's methods run through SegmentBounder
+        raise ValueError(f"propagate runs the engine's methods ({', '.join(ENGINE_METHODS)}), "
+                         f"not {method!r}; bound_family and SegmentBounder run every method")
     K1, W1 = first if first is not None else first_block(net, centre, direction)
     B = K1.shape[0]
     K = net.depth

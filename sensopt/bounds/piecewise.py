@@ -15,7 +15,7 @@ import torch
 from ..family import Family, require_frames_match
 from ..network import Network
 from .compiled import compile_network
-from .crown import METHODS, propagate
+from .crown import ENGINE_METHODS, METHODS, propagate
 from .margin import point_error, safety_factor, safety_margin
 from .simplify import simplify
 from ..timing import count, timed
@@ -85,6 +85,7 @@ class PreparedNetwork:
     simplify_error: float
     removed_units: int
     search: object  # simplified, float32: fast forward passes for witness search only
+    simplified: Network | None = None  # the float64 Network ``compiled`` is compiled from
 
     @staticmethod
     def of(network: Network, simplify_units: bool = True, threshold: float = 1e-30):
@@ -97,7 +98,8 @@ class PreparedNetwork:
             net_b = net
         compiled = compile_network(net_b)
         search = compile_network(net_b.to(dtype=torch.float32))
-        return PreparedNetwork(net, compiled, safety_margin(compiled, err), err, removed, search)
+        return PreparedNetwork(net, compiled, safety_margin(compiled, err), err, removed, search,
+                               net_b)
 
     def original(self):
         """The unsimplified network compiled in float64 (what ``f0``, ``f1`` and witnesses
@@ -129,12 +131,18 @@ class SegmentBounder:
     call then bounds the listed (pose, piece) pairs and adds each one's margin outward:
     ``margin.safety_factor`` times the larger of that piece's rounding bound and the one of
     its pose's forward passes at s = 0 and s = 1, plus the simplification's error.
+    auto_LiRPA's methods (``auto_lirpa.py``) bound the same pieces of the same simplified
+    network and get the same margin, from their own rounding bound.
     """
 
     def __init__(self, network, family: Family, method: str = "crown", batch: int | None = None,
                  prepared: PreparedNetwork | None = None, max_elems: int = 1 << 22):
         if method not in METHODS:
             raise ValueError(f"unknown bound method {method!r}; choose one of {', '.join(METHODS)}")
+        if method not in ENGINE_METHODS:  # before any work: it may not be installed
+            from .auto_lirpa import require
+
+            require(method)
         from .. import params
 
         max_elems = params.whole("max_elems", max_elems, 1)
@@ -158,6 +166,21 @@ class SegmentBounder:
         self.pieces_bounded = 0
         self.seconds = 0.0
         self.stats = {"unstable": None, "backward_rows": None}
+        self.backend = None  # auto_LiRPA's, when the method is one of its
+        if method not in ENGINE_METHODS:
+            from .auto_lirpa import AutoLirpaBounder
+
+            self.backend = AutoLirpaBounder(method, self.prep, family.clear.to(dev),
+                                            family.delta.to(dev))
+
+    @property
+    def backend_name(self) -> str:
+        """Which code computed the bounds: ``sensopt`` or ``auto_LiRPA <version>``."""
+        if self.backend is None:
+            return "sensopt"
+        from .auto_lirpa import version
+
+        return f"auto_LiRPA {version() or '(version unknown)'}"
 
     @property
     def margin(self) -> float:
@@ -187,6 +210,17 @@ class SegmentBounder:
             out["lo_w"][:] = 0.0
             out["hi_w"][:] = 0.0
             out["rounding"][:] = 0.0  # the end-point passes' own, taken below
+        elif self.backend is not None:
+            for p in np.unique(pose):
+                rows = np.flatnonzero(pose == p)
+                for st in range(0, rows.size, self.batch):
+                    sl = rows[st:st + self.batch]
+                    bb = self.backend.bound_pose(p, a[sl], b[sl])
+                    idx = torch.as_tensor(sl, device=dev)
+                    for k in out:
+                        out[k][idx] = bb[k]
+                    if progress:
+                        progress(sl.size)
         else:
             mid = torch.as_tensor((a + b) / 2, device=dev)
             rad = torch.as_tensor((b - a) / 2, device=dev)
@@ -260,6 +294,7 @@ def bound_family(network, family: Family, pieces=16, method: str = "crown",
         bar.close()
     stats = {k: (v.tolist() if v is not None else []) for k, v in sb.stats.items()}
     stats.update(seconds=time.perf_counter() - t0, removed_units=sb.prep.removed_units,
+                 backend=sb.backend_name,
                  simplify_error=sb.prep.simplify_error)
     return PiecewiseBounds(
         condition=family.condition, a=a, b=b,

@@ -28,13 +28,17 @@ def _defaults():
 
 
 def _bound_args(p: argparse.ArgumentParser) -> None:
+    from ..options import METHODS
+
     D = _defaults()
     p.add_argument("--pieces", type=int, help=f"equal pieces of s in [0,1] per pose (default {D.pieces})")
-    p.add_argument("--method", choices=["crown", "forward", "alpha", "fast"],
+    p.add_argument("--method", choices=list(METHODS),
                    help="crown: backward bounds (tight); forward: cheaper forward-only bounds; "
                         "fast: forward's hidden-layer bounds with crown's output pass (for wide "
                         "networks; never looser than forward); "
-                        f"alpha: crown with the output's lower ReLU slopes optimised (never looser) "
+                        f"alpha: crown with the output's lower ReLU slopes optimised (never looser); "
+                        "auto_lirpa_crown, auto_lirpa_alpha: auto_LiRPA's CROWN and alpha-CROWN "
+                        "with our margin (optional, see docs/bounds.md) "
                         f"(default {D.method})")
     p.add_argument("--device", help=f"cpu, cuda, cuda:N or auto (default {D.device})")
     p.add_argument("--batch", type=int,
