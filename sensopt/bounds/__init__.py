@@ -8,7 +8,9 @@ between ``forward`` and ``crown``),
 ``alpha.py`` optimises the output's lower ReLU slopes for ``alpha``, ``simplify.py`` drops
 dead units soundly, ``margin.py`` bounds floating-point error (per piece, from the
 magnitudes it meets) and ``piecewise.py`` cuts
-[0, 1] into pieces and returns the record the criteria read.
+[0, 1] into pieces and returns the record the criteria read. ``auto_lirpa.py`` is an
+optional back end (methods ``auto_lirpa_crown``, ``auto_lirpa_alpha``) that hands the same
+pieces to upstream auto_LiRPA, imported only when chosen.
 """
 from .crown import METHODS, propagate
 from .piecewise import (PieceSet, PiecewiseBounds, PreparedNetwork, SegmentBounder, bound_family,
