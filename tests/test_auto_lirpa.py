@@ -350,3 +350,39 @@ def test_methods_are_one_vocabulary():
     with pytest.raises(ValueError, match="SegmentBounder"):  # the engine alone refuses them
         propagate(compile_network(net), torch.as_tensor(clear), torch.as_tensor(clear),
                   method="auto_lirpa_crown")
+
+
+def test_torch_module_is_the_network():
+    from sensopt.bounds.auto_lirpa import torch_module
+    from sensopt.network import AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, network_from_layers
+
+    g = torch.Generator().manual_seed(5)
+    r = lambda *shape: torch.randn(*shape, generator=g, dtype=torch.float64)  # noqa: E731
+    net = network_from_layers([
+        Conv2d(r(4, 2, 3, 3), r(4), (1, 1), (1, 1)), ReLU(), ReLU(),
+        MaxPool2d((2, 2), (2, 2), (1, 1)), Conv2d(r(3, 4, 3, 3), r(3), (2, 2), (0, 0)),
+        AvgPool2d((2, 2), (1, 1), (1, 1)), ReLU(), Flatten(), Linear(r(1, 27), r(1))], (2, 9, 10))
+    module = torch_module(net)
+    assert sum(isinstance(m, torch.nn.ReLU) for m in module) == 2  # relu(relu(z)) is one
+    x = torch.rand(5, 2, 9, 10, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        assert torch.equal(module(x).reshape(-1), net.forward(x))
+
+
+def test_blend_rounding_with_auto_lirpas_A_is_within_the_a_priori_one():
+    _lirpa()
+    from sensopt.bounds import SegmentBounder
+
+    net, clear, cond = RANDOM[1][1]
+    sb = SegmentBounder(net, make_family(clear, cond, "cond"), "auto_lirpa_crown")
+    lirpa = sb.backend
+    assert lirpa.image_node is not None
+    lirpa.bound_pose(0, np.array([0.0, 0.5]), np.array([0.5, 1.0]))
+    out, img = lirpa.model.output_name[0], lirpa.image_node
+    x = lirpa.lirpa.BoundedTensor(torch.zeros(2, 1, dtype=torch.float64), lirpa.lirpa.PerturbationLpNorm(
+        norm=np.inf, x_L=torch.tensor([[0.0], [0.5]], dtype=torch.float64),
+        x_U=torch.tensor([[0.5], [1.0]], dtype=torch.float64)))
+    _, _, A = lirpa.model.compute_bounds(x=(x,), method="CROWN", return_A=True,
+                                         needed_A_dict={out: [img]})
+    with_A, bound = lirpa._blend_error(A[out][img]), lirpa._blend_error(None)
+    assert with_A.shape == (2,) and torch.all(with_A > 0) and torch.all(with_A <= bound)
