@@ -29,7 +29,7 @@ methods ``auto_lirpa_crown`` and ``auto_lirpa_alpha``, float64 with our margin):
   removes): both back-end methods contain the exact extremes and dense samples, ``crown``
   is never looser than ``auto_lirpa_crown`` beyond ``F64_TOL`` (both float64, both with
   margins, auto_LiRPA's the larger), ``auto_lirpa_alpha`` never looser than
-  ``auto_lirpa_crown``; branch and bound runs on the back end.
+  ``auto_lirpa_crown`` beyond its own (larger) margin; branch and bound runs on the back end.
 
 Without auto_LiRPA only the tests of the one-line error and the vocabulary run.
 """
@@ -296,7 +296,9 @@ def test_back_end_on_random_networks(label, case):
                 assert pb[method].lo[p, i] <= emin and pb[method].hi[p, i] >= emax, (method, p, i)
     tol = F64_TOL * _scale(lc.lo, lc.hi)
     assert np.all(crown.lo >= lc.lo - tol) and np.all(crown.hi <= lc.hi + tol)
-    assert np.all(la.lo >= lc.lo - tol) and np.all(la.hi <= lc.hi + tol)
+    # alpha is intersected with crown before the margin; its margin is the larger one (it
+    # charges the image sum a priori), so it may be looser by that margin and no more
+    assert np.all(la.lo >= lc.lo - la.margin - tol) and np.all(la.hi <= lc.hi + la.margin + tol)
     assert lc.margin >= crown.margin  # the same rule, and auto_LiRPA's sums over the image
 
 

@@ -17,7 +17,8 @@ weights are rewritten per pose on one ``BoundedModule``; auto_LiRPA runs in floa
 * ``auto_lirpa_crown``: ``method="CROWN"``.
 * ``auto_lirpa_alpha``: ``method="CROWN-Optimized"`` (auto_LiRPA's default optimiser
   settings) with CROWN's intermediate bounds as its ``reference_bounds``, and its output
-  bound intersected with CROWN's: never looser than ``auto_lirpa_crown``.
+  bound intersected with CROWN's: never looser than ``auto_lirpa_crown`` before the margin
+  (its margin is larger, see below).
 
 The linear bounds are auto_LiRPA's own: its A matrix and bias of the output with respect
 to s (``return_A``), the pair that goes with the returned bound.
@@ -31,8 +32,9 @@ they are its reference bounds), plus two terms our engine does not have: the wra
 backward step sums image-sized products of the A matrix with ``clear_p`` and with
 ``cond_p - clear_p`` (``gamma_n``, n the image size, times ``a . (|clear_p| + |cond_p -
 clear_p|)`` with ``a`` the model's bound on ``|A|`` at the image), and the change from s to t
-rounds the linear forms once more. The first term makes its margins larger than ours
-(3e-8 against 7e-10 on the clear peer student, 3e-7 against 8e-9 on the mixed one).
+rounds the linear forms once more. The first term uses auto_LiRPA's own A at the image
+(for ``auto_lirpa_crown``; for ``auto_lirpa_alpha`` the a-priori bound on it, since
+auto_LiRPA returns the image A of its last iteration rather than of its best).
 """
 from __future__ import annotations
 
@@ -258,9 +260,11 @@ class AutoLirpaBounder:
         lb, ub, lA, lc, uA, uc, blend = self._run(lo_s, hi_s, "CROWN")
         inter = self._intermediate()
         if self.lirpa_method != "CROWN":  # CROWN's intermediate bounds are its references
-            lb2, ub2, lA, lc, uA, uc, blend2 = self._run(lo_s, hi_s, self.lirpa_method, inter)
+            lb2, ub2, lA, lc, uA, uc, _ = self._run(lo_s, hi_s, self.lirpa_method, inter)
             lb, ub = torch.maximum(lb, lb2), torch.minimum(ub, ub2)
-            blend = torch.maximum(torch.as_tensor(blend), torch.as_tensor(blend2))
+            # its A at the image is the last iteration's, not the best one's that gave the
+            # bound (auto_LiRPA keeps only the output-input A of the best): charged a priori
+            blend = torch.maximum(torch.as_tensor(blend), torch.as_tensor(self._blend_error(None)))
         mid, rad = (lo_s[:, 0] + hi_s[:, 0]) / 2, (hi_s[:, 0] - lo_s[:, 0]) / 2
         # w s + c with s = mid + t rad is (w rad) t + (c + w mid)
         out = {"lo": lb, "hi": torch.maximum(ub, lb), "lo_w": lA * rad, "lo_k": lc + lA * mid,
