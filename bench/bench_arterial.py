@@ -65,16 +65,14 @@ def certificate16(net, fam, method, prep):
     return pb, worst
 
 
-def lirpa_rows(net, fam, poses):
-    try:
-        from sensopt.bounds import auto_lirpa
-    except ImportError:
+def lirpa_rows(net, fam, poses, prep):
+    from sensopt.bounds import auto_lirpa
+
+    if auto_lirpa.version() is None:
         return None
-    if not auto_lirpa.available():
-        return None
-    few = make_family(fam.clear[:poses].cpu().numpy(), fam.cond[:poses].cpu().numpy(), fam.condition)
-    t_ours, ours = _seconds(lambda: bound_family(net, few, 16, "crown"))
-    t_lirpa, theirs = _seconds(lambda: bound_family(net, few, 16, "auto_lirpa_crown"))
+    few = list(range(min(poses, fam.P)))
+    t_ours, ours = auto_lirpa.time_crown(net, fam, 16, few, method="crown", prepared=prep)
+    t_lirpa, theirs = auto_lirpa.time_crown(net, fam, 16, few, prepared=prep)
     looser = float(np.max(np.maximum(ours.hi - theirs.hi, theirs.lo - ours.lo)))
     return t_ours, t_lirpa, looser
 
@@ -122,7 +120,7 @@ def main():
                            gaps={k: o.gap / tol for k, o in case.outcomes.items()},
                            verdict=case.verdict)
             if args.device == "cpu":
-                row["lirpa"] = lirpa_rows(net, fam, args.lirpa_poses)
+                row["lirpa"] = lirpa_rows(net, fam, args.lirpa_poses, prep)
             else:  # the same pieces on the CPU: the difference against the margin
                 t_cpu, (ref, _) = _seconds(lambda: certificate16(cpu_net, fam, args.method, cpu_prep))
                 diff = float(np.max(np.maximum(np.abs(pb.lo - ref.lo), np.abs(pb.hi - ref.hi))))
