@@ -272,12 +272,31 @@ def _case_key(parameters: dict, inputs: dict, condition: str) -> str:
     content = {k: {f: v for f, v in (d.items() if isinstance(d, dict) else [("value", d)])
                    if f not in ("path", "source", "config")}
                for k, d in inputs.items()}
-    # how, not what: the workers, and the options record (its verdict-changing fields are
+    # how, not what: the workers, the scheduler, and the options record (its verdict-changing fields are
     # in the parameters already; device and batch change only the rounding, inside the margin)
-    parameters = {k: v for k, v in parameters.items() if k not in ("workers", "options")}
+    parameters = {k: v for k, v in parameters.items() if k not in ("workers", "scheduler", "options")}
     blob = json.dumps({"parameters": parameters, "inputs": content, "condition": condition},
                       sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+@dataclass
+class _Plan:
+    """One model's run of a study: its parameters and inputs, the cases resumed, the cases
+    still to certify ((name, part) pairs) and what certifying one needs."""
+
+    names: list
+    parameters: dict
+    inputs: dict
+    tol: float
+    net: Network
+    prep: PreparedNetwork
+    case_kw: dict
+    caps: object
+    dev: torch.device
+    cases: dict = field(default_factory=dict)
+    pending: list = field(default_factory=list)
+    keys: dict = field(default_factory=dict)  # name -> content key of the case
 
 
 def certify_study(network: Network, captures, options: CertifyOptions | None = None, *,
@@ -295,18 +314,59 @@ def certify_study(network: Network, captures, options: CertifyOptions | None = N
 
     ``options.workers`` > 1 certifies the conditions in that many processes of one thread
     each (on CPU): the bound engine is bound by memory traffic, and one-thread processes
-    side by side do more work than one process with many threads. Each case's result is the
-    same as in process up to the rounding of a different summation order (inside the
-    margin); the record says how many workers ran.
+    side by side do more work than one process with many threads. ``options.scheduler``
+    runs them on a dask.distributed cluster instead (docs/scale.md). A case certified in a
+    worker is the same case, bit for bit, as in a one-thread process (unless its time limit
+    stops it); the record says how it ran (``workers``, ``scheduler``).
     """
-    from .names import safe_text
-    from .report import case_to_dict, write_json
+    return certify_models([(network, inputs)], captures, options, conditions=conditions,
+                          checkpoint=checkpoint, include_clear=include_clear, log=log,
+                          progress=progress)
 
+
+def certify_models(models, captures, options: CertifyOptions | None = None, *, conditions=None,
+                   checkpoint=None, include_clear: bool = True, log=None,
+                   progress: bool = False) -> dict:
+    """Certify several networks on one capture set (a seed sweep): ``models`` is a list of
+    ``(network, inputs)``, each as :func:`certify_study` takes them. Every (model, condition)
+    case is one task for the workers or the cluster, all of them side by side; the result
+    is one study record of every model's cases, in the order given, with
+    ``provenance.inputs.models`` listing each model's inputs (one model: as certify_study)."""
     from . import params
 
     o = options if options is not None else CertifyOptions()
     if not isinstance(o, CertifyOptions):
         raise params.ParameterError(f"options must be a CertifyOptions, got {type(o).__name__}")
+    models = list(models)
+    if not models:
+        raise params.ParameterError("models: the list is empty")
+    ckpt = Path(checkpoint) if checkpoint else None
+    if ckpt:
+        ckpt.mkdir(parents=True, exist_ok=True)
+    plans = [_plan(network, captures, o, conditions, inputs, ckpt, include_clear, log)
+             for network, inputs in models]
+    names = [p.net.name for p in plans]
+    if len(set(names)) < len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise params.ParameterError(f"models: two models are named {dup[0]!r}; every model needs its own name")
+    _run(plans, o, log, progress)
+    runs = [_payload(p) for p in plans]
+    if len(runs) == 1:
+        return runs[0]
+    from .results import stamp
+
+    prov = runs[0]["provenance"]  # the parameters are the same for every model
+    prov["inputs"]["models"] = [r["provenance"]["inputs"].get("model", r["provenance"]["inputs"]["network"])
+                                for r in runs]
+    prov["inputs"].pop("model", None)
+    prov["inputs"].pop("network", None)
+    return stamp({"what": runs[0]["what"], "notes": runs[0]["notes"], "tol": runs[0]["tol"],
+                  "cases": [c for r in runs for c in r["cases"]], "provenance": prov})
+
+
+def _plan(network, captures, o: CertifyOptions, conditions, inputs, ckpt, include_clear, log) -> _Plan:
+    from . import params
+
     tol_inputs = o.tolerance
     tol = linear_tolerance(tol_inputs)
     names = list(captures.condition_names) if conditions is None else list(conditions)
@@ -320,6 +380,9 @@ def certify_study(network: Network, captures, options: CertifyOptions | None = N
     caps = captures.select(stride=stride, conditions=wanted or None)
     pieces = params.pieces(o.pieces, caps.P)
     dev = torch.device(params.device(o.device))
+    if o.scheduler is not None and dev.type != "cpu":
+        raise params.ParameterError(f"scheduler: the cluster's workers certify on their CPUs; "
+                                    f"device {o.device} is for an in-process run")
     net = network.to(device=dev)
     prep = PreparedNetwork.of(net)
     batch = params.batch(o.batch, max(b.size for b in prep.compiled.blocks))
@@ -339,80 +402,111 @@ def certify_study(network: Network, captures, options: CertifyOptions | None = N
         "profiles": [c.name for c in classes], "gap_rel": gap, "budget": budget.as_dict(),
         "criterion_solver": solver, "cross_check": list(check), "window_poses": W,
         "window_rule": window_note, "exact_restriction": bool(exact), "workers": int(workers),
+        "scheduler": o.scheduler,
         "options": o.as_dict(),
     }
     inputs = dict(inputs or {})
     inputs.setdefault("network", {"fingerprint": network.fingerprint(), "name": network.name})
     inputs.setdefault("captures", {"sha256": captures.sha256, "source": captures.source})
-    ckpt = Path(checkpoint) if checkpoint else None
-    if ckpt:
-        ckpt.mkdir(parents=True, exist_ok=True)
-    cases = {}
-    pending = []
+    case_kw = dict(pieces=pieces, method=method, progress=False, batch=batch, profiles=classes,
+                   budget=budget, solver=solver, check=check, window=W, exact=exact)
+    plan = _Plan(names, parameters, inputs, tol, net, prep, case_kw, caps, dev)
     for name in names:
-        part = ckpt / f"{_case_key(parameters, inputs, name)}.json" if ckpt else None
+        key = _case_key(parameters, inputs, name)
+        plan.keys[name] = key
+        part = ckpt / f"{key}.json" if ckpt else None
         if part is not None and part.exists():
             d = _resumed(part, name, log)
             if d is not None:
-                cases[name] = d
+                plan.cases[name] = d
                 continue
-        pending.append((name, part))
-    case_kw = dict(pieces=pieces, method=method, progress=progress, batch=batch, profiles=classes,
-                   budget=budget, solver=solver, check=check, window=W, exact=exact)
+        plan.pending.append((name, part))
+    return plan
 
-    def finished(name, part, d):
-        cases[name] = d
+
+def _segment(caps, name, memo: dict):
+    """(clear, cond) frames of one condition, the same arrays every time they are asked for
+    (so a cluster receives each array once)."""
+    if name not in memo:
+        memo[name] = (caps.clear, caps.clear) if name == "clear" else caps.segment(name)
+    return memo[name]
+
+
+def _run(plans, o: CertifyOptions, log, progress: bool) -> None:
+    """Certify every pending case of every plan: in process, in a process pool
+    (``workers`` > 1) or on a dask cluster (``scheduler``); each finished case is saved to
+    its part as it arrives, so an interrupted run resumes from there."""
+    from .names import safe_text
+    from .report import case_to_dict, write_json
+
+    def finished(plan, name, part, d):
+        plan.cases[name] = d
         if part is not None:
             write_json(part, d)
         if log:
-            log(f"{safe_text(name)}: {d['verdict']} in {sum(d['timings'].get(k, 0.0) for k in ('bounds_s', 'witness_s', 'refine_s')):.1f} s")
+            who = f"{safe_text(plan.net.name)}/" if len(plans) > 1 else ""
+            log(f"{who}{safe_text(name)}: {d['verdict']} in {sum(d['timings'].get(k, 0.0) for k in ('bounds_s', 'witness_s', 'refine_s')):.1f} s")
 
-    def segment(name):
-        return (caps.clear, caps.clear) if name == "clear" else caps.segment(name)
+    memo = {}
+    # the conditions other than clear (the long ones) first
+    todo = sorted(((plan, name, part) for plan in plans for name, part in plan.pending),
+                  key=lambda t: t[1] == "clear")
+    if not todo:
+        return
+    cpu = all(p.dev.type == "cpu" for p in plans)
+    if o.scheduler is not None or (o.workers > 1 and len(todo) > 1 and cpu):
+        nets = {id(p): _plain_network(p) for p in plans}
+        jobs = [((plan, name, part), plan.keys[name], nets[id(plan)], name,
+                 *_segment(plan.caps, name, memo), plan.tol, plan.case_kw)
+                for plan, name, part in todo]
+        if o.scheduler is not None:
+            from .cluster import dask_client, describe, on_dask
 
-    if workers > 1 and len(pending) > 1 and dev.type == "cpu":
-        for (name, part), d in _in_workers(net, pending, segment, tol, case_kw, workers):
-            finished(name, part, d)
-    else:
-        for name, part in pending:
-            clear, cond = segment(name)
-            family = make_family(clear, cond, name, device=dev)
-            case = certify_case(net, family, tol, prepared=prep, **case_kw)
-            finished(name, part, case_to_dict(case))
-    cases = [cases[name] for name in names]
+            with dask_client(o.scheduler, o.workers) as client:
+                if log:
+                    log(f"dask: {len(jobs)} cases on {o.scheduler} ({describe(client)})")
+                for (plan, name, part), d in on_dask(client, jobs):
+                    finished(plan, name, part, d)
+        else:
+            for (plan, name, part), d in _in_workers(jobs, o.workers):
+                finished(plan, name, part, d)
+        return
+    for plan, name, part in todo:
+        clear, cond = _segment(plan.caps, name, memo)
+        family = make_family(clear, cond, name, device=plan.dev)
+        case = certify_case(plan.net, family, plan.tol, prepared=plan.prep,
+                            **dict(plan.case_kw, progress=progress))
+        finished(plan, name, part, case_to_dict(case))
+
+
+def _plain_network(plan: _Plan) -> dict:
+    from .cluster import plain_network
+
+    return plain_network(plan.net.to(device="cpu"))
+
+
+def _payload(plan: _Plan) -> dict:
     from .results import stamp
 
     return stamp({
         "what": "sensopt certificate: certified and exhibited road-averaged steering deviation",
         "notes": _notes(),
-        "provenance": provenance(inputs, parameters),
-        "tol": tol,
-        "cases": cases,
+        "provenance": provenance(plan.inputs, plan.parameters),
+        "tol": plan.tol,
+        "cases": [plan.cases[name] for name in plan.names],
     })
 
 
-def _case_in_worker(job):
-    """One case in a worker process: certify it and return its JSON-ready record."""
-    from .report import case_to_dict
-
-    network, name, clear, cond, tol, options = job
-    torch.set_num_threads(1)
-    family = make_family(clear, cond, name)
-    return case_to_dict(certify_case(network, family, tol, **options))
-
-
-def _in_workers(network, pending, segment, tol, options, workers):
-    """((name, part), record) for every pending case, as the workers finish them; the
-    conditions other than clear (the long ones) are started first."""
+def _in_workers(jobs, workers):
+    """(tag, record) for every job (as :func:`sensopt.cluster.on_dask` takes them), as the
+    pool's one-thread processes finish them."""
     from concurrent.futures import as_completed
 
+    from .cluster import run_case
     from .workers import one_thread_pool
 
-    order = sorted(pending, key=lambda item: item[0] == "clear")
-    net = network.to(device="cpu")
-    with one_thread_pool(min(workers, len(order))) as pool:
-        futures = {pool.submit(_case_in_worker, (net, name, *segment(name), tol, options)): (name, part)
-                   for name, part in order}
+    with one_thread_pool(min(workers, len(jobs))) as pool:
+        futures = {pool.submit(run_case, *job[2:]): job[0] for job in jobs}
         for fut in as_completed(futures):
             yield futures[fut], fut.result()
 

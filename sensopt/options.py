@@ -55,7 +55,10 @@ class CertifyOptions:
     bound on (False: the seed paper's one-shot method). exact: also compute the exact line
     restriction and replay its optima. device: cpu, cuda, cuda:N or auto. batch: (pose,
     piece) pairs bounded together (None: sized to the network). workers: processes
-    certifying conditions side by side. tolerance: the vehicle, lane, speed and T_cl.
+    certifying conditions side by side. scheduler: run the cases on a dask.distributed
+    cluster (None: not; "local": a LocalCluster of ``workers`` one-thread workers; else a
+    scheduler address, e.g. tcp://host:8786; docs/scale.md). tolerance: the vehicle, lane,
+    speed and T_cl. workers and scheduler say how a run goes, never what it finds.
     """
 
     pieces: int = 16
@@ -73,6 +76,7 @@ class CertifyOptions:
     device: str = "cpu"
     batch: int | None = None
     workers: int = 1
+    scheduler: str | None = None
     tolerance: ToleranceInputs = field(default_factory=ToleranceInputs)
 
     def __post_init__(self):
@@ -117,6 +121,10 @@ class CertifyOptions:
         if self.batch is not None:
             set_("batch", whole("batch", self.batch, 1))
         set_("workers", whole("workers", self.workers, 1))
+        if self.scheduler is not None and (not isinstance(self.scheduler, str) or not self.scheduler.strip()
+                                           or any(c.isspace() for c in self.scheduler)):
+            raise ParameterError(f"scheduler must be 'local' or a scheduler address (tcp://host:port), "
+                                 f"got {self.scheduler!r}")
         tol = self.tolerance
         if isinstance(tol, dict):
             tol = _tolerance_from(tol, "tolerance")

@@ -17,17 +17,14 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"
 
 
 @contextmanager
-def one_thread_pool(workers: int):
-    """A ``ProcessPoolExecutor`` of ``workers`` spawned processes whose thread pools are one
-    thread each; the caller's environment is restored afterwards."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
+def one_thread_env():
+    """While it lasts, the environment asks for one-thread pools (children spawned meanwhile
+    copy it); yields those variables; the caller's environment is restored afterwards."""
     saved = {k: os.environ.get(k) for k in THREAD_VARIABLES}
-    os.environ.update({k: "1" for k in THREAD_VARIABLES})
+    env = {k: "1" for k in THREAD_VARIABLES}
+    os.environ.update(env)
     try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            yield pool
+        yield dict(env)
     finally:
         for k, v in saved.items():
             if v is None:
@@ -36,4 +33,16 @@ def one_thread_pool(workers: int):
                 os.environ[k] = v
 
 
-__all__ = ["THREAD_VARIABLES", "one_thread_pool"]
+@contextmanager
+def one_thread_pool(workers: int):
+    """A ``ProcessPoolExecutor`` of ``workers`` spawned processes whose thread pools are one
+    thread each; the caller's environment is restored afterwards."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with one_thread_env(), ProcessPoolExecutor(
+            max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield pool
+
+
+__all__ = ["THREAD_VARIABLES", "one_thread_env", "one_thread_pool"]

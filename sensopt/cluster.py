@@ -1,0 +1,154 @@
+"""Cases on a dask.distributed cluster (``certify --scheduler``): the client, and the plain
+data a worker receives.
+
+A work unit is one case, (model, condition): its network as plain data (layer kinds, their
+settings and numpy arrays: :func:`plain_network`), the clear and condition frames of the
+selected poses (numpy arrays, scattered once and shared by every task that needs them),
+tol and the case's settings. No open file, path or torch module crosses to a worker; the
+worker rebuilds the float64 network (bit for bit) and returns the same JSON-ready case
+record the in-process run makes. Why the records are bit-identical: docs/scale.md.
+
+dask is optional (the ``dask`` extra); without it ``--scheduler`` fails in one line.
+"""
+from __future__ import annotations
+
+import logging
+from contextlib import contextmanager
+
+import numpy as np
+
+from .errors import SensoptError
+
+#: seconds to wait for a scheduler to answer before a one-line error
+CONNECT_TIMEOUT_S = 10.0
+LOCAL = "local"
+
+
+class ClusterError(SensoptError, RuntimeError):
+    """No cluster to run on: dask missing, a scheduler that does not answer (one line)."""
+
+
+def _distributed():
+    try:
+        import distributed
+    except ImportError:
+        raise ClusterError("--scheduler needs dask.distributed, which is not installed: "
+                           "pip install 'sensopt[dask]'") from None
+    return distributed
+
+
+@contextmanager
+def dask_client(scheduler: str, workers: int = 1):
+    """A ``distributed.Client``: for ``local``, on a LocalCluster of ``workers`` processes
+    of one thread each (BLAS and OpenMP pools of one thread, as ``one_thread_pool``),
+    closed afterwards; otherwise connected to the scheduler at that address."""
+    distributed = _distributed()
+    from .workers import one_thread_env
+
+    cluster = None
+    try:
+        if scheduler == LOCAL:
+            with one_thread_env() as env:
+                cluster = distributed.LocalCluster(
+                    n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                    silence_logs=logging.ERROR, env=env)
+            client = distributed.Client(cluster)
+        else:
+            client = distributed.Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
+    except ClusterError:
+        raise
+    except Exception as exc:  # OSError, TimeoutError, ValueError from a bad address
+        if cluster is not None:
+            cluster.close()
+        what = "a local cluster" if scheduler == LOCAL else f"scheduler {scheduler}"
+        raise ClusterError(f"--scheduler: cannot reach {what} "
+                           f"({type(exc).__name__}: {' '.join(str(exc).split()) or 'no answer'})") from None
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def describe(client) -> str:
+    """'N workers, T threads' of a connected client, for the log."""
+    info = client.scheduler_info()
+    ws = info.get("workers", {})
+    return f"{len(ws)} workers, {sum(w.get('nthreads', 1) for w in ws.values())} threads"
+
+
+# ----- plain data ---------------------------------------------------------------------------
+def plain_network(network) -> dict:
+    """The network as plain data: ``{"name", "input_shape", "layers": [(kind, fields)]}``,
+    tensors as float64 numpy arrays (exact copies)."""
+    from dataclasses import fields
+
+    layers = []
+    for layer in network.layers:
+        d = {}
+        for f in fields(layer):
+            v = getattr(layer, f.name)
+            d[f.name] = v.detach().cpu().numpy().copy() if hasattr(v, "detach") else v
+        layers.append((type(layer).__name__, d))
+    return {"name": network.name, "input_shape": tuple(network.input_shape), "layers": layers}
+
+
+def network_from_plain(d: dict):
+    """The float64 Network of :func:`plain_network`'s record (bit for bit the same)."""
+    import torch
+
+    from . import network as nw
+
+    kinds = {t.__name__: t for t in nw.LAYER_TYPES}
+    layers = []
+    for kind, fields_ in d["layers"]:
+        if kind not in kinds:
+            raise nw.NetworkError(f"unsupported layer {kind!r} in a work unit")
+        layers.append(kinds[kind](**{k: torch.from_numpy(np.asarray(v)) if isinstance(v, np.ndarray) else v
+                                     for k, v in fields_.items()}))
+    return nw.network_from_layers(layers, d["input_shape"], d["name"])
+
+
+def run_case(network: dict, name: str, clear: np.ndarray, cond: np.ndarray, tol: float,
+             options: dict) -> dict:
+    """One case on a worker: the JSON-ready record, as ``certify_study`` makes it in process."""
+    import torch
+
+    from .certification import certify_case
+    from .family import make_family
+    from .report import case_to_dict
+
+    torch.set_num_threads(1)
+    net = network_from_plain(network)
+    return case_to_dict(certify_case(net, make_family(clear, cond, name), tol, **options))
+
+
+def on_dask(client, jobs):
+    """(tag, record) for every job ``(tag, key, network, name, clear, cond, tol, options)``,
+    as the cluster finishes them. Networks and frames are scattered once each (by identity)
+    and shared by the tasks; ``key`` (the case's content key) names the task."""
+    distributed = _distributed()
+    scattered = {}
+
+    def shared(obj):
+        k = id(obj)
+        if k not in scattered:
+            scattered[k] = (obj, client.scatter(obj, hash=False))
+        return scattered[k][1]
+
+    futures = {}
+    for tag, key, network, name, clear, cond, tol, options in jobs:
+        fut = client.submit(run_case, shared(network), name, shared(clear), shared(cond), tol,
+                            options, key=f"sensopt-case-{key}", pure=False, retries=1)
+        futures[fut] = tag
+    try:
+        for fut in distributed.as_completed(futures):
+            yield futures[fut], fut.result()
+    finally:
+        for fut in futures:
+            fut.cancel()
+
+
+__all__ = ["CONNECT_TIMEOUT_S", "ClusterError", "dask_client", "network_from_plain", "on_dask",
+           "plain_network", "run_case"]
