@@ -340,6 +340,10 @@ def certify_models(models, captures, options: CertifyOptions | None = None, *, c
     models = list(models)
     if not models:
         raise params.ParameterError("models: the list is empty")
+    if o.scheduler is not None:  # before any work: dask missing is a one-line error now
+        from .cluster import require_dask
+
+        require_dask()
     ckpt = Path(checkpoint) if checkpoint else None
     if ckpt:
         ckpt.mkdir(parents=True, exist_ok=True)

@@ -28,6 +28,11 @@ class ClusterError(SensoptError, RuntimeError):
     """No cluster to run on: dask missing, a scheduler that does not answer (one line)."""
 
 
+def require_dask():
+    """``distributed``, or a one-line :class:`ClusterError` naming the extra."""
+    return _distributed()
+
+
 def _distributed():
     try:
         import distributed
@@ -134,7 +139,8 @@ def on_dask(client, jobs):
     def shared(obj):
         k = id(obj)
         if k not in scattered:
-            scattered[k] = (obj, client.scatter(obj, hash=False))
+            # in a list: scatter would take a dict for named data, one future per key
+            scattered[k] = (obj, client.scatter([obj], hash=False)[0])
         return scattered[k][1]
 
     futures = {}
@@ -151,4 +157,4 @@ def on_dask(client, jobs):
 
 
 __all__ = ["CONNECT_TIMEOUT_S", "ClusterError", "dask_client", "network_from_plain", "on_dask",
-           "plain_network", "run_case"]
+           "plain_network", "require_dask", "run_case"]

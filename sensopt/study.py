@@ -313,3 +313,92 @@ def _build_world(config: StudyConfig, cache, log, into) -> BuiltStudy:
     for f in list(found.manifest["files"]) + ["manifest.json"]:
         shutil.copyfile(folder / f, dest / f)
     return _world_built(config, dest, digest)
+
+
+# ----- a study of many models on one capture set (certify --study) ---------------------------
+@dataclass(frozen=True)
+class ModelsStudy:
+    """A TOML listing checkpoints (a seed sweep) to certify on one capture set::
+
+        [inputs]
+        captures = "captures.npz"       # relative to the TOML
+        conditions = ["fog", "night"]   # default: all, plus the vacuous clear row
+        preprocess = "pre.toml"         # PNG folders only
+
+        [[models]]
+        path = "seed0.pt"
+        arch = "s_clear_84x28"
+        name = "seed0"                  # default: the file's stem
+
+        [certify]                       # any option (CertifyOptions), as in every study
+        pieces = 16
+    """
+
+    path: Path
+    captures: Path
+    conditions: tuple | None
+    preprocess: Path | None
+    models: tuple  # (name, path, arch) for every model
+    certify: CertifyOptions
+
+
+def load_models_study(path) -> ModelsStudy:
+    """Read a models study (:class:`ModelsStudy`); every table and key checked, paths
+    relative to the file, model names unique (one-line :class:`StudyError`)."""
+    from ._compat import tomllib
+
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise StudyError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyError(f"{path}: not valid TOML ({exc})") from None
+    if "study" in doc:
+        raise StudyError(f"{path}: a built study's definition ([study]); certify it with sensopt demo --study")
+    unknown = sorted(set(doc) - {"inputs", "models", "certify"})
+    if unknown:
+        raise StudyError(f"{path}: unknown tables {', '.join(unknown)} (a models study has [inputs], "
+                         "[[models]] and [certify])")
+    inputs = doc.get("inputs")
+    if not isinstance(inputs, dict) or not isinstance(inputs.get("captures"), str):
+        raise StudyError(f"{path}: [inputs] needs captures = \"FILE\" (an .npz or a folder of PNGs)")
+    bad = sorted(set(inputs) - {"captures", "conditions", "preprocess"})
+    if bad:
+        raise StudyError(f"{path}: unknown [inputs] keys {', '.join(bad)}")
+    here = path.parent
+    conditions = inputs.get("conditions")
+    if conditions is not None:
+        if (not isinstance(conditions, list) or not conditions
+                or not all(isinstance(c, str) and c.strip() for c in conditions)):
+            raise StudyError(f"{path}: [inputs] conditions must be a list of condition names, got {conditions!r}")
+        conditions = tuple(c.strip() for c in conditions)
+    pre = inputs.get("preprocess")
+    if pre is not None and not isinstance(pre, str):
+        raise StudyError(f"{path}: [inputs] preprocess must be a file name, got {pre!r}")
+    models = doc.get("models")
+    if not isinstance(models, list) or not models:
+        raise StudyError(f"{path}: no [[models]] (each with path and arch)")
+    out, seen = [], set()
+    for i, m in enumerate(models):
+        where = f"{path}: [[models]] {i + 1}"
+        if not isinstance(m, dict) or not isinstance(m.get("path"), str) or not isinstance(m.get("arch"), str):
+            raise StudyError(f"{where} needs path = \"FILE\" and arch = \"ARCH\"")
+        bad = sorted(set(m) - {"path", "arch", "name"})
+        if bad:
+            raise StudyError(f"{where}: unknown keys {', '.join(bad)}")
+        file = here / m["path"]
+        name = m.get("name", file.stem)
+        try:
+            check_name(name, "name")
+        except ValueError as exc:
+            raise StudyError(f"{where}: {exc}") from None
+        if name in seen:
+            raise StudyError(f"{where}: the name {name!r} is taken by another model (set name = ...)")
+        seen.add(name)
+        arch = m["arch"]
+        if arch.endswith(".toml"):
+            arch = str(here / arch)
+        out.append((name, file, arch))
+    return ModelsStudy(path, here / inputs["captures"], conditions, None if pre is None else here / pre,
+                       tuple(out), _certify_table(path, doc))

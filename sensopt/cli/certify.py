@@ -21,10 +21,19 @@ def _cte_model_error_arg(p) -> None:
 def add_parsers(sub) -> None:
     """certify, bounds, demo."""
     c = sub.add_parser("certify", help="certified and exhibited road-averaged bias per condition")
-    _input_args(c)
+    _input_args(c, required=False)  # required unless --study names them
+    c.add_argument("--study", metavar="MODELS.toml",
+                   help="certify every model a models study lists ([inputs] captures and conditions, "
+                        "[[models]] path and arch, [certify]) instead of --model/--arch/--captures; "
+                        "one result of every model's cases (docs/scale.md)")
     _bound_args(c)
     c.add_argument("--workers", type=int, default=None,
-                   help="processes certifying conditions side by side, one thread each (default 1)")
+                   help="processes certifying cases side by side, one thread each (default 1); "
+                        "with --scheduler local, the local cluster's workers")
+    c.add_argument("--scheduler", metavar="ADDRESS",
+                   help="certify the (model, condition) cases on a dask.distributed cluster: "
+                        "a scheduler address (tcp://host:8786), or 'local' for a local cluster of "
+                        "--workers one-thread processes (needs the dask extra; default: no cluster)")
     _criterion_args(c)
     _tolerance_args(c)
     c.add_argument("--config", metavar="RUN.toml",
@@ -136,6 +145,11 @@ def _cte(built, cases, out, args, student=None) -> None:
 def cmd_certify(args) -> int:
     import json
 
+    if args.study:
+        return _certify_models_study(args)
+    missing = [f"--{k}" for k in ("model", "arch", "captures") if getattr(args, k) is None]
+    if missing:
+        raise ValueError(f"certify needs {', '.join(missing)} (or --study MODELS.toml)")
     options = _options(args)
     network, captures, inputs, conditions = _load_inputs(args)
     out = _out_path(args)
@@ -166,6 +180,49 @@ def cmd_certify(args) -> int:
     with _tables_to(args):
         _print_tables(payload["cases"], classes=True)
     return _finish(args, out, payload, [_parts(out), _parts(out, ".drive")])
+
+
+def _certify_models_study(args) -> int:
+    """certify --study: every model of a models study, the cases side by side."""
+    from ..architecture import parse_arch
+    from ..captures import Preprocess, read_captures
+    from ..certification import certify_models
+    from ..family import require_frames_match
+    from ..network import Network, load_network
+    from ..provenance import file_sha256
+    from ..study import load_models_study
+
+    given = [f"--{k.replace('_', '-')}" for k in ("model", "arch", "captures", "preprocess", "conditions",
+                                                   "closed_loop", "drive", "cte") if getattr(args, k)]
+    if given:
+        raise ValueError(f"certify --study: {', '.join(given)} cannot be combined with a models study "
+                         "(it names its inputs)")
+    study = load_models_study(args.study)
+    options = _options(args, study.certify)  # the study's [certify], --config, then the flags
+    pre = Preprocess.from_toml(study.preprocess) if study.preprocess else None
+    captures = read_captures(study.captures, preprocess=pre)
+    cap_inputs = {"path": str(study.captures), "sha256": captures.sha256,
+                  "preprocess": None if pre is None else repr(pre)}
+    models = []
+    for name, path, arch_text in study.models:
+        arch = parse_arch(arch_text)
+        net = load_network(path, arch)
+        net = Network(net.layers, net.input_shape, name)
+        require_frames_match(captures.frame_shape, net)
+        models.append((net, {"model": {"path": str(path), "sha256": file_sha256(path), "name": name,
+                                       "fingerprint": net.fingerprint(), "arch": arch.spec()},
+                             "captures": cap_inputs}))
+    out = _out_path(args)
+    payload = certify_models(models, captures, options,
+                             conditions=list(study.conditions) if study.conditions else None,
+                             checkpoint=_parts(out), log=_log(args),
+                             progress=not args.quiet and sys.stderr.isatty())
+    # the study file is recorded, not keyed: adding a model to it keeps the finished cases
+    payload["provenance"]["inputs"]["study"] = {"config": str(study.path),
+                                                "config_sha256": file_sha256(study.path)}
+    with _tables_to(args):
+        _print_tables(payload["cases"], classes=False)
+    return _finish(args, out, payload, [_parts(out)])
 
 
 def cmd_bounds(args) -> int:

@@ -73,7 +73,7 @@ def _criterion_args(p: argparse.ArgumentParser) -> None:
 
 
 #: command-line flag (argparse dest) -> CertifyOptions field
-_OPTION_FLAGS = ("pieces", "stride", "method", "device", "batch", "workers", "profiles", "gap",
+_OPTION_FLAGS = ("pieces", "stride", "method", "device", "batch", "workers", "scheduler", "profiles", "gap",
                  "window", "max_pieces", "time_limit", "solver", "check_solvers", "exact")
 
 
@@ -106,12 +106,12 @@ def _options(args, base=None):
     return o
 
 
-def _input_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", required=True, help="a state dict (.pth/.pt), read with weights_only=True")
-    p.add_argument("--arch", required=True,
+def _input_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--model", required=required, help="a state dict (.pth/.pt), read with weights_only=True")
+    p.add_argument("--arch", required=required,
                    help="architecture: a preset (s_clear_84x28, s_mixed_84x28, ...), "
                         "'student:c=8,16,16;fc=32[;k=5,5,3;s=2,2,2;in=3x28x84]' or a .toml file")
-    p.add_argument("--captures", required=True, help="an .npz or a folder of PNGs (see README)")
+    p.add_argument("--captures", required=required, help="an .npz or a folder of PNGs (see README)")
     p.add_argument("--preprocess", help="a preprocess .toml for PNG folders (crop_rows, crop_cols, size)")
     p.add_argument("--conditions", help="comma-separated condition names (default: all, plus the vacuous clear row)")
     p.add_argument("--stride", type=int, help="use every stride-th pose (default 1)")

@@ -1,0 +1,233 @@
+"""Cases on a dask.distributed cluster: the same records, bit for bit, as the in-process run.
+
+One cluster of 2 worker processes of 1 thread each serves the module (its address is the
+scheduler); one test starts its own through ``--scheduler local``. Every number of the
+result JSON is compared exactly, apart from what says how long or how a run went.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sensopt import cli
+from sensopt.captures import read_captures
+from sensopt.certification import certify_models, certify_study
+from sensopt.network import load_network
+from sensopt.options import CertifyOptions
+from sensopt.architecture import parse_arch
+from helpers import CLI_ARCH, cli_inputs, one_line_error, state_dict
+
+#: fields that say how long or how a run went (never what it found)
+HOW = {"timings", "seconds", "created", "workers", "scheduler"}
+
+
+def what(d):
+    """The record without its timing and how fields, as plain JSON."""
+    if isinstance(d, dict):
+        return {k: what(v) for k, v in d.items() if k not in HOW}
+    if isinstance(d, list):
+        return [what(v) for v in d]
+    return d
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("distributed")
+    import logging
+
+    from sensopt.workers import one_thread_env
+
+    with one_thread_env() as env:
+        lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                      dashboard_address=None, silence_logs=logging.ERROR, env=env)
+    try:
+        yield lc.scheduler_address
+    finally:
+        lc.close()
+
+
+@pytest.fixture
+def one_thread():
+    """The in-process reference runs on one thread, as every worker does."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    f = cli_inputs(tmp_path)
+    f["network"] = load_network(f["model"], parse_arch(f["arch"]))
+    f["caps"] = read_captures(f["captures"])
+    return f
+
+
+OPTS = CertifyOptions(pieces=3)
+
+
+def test_a_study_on_a_local_cluster_is_bit_identical_to_the_in_process_run(tiny, one_thread):
+    pytest.importorskip("distributed")
+    one = certify_study(tiny["network"], tiny["caps"], OPTS)
+    two = certify_study(tiny["network"], tiny["caps"], OPTS.replace(scheduler="local", workers=2))
+    assert two["provenance"]["parameters"]["scheduler"] == "local"
+    assert two["provenance"]["parameters"]["workers"] == 2
+    assert one["provenance"]["parameters"]["scheduler"] is None
+    assert [c["condition"] for c in two["cases"]] == ["clear", "fog", "night"]
+    assert json.dumps(what(two)) == json.dumps(what(one))  # every number, bit for bit
+    # and the comparison sees a difference when there is one
+    other = certify_study(tiny["network"], tiny["caps"], OPTS.replace(pieces=4))
+    assert what(other)["cases"] != what(one)["cases"]
+
+
+def test_finished_cases_are_written_as_they_arrive_and_a_rerun_resumes(tiny, cluster, one_thread):
+    parts = tiny["dir"] / "r.parts"
+    o = OPTS.replace(scheduler=cluster)
+
+    def stop_after_one(msg):
+        if ": " in msg and msg.split(": ")[1].split()[0] in ("certified", "violated", "inconclusive", "timeout"):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        certify_study(tiny["network"], tiny["caps"], o, checkpoint=parts, log=stop_after_one)
+    assert len(list(parts.glob("*.json"))) == 1  # the first finished case, written at once
+    lines = []
+    again = certify_study(tiny["network"], tiny["caps"], o, checkpoint=parts, log=lines.append)
+    assert sum("resumed" in line for line in lines) == 1
+    assert len(list(parts.glob("*.json"))) == 3
+    # the scheduler is how, not what: an in-process run takes every case from the parts
+    lines = []
+    here = certify_study(tiny["network"], tiny["caps"], OPTS, checkpoint=parts, log=lines.append)
+    assert sum("resumed" in line for line in lines) == 3
+    assert what(here)["cases"] == what(again)["cases"]
+    assert what(certify_study(tiny["network"], tiny["caps"], OPTS))["cases"] == what(again)["cases"]
+
+
+def _models_study(root: Path, n: int) -> Path:
+    f = cli_inputs(root)
+    rows = []
+    for seed in range(n):
+        torch.save(state_dict(CLI_ARCH, seed), root / f"seed{seed}.pt")
+        rows.append(f'[[models]]\npath = "seed{seed}.pt"\narch = "{CLI_ARCH}"\n')
+    toml = root / "sweep.toml"
+    toml.write_text(f'[inputs]\ncaptures = "{f["captures"].name}"\nconditions = ["fog", "night"]\n\n'
+                    + "\n".join(rows) + "\n[certify]\npieces = 3\nwindow = \"off\"\n")
+    return toml
+
+
+def run(argv, capsys):
+    rc = cli.main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_a_models_study_through_dask_equals_the_in_process_run(tmp_path, cluster, capsys, one_thread):
+    from sensopt.results import read_result
+
+    toml = _models_study(tmp_path, 3)
+    a, b = tmp_path / "here.json", tmp_path / "dask.json"
+    common = ["certify", "--study", str(toml), "--quiet", "--fail-on", "never"]
+    rc, out, err = run(common + ["--out", str(a)], capsys)
+    assert rc == 0, err
+    rc, out, err = run(common + ["--out", str(b), "--scheduler", cluster], capsys)
+    assert rc == 0, err
+    here, there = json.loads(a.read_text()), json.loads(b.read_text())
+    assert [c["model"] + "/" + c["condition"] for c in there["cases"]] == [
+        f"seed{s}/{c}" for s in range(3) for c in ("fog", "night")]
+    assert there["provenance"]["parameters"]["scheduler"] == cluster
+    assert [m["name"] for m in there["provenance"]["inputs"]["models"]] == ["seed0", "seed1", "seed2"]
+    drop = {"integrity"}  # the seal covers the how fields too
+    assert json.dumps(what({k: v for k, v in there.items() if k not in drop})) == \
+        json.dumps(what({k: v for k, v in here.items() if k not in drop}))
+    res = read_result(b)  # the one reader reads a study of many models
+    assert res.case("seed1/night").condition == "night"
+    assert not (tmp_path / "dask.json.parts").exists()  # the parts go once the result is written
+
+
+def test_a_models_study_is_one_model_per_certify_study(tmp_path, one_thread):
+    """certify_models of several networks: each model's cases as certify_study makes them."""
+    from sensopt.network import Network
+
+    f = cli_inputs(tmp_path)
+    caps = read_captures(f["captures"])
+    nets = [Network(load_network(f["model"], parse_arch(CLI_ARCH)).layers, (3, 9, 11), "a"),
+            Network(tuple(_seeded(1)), (3, 9, 11), "b")]
+    both = certify_models([(n, None) for n in nets], caps, OPTS, conditions=["fog"])
+    alone = [certify_study(n, caps, OPTS, conditions=["fog"]) for n in nets]
+    assert what(both["cases"]) == what([c for r in alone for c in r["cases"]])
+    assert [m["name"] for m in both["provenance"]["inputs"]["models"]] == ["a", "b"]
+    one_line_error("two models are named", certify_models, [(nets[0], None), (nets[0], None)], caps, OPTS,
+                   conditions=["fog"])
+
+
+def _seeded(seed):
+    from sensopt.network import from_state_dict
+
+    return from_state_dict(state_dict(CLI_ARCH, seed), parse_arch(CLI_ARCH)).layers
+
+
+def test_workers_receive_plain_data_that_rebuilds_the_network_bit_for_bit(tiny):
+    from sensopt.cluster import network_from_plain, plain_network
+
+    d = plain_network(tiny["network"])
+    for kind, fields in d["layers"]:
+        assert all(isinstance(v, (np.ndarray, tuple, int)) for v in fields.values()), (kind, fields)
+    back = network_from_plain(d)
+    assert back.fingerprint() == tiny["network"].fingerprint() and back.name == tiny["network"].name
+
+
+def test_a_bad_scheduler_address_is_a_quick_one_line_error(tiny, monkeypatch, capsys):
+    pytest.importorskip("distributed")
+    import sensopt.cluster as cl
+
+    monkeypatch.setattr(cl, "CONNECT_TIMEOUT_S", 1.0)
+    t0 = time.perf_counter()
+    msg = one_line_error("cannot reach scheduler tcp://127.0.0.1:9", certify_study, tiny["network"],
+                         tiny["caps"], OPTS.replace(scheduler="tcp://127.0.0.1:9"), exc=cl.ClusterError)
+    assert time.perf_counter() - t0 < 15, msg
+    rc, out, err = run(["certify", "--model", str(tiny["model"]), "--arch", CLI_ARCH, "--captures",
+                        str(tiny["captures"]), "--pieces", "3", "--quiet", "--scheduler", "tcp://127.0.0.1:9"],
+                       capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "tcp://127.0.0.1:9" in err, err
+
+
+def test_missing_dask_is_a_one_line_error_naming_the_extra(tiny, monkeypatch):
+    from sensopt.cluster import ClusterError
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
+    one_line_error("sensopt[dask]", certify_study, tiny["network"], tiny["caps"],
+                   OPTS.replace(scheduler="local"), exc=ClusterError)
+
+
+@pytest.mark.parametrize("value", ["", "tcp://a b", 3])
+def test_a_bad_scheduler_option_names_it(value):
+    from sensopt.params import ParameterError
+
+    one_line_error("scheduler", CertifyOptions, scheduler=value, exc=ParameterError)
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda t: t.replace('path = "seed1.pt"', 'path = "seed1.pt"\nname = "seed0"'), "seed0"),
+    (lambda t: t.replace('[inputs]', '[inputs]\nmodels = 3'), "models"),
+    (lambda t: t.replace(f'arch = "{CLI_ARCH}"\n', '', 1), "arch"),
+    (lambda t: t + "\n[study]\nname = 'x'\n", "demo"),
+    (lambda t: t.replace("pieces = 3", "pieces = 0"), "pieces"),
+])
+def test_a_bad_models_study_is_a_one_line_error(tmp_path, capsys, edit, needle):
+    toml = _models_study(tmp_path, 2)
+    toml.write_text(edit(toml.read_text()))
+    rc, out, err = run(["certify", "--study", str(toml), "--quiet"], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+
+
+def test_certify_needs_its_inputs_or_a_study(tiny, capsys):
+    rc, out, err = run(["certify", "--arch", CLI_ARCH, "--quiet"], capsys)
+    assert rc == 2 and "--model" in err and "--study" in err
+    rc, out, err = run(["certify", "--study", "x.toml", "--model", str(tiny["model"]), "--quiet"], capsys)
+    assert rc == 2 and "--model" in err
