@@ -109,7 +109,7 @@ def certify_case(network: Network, family: Family, tol: float, pieces=16,
                  progress: bool = False, batch: int | None = None, profiles=None,
                  budget: Budget | None = None, solver: str = "dp", check=(),
                  window: int | None = None, exact: bool = False,
-                 search_grid: bool = False) -> CaseResult:
+                 search_grid: bool = False, blocks=None) -> CaseResult:
     """One case through the chain: bounds on uniform pieces, then for every profile class
     branch and bound until certified and exhibited values are within ``budget.gap``.
 
@@ -121,6 +121,8 @@ def certify_case(network: Network, family: Family, tol: float, pieces=16,
     hundreds of linear regions per pose); its region counts are reported.
     ``search_grid``: also seed the witnesses with a grid search (always done without
     refinement, where the replayed maximisers of one round are all there is).
+    ``blocks``: the uniform pieces' bounds computed elsewhere, pose block by pose block
+    (``bound_family``'s blocks; a cluster's workers): the same numbers, assembled here.
     """
     classes = [parse_profile(c) if isinstance(c, str) else c
                for c in (profiles or ["circle", "square", "triangle"])]
@@ -136,7 +138,7 @@ def certify_case(network: Network, family: Family, tol: float, pieces=16,
     prep = prepared or PreparedNetwork.of(network)
     t0 = time.perf_counter()
     bounder = SegmentBounder(network, family, method, batch, prep)
-    pb = bound_family(network, family, pieces, method, progress=progress, bounder=bounder)
+    pb = bound_family(network, family, pieces, method, progress=progress, bounder=bounder, blocks=blocks)
     t1 = time.perf_counter()
     edges = np.concatenate([pb.a[0], pb.b[0, -1:]])
     calls = [0]
@@ -196,7 +198,8 @@ def certify_case(network: Network, family: Family, tol: float, pieces=16,
         model=network.name, condition=family.condition, tol=tol, vacuous=family.vacuous,
         outcomes=outcomes, bounds=pb,
         timings={"bounds_s": t1 - t0, "witness_s": t2 - t1, "refine_s": t3 - t2,
-                 "bounder_s": bounder.seconds},
+                 "bounder_s": bounder.seconds,
+                 **({"bounds_blocks": len(blocks)} if blocks is not None else {})},
         evaluations=calls[0] + sum(r.profile.size for r in ref.replays.values()),
         pieces=ref.pieces, budget=budget, exact=exact_stats,
     )
@@ -390,6 +393,10 @@ def _plan(network, captures, o: CertifyOptions, conditions, inputs, ckpt, includ
     net = network.to(device=dev)
     prep = PreparedNetwork.of(net)
     batch = params.batch(o.batch, max(b.size for b in prep.compiled.blocks))
+    if batch is None:  # the engine's own choice, resolved here: the cluster's pose blocks follow it
+        from .bounds.piecewise import auto_batch
+
+        batch = auto_batch(prep.compiled)
     classes = parse_profiles(",".join(o.profiles))
     W, window_note = _window(o.window, caps, tol_inputs)
     if log and W is None and o.window != "off":

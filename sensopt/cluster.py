@@ -21,6 +21,8 @@ from .errors import SensoptError
 
 #: seconds to wait for a scheduler to answer before a one-line error
 CONNECT_TIMEOUT_S = 10.0
+#: batches of (pose, piece) pairs in one pose block of a case's initial bounds (a task)
+BLOCK_BATCHES = 8
 LOCAL = "local"
 
 
@@ -116,8 +118,9 @@ def network_from_plain(d: dict):
 
 
 def run_case(network: dict, name: str, clear: np.ndarray, cond: np.ndarray, tol: float,
-             options: dict) -> dict:
-    """One case on a worker: the JSON-ready record, as ``certify_study`` makes it in process."""
+             options: dict, blocks=None) -> dict:
+    """One case on a worker: the JSON-ready record, as ``certify_study`` makes it in process;
+    ``blocks``: its initial bounds, bounded by :func:`run_block` tasks."""
     import torch
 
     from .certification import certify_case
@@ -126,13 +129,45 @@ def run_case(network: dict, name: str, clear: np.ndarray, cond: np.ndarray, tol:
 
     torch.set_num_threads(1)
     net = network_from_plain(network)
-    return case_to_dict(certify_case(net, make_family(clear, cond, name), tol, **options))
+    return case_to_dict(certify_case(net, make_family(clear, cond, name), tol, blocks=blocks, **options))
+
+
+def run_block(network: dict, name: str, clear: np.ndarray, cond: np.ndarray, options: dict,
+              start: int, stop: int) -> dict:
+    """Pairs [start, stop) of a case's initial bounds on a worker, on the bounder the case
+    itself builds (``SegmentBounder.block``)."""
+    import torch
+
+    from .bounds import PreparedNetwork, SegmentBounder
+    from .bounds.piecewise import uniform_pairs
+    from .family import make_family
+
+    torch.set_num_threads(1)
+    net = network_from_plain(network)
+    family = make_family(clear, cond, name)
+    sb = SegmentBounder(net, family, options["method"], options["batch"], PreparedNetwork.of(net))
+    pose, a, b, _, _ = uniform_pairs(family.P, options["pieces"])
+    return sb.block(pose[start:stop], a[start:stop], b[start:stop])
+
+
+def blocks_of(clear: np.ndarray, cond: np.ndarray, options: dict) -> list:
+    """The pose blocks of a case's initial bounds, from its settings alone (never from the
+    workers): :data:`BLOCK_BATCHES` whole batches each; none for the vacuous clear row."""
+    from .bounds.piecewise import pair_blocks
+
+    if clear is cond or np.array_equal(clear, cond):
+        return []
+    n = options["pieces"]
+    total = clear.shape[0] * (n if np.isscalar(n) else len(n) - 1)
+    return pair_blocks(total, options["batch"], BLOCK_BATCHES)
 
 
 def on_dask(client, jobs):
     """(tag, record) for every job ``(tag, key, network, name, clear, cond, tol, options)``,
-    as the cluster finishes them. Networks and frames are scattered once each (by identity)
-    and shared by the tasks; ``key`` (the case's content key) names the task."""
+    as the cluster finishes them. A case of more than one pose block is a task per block
+    (its initial bounds) and a case task that takes them. Networks and frames are scattered
+    once each (by identity) and shared by the tasks; ``key`` (the case's content key)
+    names the tasks."""
     distributed = _distributed()
     scattered = {}
 
@@ -143,18 +178,22 @@ def on_dask(client, jobs):
             scattered[k] = (obj, client.scatter([obj], hash=False)[0])
         return scattered[k][1]
 
-    futures = {}
+    futures, blocks = {}, []
     for tag, key, network, name, clear, cond, tol, options in jobs:
-        fut = client.submit(run_case, shared(network), name, shared(clear), shared(cond), tol,
-                            options, key=f"sensopt-case-{key}", pure=False, retries=1)
+        args = shared(network), name, shared(clear), shared(cond)
+        ranges = blocks_of(clear, cond, options)
+        parts = [client.submit(run_block, *args, options, st, en, key=f"sensopt-block-{key}-{st}",
+                               retries=1) for st, en in ranges] if len(ranges) > 1 else None
+        blocks += parts or []
+        fut = client.submit(run_case, *args, tol, options, parts, key=f"sensopt-case-{key}", retries=1)
         futures[fut] = tag
     try:
         for fut in distributed.as_completed(futures):
             yield futures[fut], fut.result()
     finally:
-        for fut in futures:
+        for fut in list(futures) + blocks:
             fut.cancel()
 
 
-__all__ = ["CONNECT_TIMEOUT_S", "ClusterError", "dask_client", "network_from_plain", "on_dask",
+__all__ = ["BLOCK_BATCHES", "CONNECT_TIMEOUT_S", "ClusterError", "blocks_of", "run_block", "dask_client", "network_from_plain", "on_dask",
            "plain_network", "require_dask", "run_case"]

@@ -70,25 +70,53 @@ def tiny(tmp_path):
 
 
 OPTS = CertifyOptions(pieces=3)
+#: small batches: the 3 poses x 6 pieces of a condition are 2 pose blocks (16 + 2 pairs)
+BLOCKED = CertifyOptions(pieces=6, batch=2)
+
+
+def test_pose_blocks_assemble_the_very_bounds_of_one_call(tiny, one_thread):
+    """Initial bounds block by block (as the workers make them) equal one call's, bit for bit."""
+    from sensopt.bounds import bound_family
+    from sensopt.cluster import blocks_of, plain_network, run_block
+    from sensopt.family import make_family
+
+    clear, cond = tiny["caps"].segment("fog")
+    kw = {"method": "crown", "batch": 2, "pieces": 6}
+    ranges = blocks_of(clear, cond, kw)
+    assert ranges == [(0, 16), (16, 18)]
+    assert blocks_of(clear, clear, kw) == []  # the clear row is a point: nothing to split
+    plain = plain_network(tiny["network"])
+    blocks = [run_block(plain, "fog", clear, cond, kw, st, en) for st, en in ranges]
+    fam = make_family(clear, cond, "fog")
+    one = bound_family(tiny["network"], fam, 6, "crown", batch=2)
+    two = bound_family(tiny["network"], fam, 6, "crown", batch=2, blocks=blocks)
+    for k in ("a", "b", "lo", "hi", "lin_lo", "lin_hi", "f0", "f1"):
+        assert np.array_equal(getattr(one, k), getattr(two, k)), k
+    assert one.margin == two.margin
+    assert {k: v for k, v in one.stats.items() if k != "seconds"} == \
+        {k: v for k, v in two.stats.items() if k != "seconds"}
+    with pytest.raises(ValueError, match="cover 16 pairs of 18"):
+        bound_family(tiny["network"], fam, 6, "crown", batch=2, blocks=blocks[:1])
 
 
 def test_a_study_on_a_local_cluster_is_bit_identical_to_the_in_process_run(tiny, one_thread):
     pytest.importorskip("distributed")
-    one = certify_study(tiny["network"], tiny["caps"], OPTS)
-    two = certify_study(tiny["network"], tiny["caps"], OPTS.replace(scheduler="local", workers=2))
+    one = certify_study(tiny["network"], tiny["caps"], BLOCKED)
+    two = certify_study(tiny["network"], tiny["caps"], BLOCKED.replace(scheduler="local", workers=2))
     assert two["provenance"]["parameters"]["scheduler"] == "local"
     assert two["provenance"]["parameters"]["workers"] == 2
     assert one["provenance"]["parameters"]["scheduler"] is None
     assert [c["condition"] for c in two["cases"]] == ["clear", "fog", "night"]
+    assert [c["timings"].get("bounds_blocks") for c in two["cases"]] == [None, 2, 2]  # blocks ran
     assert json.dumps(what(two)) == json.dumps(what(one))  # every number, bit for bit
     # and the comparison sees a difference when there is one
-    other = certify_study(tiny["network"], tiny["caps"], OPTS.replace(pieces=4))
+    other = certify_study(tiny["network"], tiny["caps"], BLOCKED.replace(pieces=5))
     assert what(other)["cases"] != what(one)["cases"]
 
 
 def test_finished_cases_are_written_as_they_arrive_and_a_rerun_resumes(tiny, cluster, one_thread):
     parts = tiny["dir"] / "r.parts"
-    o = OPTS.replace(scheduler=cluster)
+    o = BLOCKED.replace(scheduler=cluster)
 
     def stop_after_one(msg):
         if ": " in msg and msg.split(": ")[1].split()[0] in ("certified", "violated", "inconclusive", "timeout"):
@@ -103,10 +131,10 @@ def test_finished_cases_are_written_as_they_arrive_and_a_rerun_resumes(tiny, clu
     assert len(list(parts.glob("*.json"))) == 3
     # the scheduler is how, not what: an in-process run takes every case from the parts
     lines = []
-    here = certify_study(tiny["network"], tiny["caps"], OPTS, checkpoint=parts, log=lines.append)
+    here = certify_study(tiny["network"], tiny["caps"], BLOCKED, checkpoint=parts, log=lines.append)
     assert sum("resumed" in line for line in lines) == 3
     assert what(here)["cases"] == what(again)["cases"]
-    assert what(certify_study(tiny["network"], tiny["caps"], OPTS))["cases"] == what(again)["cases"]
+    assert what(certify_study(tiny["network"], tiny["caps"], BLOCKED))["cases"] == what(again)["cases"]
 
 
 def _models_study(root: Path, n: int) -> Path:
@@ -117,7 +145,7 @@ def _models_study(root: Path, n: int) -> Path:
         rows.append(f'[[models]]\npath = "seed{seed}.pt"\narch = "{CLI_ARCH}"\n')
     toml = root / "sweep.toml"
     toml.write_text(f'[inputs]\ncaptures = "{f["captures"].name}"\nconditions = ["fog", "night"]\n\n'
-                    + "\n".join(rows) + "\n[certify]\npieces = 3\nwindow = \"off\"\n")
+                    + "\n".join(rows) + "\n[certify]\npieces = 6\nbatch = 2\nwindow = \"off\"\n")
     return toml
 
 
@@ -217,7 +245,7 @@ def test_a_bad_scheduler_option_names_it(value):
     (lambda t: t.replace('[inputs]', '[inputs]\nmodels = 3'), "models"),
     (lambda t: t.replace(f'arch = "{CLI_ARCH}"\n', '', 1), "arch"),
     (lambda t: t + "\n[study]\nname = 'x'\n", "demo"),
-    (lambda t: t.replace("pieces = 3", "pieces = 0"), "pieces"),
+    (lambda t: t.replace("pieces = 6", "pieces = 0"), "pieces"),
 ])
 def test_a_bad_models_study_is_a_one_line_error(tmp_path, capsys, edit, needle):
     toml = _models_study(tmp_path, 2)

@@ -227,35 +227,82 @@ class SegmentBounder:
         return {"lo": out["lo"].cpu().numpy() - m, "hi": out["hi"].cpu().numpy() + m,
                 "lin_lo": lin_lo, "lin_hi": lin_hi}
 
+    def block(self, pose, a, b) -> dict:
+        """``bound`` of these pairs on a fresh bounder, with what ``adopt`` needs to make
+        another bounder as if it had bounded them itself: plain arrays and numbers."""
+        out = self.bound(pose, a, b)
+        return {"out": out, "stats": dict(self.stats), "largest_margin": self.largest_margin,
+                "pieces": int(np.asarray(pose).size), "seconds": self.seconds}
+
+    def adopt(self, blocks, total: int) -> dict:
+        """The outputs of ``block`` calls over consecutive ranges of ``total`` pairs, joined;
+        this bounder's margin, statistics and counts then are those of one ``bound`` call
+        over them all (a maximum and sums of whole numbers: exact in any order)."""
+        blocks = list(blocks)
+        if sum(blk["pieces"] for blk in blocks) != total:
+            raise ValueError(f"pose blocks cover {sum(blk['pieces'] for blk in blocks)} pairs of {total}")
+        out = {k: np.concatenate([blk["out"][k] for blk in blocks]) for k in ("lo", "hi", "lin_lo", "lin_hi")}
+        for blk in blocks:
+            for k, v in blk["stats"].items():
+                if v is not None:
+                    self.stats[k] = v if self.stats.get(k) is None else self.stats[k] + v
+            self.largest_margin = max(self.largest_margin, blk["largest_margin"])
+            self.pieces_bounded += blk["pieces"]
+            self.seconds += blk["seconds"]
+        return out
+
 
 @timed("bounds")
+def uniform_pairs(P: int, pieces):
+    """The (pose, piece) pairs of the initial bounds, pose by pose: (pose, a, b) flat and
+    the (P, n) piece starts and ends. ``pieces``: a count or edges 0 = e_0 < ... < e_n = 1."""
+    edges = uniform_edges(pieces) if np.isscalar(pieces) else np.asarray(pieces, dtype=np.float64)
+    if edges.ndim != 1 or edges[0] != 0.0 or edges[-1] != 1.0 or np.any(np.diff(edges) <= 0):
+        raise ValueError("piece edges must increase strictly from 0 to 1")
+    n = len(edges) - 1
+    a = np.broadcast_to(edges[:-1], (P, n)).copy()
+    b = np.broadcast_to(edges[1:], (P, n)).copy()
+    return np.repeat(np.arange(P), n), a.reshape(-1), b.reshape(-1), a, b
+
+
+def pair_blocks(total: int, batch: int, chunks: int) -> list:
+    """[start, stop) ranges of ``chunks`` whole batches each (the last one shorter): the
+    pose blocks of the initial bounds. ``SegmentBounder.bound`` bounds its pairs batch by
+    batch from the first, so a block starting on a batch boundary computes exactly the
+    batches, bit for bit, that one call over every pair computes."""
+    step = batch * chunks
+    return [(st, min(st + step, total)) for st in range(0, total, step)]
+
+
 def bound_family(network, family: Family, pieces=16, method: str = "crown",
                  batch: int | None = None, progress=None, prepared: PreparedNetwork | None = None,
-                 max_elems: int = 1 << 22, bounder: SegmentBounder | None = None) -> PiecewiseBounds:
+                 max_elems: int = 1 << 22, bounder: SegmentBounder | None = None,
+                 blocks=None) -> PiecewiseBounds:
     """Sound bounds on f(x_p(s)) for every pose p and every piece of [0, 1].
 
     ``pieces`` is a count (equal pieces) or an array of edges 0 = e_0 < ... < e_n = 1.
     ``batch`` is how many (pose, piece) pairs are bounded together (default: ``auto_batch``).
+    ``blocks``: the pairs already bounded elsewhere, in order (``SegmentBounder.block`` of
+    each of :func:`pair_blocks`' ranges, e.g. on a cluster's workers): assembled, not bounded.
     """
     from .. import params
 
     if np.isscalar(pieces):  # sized against memory before anything is allocated
         params.pieces(pieces, family.P)
-    edges = uniform_edges(pieces) if np.isscalar(pieces) else np.asarray(pieces, dtype=np.float64)
-    if edges.ndim != 1 or edges[0] != 0.0 or edges[-1] != 1.0 or np.any(np.diff(edges) <= 0):
-        raise ValueError("piece edges must increase strictly from 0 to 1")
+    P = family.P
+    pose, a_, b_, a, b = uniform_pairs(P, pieces)
+    n = a.shape[1]
     sb = bounder or SegmentBounder(network, family, method, batch, prepared, max_elems)
-    P, n = family.P, len(edges) - 1
-    a = np.broadcast_to(edges[:-1], (P, n)).copy()
-    b = np.broadcast_to(edges[1:], (P, n)).copy()
     t0 = time.perf_counter()
     bar = None
-    if progress:
+    if progress and blocks is None:
         from tqdm import tqdm
 
         bar = tqdm(total=P * n, desc=f"bounds {family.condition}", unit="piece", leave=False)
-    out = sb.bound(np.repeat(np.arange(P), n), a.reshape(-1), b.reshape(-1),
-                   progress=bar.update if bar else None)
+    if blocks is None:
+        out = sb.bound(pose, a_, b_, progress=bar.update if bar else None)
+    else:
+        out = sb.adopt(blocks, pose.size)
     if bar:
         bar.close()
     stats = {k: (v.tolist() if v is not None else []) for k, v in sb.stats.items()}
