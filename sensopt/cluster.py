@@ -13,6 +13,7 @@ dask is optional (the ``dask`` extra); without it ``--scheduler`` fails in one l
 from __future__ import annotations
 
 import logging
+import uuid
 from contextlib import contextmanager
 
 import numpy as np
@@ -166,8 +167,8 @@ def on_dask(client, jobs):
     """(tag, record) for every job ``(tag, key, network, name, clear, cond, tol, options)``,
     as the cluster finishes them. A case of more than one pose block is a task per block
     (its initial bounds) and a case task that takes them. Networks and frames are scattered
-    once each (by identity) and shared by the tasks; ``key`` (the case's content key)
-    names the tasks."""
+    once each (by identity) and shared by the tasks; ``key`` (the case's content key) and
+    a tag of this run name the tasks."""
     distributed = _distributed()
     scattered = {}
 
@@ -178,8 +179,10 @@ def on_dask(client, jobs):
             scattered[k] = (obj, client.scatter([obj], hash=False)[0])
         return scattered[k][1]
 
+    run = uuid.uuid4().hex[:8]  # this run's own tasks, even on a cluster other runs share
     futures, blocks = {}, []
     for tag, key, network, name, clear, cond, tol, options in jobs:
+        key = f"{key}-{run}"
         args = shared(network), name, shared(clear), shared(cond)
         ranges = blocks_of(clear, cond, options)
         parts = [client.submit(run_block, *args, options, st, en, key=f"sensopt-block-{key}-{st}",
@@ -195,5 +198,5 @@ def on_dask(client, jobs):
             fut.cancel()
 
 
-__all__ = ["BLOCK_BATCHES", "CONNECT_TIMEOUT_S", "ClusterError", "blocks_of", "run_block", "dask_client", "network_from_plain", "on_dask",
-           "plain_network", "require_dask", "run_case"]
+__all__ = ["BLOCK_BATCHES", "CONNECT_TIMEOUT_S", "ClusterError", "blocks_of", "dask_client",
+           "network_from_plain", "on_dask", "plain_network", "require_dask", "run_block", "run_case"]
