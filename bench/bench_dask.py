@@ -104,8 +104,11 @@ def main() -> None:
         same = json.dumps(what(res)) == json.dumps(what(ref))
         blocks = sorted({c["timings"].get("bounds_blocks", 0) for c in res["cases"]})
         runs[w] = wall
+        inside = np.mean([sum(c["timings"][k] for k in ("bounds_s", "witness_s", "refine_s"))
+                          for c in res["cases"]])
         print(f"dask {a.scheduler or 'local'} workers={w}: {wall:.2f} s (cluster start and close "
-              f"{start:.2f} s), pose blocks per case {blocks}, bit-identical to in process: {same}")
+              f"{start:.2f} s; {inside:.2f} s a case inside a worker), pose blocks per case "
+              f"{blocks}, bit-identical to in process: {same}")
         if w and a.scheduler is None:
             per_model = sum(case_s) / a.models
             print(f"  estimate, 16-model sweep on {w} such workers: 16 x {per_model:.2f} s / {w} "

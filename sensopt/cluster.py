@@ -22,6 +22,10 @@ from .errors import SensoptError
 
 #: seconds to wait for a scheduler to answer before a one-line error
 CONNECT_TIMEOUT_S = 10.0
+#: the nanny's default MALLOC_TRIM_THRESHOLD_=65536 fixes glibc's mmap threshold at 128 KiB:
+#: every tensor of the bound engine is then mapped and faulted in afresh (measured: 5x the
+#: page faults, a case 1.9x slower); the local cluster's workers keep glibc's default
+NANNY_TRIM = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
 #: batches of (pose, piece) pairs in one pose block of a case's initial bounds (a task)
 BLOCK_BATCHES = 8
 LOCAL = "local"
@@ -48,15 +52,18 @@ def _distributed():
 @contextmanager
 def dask_client(scheduler: str, workers: int = 1):
     """A ``distributed.Client``: for ``local``, on a LocalCluster of ``workers`` processes
-    of one thread each (BLAS and OpenMP pools of one thread, as ``one_thread_pool``),
-    closed afterwards; otherwise connected to the scheduler at that address."""
+    of one thread each (BLAS and OpenMP pools of one thread, as ``one_thread_pool``, and
+    glibc's own allocator settings: :data:`NANNY_TRIM`), closed afterwards; otherwise
+    connected to the scheduler at that address."""
     distributed = _distributed()
     from .workers import one_thread_env
 
     cluster = None
     try:
         if scheduler == LOCAL:
-            with one_thread_env() as env:
+            import dask
+
+            with one_thread_env() as env, dask.config.set({NANNY_TRIM: None}):
                 cluster = distributed.LocalCluster(
                     n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                     silence_logs=logging.ERROR, env=env)
