@@ -362,9 +362,12 @@ def certify_models(models, captures, options: CertifyOptions | None = None, *, c
         return runs[0]
     from .results import stamp
 
-    prov = runs[0]["provenance"]  # the parameters are the same for every model
-    prov["inputs"]["models"] = [r["provenance"]["inputs"].get("model", r["provenance"]["inputs"]["network"])
-                                for r in runs]
+    prov = runs[0]["provenance"]  # the parameters are the same for every model but one:
+    # the a-priori margin is the network's own, so each model's entry records its own
+    prov["inputs"]["models"] = [
+        {**r["provenance"]["inputs"].get("model", r["provenance"]["inputs"]["network"]),
+         "margin_a_priori": r["provenance"]["parameters"]["margin_a_priori"]} for r in runs]
+    prov["parameters"]["margin_a_priori"] = max(m["margin_a_priori"] for m in prov["inputs"]["models"])
     prov["inputs"].pop("model", None)
     prov["inputs"].pop("network", None)
     return stamp({"what": runs[0]["what"], "notes": runs[0]["notes"], "tol": runs[0]["tol"],

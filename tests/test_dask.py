@@ -190,6 +190,9 @@ def test_a_models_study_is_one_model_per_certify_study(tmp_path, one_thread):
     alone = [certify_study(n, caps, OPTS, conditions=["fog"]) for n in nets]
     assert what(both["cases"]) == what([c for r in alone for c in r["cases"]])
     assert [m["name"] for m in both["provenance"]["inputs"]["models"]] == ["a", "b"]
+    margins = [r["provenance"]["parameters"]["margin_a_priori"] for r in alone]
+    assert [m["margin_a_priori"] for m in both["provenance"]["inputs"]["models"]] == margins
+    assert both["provenance"]["parameters"]["margin_a_priori"] == max(margins)
     one_line_error("two models are named", certify_models, [(nets[0], None), (nets[0], None)], caps, OPTS,
                    conditions=["fog"])
 
