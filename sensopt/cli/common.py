@@ -77,7 +77,7 @@ def _criterion_args(p: argparse.ArgumentParser) -> None:
 
 
 #: command-line flag (argparse dest) -> CertifyOptions field
-_OPTION_FLAGS = ("pieces", "stride", "method", "device", "batch", "workers", "profiles", "gap",
+_OPTION_FLAGS = ("pieces", "stride", "method", "device", "batch", "workers", "scheduler", "profiles", "gap",
                  "window", "max_pieces", "time_limit", "solver", "check_solvers", "exact")
 
 
@@ -110,8 +110,8 @@ def _options(args, base=None):
     return o
 
 
-def _input_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", required=True,
+def _input_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--model", required=required,
                    help="an ONNX file (.onnx, needs no --arch) or a state dict (.pth/.pt, read "
                         "with weights_only=True)")
     p.add_argument("--arch",
@@ -119,7 +119,7 @@ def _input_args(p: argparse.ArgumentParser) -> None:
                         "'student:c=8,16,16;fc=32[;k=5,5,3;s=2,2,2;in=3x28x84]', a .toml file, or a "
                         "torch class 'package.module:Class' or 'file.py:Class[@CxHxW]' (imported, "
                         "built with no arguments and traced; @CxHxW unless it has input_shape)")
-    p.add_argument("--captures", required=True, help="an .npz or a folder of PNGs (see README)")
+    p.add_argument("--captures", required=required, help="an .npz or a folder of PNGs (see README)")
     p.add_argument("--preprocess", help="a preprocess .toml for PNG folders (crop_rows, crop_cols, size)")
     p.add_argument("--conditions", help="comma-separated condition names (default: all, plus the vacuous clear row)")
     p.add_argument("--stride", type=int, help="use every stride-th pose (default 1)")
