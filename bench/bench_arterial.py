@@ -10,7 +10,7 @@ condition at a time:
   then the exact programme for square and triangle, both signs (target: under 30 s);
 * texact: the exact criterion, branch and bound until certified minus exhibited is below
   0.1% of tol for circle, square and triangle (``certify_case``, gap 1e-3 tol; target:
-  under 2 minutes);
+  under 2 minutes), the pieces it ended with and the largest gap left (in tol);
 * the ratios t16 / infer32 and texact / infer32;
 * when auto_LiRPA is importable: its CROWN on ``--lirpa-poses`` poses x 16 pieces against
   ours (``crown``) on the same pieces, both float64 (``sensopt.bounds.auto_lirpa``).
@@ -19,7 +19,9 @@ condition at a time:
 ``--device cuda`` runs the bounds on a GPU where one is lent; its bounds are compared with
 the CPU's in the same run (largest difference against the margin).
 
-Usage: python bench/bench_arterial.py [--poses 133] [--conditions fog] [--method fast]
+``--world`` takes the arterial study's own captures (its route, 132 poses) instead.
+
+Usage: python bench/bench_arterial.py [--poses 133] [--conditions fog] [--method fast] [--world]
        [--students clear-trained,mixed-trained] [--lirpa-poses 2] [--device cpu|cuda]
 """
 from __future__ import annotations
@@ -32,15 +34,17 @@ import numpy as np
 import torch
 
 from sensopt.architecture import parse_arch
-from sensopt.bounds import PieceSet, PreparedNetwork, SegmentBounder, bound_family
+from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.branch import Budget
+from sensopt.captures import read_captures
 from sensopt.certification import certify_case
-from sensopt.criterion.profile import maximise, parse_profile
 from sensopt.family import make_family
 from sensopt.network import load_network
 from sensopt.synthetic import SyntheticSpec, render, route_scenes
 from sensopt.tolerance import linear_tolerance
 from sensopt.witness import evaluate
+
+from bench_branch import seed_certificate  # the seed paper's method, as bench_branch times it
 
 STUDY = Path(__file__).resolve().parents[1] / "studies" / "arterial"
 STUDENTS = {"clear-trained": "s_clear_168x56", "mixed-trained": "s_mixed_168x56"}
@@ -53,22 +57,15 @@ def _seconds(fn):
 
 
 def certificate16(net, fam, method, prep):
-    pb = bound_family(net, fam, 16, method, prepared=prep,
-                      bounder=SegmentBounder(net, fam, method=method, prepared=prep))
-    ps = PieceSet.from_bounds(pb)
-    worst = {}
-    for name in ("square", "triangle"):
-        cls = parse_profile(name)
-        hi = maximise(ps.upper(1.0), cls, "dp").value
-        lo = -maximise(ps.upper(-1.0), cls, "dp").value
-        worst[name] = hi if abs(hi) >= abs(lo) else lo
-    return pb, worst
+    """(bounds, worst signed value per class) of the seed paper's 16-piece certificate."""
+    _, _, out, pb = seed_certificate(net, fam, method, prep, with_bounds=True)
+    return pb, {k: hi if abs(hi) >= abs(lo) else lo for k, (lo, hi) in out.items()}
 
 
 def lirpa_rows(net, fam, poses, prep):
     from sensopt.bounds import auto_lirpa
 
-    if auto_lirpa.version() is None:
+    if auto_lirpa.version() is None or poses < 1:
         return None
     few = list(range(min(poses, fam.P)))
     t_ours, ours = auto_lirpa.time_crown(net, fam, 16, few, method="crown", prepared=prep)
@@ -86,12 +83,21 @@ def main():
     ap.add_argument("--lirpa-poses", type=int, default=2)
     ap.add_argument("--no-exact", action="store_true", help="skip the branch and bound column")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--world", action="store_true",
+                    help="the arterial study's own captures (its route, 132 poses) instead of synthetic crops")
     args = ap.parse_args()
     tol = linear_tolerance()
-    spec = SyntheticSpec(poses=args.poses, size=(168, 56))
-    scene = route_scenes(args.poses, np.random.default_rng(7))
-    clear = render(scene, spec, "clear")
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, P = {args.poses}, "
+    if args.world:
+        caps = read_captures(STUDY / "captures.npz")
+        clear = np.asarray(caps.clear)[: args.poses]
+        frames = lambda c: np.asarray(caps.conditions[c])[: args.poses]  # noqa: E731
+    else:
+        spec = SyntheticSpec(poses=args.poses, size=(168, 56))
+        scene = route_scenes(args.poses, np.random.default_rng(7))
+        clear = render(scene, spec, "clear")
+        frames = lambda c: render(scene, spec, c)  # noqa: E731
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, P = {len(clear)} "
+          f"({'the study captures' if args.world else 'synthetic crops'}), "
           f"method {args.method}, device {args.device}, tol = {tol:.6f}, float64 bounds")
     rows = []
     for name in [s.strip() for s in args.students.split(",") if s.strip()]:
@@ -105,7 +111,7 @@ def main():
         warm = make_family(clear[:2], clear[1::-1].copy(), "warm-up")
         bound_family(net, warm, 2, args.method, prepared=prep)  # one-time costs, not timed
         for cname in [c.strip() for c in args.conditions.split(",") if c.strip()]:
-            fam = make_family(clear, render(scene, spec, cname), cname)
+            fam = make_family(clear, frames(cname), cname)
             ends = np.tile(np.linspace(0, 1, 17), (fam.P, 1))
             net32 = prep.search
             t_inf, _ = _seconds(lambda: evaluate(lambda x: net32.forward(x.float()), fam, ends))
@@ -130,9 +136,10 @@ def main():
                 f"{k} {v:.2f}" for k, v in row.items() if isinstance(v, float)), flush=True)
     print()
     print(f"{'student':14s} {'ReLUs':>7s} {'cond':8s} {'infer32 s':>9s} {'t16 s':>7s} {'t16/inf':>8s} "
-          f"{'texact s':>8s} {'tex/inf':>8s} {'pieces':>7s} {'verdict':>12s}")
+          f"{'texact s':>8s} {'tex/inf':>8s} {'pieces':>7s} {'gap/tol':>8s} {'verdict':>12s}")
     for r in rows:
-        ex = (f"{r['texact']:8.2f} {r['texact'] / r['infer32']:8.0f} {r['pieces']:7d} {r['verdict']:>12s}"
+        ex = (f"{r['texact']:8.2f} {r['texact'] / r['infer32']:8.0f} {r['pieces']:7d} "
+              f"{max(r['gaps'].values()):8.5f} {r['verdict']:>12s}"
               if "texact" in r else "")
         print(f"{r['student']:14s} {r['relus']:7d} {r['cond']:8s} {r['infer32']:9.3f} {r['t16']:7.2f} "
               f"{r['t16'] / r['infer32']:8.0f} {ex}")
@@ -150,7 +157,7 @@ def main():
             print(f"  {r['student']:14s} {r['cond']:8s} ours {t_ours:6.2f} s, auto_LiRPA {t_lirpa:6.2f} s "
                   f"(ratio {t_lirpa / t_ours:.1f}); ours looser by at most {looser:.2e}")
     else:
-        print("auto_LiRPA not importable (or its back end absent): no comparison column")
+        print("no auto_LiRPA column (auto_LiRPA does not import, or --lirpa-poses 0)")
 
 
 if __name__ == "__main__":

@@ -57,10 +57,12 @@ def worst(lo: float, hi: float) -> float:
     return hi if abs(hi) >= abs(lo) else lo
 
 
-def seed_certificate(net, fam):
-    """The seed paper's method: 16 uniform pieces, exact programme for square, triangle."""
+def seed_certificate(net, fam, method="crown", prepared=None, with_bounds=False):
+    """The seed paper's method: 16 uniform pieces, exact programme for square, triangle.
+    (seconds, seconds of the bounds, {class: (lo, hi)}), and the bounds if asked."""
     t0 = time.perf_counter()
-    pb = bound_family(net, fam, 16, bounder=SegmentBounder(net, fam))
+    pb = bound_family(net, fam, 16, method, prepared=prepared,
+                      bounder=SegmentBounder(net, fam, method=method, prepared=prepared))
     t_bounds = time.perf_counter() - t0
     ps = PieceSet.from_bounds(pb)
     out = {}
@@ -69,7 +71,8 @@ def seed_certificate(net, fam):
         hi = maximise(ps.upper(1.0), cls, "dp").value
         lo = -maximise(ps.upper(-1.0), cls, "dp").value
         out[name] = (lo, hi)
-    return time.perf_counter() - t0, t_bounds, out
+    seconds = time.perf_counter() - t0
+    return (seconds, t_bounds, out, pb) if with_bounds else (seconds, t_bounds, out)
 
 
 def milp_rows(case, tol, limit, log):

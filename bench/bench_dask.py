@@ -30,15 +30,7 @@ import time
 import numpy as np
 import torch
 
-HOW = {"timings", "seconds", "created", "workers", "scheduler"}
-
-
-def what(d):
-    if isinstance(d, dict):
-        return {k: what(v) for k, v in d.items() if k not in HOW}
-    if isinstance(d, list):
-        return [what(v) for v in d]
-    return d
+from sensopt.results import findings
 
 
 def models(n: int):
@@ -101,7 +93,7 @@ def main() -> None:
         t0 = time.perf_counter()
         res = certify_models(jobs, caps, o, conditions=conditions)
         wall = time.perf_counter() - t0
-        same = json.dumps(what(res)) == json.dumps(what(ref))
+        same = json.dumps(findings(res)) == json.dumps(findings(ref))
         blocks = sorted({c["timings"].get("bounds_blocks", 0) for c in res["cases"]})
         runs[w] = wall
         inside = np.mean([sum(c["timings"][k] for k in ("bounds_s", "witness_s", "refine_s"))

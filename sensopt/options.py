@@ -179,15 +179,10 @@ class CertifyOptions:
     @classmethod
     def from_toml(cls, path, base: "CertifyOptions | None" = None) -> "CertifyOptions":
         """Options from a run file's ``[certify]`` table (nothing else may be in the file)."""
-        from ._compat import tomllib
+        from ._compat import read_toml
 
         path = Path(path)
-        try:
-            doc = tomllib.loads(path.read_text())
-        except OSError as exc:
-            raise ParameterError(f"{path}: cannot read ({exc.strerror or exc})") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ParameterError(f"{path}: not valid TOML ({exc})") from None
+        doc = read_toml(path, ParameterError)
         extra = sorted(set(doc) - {"certify"})
         if extra:
             raise ParameterError(f"{path}: unknown table{'s' if len(extra) > 1 else ''} {', '.join(extra)}; "

@@ -353,6 +353,21 @@ class StudyResult:
         return buf.getvalue()
 
 
+#: the fields of a result that say how long a run took or how it ran, never what it found
+HOW_FIELDS = frozenset({"timings", "seconds", "created", "workers", "scheduler"})
+
+
+def findings(d):
+    """A result's plain JSON without its :data:`HOW_FIELDS`, at every depth: two runs of
+    the same study compare equal here when they found the same, bit for bit, however they
+    ran (in one process, a pool or a cluster)."""
+    if isinstance(d, dict):
+        return {k: findings(v) for k, v in d.items() if k not in HOW_FIELDS}
+    if isinstance(d, list):
+        return [findings(v) for v in d]
+    return d
+
+
 def stamp(payload: dict) -> dict:
     """``payload`` (a certificate record being built) with its version and kind first."""
     return {"schema_version": SCHEMA_VERSION, "kind": KIND, **payload}
@@ -406,7 +421,7 @@ def schema_path() -> Path:
     return Path(__file__).parent / "schema" / f"result-v{SCHEMA_VERSION}.json"
 
 
-__all__ = ["CaseRecord", "ClassOutcome", "KIND", "ResultError", "SCHEMA_VERSION", "StudyResult",
+__all__ = ["CaseRecord", "ClassOutcome", "HOW_FIELDS", "KIND", "findings", "ResultError", "SCHEMA_VERSION", "StudyResult",
            "json_schema", "read_result", "schema_path", "stamp"]
 
 if __name__ == "__main__":

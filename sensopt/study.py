@@ -76,17 +76,14 @@ def available_studies() -> list[str]:
 def load_study(name_or_path) -> StudyConfig:
     """A study's definition: a name from ``studies/`` (highway, arterial, synthetic) or a
     ``.toml`` path; every table and key checked (one-line :class:`StudyError`)."""
-    from ._compat import tomllib
+    from ._compat import read_toml
 
     path = Path(name_or_path)
     if not path.suffix:
         path = STUDIES_DIR / f"{name_or_path}.toml"
     if not path.exists():
         raise StudyError(f"unknown study {name_or_path!r}; available: {', '.join(available_studies())}")
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise StudyError(f"{path}: not valid TOML ({exc})") from None
+    doc = read_toml(path, StudyError)
     for table, allowed in (("", {"study", "synthetic", "world", "students", "certify"}),
                            ("study", {"name", "kind"})):
         keys = doc if not table else doc.get(table, {})
@@ -345,15 +342,10 @@ class ModelsStudy:
 def load_models_study(path) -> ModelsStudy:
     """Read a models study (:class:`ModelsStudy`); every table and key checked, paths
     relative to the file, model names unique (one-line :class:`StudyError`)."""
-    from ._compat import tomllib
+    from ._compat import read_toml
 
     path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise StudyError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise StudyError(f"{path}: not valid TOML ({exc})") from None
+    doc = read_toml(path, StudyError)
     if "study" in doc:
         raise StudyError(f"{path}: a built study's definition ([study]); certify it with sensopt demo --study")
     unknown = sorted(set(doc) - {"inputs", "models", "certify"})

@@ -135,6 +135,27 @@ def _qualified(target) -> str:
         return getattr(target, "__name__", None) or type(target).__name__
 
 
+def _functional_pool(op: str, args, kwargs, where: str):
+    """The layer record of an ``F.max_pool2d`` or ``F.avg_pool2d`` call, through the module
+    it stands for (so both readers check a pool's options in one place)."""
+    if op == "max_pool2d":
+        a = _bind(_sig_max_pool2d, args, kwargs, where)
+        make = lambda stride: nn.MaxPool2d(a["kernel_size"], stride, a["padding"], a["dilation"],  # noqa: E731
+                                           a["return_indices"], a["ceil_mode"])
+        record = _maxpool_record
+    else:
+        a = _bind(_sig_avg_pool2d, args, kwargs, where)
+        make = lambda stride: nn.AvgPool2d(a["kernel_size"], stride, a["padding"], a["ceil_mode"],  # noqa: E731
+                                           a["count_include_pad"], a["divisor_override"])
+        record = _pool_record
+    stride = a["stride"] if a["stride"] not in (None, (), []) else None
+    try:
+        m = make(stride)
+    except Exception as exc:
+        raise NetworkError(f"{where}: {_one_line(exc)}") from None
+    return record(m, where)
+
+
 def _bind(sig, args, kwargs, where: str):
     try:
         bound = inspect.signature(sig).bind(*args, **kwargs)
@@ -461,24 +482,8 @@ class _Reader:
                                             or d % rank == 0 for d in dims):
                 raise NetworkError(f"{where}: dim={a['dim']!r} squeezes the batch dimension")
             chain.squeeze(where)
-        elif op == "max_pool2d":
-            a = _bind(_sig_max_pool2d, args, kwargs, where)
-            stride = a["stride"] if a["stride"] not in (None, (), []) else None
-            try:
-                m = nn.MaxPool2d(a["kernel_size"], stride, a["padding"], a["dilation"],
-                                 a["return_indices"], a["ceil_mode"])
-            except Exception as exc:
-                raise NetworkError(f"{where}: {_one_line(exc)}") from None
-            chain.layer(_maxpool_record(m, where), where)
-        elif op == "avg_pool2d":
-            a = _bind(_sig_avg_pool2d, args, kwargs, where)
-            stride = a["stride"] if a["stride"] not in (None, (), []) else None
-            try:
-                m = nn.AvgPool2d(a["kernel_size"], stride, a["padding"], a["ceil_mode"],
-                                 a["count_include_pad"], a["divisor_override"])
-            except Exception as exc:
-                raise NetworkError(f"{where}: {_one_line(exc)}") from None
-            chain.layer(_pool_record(m, where), where)
+        elif op in ("max_pool2d", "avg_pool2d"):
+            chain.layer(_functional_pool(op, args, kwargs, where), where)
         elif op in ("dropout", "alpha_dropout"):
             sig = _sig_dropout if op == "dropout" else _sig_alpha_dropout
             if _bind(sig, args, kwargs, where)["training"] is not False:

@@ -21,19 +21,8 @@ from sensopt.certification import certify_models, certify_study
 from sensopt.network import load_network
 from sensopt.options import CertifyOptions
 from sensopt.architecture import parse_arch
+from sensopt.results import findings
 from helpers import CLI_ARCH, cli_inputs, one_line_error, state_dict
-
-#: fields that say how long or how a run went (never what it found)
-HOW = {"timings", "seconds", "created", "workers", "scheduler"}
-
-
-def what(d):
-    """The record without its timing and how fields, as plain JSON."""
-    if isinstance(d, dict):
-        return {k: what(v) for k, v in d.items() if k not in HOW}
-    if isinstance(d, list):
-        return [what(v) for v in d]
-    return d
 
 
 @pytest.fixture(scope="module")
@@ -108,10 +97,10 @@ def test_a_study_on_a_local_cluster_is_bit_identical_to_the_in_process_run(tiny,
     assert one["provenance"]["parameters"]["scheduler"] is None
     assert [c["condition"] for c in two["cases"]] == ["clear", "fog", "night"]
     assert [c["timings"].get("bounds_blocks") for c in two["cases"]] == [None, 2, 2]  # blocks ran
-    assert json.dumps(what(two)) == json.dumps(what(one))  # every number, bit for bit
+    assert json.dumps(findings(two)) == json.dumps(findings(one))  # every number, bit for bit
     # and the comparison sees a difference when there is one
     other = certify_study(tiny["network"], tiny["caps"], BLOCKED.replace(pieces=5))
-    assert what(other)["cases"] != what(one)["cases"]
+    assert findings(other)["cases"] != findings(one)["cases"]
 
 
 def test_finished_cases_are_written_as_they_arrive_and_a_rerun_resumes(tiny, cluster, one_thread):
@@ -133,8 +122,8 @@ def test_finished_cases_are_written_as_they_arrive_and_a_rerun_resumes(tiny, clu
     lines = []
     here = certify_study(tiny["network"], tiny["caps"], BLOCKED, checkpoint=parts, log=lines.append)
     assert sum("resumed" in line for line in lines) == 3
-    assert what(here)["cases"] == what(again)["cases"]
-    assert what(certify_study(tiny["network"], tiny["caps"], BLOCKED))["cases"] == what(again)["cases"]
+    assert findings(here)["cases"] == findings(again)["cases"]
+    assert findings(certify_study(tiny["network"], tiny["caps"], BLOCKED))["cases"] == findings(again)["cases"]
 
 
 def _models_study(root: Path, n: int) -> Path:
@@ -171,8 +160,8 @@ def test_a_models_study_through_dask_equals_the_in_process_run(tmp_path, cluster
     assert there["provenance"]["parameters"]["scheduler"] == cluster
     assert [m["name"] for m in there["provenance"]["inputs"]["models"]] == ["seed0", "seed1", "seed2"]
     drop = {"integrity"}  # the seal covers the how fields too
-    assert json.dumps(what({k: v for k, v in there.items() if k not in drop})) == \
-        json.dumps(what({k: v for k, v in here.items() if k not in drop}))
+    assert json.dumps(findings({k: v for k, v in there.items() if k not in drop})) == \
+        json.dumps(findings({k: v for k, v in here.items() if k not in drop}))
     res = read_result(b)  # the one reader reads a study of many models
     assert res.case("seed1/night").condition == "night"
     assert not (tmp_path / "dask.json.parts").exists()  # the parts go once the result is written
@@ -188,7 +177,7 @@ def test_a_models_study_is_one_model_per_certify_study(tmp_path, one_thread):
             Network(tuple(_seeded(1)), (3, 9, 11), "b")]
     both = certify_models([(n, None) for n in nets], caps, OPTS, conditions=["fog"])
     alone = [certify_study(n, caps, OPTS, conditions=["fog"]) for n in nets]
-    assert what(both["cases"]) == what([c for r in alone for c in r["cases"]])
+    assert findings(both["cases"]) == findings([c for r in alone for c in r["cases"]])
     assert [m["name"] for m in both["provenance"]["inputs"]["models"]] == ["a", "b"]
     margins = [r["provenance"]["parameters"]["margin_a_priori"] for r in alone]
     assert [m["margin_a_priori"] for m in both["provenance"]["inputs"]["models"]] == margins
