@@ -89,6 +89,8 @@ def _check_size(path: Path) -> None:
 
     limit = min(params.memory_limit(), 2**31 - 1)
     size = path.stat().st_size
+    if size == 0:
+        raise NetworkError(f"ONNX file {path} is empty")
     if size > limit:
         raise NetworkError(
             f"ONNX file {path} is {size / 2**30:.3g} GiB, over the limit of "

@@ -373,6 +373,8 @@ def test_unreadable_files_and_external_data(tmp_path):
     bad.write_bytes(b"\xff\xfe not protobuf at all \x00" * 10)
     raises("cannot read ONNX file", read_onnx, bad)
     raises("not found", read_onnx, tmp_path / "missing.onnx")
+    (tmp_path / "empty.onnx").write_bytes(b"")
+    raises("is empty", read_onnx, tmp_path / "empty.onnx")
     path = _simple(tmp_path, [helper.make_node("Identity", ["f"], ["m"])])
     model = onnx.load(str(path))
     onnx.external_data_helper.convert_model_to_external_data(model, size_threshold=0, location="w.bin")
