@@ -95,6 +95,16 @@ class Flatten:
         return (n,)
 
 
+def _pooled_shape(pool, shape) -> tuple[int, int, int]:
+    """The output shape of a pooling record (kernel, stride, padding; floor mode)."""
+    c, h, w = shape
+    ho = (h + 2 * pool.padding[0] - pool.kernel[0]) // pool.stride[0] + 1
+    wo = (w + 2 * pool.padding[1] - pool.kernel[1]) // pool.stride[1] + 1
+    if ho < 1 or wo < 1:
+        raise NetworkError(f"{type(pool).__name__} kernel {pool.kernel} does not fit a {h}x{w} input")
+    return (c, ho, wo)
+
+
 @dataclass(frozen=True)
 class AvgPool2d:
     kernel: tuple[int, int]
@@ -106,12 +116,7 @@ class AvgPool2d:
         return F.avg_pool2d(x, self.kernel, self.stride, self.padding, count_include_pad=True)
 
     def out_shape(self, shape):
-        c, h, w = shape
-        ho = (h + 2 * self.padding[0] - self.kernel[0]) // self.stride[0] + 1
-        wo = (w + 2 * self.padding[1] - self.kernel[1]) // self.stride[1] + 1
-        if ho < 1 or wo < 1:
-            raise NetworkError(f"AvgPool2d kernel {self.kernel} does not fit a {h}x{w} input")
-        return (c, ho, wo)
+        return _pooled_shape(self, shape)
 
 
 @dataclass(frozen=True)
@@ -132,12 +137,7 @@ class MaxPool2d:
         return F.max_pool2d(x, self.kernel, self.stride, self.padding)
 
     def out_shape(self, shape):
-        c, h, w = shape
-        ho = (h + 2 * self.padding[0] - self.kernel[0]) // self.stride[0] + 1
-        wo = (w + 2 * self.padding[1] - self.kernel[1]) // self.stride[1] + 1
-        if ho < 1 or wo < 1:
-            raise NetworkError(f"MaxPool2d kernel {self.kernel} does not fit a {h}x{w} input")
-        return (c, ho, wo)
+        return _pooled_shape(self, shape)
 
 
 Layer = Union[Conv2d, Linear, ReLU, Flatten, AvgPool2d, MaxPool2d]
