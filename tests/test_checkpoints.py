@@ -48,13 +48,15 @@ def test_real_checkpoint_certifies_from_the_cli(tmp_path, capsys, fname, arch):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-def test_cuda_bounds_equal_cpu_bounds():
+@pytest.mark.parametrize("pooled", [False, True])
+def test_cuda_bounds_equal_cpu_bounds(pooled):
     rng = np.random.default_rng(0)
-    from sensopt.network import Conv2d, Flatten, Linear, ReLU, network_from_layers
+    from sensopt.network import Conv2d, Flatten, Linear, MaxPool2d, ReLU, network_from_layers
 
     t = lambda *s: torch.as_tensor(rng.normal(size=s))  # noqa: E731
-    net = network_from_layers([Conv2d(t(4, 3, 3, 3), t(4), (2, 2)), ReLU(), Flatten(),
-                               Linear(t(8, 4 * 4 * 5), t(8)), ReLU(), Linear(t(1, 8), t(1))],
+    pool, width = ([MaxPool2d((2, 2), (1, 1))], 4 * 3 * 4) if pooled else ([], 4 * 4 * 5)
+    net = network_from_layers([Conv2d(t(4, 3, 3, 3), t(4), (2, 2)), ReLU(), *pool, Flatten(),
+                               Linear(t(8, width), t(8)), ReLU(), Linear(t(1, 8), t(1))],
                               (3, 9, 11))
     clear, cond = rng.uniform(size=(3, 3, 9, 11)), rng.uniform(size=(3, 3, 9, 11))
     cpu = bound_family(net, make_family(clear, cond), 8)
