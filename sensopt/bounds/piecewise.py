@@ -286,7 +286,6 @@ class SegmentBounder:
         return out
 
 
-@timed("bounds")
 def uniform_pairs(P: int, pieces):
     """The (pose, piece) pairs of the initial bounds, pose by pose: (pose, a, b) flat and
     the (P, n) piece starts and ends. ``pieces``: a count or edges 0 = e_0 < ... < e_n = 1."""
@@ -308,6 +307,7 @@ def pair_blocks(total: int, batch: int, chunks: int) -> list:
     return [(st, min(st + step, total)) for st in range(0, total, step)]
 
 
+@timed("bounds")
 def bound_family(network, family: Family, pieces=16, method: str = "crown",
                  batch: int | None = None, progress=None, prepared: PreparedNetwork | None = None,
                  max_elems: int = 1 << 22, bounder: SegmentBounder | None = None,
