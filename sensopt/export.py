@@ -347,7 +347,8 @@ def _case(result, name: str, where: str):
 def _model_entry(inputs: dict, case) -> dict:
     models = inputs.get("models")
     if isinstance(models, list):
-        hits = [m for m in models if isinstance(m, dict) and Path(str(m.get("path", ""))).stem == case.model]
+        hits = [m for m in models if isinstance(m, dict)
+                and m.get("name", Path(str(m.get("path", ""))).stem) == case.model]
         return hits[0] if len(hits) == 1 else {}
     entry = dict(inputs.get("model") or {})
     net = inputs.get("network") or {}  # results certified from Python record the network only
@@ -364,17 +365,16 @@ def _check_hash(what: str, path, got: str, want: str) -> None:
 def load_inputs(result, case, model=None, arch=None, captures=None):
     """(network, captures, record) of ``case``: the recorded files, or the overrides for
     moved ones, each checked against the result's hashes."""
-    from .architecture import parse_arch
     from .captures import Preprocess, read_captures
     from .names import safe_text
-    from .network import load_network
-    from .provenance import file_sha256
+    from .network import load_model
+    from .provenance import file_sha256, model_record
 
     inputs = result.provenance.get("inputs") or {}
     m = _model_entry(inputs, case)
     path = model or m.get("path")
     arch = arch or m.get("arch")
-    if not path or not arch:
+    if not path or not (arch or str(path).endswith(".onnx")):
         raise ExportError(f"the result records no model file and architecture for case {safe_text(case.name)} "
                           f"(certified from Python?): pass --model PATH and --arch A")
     if not m.get("sha256") and not m.get("fingerprint"):
@@ -386,7 +386,7 @@ def load_inputs(result, case, model=None, arch=None, captures=None):
     model_sha = file_sha256(path)
     if m.get("sha256"):
         _check_hash("model", path, model_sha, m["sha256"])
-    network = load_network(path, parse_arch(arch))
+    network, source = load_model(path, arch)
     if m.get("fingerprint") and network.fingerprint() != m["fingerprint"]:
         raise ExportError(f"model {path}: its weights' fingerprint is not the result's (another network)")
     cap = inputs.get("captures") or {}
@@ -407,8 +407,7 @@ def load_inputs(result, case, model=None, arch=None, captures=None):
         pre = Preprocess.from_toml(rec["path"])
     caps = read_captures(cpath, preprocess=pre)
     _check_hash("captures", cpath, caps.sha256, cap["sha256"])
-    record = {"model": {"path": str(path), "sha256": model_sha, "fingerprint": network.fingerprint(),
-                        "arch": parse_arch(arch).spec()},
+    record = {"model": model_record(path, network, source, sha256=model_sha),
               "captures": {"path": str(cpath), "sha256": caps.sha256}}
     return network, caps, record
 
@@ -505,7 +504,7 @@ def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arc
         f"case {one_line(safe_text(c.name))}: verdict {verdict} (VNN-COMP {vnncomp_status(verdict)}) "
         "on the road average; this file is one piece of one pose",
         f"pose {pose} of {P} (stride {stride}), piece {piece} of {n}: s in [{a!r}, {b!r}]",
-        f"model {one_line(record['model']['path'])} sha256 {record['model']['sha256']} arch {record['model']['arch']}",
+        f"model {one_line(record['model']['path'])} sha256 {record['model']['sha256']} arch {record['model']['arch'] or record['model']['format']}",
         f"captures {one_line(record['captures']['path'])} sha256 {record['captures']['sha256']}",
         f"network {files['onnx'].name}: X_0 = s (clamped in the graph to [{p.s_lo!r}, {p.s_hi!r}]), "
         f"Y_0 = {OUTPUT}, {dtype}",

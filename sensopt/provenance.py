@@ -21,6 +21,14 @@ def file_sha256(path) -> str:
     return h.hexdigest()
 
 
+def model_record(path, network, source: dict, sha256: str | None = None, **extra) -> dict:
+    """What a result records of a model file: its path and sha256 (hashed here unless
+    given), the network's fingerprint and how it was read (``source`` from
+    :func:`sensopt.network.load_model`: format, arch)."""
+    return {"path": str(path), "sha256": sha256 or file_sha256(path),
+            "fingerprint": network.fingerprint(), **source, **extra}
+
+
 def array_sha256(*arrays) -> str:
     h = hashlib.sha256()
     for a in arrays:

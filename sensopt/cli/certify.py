@@ -184,12 +184,11 @@ def cmd_certify(args) -> int:
 
 def _certify_models_study(args) -> int:
     """certify --study: every model of a models study, the cases side by side."""
-    from ..architecture import parse_arch
     from ..captures import Preprocess, read_captures
     from ..certification import certify_models
     from ..family import require_frames_match
-    from ..network import Network, load_network
-    from ..provenance import file_sha256
+    from ..network import Network, load_model
+    from ..provenance import file_sha256, model_record
     from ..study import load_models_study
 
     given = [f"--{k.replace('_', '-')}" for k in ("model", "arch", "captures", "preprocess", "conditions",
@@ -203,15 +202,15 @@ def _certify_models_study(args) -> int:
     captures = read_captures(study.captures, preprocess=pre)
     cap_inputs = {"path": str(study.captures), "sha256": captures.sha256,
                   "preprocess": None if pre is None else repr(pre)}
+    shared = {"captures": cap_inputs}
+    if study.preprocess:
+        shared["preprocess"] = {"path": str(study.preprocess), "sha256": file_sha256(study.preprocess)}
     models = []
-    for name, path, arch_text in study.models:
-        arch = parse_arch(arch_text)
-        net = load_network(path, arch)
+    for name, path, arch in study.models:
+        net, source = load_model(path, arch)
         net = Network(net.layers, net.input_shape, name)
         require_frames_match(captures.frame_shape, net)
-        models.append((net, {"model": {"path": str(path), "sha256": file_sha256(path), "name": name,
-                                       "fingerprint": net.fingerprint(), "arch": arch.spec()},
-                             "captures": cap_inputs}))
+        models.append((net, {"model": model_record(path, net, source, name=name), **shared}))
     out = _out_path(args)
     payload = certify_models(models, captures, options,
                              conditions=list(study.conditions) if study.conditions else None,

@@ -145,15 +145,14 @@ def _load_inputs(args):
     from ..captures import Preprocess, read_captures
     from ..family import require_frames_match
     from ..network import load_model
-    from ..provenance import file_sha256
+    from ..provenance import file_sha256, model_record
 
     network, source = load_model(args.model, args.arch)
     pre = Preprocess.from_toml(args.preprocess) if args.preprocess else None
     captures = read_captures(args.captures, preprocess=pre)
     require_frames_match(captures.frame_shape, network)
     inputs = {
-        "model": {"path": str(args.model), "sha256": file_sha256(args.model),
-                  "fingerprint": network.fingerprint(), **source},
+        "model": model_record(args.model, network, source),
         "captures": {"path": str(args.captures), "sha256": captures.sha256,
                      "preprocess": None if pre is None else repr(pre)},
     }
