@@ -324,7 +324,7 @@ class ModelsStudy:
 
         [[models]]
         path = "seed0.pt"
-        arch = "s_clear_84x28"
+        arch = "s_clear_84x28"          # as --arch; none for an .onnx file
         name = "seed0"                  # default: the file's stem
 
         [certify]                       # any option (CertifyOptions), as in every study

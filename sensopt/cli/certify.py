@@ -24,7 +24,7 @@ def add_parsers(sub) -> None:
     _input_args(c, required=False)  # required unless --study names them
     c.add_argument("--study", metavar="MODELS.toml",
                    help="certify every model a models study lists ([inputs] captures and conditions, "
-                        "[[models]] path and arch, [certify]) instead of --model/--arch/--captures; "
+                        "[[models]] path and, unless .onnx, arch, [certify]) instead of --model/--arch/--captures; "
                         "one result of every model's cases (docs/scale.md)")
     _bound_args(c)
     c.add_argument("--workers", type=int, default=None,
