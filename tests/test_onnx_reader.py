@@ -25,7 +25,7 @@ from sensopt.onnx_reader import read_onnx  # noqa: E402
 from sensopt.provenance import file_sha256  # noqa: E402
 from sensopt.tracing import from_traced  # noqa: E402
 from helpers import (NORMALISATIONS, Normalised, PilotNet, SmallPilotNet, export_onnx,  # noqa: E402
-                     one_line_error, state_dict)  # noqa: E402
+                     cli_inputs, one_line_error, state_dict)  # noqa: E402
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "shared" / "peer-checkpoints"
 
@@ -427,3 +427,25 @@ def test_cli_certifies_an_onnx_pilotnet_without_arch(tmp_path, capsys):
         rc = cli.main(["certify", *argv, "--captures", str(caps), "--quiet"])
         err = capsys.readouterr().err.strip()
         assert rc == 2 and len(err.splitlines()) == 1 and needle in err, err
+
+
+def test_a_models_study_lists_an_onnx_file_without_arch(tmp_path, capsys):
+    # a seed sweep may mix formats: the state dict with its arch, the same student as ONNX
+    inputs = cli_inputs(tmp_path)
+    module = parse_arch(inputs["arch"]).torch_module()
+    module.load_state_dict(torch.load(inputs["model"], weights_only=True))
+    export_onnx(module.float(), parse_arch(inputs["arch"]).input_shape, tmp_path / "same.onnx")
+    (tmp_path / "sweep.toml").write_text(
+        '[inputs]\ncaptures = "caps.npz"\nconditions = ["fog"]\n'
+        f'[[models]]\npath = "student.pt"\narch = "{inputs["arch"]}"\n'
+        '[[models]]\npath = "same.onnx"\nname = "onnxed"\n'
+        '[certify]\npieces = 2\nrefine = false\n')
+    out = tmp_path / "r.json"
+    rc = cli.main(["certify", "--study", str(tmp_path / "sweep.toml"), "--quiet", "--fail-on", "never",
+                   "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    d = json.loads(out.read_text())
+    models = d["provenance"]["inputs"]["models"]
+    assert [m["format"] for m in models] == ["state_dict", "onnx"] and models[1]["arch"] is None
+    assert models[1]["name"] == "onnxed" and models[1]["sha256"] == file_sha256(tmp_path / "same.onnx")
+    assert [c["model"] for c in d["cases"]] == ["student", "onnxed"]
