@@ -141,7 +141,9 @@ def test_refining_tightens_the_triangle_and_stays_sound(seed):
     before = prob.triangle()
     info = prob.refine(bounder, rounds=4, per_round=6, parts=2, gap=0.0)
     after = prob.triangle()
-    assert info["pieces"] > 24 and info["rounds"] == 4
+    # four rounds, unless the worst ticks' pieces have no slack left (then the rest is envelope)
+    assert info["pieces"] > 24 and 1 <= info["rounds"] <= 4
+    assert info["rounds"] == 4 or info["stopped"] == "no slack", info
     # each side's worst tick was worked on: both sides strictly tighter, never looser
     assert after.hi.certified < before.hi.certified - 1e-6
     assert after.lo.certified > before.lo.certified + 1e-6

@@ -169,13 +169,15 @@ class CteProblem:
         ticks whose pieces leave the most slack (weight times the bound's excess over the
         sampled extreme) have the piece that attains their maximum cut into ``parts`` and
         bounded again (a child keeps whatever of its parent is tighter, so nothing loosens).
-        Stops after ``rounds``, when certified and exhibited are within ``gap`` m, or when the
-        verdict against ``budget`` is decided (certified within it, or exhibited beyond it).
+        Stops after ``rounds``, when certified and exhibited are within ``gap`` m, when the
+        verdict against ``budget`` is decided (certified within it, or exhibited beyond it), or
+        when no piece of the worst ticks has slack left (what remains is the model's envelope,
+        which splitting cannot reduce). ``stopped`` in the returned record says which.
         Every class solved afterwards reads the refined pieces (the square needs the uniform
         ones: solve it first)."""
         t0 = time.perf_counter()
         dmax, dmin = self.dgrid.max(axis=1), self.dgrid.min(axis=1)
-        done = 0
+        done, stopped = 0, "rounds"
         for done in range(rounds + 1):
             picks = []
             worst_c, worst_e = -np.inf, -np.inf
@@ -187,8 +189,13 @@ class CteProblem:
                 ex = sign * self.cte0 + a @ hi_s - b @ lo_s
                 worst_c, worst_e = max(worst_c, cert[k]), max(worst_e, ex.max())
                 picks.append((k, a[k], b[k], hi_s, lo_s))
-            if (worst_c - worst_e <= gap or done == rounds or
-                    (budget is not None and (worst_c <= budget or worst_e > budget))):
+            if worst_c - worst_e <= gap:
+                stopped = "gap"
+                break
+            if budget is not None and (worst_c <= budget or worst_e > budget):
+                stopped = "budget"
+                break
+            if done == rounds:
                 break
             idx = []
             iu, idn = self._argmax_piece(self.gp), self._argmax_piece(self.gm)
@@ -198,9 +205,11 @@ class CteProblem:
                 top = np.argsort(-(slack_up + slack_dn))[:per_round]
                 idx += [iu[j] for j in top if slack_up[j] > 0] + [idn[j] for j in top if slack_dn[j] > 0]
             if not idx:
+                stopped = "no slack"
                 break
             self._reset(self.pieces.split(np.unique(idx), bounder, parts))
-        return {"rounds": done, "pieces": int(self.pieces.N), "seconds": time.perf_counter() - t0}
+        return {"rounds": done, "pieces": int(self.pieces.N), "stopped": stopped,
+                "seconds": time.perf_counter() - t0}
 
     # -------------------------------------------------------------------------- classes
     def circle(self) -> CteOutcome:
