@@ -48,3 +48,12 @@ def decide(cert_lo: float, cert_hi: float, exh_lo: float, exh_hi: float, tol: fl
     if exh_hi > tol or exh_lo < -tol:
         return VIOLATED
     return TIMEOUT if timed_out else INCONCLUSIVE
+
+
+def cte_verdict(certified_worst_m: float, budget_m: float, driven_leaves_lane: bool) -> str:
+    """The CTE criterion's verdict (:mod:`sensopt.world.cte`): certified when the certified
+    worst |CTE| is within the lane budget; violated when a driven witness leaves the lane;
+    inconclusive otherwise (a model's bound above the budget is never a violation)."""
+    if certified_worst_m <= budget_m:
+        return CERTIFIED
+    return VIOLATED if driven_leaves_lane else INCONCLUSIVE

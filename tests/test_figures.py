@@ -20,7 +20,8 @@ P = 5
 
 def _class(lo, hi, elo, ehi, verdict, wlo, whi, s_star=None):
     d = {"certified": [lo * TOL, hi * TOL], "exhibited": [elo * TOL, ehi * TOL],
-         "certified_rel": [lo, hi], "exhibited_rel": [elo, ehi], "gap": 1e-6, "gap_rel": 1e-6 / TOL,
+         "certified_rel": [lo, hi], "exhibited_rel": [elo, ehi],
+         "gap": max(hi - ehi, elo - lo) * TOL, "gap_rel": max(hi - ehi, elo - lo),
          "verdict": verdict, "status": ["converged", "converged"], "initial_certified_rel": [lo, hi],
          "pieces": 80, "witness_lo": list(wlo), "witness_hi": list(whi)}
     if s_star is not None:
@@ -257,5 +258,5 @@ def test_report_without_captures_or_cte_skips_those_figures_with_the_reason(resu
     md = (out / "report.md").read_text()
     assert "`family_strip.png`: no captures given" in md and "`route.png`: no captures given" in md
     assert "`cte_*.png`: no case has a CTE record" in md
-    assert "`tcl_window.png`: cannot compute the T_cl window: no provenance.parameters.tolerance_inputs" in md
+    assert "`tcl_window.png`: cannot compute the T_cl window: result: no provenance.parameters.tolerance_inputs" in md
     assert "no captures given" in (out / "report.html").read_text()

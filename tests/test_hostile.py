@@ -413,10 +413,14 @@ def edit_verdict(d):
 
 
 def edit_bound(d):
-    """A coherent edit: the certified lower bound moved outward (still holds the exhibited)."""
+    """A coherent edit: the certified lower bound moved outward (still holds the exhibited),
+    with the fields derived from it (gap, the relative columns)."""
     k = _target_case(d)["classes"]["triangle"]
     k["certified"] = [k["certified"][0] - 0.25 * d["tol"], k["certified"][1]]
     k["certified_rel"] = [v / d["tol"] for v in k["certified"]]
+    (lo, hi), (elo, ehi) = k["certified"], k["exhibited"]
+    k["gap"] = max(hi - ehi, elo - lo)
+    k["gap_rel"] = k["gap"] / d["tol"]
 
 
 @pytest.mark.parametrize("command", ["window", "sweep", "whatif"])
@@ -446,11 +450,16 @@ def test_edited_result_is_refused(result, tmp_path, command, edit):
     assert re.search(r"edited|digest", line, re.I), line
 
 
-@pytest.mark.parametrize("edit", [edit_verdict, edit_bound], ids=["verdict", "bound"])
 @pytest.mark.parametrize("command", ["window", "sweep", "whatif"])
-def test_edited_result_runs_with_trust_edited(result, tmp_path, command, edit):
-    src = _edited(result, tmp_path, edit)
+def test_edited_result_runs_with_trust_edited(result, tmp_path, command):
+    src = _edited(result, tmp_path, edit_bound)  # coherent: it agrees with itself
     succeeds(_sensitivity_argv(command, src, "--trust-edited"))
+
+
+@pytest.mark.parametrize("command", ["window", "sweep", "whatif"])
+def test_trust_edited_never_takes_a_verdict_its_bounds_do_not_give(result, tmp_path, command):
+    src = _edited(result, tmp_path, edit_verdict)
+    refuses(_sensitivity_argv(command, src, "--trust-edited"), "class 'triangle': verdict")
 
 
 def _tolerance_edit(field, value):

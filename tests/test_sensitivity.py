@@ -332,23 +332,27 @@ def test_read_cases_csv(tmp_path):
     assert (a.exh_lo, a.exh_hi) == (-0.005, 0.015) and not b.has_exhibited and a.truth is None
 
 
+#: what a certificate records of its tolerance (the reader checks its tol against it)
+PROVENANCE = {"parameters": {"tolerance_inputs": BASE.as_dict()}}
+
+
 def result_json(tmp_path):
     def cls(cert, exh, verdict):
         return {"certified": cert, "exhibited": exh, "verdict": verdict}
 
-    payload = {"schema_version": SCHEMA_VERSION, "kind": KIND, "provenance": {},
-               "what": "sensopt certificate", "tol": 0.012, "cases": [
-        {"model": "m1", "condition": "clear", "vacuous": True, "tol": 0.012, "verdict": "certified",
+    payload = {"schema_version": SCHEMA_VERSION, "kind": KIND, "provenance": PROVENANCE,
+               "what": "sensopt certificate", "tol": TOL0, "cases": [
+        {"model": "m1", "condition": "clear", "vacuous": True, "tol": TOL0, "verdict": "certified",
          "classes": {"triangle": cls([0.0, 0.0], [0.0, 0.0], "certified")}, "closed_loop": {"passed": True}},
-        {"model": "m1", "condition": "fog", "vacuous": False, "tol": 0.012, "verdict": "violated",
+        {"model": "m1", "condition": "fog", "vacuous": False, "tol": TOL0, "verdict": "violated",
          "classes": {"triangle": cls([-0.08, 1e-6], [-0.07, 0.0], "violated"),
                      "square": cls([-0.05, 0.0], [-0.04, 0.0], "violated")},
          "closed_loop": {"passed": False, "laps": []}},
-        {"model": "m2", "condition": "fog", "vacuous": False, "tol": 0.012, "verdict": "certified",
+        {"model": "m2", "condition": "fog", "vacuous": False, "tol": TOL0, "verdict": "certified",
          "classes": {"triangle": cls([-0.006, 0.002], [-0.0059, 0.0019], "certified"),
                      "square": cls([-0.005, 0.001], [-0.004, 0.001], "certified")},
          "closed_loop": None},
-        {"model": "m2", "condition": "night", "vacuous": False, "tol": 0.012, "verdict": "inconclusive",
+        {"model": "m2", "condition": "night", "vacuous": False, "tol": TOL0, "verdict": "inconclusive",
          "classes": {"triangle": cls([-0.001, 0.013], [-0.001, 0.011], "inconclusive"),
                      "square": cls([-0.001, 0.012], [-0.001, 0.011], "certified")}},
     ]}
@@ -422,9 +426,9 @@ def test_bad_json_rejected(tmp_path):
     p.write_text('{"cases": [\n{"model": "m",, }]}')
     with pytest.raises(SensitivityError, match=r"r\.json:2: not JSON"):
         read_cases(p)
-    write_json(p, {"schema_version": SCHEMA_VERSION, "kind": KIND, "tol": 0.01, "provenance": {},
+    write_json(p, {"schema_version": SCHEMA_VERSION, "kind": KIND, "tol": TOL0, "provenance": PROVENANCE,
                    "cases": [{"model": "m", "condition": "c", "vacuous": True, "verdict": "certified",
-                              "tol": 0.01, "classes": {}}]})
+                              "tol": TOL0, "classes": {}}]})
     with pytest.raises(SensitivityError, match="every case is vacuous"):
         read_cases(p)
     with pytest.raises(SensitivityError, match="cannot read"):

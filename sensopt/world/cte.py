@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..verdict import cte_verdict, decide
 from .confirm import _student_sha  # the student's file digest, as the drive parts key it
 from .vehicle import cte_budget
 
@@ -328,7 +329,7 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
     driven = [r["driven"] for r in classes_out.values() if "driven" in r]
     cert_worst = max(r["certified_worst_cte_m"] for r in classes_out.values())
     leaves = [r for r in driven if not r["passed"]]
-    verdict = "certified" if cert_worst <= budget else ("violated" if leaves else "inconclusive")
+    verdict = cte_verdict(cert_worst, budget, bool(leaves))
 
     def r4(a):
         return np.round(np.asarray(a, dtype=np.float64), 4).tolist()
@@ -398,10 +399,7 @@ def calibrated_t_cl(built, models) -> dict:
 def _lap_mean_at(case: dict, tol: float) -> str:
     """The lap-mean (triangle) verdict of a certify case at another tol."""
     k = case["classes"]["triangle"]
-    t0 = case["tol"]
-    cert = max(abs(v) for v in k["certified_rel"]) * t0
-    exh = max(abs(v) for v in k["exhibited_rel"]) * t0
-    return "certified" if cert <= tol else ("violated" if exh > tol else "inconclusive")
+    return decide(*k["certified"], *k["exhibited"], tol)
 
 
 def cte_cases(built, cases: list, options: CteOptions = CteOptions(), parts: Path | None = None,
