@@ -24,6 +24,7 @@ from .network import Network
 from .options import CertifyOptions
 from . import timing
 from .provenance import provenance
+from .results import CaseRecord, ResultError
 from .tolerance import linear_tolerance
 from .verdict import SoundnessError, decide
 from .solvers import SolverError
@@ -270,17 +271,37 @@ def _cross_check(ref: Refinement, cls: ProfileClass, lo, hi, solvers_, time_limi
     return out
 
 
-def _case_key(parameters: dict, inputs: dict, condition: str) -> str:
-    """Identifies a case by content: hashes and parameters, not where the files lie."""
+#: the entry of a resume part that records what its case was computed from
+PART = "part_of"
+
+
+def _case_identity(parameters: dict, inputs: dict, condition: str) -> dict:
+    """What a case is computed from, by content: the inputs' hashes (model, captures,
+    preprocess), every verdict-changing parameter and the condition, not where the files
+    lie; as plain JSON (what a resume part records and is compared with)."""
     content = {k: {f: v for f, v in (d.items() if isinstance(d, dict) else [("value", d)])
                    if f not in ("path", "source", "config")}
                for k, d in inputs.items()}
     # how, not what: the workers, the scheduler, and the options record (its verdict-changing fields are
     # in the parameters already; device and batch change only the rounding, inside the margin)
     parameters = {k: v for k, v in parameters.items() if k not in ("workers", "scheduler", "options")}
-    blob = json.dumps({"parameters": parameters, "inputs": content, "condition": condition},
-                      sort_keys=True, default=str)
+    return json.loads(json.dumps({"parameters": parameters, "inputs": content, "condition": condition},
+                                 sort_keys=True, default=str))
+
+
+def _case_key(parameters: dict, inputs: dict, condition: str) -> str:
+    """Identifies a case by content (:func:`_case_identity`): its resume part's file name."""
+    blob = json.dumps(_case_identity(parameters, inputs, condition), sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _first_difference(got, want, at: str = "") -> str:
+    """The first field (dotted path) where two plain JSON records differ."""
+    if isinstance(got, dict) and isinstance(want, dict):
+        for k in sorted(set(got) | set(want), key=str):
+            if k not in got or k not in want or got[k] != want[k]:
+                return _first_difference(got.get(k), want.get(k), f"{at}.{k}" if at else str(k))
+    return at or "the record"
 
 
 @dataclass
@@ -300,6 +321,7 @@ class _Plan:
     cases: dict = field(default_factory=dict)
     pending: list = field(default_factory=list)
     keys: dict = field(default_factory=dict)  # name -> content key of the case
+    identities: dict = field(default_factory=dict)  # name -> what the case is computed from
 
 
 def certify_study(network: Network, captures, options: CertifyOptions | None = None, *,
@@ -428,9 +450,10 @@ def _plan(network, captures, o: CertifyOptions, conditions, inputs, ckpt, includ
     for name in names:
         key = _case_key(parameters, inputs, name)
         plan.keys[name] = key
+        plan.identities[name] = _case_identity(parameters, inputs, name)
         part = ckpt / f"{key}.json" if ckpt else None
         if part is not None and part.exists():
-            d = _resumed(part, name, log)
+            d = _resumed(part, plan, name, log)
             if d is not None:
                 plan.cases[name] = d
                 continue
@@ -455,8 +478,8 @@ def _run(plans, o: CertifyOptions, log, progress: bool) -> None:
 
     def finished(plan, name, part, d):
         plan.cases[name] = d
-        if part is not None:
-            write_json(part, d)
+        if part is not None:  # with what it was computed from, which a resumed run must match
+            write_json(part, {**d, PART: {"key": plan.keys[name], "identity": plan.identities[name]}})
         if log:
             who = f"{safe_text(plan.net.name)}/" if len(plans) > 1 else ""
             log(f"{who}{safe_text(name)}: {d['verdict']} in {sum(d['timings'].get(k, 0.0) for k in ('bounds_s', 'witness_s', 'refine_s')):.1f} s")
@@ -525,11 +548,16 @@ def _in_workers(jobs, workers):
             yield futures[fut], fut.result()
 
 
-def _resumed(part: Path, name: str, log) -> dict | None:
-    """A saved case when its part verifies (same content, same code); None to recompute.
+def _resumed(part: Path, plan: _Plan, name: str, log) -> dict | None:
+    """A saved case when its part verifies; None to recompute.
 
-    A part is only a cache: one that was edited, written by another sensopt, truncated or
-    of the wrong shape is recomputed, and the log says why.
+    A part is taken only when its digest matches, this sensopt (version and commit) wrote
+    it, it records that it was computed from this run's inputs (model and captures hashes,
+    every verdict-changing parameter, the condition: :func:`_case_identity`), and its case
+    passes the self-check of a result's case (:meth:`sensopt.results.CaseRecord.from_dict`,
+    at this run's tol) for this run's model, condition and poses. A part is only a cache:
+    one that was edited, renamed from another run, written by another sensopt, truncated or
+    of the wrong shape is recomputed, and a warning says why.
     """
     from .names import safe_text
     from .storage import INTEGRITY, IntegrityError, code_version, read_json
@@ -537,19 +565,32 @@ def _resumed(part: Path, name: str, log) -> dict | None:
     why = None
     try:
         d = read_json(part, what="resume part")
+        rec = d.get(PART)
         if d[INTEGRITY]["code"] != code_version():
             why = "was written by another sensopt version or commit"
-        elif d.get("condition") != name or not isinstance(d.get("classes"), dict):
-            why = "is not this case's record"
+        elif not isinstance(rec, dict) or "identity" not in rec:
+            why = "does not record what it was computed from (written by an older sensopt)"
+        elif rec["identity"] != plan.identities[name]:
+            why = (f"was computed from other inputs ({_first_difference(rec['identity'], plan.identities[name])} "
+                   "differs from this run's)")
+        else:
+            d = {k: v for k, v in d.items() if k not in (INTEGRITY, PART)}
+            try:
+                case = CaseRecord.from_dict(d, "its case", plan.tol)
+            except ResultError as exc:
+                why = f"does not agree with itself ({exc})"
+            else:
+                if (case.model, case.condition, case.poses) != (plan.net.name, name, plan.caps.P):
+                    why = (f"is the case {case.model}/{case.condition} of {case.poses} poses, not "
+                           f"{plan.net.name}/{name} of {plan.caps.P}")
     except IntegrityError as exc:
         why = exc.reason
     if why is None:
-        d.pop(INTEGRITY)
         if log:
             log(f"{safe_text(name)}: resumed from {part}")
         return d
     # a warning even when quiet: something changed a file sensopt wrote
-    logging.getLogger("sensopt").warning(f"{safe_text(name)}: saved part {part} {why}; recomputing it")
+    logging.getLogger("sensopt").warning(f"{safe_text(name)}: saved part {part} {safe_text(why)}; recomputing it")
     return None
 
 

@@ -328,6 +328,65 @@ def test_changed_parameters_do_not_resume(files, capsys, monkeypatch):
     assert calls == ["fog"]
 
 
+def _other_students_parts(files, argv, tmp):
+    """The parts of the same run for another student, saved under the same file name
+    (``student.pt``, so its cases are named ``student/...`` too): only its hash differs."""
+    import torch
+
+    from helpers import state_dict
+
+    other = Path(tmp) / "other"
+    other.mkdir()
+    torch.save(state_dict(ARCH, seed=1), other / "student.pt")
+    swapped = [str(other / "student.pt") if a == str(files["model"]) else a for a in argv]
+    parts = other / "r.json.parts"
+    _study_from_cli_args(swapped, parts)
+    return parts
+
+
+def test_a_part_from_another_models_run_renamed_into_the_parts_folder_is_recomputed(files, capsys, monkeypatch, caplog):
+    out = files["dir"] / "r.json"
+    argv = base(files, "certify", "--out", str(out), "--conditions", "fog")
+    parts = out.with_name(out.name + ".parts")
+    own = _study_from_cli_args(argv, parts)
+    foreign = _other_students_parts(files, argv, files["dir"])
+    mine = _part_of(parts, "fog")
+    mine.write_bytes(_part_of(foreign, "fog").read_bytes())  # renamed into this run's folder
+    assert json.loads(mine.read_text())["model"] == "student"  # the same name: only the hash tells
+    calls = _count_cases(monkeypatch)
+    caplog.set_level("WARNING")
+    rc, _, err = run(argv, capsys)
+    assert rc == 0, err
+    assert calls == ["fog"]
+    said = err.splitlines() + [r.getMessage() for r in caplog.records if r.levelno >= 30]
+    assert any("fog" in m and "other inputs" in m and "inputs.model" in m and "recomputing" in m for m in said), said
+    got = json.loads(out.read_text())["cases"][0]
+    assert got["classes"]["triangle"]["certified"] == own["cases"][0]["classes"]["triangle"]["certified"]
+
+
+def test_a_resealed_part_with_a_flipped_verdict_is_recomputed(files, capsys, monkeypatch, caplog):
+    from sensopt.storage import write_json
+
+    out = files["dir"] / "r.json"
+    argv = base(files, "certify", "--out", str(out), "--conditions", "fog")
+    parts = out.with_name(out.name + ".parts")
+    own = _study_from_cli_args(argv, parts)
+    part = _part_of(parts, "fog")
+    d = json.loads(part.read_text())
+    d.pop("integrity")
+    flipped = "certified" if d["verdict"] != "certified" else "violated"
+    d["verdict"] = d["classes"]["triangle"]["verdict"] = flipped
+    write_json(part, d)  # resealed: its digest matches
+    calls = _count_cases(monkeypatch)
+    caplog.set_level("WARNING")
+    rc, _, err = run(argv, capsys)
+    assert rc == 0, err
+    assert calls == ["fog"]
+    said = err.splitlines() + [r.getMessage() for r in caplog.records if r.levelno >= 30]
+    assert any("fog" in m and "does not agree with itself" in m and "verdict" in m for m in said), said
+    assert json.loads(out.read_text())["cases"][0]["verdict"] == own["cases"][0]["verdict"] != flipped
+
+
 def test_certify_study_checks_the_frame_shape(files):
     args = cli.build_parser().parse_args(base(files))
     network, _, _, _ = cli._load_inputs(args)
