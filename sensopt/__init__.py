@@ -8,6 +8,7 @@ The public surface (imported on first use, so ``import sensopt`` stays light)::
     result.case("student/fog").classes["triangle"].certified      # (lo, hi), steering units
     sensopt.window(result).format()                                # the T_cl window
     sensopt.write_report(result, "report/")                         # Markdown, HTML, figures
+    sensopt.verify("result.json").stands                           # re-derived from its inputs
 
 ``CertifyOptions`` holds every setting (defaults stated once); results are
 ``StudyResult`` records (``read_result`` reads a file, ``StudyResult.write`` writes one);
@@ -23,7 +24,8 @@ _EXPORTS = {
     "Captures": "captures", "make_family": "family", "CertifyOptions": "options",
     "ToleranceInputs": "tolerance", "linear_tolerance": "tolerance", "StudyResult": "results",
     "read_result": "results", "ResultError": "results", "SensoptError": "errors",
-    "certify": "api", "window": "api", "write_report": "api", "load_study": "study", "build_study": "study",
+    "certify": "api", "window": "api", "write_report": "api", "verify": "api", "Verification": "rederive",
+    "load_study": "study", "build_study": "study",
     "stage_times": "timing",
 }
 

@@ -5,6 +5,7 @@
     caps = sensopt.read_captures("captures.npz")
     result = sensopt.certify(net, caps, sensopt.CertifyOptions(pieces=8))
     print(result.case("student/fog").classes["triangle"].certified)
+    print(sensopt.verify("result.json").line())   # a saved certificate, re-derived
 """
 from __future__ import annotations
 
@@ -55,4 +56,15 @@ def write_report(result, folder, *, captures=None, built=None) -> Path:
     return pages.write_report(result.to_dict(), folder, captures=captures, built=built)
 
 
-__all__ = ["certify", "window", "write_report"]
+def verify(result, *, model=None, arch=None, captures=None, trust_edited: bool = False, log=None):
+    """Re-derive the certificate in the file ``result`` from its hash-checked inputs (every
+    bound, the criterion, every witness replayed): a :class:`~sensopt.rederive.Verification`
+    (``.stands``, ``.first`` discrepancy, ``.line()``). ``model``, ``arch``, ``captures``:
+    the files where they are now when they moved. Inputs missing or not the recorded ones
+    raise a one-line :class:`~sensopt.errors.SensoptError`."""
+    from .rederive import verify as _verify
+
+    return _verify(result, model=model, arch=arch, captures=captures, trust_edited=trust_edited, log=log)
+
+
+__all__ = ["certify", "verify", "window", "write_report"]

@@ -312,6 +312,19 @@ def _build_world(config: StudyConfig, cache, log, into) -> BuiltStudy:
     return _world_built(config, dest, digest)
 
 
+def built_copy(config: StudyConfig) -> BuiltStudy | None:
+    """The built world study when a copy that matches its definition is at hand (the
+    shipped one, else the cache's); None when there is none. Nothing is built or removed."""
+    if config.kind != "world":
+        return None
+    digest = spec_digest(config.spec)
+    for folder in (shipped_folder(config), cache_root() / f"{config.name}-{digest}"):
+        found = _world_built(config, folder, digest)
+        if found:
+            return found
+    return None
+
+
 # ----- a study of many models on one capture set (certify --study) ---------------------------
 @dataclass(frozen=True)
 class ModelsStudy:

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from helpers import CLI_ARCH, cli_inputs
+from helpers import CLI_ARCH, SELF_CONTRADICTIONS, cli_inputs
 from sensopt import cli
 from sensopt.results import (KIND, SCHEMA_VERSION, ResultError, StudyResult, json_schema, read_result,
                              schema_path)
@@ -165,78 +165,6 @@ def test_report_writes_the_folder_from_a_result(certified, tmp_path, capsys):
 
 
 # ----- a certificate checks itself on every read (digest or not) -------------------------------
-def _triangle(d, case=1):
-    return d["cases"][case]["classes"]["triangle"]
-
-
-def _scaled_tol(d, factor):
-    """tol times ``factor`` everywhere, the relative columns with it: only the tolerance
-    inputs disagree."""
-    d["tol"] *= factor
-    d["provenance"]["parameters"]["tol"] *= factor
-    for c in d["cases"]:
-        c["tol"] *= factor
-        c["gap_target_rel"] /= factor
-        for k in c["classes"].values():
-            for key in [key for key in k if key.endswith("_rel")]:
-                k[key] = [v / factor for v in k[key]] if isinstance(k[key], list) else k[key] / factor
-
-
-def _certified_at_17_tol(d):
-    k, tol = _triangle(d), d["tol"]
-    k.update(certified=[-17 * tol, 17 * tol], exhibited=[-0.5 * tol, 0.5 * tol], verdict="certified")
-    d["cases"][1]["verdict"] = "certified"
-
-
-def _cte(d, verdict="certified", cert=0.7, budget=0.5):
-    d["cases"][1]["cte"] = {"verdict": verdict, "budget_m": budget, "certified_worst_cte_m": cert,
-                            "margin_m": budget - cert, "driven_leaves_lane": False,
-                            "classes": {"triangle": {"certified_worst_cte_m": cert, "exhibited_worst_cte_m": 0.3}}}
-
-
-SELF_CONTRADICTIONS = [
-    ("bounds at 17 tol called certified", _certified_at_17_tol,
-     "case 2 (student/fog): class 'triangle': verdict 'certified', but its certified"),
-    ("certified lo > hi", lambda d: _triangle(d).update(certified=[0.03, 0.01]),
-     "case 2 (student/fog): class 'triangle': certified lo 0.03 exceeds hi 0.01"),
-    ("exhibited lo > hi", lambda d: _triangle(d).update(exhibited=[0.0, -0.01]),
-     "class 'triangle': exhibited lo 0.0 exceeds hi -0.01"),
-    ("exhibited outside certified", lambda d: _triangle(d).update(exhibited=[_triangle(d)["certified"][0] - 1.0, 0.0]),
-     "class 'triangle': exhibited ["),
-    ("negative tol", lambda d: _scaled_tol(d, -1.0), "tol -0.012011003952118 is not positive"),
-    ("tol 17 times its tolerance inputs'", lambda d: _scaled_tol(d, 17.0),
-     "tol 0.204187067186006 is not the tol of its tolerance inputs (0.012011003952118"),
-    ("tol not the tolerance inputs'", lambda d: d["provenance"]["parameters"]["tolerance_inputs"].update(t_cl=3.0),
-     "is not the tol of its tolerance inputs"),
-    ("parameters.tol not the tol", lambda d: d["provenance"]["parameters"].update(tol=0.02),
-     "provenance.parameters.tol 0.02 is not the result's tol"),
-    ("a case's tol not the result's", lambda d: d["cases"][2].update(tol=2 * d["tol"]),
-     "case 3 (student/night): tol 0.024022007904236 is not the result's tol"),
-    ("relative columns", lambda d: _triangle(d).update(certified_rel=[2 * v / d["tol"] for v in _triangle(d)["certified"]]),
-     "class 'triangle': certified_rel"),
-    ("gap_rel", lambda d: _triangle(d).update(gap_rel=0.5), "class 'triangle': gap_rel 0.5 is not gap / tol"),
-    ("gap", lambda d: _triangle(d).update(gap=0.5), "class 'triangle': gap 0.5 is not certified minus exhibited"),
-    ("case verdict not its triangle's", lambda d: d["cases"][1].update(verdict="certified"),
-     "case 2 (student/fog): verdict 'certified' is not its triangle class's ('violated')"),
-    ("a vacuous case without a triangle called violated",
-     lambda d: (d["cases"][0]["classes"].clear(), d["cases"][0].update(verdict="violated")),
-     "case 1 (student/clear): verdict 'violated' is not its vacuous family's ('certified')"),
-    ("timeout where its bounds decide", lambda d: _triangle(d).update(verdict="timeout"),
-     "class 'triangle': verdict 'timeout', but"),
-    ("timeout with no budget spent", lambda d: _triangle(d, 0).update(verdict="timeout"),
-     "case 1 (student/clear): class 'triangle': verdict 'timeout'"),
-    ("no cases", lambda d: d.update(cases=[]), "no cases"),
-    ("s_star outside [0, 1]", lambda d: d["cases"][1]["classes"]["square"].update(s_star=1.5),
-     "class 'square': s_star 1.5 is not a strength"),
-    ("poses 0", lambda d: d["cases"][1].update(poses=0), "case 2 (student/fog): poses 0"),
-    ("a witness of the wrong length", lambda d: _triangle(d).update(witness_hi=[0.5]),
-     "class 'triangle': witness_hi has 1 strengths for 3 poses"),
-    ("CTE verdict its worst |CTE| does not give", _cte, "case 2 (student/fog): cte: verdict 'certified'"),
-    ("CTE worst not its classes'", lambda d: (_cte(d, "inconclusive"), d["cases"][1]["cte"].update(certified_worst_cte_m=0.4)),
-     "cte: certified_worst_cte_m 0.4 is not its classes' worst"),
-]
-
-
 @pytest.mark.parametrize("change, needle", [c[1:] for c in SELF_CONTRADICTIONS], ids=[c[0] for c in SELF_CONTRADICTIONS])
 def test_a_resealed_result_that_contradicts_itself_is_refused_by_every_reader(certified, tmp_path, capsys,
                                                                               change, needle):

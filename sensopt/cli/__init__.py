@@ -1,7 +1,7 @@
 """The ``sensopt`` command line, one module per family of commands:
 
     certify.py      certify, bounds, demo            (a network or a study, certified)
-    results.py      show, report                     (a saved certificate, read back)
+    results.py      show, report, verify             (a saved certificate, read back or re-derived)
     export.py       export                           (a certified piece as ONNX + VNN-LIB)
     sensitivity.py  window, sweep, whatif            (verdicts under other tolerance inputs)
     world.py        world build|calibrate|drive|strengths   (the built-in world)

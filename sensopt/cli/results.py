@@ -1,16 +1,17 @@
-"""Commands that read a saved certificate: ``show`` (its tables again) and ``report`` (the
-report folder with its figures); a study name stands for its certificate."""
+"""Commands that read a saved certificate: ``show`` (its tables again), ``report`` (the
+report folder with its figures; a study name stands for its certificate) and ``verify``
+(the certificate re-derived from its hash-checked inputs)."""
 from __future__ import annotations
 
 import sys
 from pathlib import Path
 
-from .common import FAIL_ON, _print_tables, _stdout_to_stderr, _write_csv, exit_code
+from .common import FAIL_ON, _log, _print_tables, _stdout_to_stderr, _write_csv, exit_code
 from .certify import cmd_demo
 
 
 def add_parsers(sub) -> None:
-    """report, show."""
+    """report, show, verify."""
     r = sub.add_parser("report", help="a report folder: Markdown, a self-contained HTML page and the "
                                       "seed paper's figures, drawn from a result's own data")
     r.add_argument("source", help="a result JSON, or a study name (its certificate, certified first if needed)")
@@ -29,8 +30,30 @@ def add_parsers(sub) -> None:
                    help="read a result that does not match its integrity digest")
     s.add_argument("--fail-on", choices=FAIL_ON, default="inconclusive",
                    help="exit code from the saved verdicts, as certify's (default inconclusive)")
+    v = sub.add_parser("verify", help="re-derive a saved certificate from its hash-checked inputs (every "
+                                      "bound, the criterion, every witness replayed) and say in one line "
+                                      "whether it stands: exit 0 it stands, 1 it does not, 2 bad input")
+    v.add_argument("result", help="a result JSON (certify --out, demo)")
+    v.add_argument("--model", help="the model file, when it moved from where the result records it "
+                                   "(sha256 checked; a one-model result)")
+    v.add_argument("--arch", help="its architecture, when the result records none (a one-model result)")
+    v.add_argument("--captures", help="the captures, when they moved (sha256 checked)")
+    v.add_argument("--trust-edited", action="store_true",
+                   help="re-derive a result that does not match its integrity digest")
+    v.add_argument("--quiet", action="store_true", help="no log lines; the verdict line only")
     r.set_defaults(func=cmd_report)
     s.set_defaults(func=cmd_show)
+    v.set_defaults(func=cmd_verify)
+
+
+def cmd_verify(args) -> int:
+    """Re-derive a certificate: one line, exit 0 when it stands, 1 when it does not."""
+    from ..rederive import verify
+
+    v = verify(args.result, model=args.model, arch=args.arch, captures=args.captures,
+               trust_edited=args.trust_edited, log=_log(args))
+    print(v.line())
+    return 0 if v.stands else 1
 
 
 def cmd_show(args) -> int:
