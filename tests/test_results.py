@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
 import io
 import json
 
 import pytest
 
-from helpers import CLI_ARCH, cli_inputs
+from helpers import CLI_ARCH, SELF_CONTRADICTIONS, cli_inputs
 from sensopt import cli
 from sensopt.results import (KIND, SCHEMA_VERSION, ResultError, StudyResult, json_schema, read_result,
                              schema_path)
@@ -161,3 +162,39 @@ def test_report_writes_the_folder_from_a_result(certified, tmp_path, capsys):
     assert "no study to read frames" in out
     html = (folder / "report.html").read_text()
     assert html.count("data:image/png;base64,") == len(list((folder / "figures").glob("*.png")))
+
+
+# ----- a certificate checks itself on every read (digest or not) -------------------------------
+@pytest.mark.parametrize("change, needle", [c[1:] for c in SELF_CONTRADICTIONS], ids=[c[0] for c in SELF_CONTRADICTIONS])
+def test_a_resealed_result_that_contradicts_itself_is_refused_by_every_reader(certified, tmp_path, capsys,
+                                                                              change, needle):
+    import re
+
+    from sensopt.results import InconsistentResult
+
+    doc = json.loads(certified["path"].read_text())
+    doc.pop("integrity")
+    change(doc)
+    bad = write_json(tmp_path / "bad.json", doc)  # resealed: the digest matches the edit
+    with pytest.raises(ResultError, match=re.escape(needle)) as info:
+        read_result(bad)
+    assert isinstance(info.value, InconsistentResult) and "\n" not in str(info.value)
+    readers = [["show", str(bad)], ["show", str(bad), "--trust-edited"], ["window", str(bad)],
+               ["whatif", str(bad), "--t-cl", "2"], ["sweep", str(bad), "--grid", "t_cl=1:2:3"],
+               ["report", str(bad), "--to", str(tmp_path / "rep"), "--quiet"]]
+    if importlib.util.find_spec("onnx") is not None:  # export says a missing onnx first
+        readers.append(["export", str(bad), "--case", "student/fog", "--pose", "0", "--piece", "0",
+                        "--to", str(tmp_path / "x")])
+    for argv in readers:
+        rc = cli.main(argv)
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err, (argv, err)
+    assert not (tmp_path / "rep").exists() and not (tmp_path / "x").exists()
+
+
+def test_the_self_check_reads_every_consistent_writer_output(certified):
+    """The writers (certify in process, --csv, the typed records) produce what the self-check
+    takes: the record read back and written again reads again."""
+    r = read_result(certified["path"])
+    again = StudyResult.from_dict(json.loads(json.dumps(r.to_dict())))
+    assert again.to_dict() == r.to_dict()
