@@ -270,9 +270,13 @@ def network_from_layers(layers: Sequence[Layer], input_shape, name: str = "") ->
 # ---------------------------------------------------------------------------------------
 
 import hashlib  # noqa: E402
+import io  # noqa: E402
 import os  # noqa: E402
 import pickle  # noqa: E402
+import pickletools  # noqa: E402
 import re  # noqa: E402
+import struct  # noqa: E402
+import zipfile  # noqa: E402
 from collections.abc import Mapping  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -353,6 +357,156 @@ def _load_error(path: Path, exc: BaseException) -> NetworkError:
     return NetworkError(f"cannot read checkpoint {path}: {detail}")
 
 
+# torch's weights-only unpickler reads the opcodes of pickle protocol 2 (torch.save's
+# default); a checkpoint saved with ``pickle_protocol=3, 4 or 5`` is rewritten to protocol 2
+# first, opcode for opcode with the same meaning, and still read by that unpickler only.
+_STRING_OPS = {"SHORT_BINUNICODE": 2, "BINUNICODE": 5, "BINUNICODE8": 9}  # name -> header bytes
+_MEMO_PUT_OPS = ("MEMOIZE", "BINPUT", "LONG_BINPUT")
+_MEMO_GET_OPS = ("BINGET", "LONG_BINGET")
+# opcodes of protocols 3 to 5 with no protocol 2 spelling that torch's unpickler reads
+_UNREAD_OPS = ("BINBYTES", "SHORT_BINBYTES", "BINBYTES8", "ADDITEMS", "FROZENSET", "NEWOBJ_EX",
+               "BYTEARRAY8", "NEXT_BUFFER", "READONLY_BUFFER")
+
+
+class _Item:
+    """One stack item in the rewrite's symbolic run of a pickle."""
+
+    __slots__ = ("text", "memo", "names_global")
+
+    def __init__(self, text=None):
+        self.text = text  # the string it is, when a string opcode or a memo read pushed it
+        self.memo = []  # the opcodes (indices) that memoized it
+        self.names_global = False  # taken by a STACK_GLOBAL as its module or name
+
+
+def _protocol_2_pickle(data: bytes) -> bytes:
+    """``data``, a pickle of protocol 3, 4 or 5, as the same pickle in protocol 2 opcodes.
+
+    FRAME (a read-ahead hint) is dropped; SHORT_BINUNICODE and BINUNICODE8 become BINUNICODE;
+    MEMOIZE becomes BINPUT of the index it stands for; STACK_GLOBAL of two strings becomes
+    GLOBAL of the same module and name, and the opcodes that only pushed (or memoized) those
+    strings for it are left out. Every other opcode is copied as it is, so what torch's
+    weights-only unpickler refuses in the original it refuses in the copy. ValueError for a
+    stream that cannot be rewritten so (malformed, or a global named by a computed value).
+    """
+    ops = list(pickletools.genops(data))
+    ends = [pos for _, _, pos in ops[1:]] + [ops[-1][2] + 1]
+    mark = object()
+    stack, memo = [], {}
+    pushed, memo_index, read_from, globals_at = {}, {}, {}, {}
+    for i, (op, arg, _) in enumerate(ops):
+        name = op.name
+        if name in _STRING_OPS:
+            pushed[i] = _Item(arg)
+            stack.append(pushed[i])
+        elif name in _MEMO_PUT_OPS:
+            if not stack or stack[-1] is mark:
+                raise ValueError(f"{name} with nothing to memoize")
+            memo_index[i] = len(memo) if name == "MEMOIZE" else arg
+            memo[memo_index[i]] = stack[-1]
+            stack[-1].memo.append(i)
+        elif name in _MEMO_GET_OPS:
+            if arg not in memo:
+                raise ValueError(f"{name} of memo entry {arg}, which was never stored")
+            read_from[i] = memo[arg]
+            pushed[i] = _Item(memo[arg].text)
+            stack.append(pushed[i])
+        elif name == "STACK_GLOBAL":
+            if len(stack) < 2 or mark in stack[-2:]:
+                raise ValueError("STACK_GLOBAL without a module and a name")
+            module, qualname = stack[-2], stack[-1]
+            del stack[-2:]
+            if not (isinstance(module.text, str) and isinstance(qualname.text, str)) \
+                    or "\n" in module.text + qualname.text:
+                raise ValueError("a global named by a computed value")
+            module.names_global = qualname.names_global = True
+            globals_at[i] = (module.text, qualname.text)
+            stack.append(_Item())
+        elif name == "MARK":
+            stack.append(mark)
+        elif name in _UNREAD_OPS:
+            raise ValueError(f"opcode {name} has no form torch's weights-only loader reads")
+        elif name not in ("FRAME", "PROTO", "STOP"):
+            # what the opcode takes (a slice down to the mark, the mark too), then what it makes
+            before = [s.name for s in op.stack_before]
+            if "mark" in before:
+                if mark not in stack:
+                    raise ValueError(f"{name} without a mark")
+                while stack.pop() is not mark:
+                    pass
+                before = before[: before.index("mark")]
+            if len(stack) < len(before):
+                raise ValueError(f"{name} on a stack of {len(stack)} items")
+            del stack[len(stack) - len(before):]
+            stack.extend(_Item() for _ in op.stack_after)
+    # an item that only names a global is not pushed at all, nor memoized: every later read
+    # of it must name a global too (and is left out the same way)
+    dropped = {i for i, item in pushed.items() if item.names_global}
+    dropped.update([j for i in dropped for j in pushed[i].memo])
+    for j, item in read_from.items():
+        if item.names_global and j not in dropped:
+            raise ValueError("a string names a global and is read again as data")
+    out = bytearray()
+    for i, (op, arg, pos) in enumerate(ops):
+        name, raw = op.name, data[pos:ends[i]]
+        if i in dropped or name == "FRAME":
+            continue
+        if name == "PROTO":
+            out += b"\x80\x02"
+        elif name in _STRING_OPS:
+            text = raw[_STRING_OPS[name]:]
+            if len(text) >= 2**32:
+                raise ValueError("a string of 4 GiB or more")
+            out += b"X" + struct.pack("<I", len(text)) + text
+        elif name == "MEMOIZE":
+            k = memo_index[i]
+            out += (b"q" + struct.pack("<B", k)) if k < 256 else (b"r" + struct.pack("<I", k))
+        elif name == "STACK_GLOBAL":
+            module, qualname = globals_at[i]
+            out += b"c" + f"{module}\n{qualname}\n".encode("utf-8", "surrogatepass")
+        else:
+            out += raw
+    return bytes(out)
+
+
+def _readable_by_torch(path: Path):
+    """``path``, or for a zip checkpoint whose pickle is of protocol 3 to 5 an in-memory copy
+    with that pickle rewritten to protocol 2 (:func:`_protocol_2_pickle`), which torch's
+    weights-only unpickler reads. Anything that is not such a file is returned as ``path``,
+    for torch to read or refuse."""
+    try:
+        if not zipfile.is_zipfile(path):
+            with open(path, "rb") as f:
+                head = f.read(2)
+            if head[:1] == b"\x80" and head[1:] in (b"\x04", b"\x05"):  # 2 and 3 torch reads
+                raise NetworkError(
+                    f"cannot read checkpoint {path}: torch's legacy (not zip) format with pickle "
+                    f"protocol {head[1]}; save it again with torch.save's default format")
+            return path
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+            pickles = [i for i in infos if i.filename.endswith("/data.pkl") and i.filename.count("/") == 1]
+            if len(pickles) != 1:
+                return path
+            with zf.open(pickles[0]) as f:
+                head = f.read(2)
+            if not (head[:1] == b"\x80" and head[1:] in (b"\x03", b"\x04", b"\x05")):
+                return path
+            try:
+                rewritten = _protocol_2_pickle(zf.read(pickles[0]))
+            except (ValueError, EOFError, IndexError) as exc:
+                raise NetworkError(f"cannot read checkpoint {path} (pickle protocol {head[1]}): "
+                                   f"{exc}") from None
+            buf = io.BytesIO()
+            with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as out:
+                for info in infos:
+                    out.writestr(info.filename, rewritten if info is pickles[0] else zf.read(info))
+    except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile, EOFError):
+        return path  # torch.load reports an unreadable file
+    buf.seek(0)
+    return buf
+
+
 def load_state_dict_file(path: Union[str, os.PathLike]) -> dict[str, torch.Tensor]:
     """Read a checkpoint's tensors onto the CPU, never unpickling code.
 
@@ -366,8 +520,9 @@ def load_state_dict_file(path: Union[str, os.PathLike]) -> dict[str, torch.Tenso
     if not path.is_file():
         raise NetworkError(f"checkpoint {path} is not a file")
     _check_unpacked_size(path)
+    source = _readable_by_torch(path)
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        obj = torch.load(source, map_location="cpu", weights_only=True)
     except MemoryError:
         raise NetworkError(f"cannot read checkpoint {path}: not enough memory") from None
     except Exception as exc:  # torch raises many types for bad files; report them as one

@@ -732,6 +732,82 @@ def test_malicious_pickles_are_refused_without_running(tmp_path):
     assert not marker.exists()
 
 
+@pytest.mark.parametrize("protocol", [2, 3, 4, 5])
+def test_checkpoints_of_every_pickle_protocol_load(tmp_path, protocol):
+    """torch.save(sd, f, pickle_protocol=4) is a valid checkpoint (issue 21): its pickle is
+    rewritten to protocol 2 for the weights-only loader, with the same tensors, dtypes,
+    strides and shared storages, memo entries past 255 included."""
+    arch = parse_arch(SMALL)
+    sd = OrderedDict(random_state_dict(arch))
+    sd["extra.half"] = torch.arange(6, dtype=torch.float16).reshape(2, 3).t()  # not contiguous
+    sd["extra.alias"] = sd["fc.0.bias"]
+    sd.update((f"many.{i}", torch.full((2,), float(i))) for i in range(150))  # > 256 memo entries
+    path = tmp_path / f"p{protocol}.pt"
+    torch.save(sd, path, pickle_protocol=protocol)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch warns of protocols it was not written for
+        got = load_state_dict_file(path)
+    assert list(got) == list(sd)
+    for key, want in sd.items():
+        assert torch.equal(got[key], want) and got[key].dtype == want.dtype, key
+        assert got[key].stride() == want.stride(), key
+    assert got["extra.alias"].data_ptr() == got["fc.0.bias"].data_ptr()
+    plain = tmp_path / f"net{protocol}.pt"
+    torch.save(random_state_dict(arch), plain, pickle_protocol=protocol)
+    assert load_network(plain, SMALL).fingerprint() == arch.build(random_state_dict(arch)).fingerprint()
+
+
+@pytest.mark.parametrize("protocol", [2, 3, 4, 5])
+def test_a_rewritten_pickle_refuses_what_weights_only_refuses(tmp_path, protocol):
+    """The rewrite to protocol 2 keeps every global as it is: code is refused by name and
+    never runs; a construct with no protocol 2 form the loader reads is one clear line."""
+    marker = tmp_path / "marker"
+    good = random_state_dict(parse_arch(SMALL))
+    evil = tmp_path / "evil.pt"
+    torch.save({**good, "fc.2.bias": _Exploit(f"touch {marker}")}, evil, pickle_protocol=protocol)
+    with raises("holds a non-tensor object") as info:
+        load_state_dict_file(evil)
+    assert "system" in str(info.value)
+    top = tmp_path / "top.pt"
+    torch.save(_Exploit(f"touch {marker}"), top, pickle_protocol=protocol)
+    with raises(f"checkpoint {top}"):
+        load_state_dict_file(top)
+    assert not marker.exists()
+    legacy = tmp_path / "legacy.pt"
+    torch.save(good, legacy, pickle_protocol=protocol, _use_new_zipfile_serialization=False)
+    if protocol <= 3:  # what torch's weights-only loader reads in its legacy format
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's note on protocol 3
+            assert set(load_state_dict_file(legacy)) == set(good)
+    else:
+        with raises(f"torch's legacy (not zip) format with pickle protocol {protocol}"):
+            load_state_dict_file(legacy)
+    if protocol >= 4:
+        with_set = tmp_path / "set.pt"
+        torch.save({"w": torch.zeros(1), "tags": {1, 2}}, with_set, pickle_protocol=protocol)
+        with raises(f"cannot read checkpoint {with_set} (pickle protocol {protocol}): opcode ADDITEMS"):
+            load_state_dict_file(with_set)
+
+
+def test_a_global_named_by_a_computed_value_is_refused(tmp_path):
+    """STACK_GLOBAL of anything but two strings cannot be spelt as a checked GLOBAL."""
+    import pickletools
+
+    buf = io.BytesIO()
+    torch.save({"w": torch.zeros(1)}, buf, pickle_protocol=4)
+    zf = zipfile.ZipFile(io.BytesIO(buf.getvalue()))
+    name = next(n for n in zf.namelist() if n.endswith("/data.pkl"))
+    # STACK_GLOBAL of the string 'os' and a tuple ('system',) made on the stack
+    hostile = b"\x80\x04\x8c\x02os(\x8c\x06systemt\x93."
+    assert [op.name for op, _, _ in pickletools.genops(hostile)][-2:] == ["STACK_GLOBAL", "STOP"]
+    bad = tmp_path / "computed.pt"
+    with zipfile.ZipFile(bad, "w") as out:
+        for info in zf.infolist():
+            out.writestr(info.filename, hostile if info.filename == name else zf.read(info))
+    with raises(f"cannot read checkpoint {bad} (pickle protocol 4): a global named by a computed value"):
+        load_state_dict_file(bad)
+
+
 def test_files_that_are_not_checkpoints(tmp_path):
     import numpy as np
 
