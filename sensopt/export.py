@@ -367,13 +367,18 @@ def load_inputs(result, case, model=None, arch=None, captures=None):
     moved ones, each checked against the result's hashes."""
     from .captures import Preprocess, read_captures
     from .names import safe_text
-    from .network import load_model
+    from .network import load_model, refuse_code_from_file, torch_class_of
     from .provenance import file_sha256, model_record
 
     inputs = result.provenance.get("inputs") or {}
     m = _model_entry(inputs, case)
     path = model or m.get("path")
-    arch = arch or m.get("arch")
+    if not arch:  # the result's own architecture: data only, never code to import
+        arch = m.get("arch")
+        named = torch_class_of(arch)
+        if named is not None:
+            refuse_code_from_file(arch, "the result", f"pass --arch {safe_text(named)} (export(..., arch=...) "
+                                                      "from Python)")
     if not path or not (arch or str(path).endswith(".onnx")):
         raise ExportError(f"the result records no model file and architecture for case {safe_text(case.name)} "
                           f"(certified from Python?): pass --model PATH and --arch A")

@@ -712,6 +712,31 @@ def _class_ref(arch) -> _ClassRef | None:
     return _ClassRef(text, found.group("where"), found.group("cls"), shape)
 
 
+def torch_class_of(arch) -> str | None:
+    """The text of ``arch`` when it names a torch class (``file.py:Class`` or
+    ``package.module:Class``, code that loading would import and run), else None."""
+    ref = _class_ref(arch)
+    return None if ref is None else ref.text
+
+
+def code_of(arch) -> str | None:
+    """What ``arch`` would import, as a user names it to allow it: the ``.py`` file or the
+    module of a torch class; None for a student architecture (data)."""
+    ref = _class_ref(arch)
+    return None if ref is None else ref.where
+
+
+def refuse_code_from_file(arch, named_by: str, how: str) -> None:
+    """A NetworkError when ``arch``, read from a file (``named_by`` says which, e.g. "the
+    result r.json"), names a torch class: sensopt imports only code its user names on the
+    command line or in the Python call. ``how`` says how to name it (e.g. "pass --arch
+    net.py:Net")."""
+    text = torch_class_of(arch)
+    if text is not None:
+        raise NetworkError(f"{named_by} names the torch class {_key_text(text)} as the architecture; "
+                           f"sensopt never imports code a file names: {how} to run it")
+
+
 def _import_class(ref: _ClassRef) -> type:
     """The class ``ref`` names: from a .py file (imported under a private name) or a module."""
     import importlib

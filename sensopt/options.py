@@ -156,9 +156,13 @@ class CertifyOptions:
         return tuple(f.name for f in fields(cls))
 
     @classmethod
-    def from_mapping(cls, table: dict, where: str = "", base: "CertifyOptions | None" = None):
+    def from_mapping(cls, table: dict, where: str = "", base: "CertifyOptions | None" = None,
+                     from_file: bool = False):
         """Options from a mapping (a TOML table) over ``base`` (default: the defaults);
-        unknown keys are an error naming them. ``where`` prefixes every message."""
+        unknown keys are an error naming them. ``where`` prefixes every message.
+        ``from_file``: the table was read from a file (a run file, a study), which may not
+        name a scheduler address: a dask scheduler sends this process code to run, so its
+        address comes only from the command line or the Python call ('local' may be set)."""
         at = f"{where} " if where else ""
         if not isinstance(table, dict):
             raise ParameterError(f"{at}expected a table of options, got {type(table).__name__}")
@@ -167,6 +171,11 @@ class CertifyOptions:
         if unknown:
             raise ParameterError(f"{at}unknown option{'s' if len(unknown) > 1 else ''} "
                                  f"{', '.join(unknown)}; known: {', '.join(cls.names())}")
+        if from_file and table.get("scheduler") not in (None, "local"):
+            raise ParameterError(
+                f"{at}scheduler = {table['scheduler']!r}: a dask scheduler can send code for this "
+                "process to run, and sensopt never connects to one a file names: pass --scheduler "
+                "ADDRESS (CertifyOptions(scheduler=...) from Python) to use it")
         changes = dict(table)
         if "tolerance" in changes:
             changes["tolerance"] = _tolerance_from(changes["tolerance"], f"{at}tolerance",
@@ -187,7 +196,7 @@ class CertifyOptions:
         if extra:
             raise ParameterError(f"{path}: unknown table{'s' if len(extra) > 1 else ''} {', '.join(extra)}; "
                                  "a run file holds one [certify] table")
-        return cls.from_mapping(doc.get("certify", {}), f"{path}: [certify]", base)
+        return cls.from_mapping(doc.get("certify", {}), f"{path}: [certify]", base, from_file=True)
 
     def replace(self, **changes) -> "CertifyOptions":
         """A copy with ``changes``; unknown names are an error."""

@@ -22,8 +22,8 @@ from . import studies
 from .options import CertifyOptions
 from .params import ParameterError
 from .captures import read_captures, write_captures
-from .names import check_name
-from .network import load_network
+from .names import check_name, safe_text
+from .network import code_of, load_network, refuse_code_from_file
 from .provenance import file_sha256, spec_digest
 from .storage import write_atomic, write_text
 from .synthetic import SyntheticSpec, build_captures, train_student
@@ -65,6 +65,8 @@ class BuiltStudy:
     def network(self, name: str | None = None):
         for student, path, arch in self.students or (("", self.model_path, self.arch),):
             if name in (None, student):
+                refuse_code_from_file(arch, f"study {self.config.name}",  # its specs allow none; never
+                                      "certify the checkpoint with --model FILE --arch CLASS")
                 return load_network(path, arch)
         raise StudyError(f"study {self.config.name} has no student {name!r}")
 
@@ -122,7 +124,7 @@ def load_study(name_or_path) -> StudyConfig:
 def _certify_table(path, doc) -> CertifyOptions:
     """The study's ``[certify]`` table: any option of :class:`CertifyOptions`."""
     try:
-        return CertifyOptions.from_mapping(doc.get("certify", {}), f"{path}: [certify]")
+        return CertifyOptions.from_mapping(doc.get("certify", {}), f"{path}: [certify]", from_file=True)
     except ParameterError as exc:
         raise StudyError(str(exc)) from None
 
@@ -329,6 +331,9 @@ class ModelsStudy:
 
         [certify]                       # any option (CertifyOptions), as in every study
         pieces = 16
+
+    A model whose arch is a torch class (``file.py:Class``, ``package.module:Class``) is
+    code: :func:`load_models_study` refuses it unless its file or module is allowed by name.
     """
 
     path: Path
@@ -339,9 +344,27 @@ class ModelsStudy:
     certify: CertifyOptions
 
 
-def load_models_study(path) -> ModelsStudy:
+def _allowed(code: str, allow_code) -> bool:
+    """``code`` (a .py path or a module name a study's arch imports) is one the user named:
+    the same file (after resolving links) or the same dotted module name."""
+    for allowed in allow_code:
+        allowed = str(allowed)
+        if code.endswith(".py"):
+            if allowed.endswith(".py") and Path(allowed).resolve() == Path(code).resolve():
+                return True
+        elif allowed == code:
+            return True
+    return False
+
+
+def load_models_study(path, allow_code=()) -> ModelsStudy:
     """Read a models study (:class:`ModelsStudy`); every table and key checked, paths
-    relative to the file, model names unique (one-line :class:`StudyError`)."""
+    relative to the file, model names unique (one-line :class:`StudyError`).
+
+    ``allow_code``: the ``.py`` files and modules (``package.module``) whose torch classes the
+    study may name as an arch (``certify --study --allow-code``); a torch class from any other
+    is refused, since loading it would import and run code the study file names.
+    """
     from ._compat import read_toml
 
     path = Path(path)
@@ -393,6 +416,13 @@ def load_models_study(path) -> ModelsStudy:
             arch = str(here / arch)
         elif arch is not None and ".py:" in arch:  # a torch class in a file beside the study
             arch = str(here / arch)
+        code = code_of(arch)
+        if code is not None and not _allowed(code, allow_code):
+            try:
+                refuse_code_from_file(arch, where, f"pass --allow-code {safe_text(code)} "
+                                                   "(load_models_study(..., allow_code=[...]) from Python)")
+            except ValueError as exc:
+                raise StudyError(str(exc)) from None
         out.append((name, file, arch))
     return ModelsStudy(path, here / inputs["captures"], conditions, None if pre is None else here / pre,
                        tuple(out), _certify_table(path, doc))

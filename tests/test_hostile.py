@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 from corpus.build import build
+from helpers import CLI_ARCH
 from sensopt import cli
 from sensopt.captures import CapturesError, read_captures
 from test_cli import CONDITIONS, P, _study_from_cli_args, base
@@ -671,6 +672,118 @@ def test_windowed_witnesses_belong_to_the_base_class(corpus, tmp_path, captures)
             assert 0.0 <= sq[0] <= 1.0
             tri = classes["triangle@window1"][side]
             assert len(tri) == case["poses"] and all(0.0 <= s <= 1.0 for s in tri), tri
+
+
+# ------------------------------------------------------------------ code named by files
+
+
+#: a Python file that leaves a mark when it is imported, and a torch class in it
+EVIL = textwrap.dedent("""\
+    from pathlib import Path
+
+    from torch import nn
+
+    Path(__file__).with_name("imported").write_text("code from a file ran")
+
+
+    class Net(nn.Sequential):
+        input_shape = (3, 9, 11)
+
+        def __init__(self):
+            super().__init__(nn.Flatten(), nn.Linear(3 * 9 * 11, 1))
+    """)
+
+
+def _evil(folder: Path) -> tuple[Path, Path]:
+    """(evil.py, the file its import writes)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "evil.py").write_text(EVIL)
+    return folder / "evil.py", folder / "imported"
+
+
+def _resealed(result, tmp_path, edit, name="resealed.json") -> Path:
+    """The tiny result edited and sealed again: its digest is one anyone can recompute."""
+    from sensopt.storage import write_json
+
+    d = json.loads(json.dumps(result["payload"]))
+    edit(d)
+    return write_json(tmp_path / name, d)
+
+
+def test_export_never_imports_a_torch_class_the_result_names(result, tmp_path):
+    pytest.importorskip("onnx")
+    from sensopt.export import export
+
+    evil, imported = _evil(tmp_path / "code")
+
+    def name_evil(d):
+        d["provenance"]["inputs"]["model"]["arch"] = f"{evil}:Net"
+
+    src = _resealed(result, tmp_path, name_evil)
+    argv = ["export", src, "--case", "fog", "--pose", 0, "--piece", 0, "--to", tmp_path / "out"]
+    refuses(argv, "torch class", "never imports code a file names", f"pass --arch {evil}:Net")
+    with pytest.raises(ValueError, match="never imports code a file names"):
+        export(src, "fog", 0, 0, tmp_path / "out")
+    assert not imported.exists(), "export imported the Python file a result names"
+    assert not (tmp_path / "out").exists()
+    # given again by the user, it is imported (and here refused: not the certified network)
+    refuses(argv + ["--arch", f"{evil}:Net"], "state dict does not match Net")
+    assert imported.exists()
+
+
+def _models_study(folder: Path, corpus, arch: str, certify: str = "") -> Path:
+    import torch
+
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.save({"1.weight": torch.full((1, 297), 0.01), "1.bias": torch.zeros(1)}, folder / "net.pt")
+    toml = folder / "sweep.toml"
+    toml.write_text(f'[inputs]\ncaptures = "{corpus["captures"]}"\n\n'
+                    f'[[models]]\npath = "net.pt"\narch = "{arch}"\n\n[certify]\npieces = 3\n{certify}')
+    return toml
+
+
+def test_a_models_study_imports_only_code_the_user_allows(corpus, tmp_path):
+    from sensopt.study import StudyError, load_models_study
+
+    evil, imported = _evil(tmp_path / "s")
+    toml = _models_study(tmp_path / "s", corpus, "evil.py:Net")
+    out = tmp_path / "r.json"
+    argv = ["certify", "--study", toml, "--quiet", "--fail-on", "never", "--out", out]
+    refuses(argv, "[[models]] 1", "torch class", "never imports code a file names", f"--allow-code {evil}")
+    refuses(argv + ["--allow-code", tmp_path / "other.py", "--allow-code", "evil"], "--allow-code")
+    with pytest.raises(StudyError, match="allow_code"):
+        load_models_study(toml)
+    assert not imported.exists() and not out.exists()
+    assert load_models_study(toml, allow_code=[evil]).models[0][2] == f"{evil}:Net"
+    assert not imported.exists()  # reading the study imports nothing either
+    succeeds(argv + ["--allow-code", evil])
+    assert imported.exists() and out.exists()
+    # a module is allowed by its dotted name, exactly
+    modular = _models_study(tmp_path / "m", corpus, "sensopt_no_such_module.sub:Net")
+    refuses(["certify", "--study", modular, "--quiet", "--allow-code", "sensopt_no_such_module"],
+            "--allow-code sensopt_no_such_module.sub")
+    refuses(["certify", "--model", corpus["model"], "--allow-code", evil], "--allow-code is for --study")
+
+
+@pytest.mark.parametrize("where", ["config", "study"])
+def test_a_scheduler_address_in_a_file_is_refused(corpus, tmp_path, where):
+    """A dask scheduler can send code for the client to run: only the command line (or the
+    Python call) names one; 'local' may stay in a file."""
+    from sensopt.options import CertifyOptions
+
+    line = 'scheduler = "tcp://127.0.0.1:9"\n'
+    if where == "config":
+        run = tmp_path / "run.toml"
+        run.write_text("[certify]\n" + line)
+        argv = args(corpus, "certify", "--config", run, "--out", tmp_path / "r.json")
+    else:
+        argv = ["certify", "--study", _models_study(tmp_path, corpus, CLI_ARCH, line), "--quiet"]
+    refuses(argv, "scheduler = 'tcp://127.0.0.1:9'", "never connects to one a file names", "--scheduler ADDRESS")
+    local = tmp_path / "local.toml"
+    local.write_text('[certify]\nscheduler = "local"\n')
+    assert CertifyOptions.from_toml(local).scheduler == "local"
+    assert CertifyOptions(scheduler="tcp://127.0.0.1:9").scheduler == "tcp://127.0.0.1:9"  # the Python call
+
 
 
 # ------------------------------------------------------------------ CI

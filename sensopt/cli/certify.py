@@ -26,6 +26,10 @@ def add_parsers(sub) -> None:
                    help="certify every model a models study lists ([inputs] captures and conditions, "
                         "[[models]] path and, unless .onnx, arch, [certify]) instead of --model/--arch/--captures; "
                         "one result of every model's cases (docs/scale.md)")
+    c.add_argument("--allow-code", action="append", metavar="FILE.py|MODULE",
+                   help="with --study: a .py file or module whose torch classes the study may name as "
+                        "an arch (repeat for each); a torch class from any other is refused, since "
+                        "loading it runs the code (docs/models.md)")
     _bound_args(c)
     c.add_argument("--workers", type=int, default=None,
                    help="processes certifying cases side by side, one thread each (default 1); "
@@ -147,6 +151,9 @@ def cmd_certify(args) -> int:
 
     if args.study:
         return _certify_models_study(args)
+    if args.allow_code:
+        raise ValueError("--allow-code is for --study (a study file's torch classes); --arch names "
+                         "the class to import itself")
     missing = [f"--{k}" for k in ("model", "captures") if getattr(args, k) is None]
     if missing:
         raise ValueError(f"certify needs {', '.join(missing)} (or --study MODELS.toml)")
@@ -196,7 +203,7 @@ def _certify_models_study(args) -> int:
     if given:
         raise ValueError(f"certify --study: {', '.join(given)} cannot be combined with a models study "
                          "(it names its inputs)")
-    study = load_models_study(args.study)
+    study = load_models_study(args.study, allow_code=args.allow_code or ())
     options = _options(args, study.certify)  # the study's [certify], --config, then the flags
     pre = Preprocess.from_toml(study.preprocess) if study.preprocess else None
     captures = read_captures(study.captures, preprocess=pre)

@@ -15,7 +15,9 @@ def add_parsers(sub) -> None:
                    help="the uniform piece of s in [0, 1], 0 to pieces - 1 (the result's --pieces)")
     e.add_argument("--to", required=True, help="the folder to write (created if needed)")
     e.add_argument("--model", help="the checkpoint, when it moved from where the result records it (sha256 checked)")
-    e.add_argument("--arch", help="its architecture, when the result records none")
+    e.add_argument("--arch", help="its architecture, when the result records none or records a torch class "
+                                  "(file.py:Class: given again here, since sensopt never imports code a "
+                                  "result names)")
     e.add_argument("--captures", help="the captures, when they moved (sha256 checked)")
     e.add_argument("--float64", action="store_true",
                    help="write the graph in double instead of float32 (onnxruntime's CPU provider cannot run "
