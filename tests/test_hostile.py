@@ -786,6 +786,24 @@ def test_a_scheduler_address_in_a_file_is_refused(corpus, tmp_path, where):
 
 
 
+#: stand-ins for modules `python -m sensopt` imports once its own code runs
+PLANTED = ("argparse", "numpy", "torch", "tqdm", "highspy", "json", "csv")
+
+
+def test_python_m_sensopt_imports_nothing_from_the_working_folder(tmp_path):
+    for name in PLANTED:
+        (tmp_path / f"{name}.py").write_text(
+            f"open({str(tmp_path / ('planted-' + name))!r}, 'w').close()\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONSAFEPATH", "PYTHONPATH")}
+    for argv, want in ((["-m", "sensopt", "--version"], "sensopt"),
+                       (["-m", "sensopt.results"], '"$schema"')):
+        proc = subprocess.run([sys.executable, *argv], cwd=tmp_path, env=env, capture_output=True,
+                              text=True, timeout=120)
+        assert proc.returncode == 0 and want in proc.stdout, (argv, proc.stdout[-300:], proc.stderr[-600:])
+    ran = sorted(p.name for p in tmp_path.glob("planted-*"))
+    assert not ran, f"python -m sensopt imported from the working folder: {ran}"
+
+
 # ------------------------------------------------------------------ CI
 
 
