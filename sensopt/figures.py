@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SensoptError
+from .names import printable
 
 DPI = 120
 VERDICT_COLOURS = {"certified": "#2e9e4f", "inconclusive": "#d9a400", "violated": "#d1453b",
@@ -62,6 +63,19 @@ def _save(fig, path) -> Path:
     finally:
         plt.close(fig)
     return path
+
+
+def _escaped(obj):
+    """A record read from a file with every string in it (keys too) escaped
+    (:func:`sensopt.names.printable`): what a figure draws of it. A control character would
+    be drawn as a missing glyph and echoed raw in matplotlib's warning."""
+    if isinstance(obj, str):
+        return printable(obj)
+    if isinstance(obj, dict):
+        return {_escaped(k): _escaped(v) for k, v in obj.items()}
+    if isinstance(obj, list) or type(obj) is tuple:
+        return type(obj)(_escaped(v) for v in obj)
+    return obj
 
 
 def _case_name(c: dict) -> str:
@@ -116,6 +130,7 @@ def certificates_figure(cases: list, classes=None, *, windowed: bool = False, ti
     ``classes``: which classes (default: every class that is not windowed, or with
     ``windowed`` every windowed one). Each bar carries ``gid = "model/condition:class"``.
     """
+    cases, classes = _escaped(cases), _escaped(classes)  # records from a file: every text escaped
     plt = _plt()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
@@ -209,6 +224,7 @@ def _show(ax, frame):
 def family_strip_figure(clear, conds: dict, pose_index: int, condition: str, steps: int = 6,
                         station: float | None = None):
     """The Figure of :func:`family_strip`."""
+    conds, condition = {printable(k): v for k, v in conds.items()}, printable(condition)
     plt = _plt()
     if condition not in conds:
         raise ValueError(f"no condition {condition!r} (have: {', '.join(conds)})")
@@ -270,6 +286,7 @@ def route_figure(xy, values, tol: float | None = None, *, label: str | None = No
                  diverging: bool | None = None, line_labels=None):
     """The Figure of :func:`route`. ``values`` (P,) or, with ``panels``, ignored: ``panels``
     maps a panel title to its (P,) values (one panel each, each its own colour scale)."""
+    panels = None if panels is None else {printable(k): v for k, v in panels.items()}  # case names
     plt = _plt()
     xy = np.asarray(xy, dtype=np.float64)
     panels = panels if panels is not None else {"": values}
@@ -356,6 +373,7 @@ def has_traces(cte: dict | None) -> bool:
 
 def cte_trace_figure(cte: dict, title: str | None = None):
     """The Figure of :func:`cte_trace`."""
+    cte = _escaped(cte)
     plt = _plt()
     if not has_traces(cte):
         raise ValueError("the CTE record has no per-tick traces (laps[].trace)")
@@ -443,6 +461,7 @@ def _view(window: dict) -> tuple:
 
 def tcl_window_figure(window: dict, title: str | None = None):
     """The Figure of :func:`tcl_window`."""
+    window = _escaped(window)
     plt = _plt()
     from matplotlib.patches import Patch
 

@@ -34,10 +34,21 @@ def safe_text(value) -> str:
     return ascii(text)[1:-1]
 
 
+def printable(value) -> str:
+    """Text sensopt composed around values from files (a table cell, a note) as it may be
+    printed: every character that is not printable (controls, terminal escapes,
+    bidirectional overrides) escaped; printable text, sensopt's own marks such as the
+    dagger included, kept as it is."""
+    text = str(value)
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text)
+
+
 def one_line(message) -> str:
     """An error message as one printable line: whitespace runs (newlines included) become
     one space and every other control or non-ASCII character is escaped."""
     return safe_text(" ".join(str(message).split()))
 
 
-__all__ = ["SAFE_NAME", "check_name", "is_safe_name", "one_line", "safe_text"]
+__all__ = ["SAFE_NAME", "check_name", "is_safe_name", "one_line", "printable", "safe_text"]

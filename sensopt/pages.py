@@ -20,7 +20,22 @@ from pathlib import Path
 
 import numpy as np
 
+from .names import printable
+
 TITLE = "sensopt report"
+
+# Markdown that a value from a result could carry: raw HTML and entities (< > &), links and
+# images ([ ]), code spans (`) and the escape character itself
+_MD_ESCAPE = re.compile(r"([\\`\[\]])")
+
+
+def _md(text) -> str:
+    """Text from a result as Markdown prose: shown as it is, never rendered as markup
+    (control characters escaped, HTML's ``< > &`` as entities, ``\\ ` [ ]`` with a
+    backslash)."""
+    return html.escape(_MD_ESCAPE.sub(r"\\\1", printable(text)), quote=False)
+
+
 
 
 def _slug(text: str) -> str:
@@ -265,12 +280,12 @@ def _head(result: dict) -> list:
     name = study.get("name") if isinstance(study, dict) else study
     lines = []
     if result.get("what"):
-        lines.append(str(result["what"]))
+        lines.append(printable(result["what"]))
     facts = []
     if name:
-        facts.append(f"study {name}")
+        facts.append(f"study {printable(name)}")
     if prov.get("created"):
-        facts.append(f"created {prov['created']}")
+        facts.append(f"created {printable(prov['created'])}")
     if result.get("tol") is not None:
         facts.append(f"tol = {result['tol']:.6f}")
     cases = result.get("cases", [])
@@ -294,20 +309,22 @@ SECTIONS = (("Table 1: the certificate per case", "table1"), ("Summary", "summar
 
 
 def _markdown(result, tabs, drawn, skipped, win) -> str:
-    out = [f"# {TITLE}", ""] + [f"{x}  " for x in _head(result)] + [""]
+    """report.md: every text that can hold a value from the result goes through :func:`_md`
+    (prose) or, for the tables, sits HTML-escaped in a ``<pre>`` block (shown as it is)."""
+    out = [f"# {TITLE}", ""] + [f"{_md(x)}  " for x in _head(result)] + [""]
     for title, key in SECTIONS:
         if key == "summary" and key in tabs:
-            out += [f"## {title}", "", tabs[key], ""]
+            out += [f"## {title}", "", _md(tabs[key]), ""]
         elif key in tabs:
-            out += [f"## {title}", "", "```", tabs[key], "```", ""]
+            out += [f"## {title}", "", "<pre>", html.escape(tabs[key], quote=False), "</pre>", ""]
     if win:
-        out += [_window_line(win), ""]
+        out += [_md(_window_line(win)), ""]
     out += ["## Figures", ""]
     for name, caption in drawn:
-        out += [_md_figure(f"figures/{name}", caption)]
+        out += [_md_figure(f"figures/{name}", _md(caption))]
     if skipped:
         out += ["## Skipped figures", ""]
-        out += [f"- `{name}`: {why}" for name, why in skipped]
+        out += [f"- `{name}`: {_md(why)}" for name, why in skipped]  # names: sensopt's own (slugs)
         out.append("")
     return "\n".join(out)
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from typing import TYPE_CHECKING
 
-from .names import safe_text
+from .names import printable, safe_text
 from .verdict import vnncomp_status
 
 if TYPE_CHECKING:  # the report reads records; it needs no network (nor torch) to print them
@@ -114,6 +114,16 @@ def _worst(pair) -> float:
     return hi if abs(hi) >= abs(lo) else lo
 
 
+def _grid(head: list, rows: list) -> list:
+    """The heading, a rule and the rows, columns padded to their widest cell. Every cell
+    is escaped here (:func:`sensopt.names.printable`), whatever file its text came from,
+    so no value of a result reaches the terminal as a control character."""
+    rows = [[printable(v) for v in r] for r in rows]
+    widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
+    line = "  ".join(h.ljust(w) for h, w in zip(head, widths))
+    return [line, "-" * len(line)] + ["  ".join(v.ljust(w) for v, w in zip(r, widths)) for r in rows]
+
+
 def format_table(cases: list, extra_columns: dict | None = None) -> str:
     """The seed paper's Table 1, extended: each class certified and exhibited, in units of tol.
 
@@ -138,11 +148,7 @@ def format_table(cases: list, extra_columns: dict | None = None) -> str:
             _rel(_worst(k["triangle"]["certified_rel"])),
             verdict,
         ] + [str(f(c)) for f in extra_columns.values()])
-    widths = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
-    line = "  ".join(h.ljust(w) for h, w in zip(head, widths))
-    out = [line, "-" * len(line)]
-    for r in rows:
-        out.append("  ".join(str(v).ljust(w) for v, w in zip(r, widths)))
+    out = _grid(head, rows)
     if any(c["vacuous"] for c in cases):
         out.append("\u2020 vacuous: " + NOTES["vacuous"])
     tol = cases[0]["tol"] if cases else float("nan")
@@ -163,15 +169,12 @@ def format_classes(cases: list) -> str:
             cl, ch = k["certified_rel"]
             el, eh = k["exhibited_rel"]
             il, ih = k.get("initial_certified_rel", [float("nan")] * 2)
-            status = "" if set(k.get("status", [])) <= {"converged"} else " (" + "/".join(k["status"]) + ")"
+            status = "" if set(k.get("status", [])) <= {"converged"} else " (" + "/".join(map(str, k["status"])) + ")"
             rows.append([safe_text(c["model"]), safe_text(c["condition"]), safe_text(name), f"[{cl:+.4f}, {ch:+.4f}]",
                          f"[{el:+.4f}, {eh:+.4f}]", f"{k['gap_rel']:.1e}",
                          _rel(_worst((il, ih))), str(k.get("pieces", "")), k["verdict"] + status,
                          vnncomp_status(k["verdict"])])
-    widths = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
-    line = "  ".join(h.ljust(w) for h, w in zip(head, widths))
-    out = [line, "-" * len(line)]
-    out += ["  ".join(str(v).ljust(w) for v, w in zip(r, widths)) for r in rows]
+    out = _grid(head, rows)
     tol = cases[0]["tol"] if cases else float("nan")
     gap = cases[0].get("gap_target_rel") if cases else None
     out.append(f"values / tol (tol = {tol:.6f}); gap = certified minus exhibited, worse side"
@@ -210,11 +213,8 @@ def format_cte(cases: list) -> str:
                      f"{nl.get('worst_difference_m', float('nan')):.3f} m")
     if not rows:
         return "no CTE records"
-    widths = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
-    line = "  ".join(h.ljust(w) for h, w in zip(head, widths))
-    out = [line, "-" * len(line)]
-    out += ["  ".join(str(v).ljust(w) for v, w in zip(r, widths)) for r in rows]
-    out += notes
+    out = _grid(head, rows)
+    out += [printable(n) for n in notes]
     out.append("CTE criterion: worst |cross-track error| over the lap (the clear lap's own CTE "
                "included, tick by tick) through the closed-loop error model, no T_cl; certified = "
                "sound deviation bounds on every tick through the validated (fitted) model plus its "
@@ -316,4 +316,4 @@ def summary(cases: list) -> str:
         text += (" The CTE criterion (no T_cl): " + ", ".join(f"{m} {v}" for v, m in n.items() if m) + ".")
     if any(c.get("driven") for c in live):
         text += " Witnesses of the cases not certified were driven round the study's laps (see 'driven witnesses')."
-    return text
+    return printable(text)

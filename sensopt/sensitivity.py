@@ -604,14 +604,13 @@ class WindowResult:
                 f"{n} ({self.nominal_verdicts[n]}, expected {self.expected[n]})" for n in self.mismatches))
         if not self.found:
             lines.append(f"  no T_cl in (0, {self.domain[1]:g}] s makes every verdict agree")
-            return "\n".join(lines)
+            return "\n".join(safe_text(line) for line in lines)  # case names come from files
         where = "containing the nominal" if self.at_nominal else "elsewhere (largest)"
         lines.append(f"  every verdict agrees on [{self.lo:.6g}, {self.hi:.6g}] s {where}; "
                      f"hi/lo = {self.ratio:.6g}")
         for label, end in (("lower", self.lo_end), ("upper", self.hi_end)):
             lines.append(f"  {label} end {end.t:.6g} s: " + "; ".join(end.why))
-        lines.append(self.format_horizons())
-        return "\n".join(lines)
+        return "\n".join([safe_text(line) for line in lines] + [self.format_horizons()])
 
     def format_horizons(self) -> str:
         """Per case: the T_cl up to which it is certified and beyond which it is violated."""
@@ -620,10 +619,10 @@ class WindowResult:
                 return "never"
             return "always" if v == 0 else ("beyond range" if math.isinf(v) else f"{v:.4g} s")
 
-        width = max([len(h.name) for h in self.horizons] + [4])
+        width = max([len(safe_text(h.name)) for h in self.horizons] + [4])
         rows = [f"  {'case'.ljust(width)}  certified up to  violated beyond  expected"]
         for h in self.horizons:
-            rows.append(f"  {h.name.ljust(width)}  {t(h.t_cert):15s}  {t(h.t_viol):15s}  "
+            rows.append(f"  {safe_text(h.name).ljust(width)}  {t(h.t_cert):15s}  {t(h.t_viol):15s}  "
                         f"{self.expected.get(h.name, '')}")
         return "\n".join(rows)
 
@@ -982,14 +981,14 @@ class WhatIfResult:
         ch = ", ".join(f"{k} {a:g} -> {b:g}" if isinstance(a, numbers.Real) and isinstance(b, numbers.Real)
                        else f"{k} {a!r} -> {b!r}" for k, (a, b) in self.changed_inputs.items()) or "nothing"
         lines = [f"what if {ch}: tol {self.tol_nominal:.6g} -> {self.tol_new:.6g} ({self.model})"]
-        w = max([len(c.name) for c in self.cases] + [4])
+        w = max([len(safe_text(c.name)) for c in self.cases] + [4])  # names from a file, escaped
 
         def num(v, unit):
             return "never" if v is None else ("beyond range" if v == math.inf else f"{v:.4g} {unit}")
         lines.append(f"  {'case'.ljust(w)}  {'nominal':<12}  {'new':<12}  max speed    max T_cl")
         for c in self.cases:
             mark = "*" if c.changed else " "
-            lines.append(f"{mark} {c.name.ljust(w)}  {c.verdict_nominal:<12}  {c.verdict_new:<12}  "
+            lines.append(f"{mark} {safe_text(c.name).ljust(w)}  {c.verdict_nominal:<12}  {c.verdict_new:<12}  "
                          f"{num(c.max_speed, 'm/s'):<11}  {num(c.max_tcl, 's')}")
         lines.append(f"  * verdict changed ({len(self.changes)} of {len(self.cases)}); max speed / T_cl: "
                      "the highest at which the case stays certified, the rest at the new inputs")

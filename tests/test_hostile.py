@@ -804,6 +804,74 @@ def test_python_m_sensopt_imports_nothing_from_the_working_folder(tmp_path):
     assert not ran, f"python -m sensopt imported from the working folder: {ran}"
 
 
+# ------------------------------------------------------------------ printed from files
+
+
+#: text that drives a terminal: colour, a window title (OSC ... BEL), a C1 CSI, a bidi override
+ESCAPES = "\x1b[31mRED\x1b]0;pwned\x07\x9b2J\u202eX"
+RAW = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\u202a-\u202e]")
+
+
+def _hostile_text(d):
+    d["study"] = "st" + ESCAPES
+    d["what"] = "<script>alert(1)</script>[a](javascript:alert(1))" + ESCAPES
+    d["provenance"]["created"] = "<b>when</b>" + ESCAPES
+    d["provenance"]["parameters"]["method"] = "crown" + ESCAPES
+    c = _target_case(d)
+    c["model"] = "=HYPERLINK(\"http://x\",\"y\")" + ESCAPES
+    c["condition"] = "<img src=x onerror=alert(1)>[a](javascript:alert(1))```"
+    for k in c["classes"].values():
+        k["status"] = ["budget" + ESCAPES, "converged"]
+        k["description"] = "desc" + ESCAPES
+
+
+def _no_raw(rc, out, err, what):
+    assert rc in (0, 1, 2, 3), (what, rc, err)
+    for stream, text in (("stdout", out), ("stderr", err)):
+        bad = [line for line in text.splitlines() if RAW.search(line)]
+        assert not bad, f"{what}: raw control text on {stream}: {bad[0][:200]!r}"
+
+
+def _hostile_cte(d):
+    """A CTE record whose verdict carries escapes (window prints each case's CTE margin)."""
+    _hostile_text(d)
+    _target_case(d)["cte"] = {"verdict": "certified" + ESCAPES, "margin_m": 0.1,
+                              "certified_worst_cte_m": 0.2, "budget_m": 0.3}
+
+
+@pytest.mark.parametrize("command", ["show", "window"])
+def test_what_a_result_says_is_printed_escaped(result, tmp_path, command):
+    if command == "show":
+        rc, out, err = call(["show", _resealed(result, tmp_path, _hostile_text)])
+    else:
+        rc, out, err = call(_sensitivity_argv(command, _resealed(result, tmp_path, _hostile_cte)))
+    _no_raw(rc, out, err, command)
+    assert rc != 2, err  # read, and printed escaped
+    if command == "show":  # the header (study, method) and the class table (status)
+        assert "study st\\x1b[31mRED" in out and "method crown\\x1b" in out and "budget\\x1b" in out, out
+    else:
+        assert "certified\\x1b[31mRED" in out, out
+
+
+def test_a_report_escapes_html_markdown_and_terminal_text(result, tmp_path):
+    pytest.importorskip("matplotlib")
+    src = _resealed(result, tmp_path, _hostile_text)
+    to = tmp_path / "report"
+    rc, out, err = call(["report", src, "--to", to, "--quiet"])
+    _no_raw(rc, out, err, "report")
+    assert rc == 0, err
+    md = (to / "report.md").read_text()
+    assert not RAW.search(md), "raw control text in report.md"
+    for raw in ("<script", "<img", "<b>"):
+        assert raw not in md, f"{raw!r} left as markup in report.md"
+    assert "&lt;script&gt;" in md and "&lt;img src=x" in md
+    assert md.count("<pre>") == md.count("</pre>") >= 2  # the tables: no value can end their block
+    prose = re.sub(r"<pre>.*?</pre>", "", md, flags=re.S)  # Markdown is not read inside <pre>
+    assert "[a](javascript" not in prose and "\\[a\\](javascript" in prose
+    page = (to / "report.html").read_text()
+    assert "<script>alert" not in page and "<img src=x" not in page and not RAW.search(page)
+
+
 # ------------------------------------------------------------------ CI
 
 

@@ -35,6 +35,7 @@ def add_parsers(sub) -> None:
 
 def cmd_show(args) -> int:
     """Reprint a saved certificate; nothing is evaluated (no torch)."""
+    from ..names import safe_text
     from ..results import read_result
 
     result = read_result(args.result, trust_edited=args.trust_edited)
@@ -45,9 +46,9 @@ def cmd_show(args) -> int:
         print(json.dumps(payload, indent=1))
     else:
         p = result.parameters
-        print(f"{args.result}: {len(result.cases)} cases, tol {result.tol:.6g}"
-              + (f", study {result.study}" if result.study else "")
-              + (f", {p.get('pieces')} pieces, method {p.get('method')}" if p else ""))
+        print(f"{args.result}: {len(result.cases)} cases, tol {result.tol:.6g}"  # the file's text escaped
+              + (f", study {safe_text(result.study)}" if result.study else "")
+              + (f", {safe_text(p.get('pieces'))} pieces, method {safe_text(p.get('method'))}" if p else ""))
         _print_tables(payload["cases"], classes=True)
     if args.csv:
         _write_csv(args.csv, payload)

@@ -130,7 +130,7 @@ def _cte_margins(path, args) -> list:
     out = []
     for c in rows:
         k = c["cte"]
-        print(f"  {safe_text(c['model'])}/{safe_text(c['condition'])}: {k['verdict']}, margin "
+        print(f"  {safe_text(c['model'])}/{safe_text(c['condition'])}: {safe_text(k['verdict'])}, margin "
               f"{k['margin_m']:+.3f} m (certified worst {k['certified_worst_cte_m']:.3f} m, "
               f"budget {k['budget_m']:.3f} m)")
         out.append({"case": f"{c['model']}/{c['condition']}", "verdict": k["verdict"],
@@ -164,6 +164,7 @@ def _grid(spec: str):
 
 
 def cmd_sweep(args) -> int:
+    from ..names import safe_text
     from ..sensitivity import plot_sweep, sweep
 
     _check_model(args.model)
@@ -181,7 +182,7 @@ def cmd_sweep(args) -> int:
           f"tol from {np.nanmin(tol):.6g} to {np.nanmax(tol):.6g}")
     for name, v in res.verdicts.items():
         vals, counts = np.unique(np.asarray(v), return_counts=True)
-        print(f"  {name:32s} " + ", ".join(f"{a} {c}" for a, c in zip(vals, counts)))
+        print(f"  {safe_text(name):32s} " + ", ".join(f"{a} {c}" for a, c in zip(vals, counts)))
     if args.csv:
         res.to_csv(args.csv)
         print(f"wrote {args.csv}")

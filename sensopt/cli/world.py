@@ -74,9 +74,11 @@ def cmd_world(args) -> int:
     print(f"study {config.name} built in {built.folder} ({time.perf_counter() - t0:.0f} s this run)")
     from ..world.build import FEET
 
-    for key, c in built.closed_loop["cases"].items():
+    from ..names import safe_text
+
+    for key, c in built.closed_loop["cases"].items():  # read back from the study's closedloop.json
         worst = f"{c['worst_cte_m'] / FEET:.2f} ft" if c["passed"] else "exceeds"
-        print(f"  {key:32s} {'PASS' if c['passed'] else 'FAIL'}  worst |CTE| {worst}")
+        print(f"  {safe_text(key):32s} {'PASS' if c['passed'] else 'FAIL'}  worst |CTE| {worst}")
     return 0
 
 
