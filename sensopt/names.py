@@ -45,10 +45,28 @@ def printable(value) -> str:
     return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text)
 
 
+#: how a spreadsheet's formula may start a cell (OWASP's CSV injection list: = + - @, tab, CR)
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_text(value) -> str:
+    """A text cell of a CSV sensopt writes: one that starts like a formula, or with the
+    quote itself, gets a leading ``'``, so a spreadsheet shows it as text and never
+    evaluates it. Only text goes through here; numbers stay numbers (``-0.0123``)."""
+    text = str(value)
+    return "'" + text if text.startswith(FORMULA_START + ("'",)) else text
+
+
+def csv_text_read(cell: str) -> str:
+    """The text :func:`csv_text` wrote into ``cell``."""
+    return cell[1:] if cell.startswith("'") else cell
+
+
 def one_line(message) -> str:
     """An error message as one printable line: whitespace runs (newlines included) become
     one space and every other control or non-ASCII character is escaped."""
     return safe_text(" ".join(str(message).split()))
 
 
-__all__ = ["SAFE_NAME", "check_name", "is_safe_name", "one_line", "printable", "safe_text"]
+__all__ = ["FORMULA_START", "SAFE_NAME", "check_name", "csv_text", "csv_text_read", "is_safe_name", "one_line",
+           "printable", "safe_text"]

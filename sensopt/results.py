@@ -42,6 +42,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Mapping
 from .errors import SensoptError
+from .names import csv_text
 from .verdict import VERDICTS, VNNCOMP
 
 SCHEMA_VERSION = 1
@@ -350,11 +351,14 @@ class StudyResult:
         return out
 
     def to_csv(self) -> str:
+        """:meth:`rows` as CSV: floats exact (repr), text cells that a spreadsheet would
+        read as a formula quoted (:func:`sensopt.names.csv_text`)."""
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=self.COLUMNS, lineterminator="\n")
         w.writeheader()
         for r in self.rows():
-            w.writerow({k: ("" if v is None else repr(v) if isinstance(v, float) else v) for k, v in r.items()})
+            w.writerow({k: ("" if v is None else repr(v) if isinstance(v, float)
+                            else csv_text(v) if isinstance(v, str) else v) for k, v in r.items()})
         return buf.getvalue()
 
 

@@ -52,7 +52,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .names import safe_text
+from .names import csv_text, csv_text_read, safe_text
 from .results import ResultError
 from .tolerance import ToleranceError, ToleranceInputs
 from .verdict import CERTIFIED, INCONCLUSIVE, VIOLATED, decide
@@ -739,9 +739,10 @@ def _plain(v):
 
 
 def _cell(v) -> str:
-    """A CSV cell that reads back to the same number (repr of a float is exact)."""
+    """A CSV cell that reads back to the same number (repr of a float is exact); text is
+    quoted where a spreadsheet would read it as a formula (csv_text)."""
     v = _plain(v)
-    return repr(float(v)) if isinstance(v, numbers.Real) and not isinstance(v, bool) else str(v)
+    return repr(float(v)) if isinstance(v, numbers.Real) and not isinstance(v, bool) else csv_text(v)
 
 
 @dataclass
@@ -778,10 +779,10 @@ class SweepResult:
 
         f = io.StringIO(newline="")
         w = csv.writer(f)
-        w.writerow(list(self.params) + ["tol"] + list(self.verdicts))
+        w.writerow([csv_text(h) for h in list(self.params) + ["tol"] + list(self.verdicts)])
         for idx in np.ndindex(*self.shape):
             w.writerow([_cell(self.values[i][j]) for i, j in enumerate(idx)]
-                       + [_cell(self.tol[idx])] + [str(v[idx]) for v in self.verdicts.values()])
+                       + [_cell(self.tol[idx])] + [csv_text(v[idx]) for v in self.verdicts.values()])
         return write_text(path, f.getvalue())
 
     @classmethod
@@ -792,7 +793,7 @@ class SweepResult:
             rows = list(csv.reader(f))
         if not rows or "tol" not in rows[0]:
             raise SensitivityError(f"{path}: not a sweep table (no tol column)")
-        head = rows[0]
+        head = [csv_text_read(h) for h in rows[0]]
         k = head.index("tol") if n_params is None else n_params
         params, names = head[:k], head[k + 1:]
         try:
@@ -805,7 +806,8 @@ class SweepResult:
         if math.prod(shape) != len(pts):
             raise SensitivityError(f"{path}: {len(pts)} rows do not make the grid {shape}")
         tol = np.array(tols).reshape(shape)
-        verdicts = {n: np.array([r[k + 1 + j] for r in rows[1:]]).reshape(shape) for j, n in enumerate(names)}
+        verdicts = {n: np.array([csv_text_read(r[k + 1 + j]) for r in rows[1:]]).reshape(shape)
+                    for j, n in enumerate(names)}
         return cls(params, values, tol, verdicts)
 
 

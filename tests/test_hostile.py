@@ -872,6 +872,49 @@ def test_a_report_escapes_html_markdown_and_terminal_text(result, tmp_path):
     assert "<script>alert" not in page and "<img src=x" not in page and not RAW.search(page)
 
 
+def test_whatif_escapes_the_case_names_of_a_csv(tmp_path):
+    src = tmp_path / "bounds.csv"
+    src.write_text('case,lo,hi\n"\x1b]0;pwned\x07evil\x9b2J",-0.001,0.001\n=cmd|calc,-0.5,0.5\n')
+    for argv in (["whatif", src, "--quiet"], ["window", src, "--quiet"],
+                 ["sweep", src, "--grid", "t_cl=0.5:3:3", "--csv", tmp_path / "sweep.csv", "--quiet"]):
+        rc, out, err = call(argv)
+        _no_raw(rc, out, err, argv[0])
+        assert rc == 0, err
+    import csv
+
+    with open(tmp_path / "sweep.csv", newline="") as f:
+        head = next(csv.reader(f))
+    assert "'=cmd|calc" in head and not any(h.startswith(("=", "+", "-", "@")) for h in head), head
+    from sensopt.sensitivity import SweepResult
+
+    assert "=cmd|calc" in SweepResult.from_csv(tmp_path / "sweep.csv").verdicts  # read back as written
+
+
+def test_csv_text_never_starts_a_formula_and_numbers_stay_numbers(result, tmp_path):
+    import csv
+
+    def formulas(d):
+        c = _target_case(d)
+        c["model"], c["condition"] = '=HYPERLINK("http://x","y")', "@SUM(A1)"
+        other = next(x for x in d["cases"] if x is not c and not x["vacuous"])
+        other["model"], other["condition"] = "+1", "-2\tx"
+
+    src = _resealed(result, tmp_path, formulas)
+    table = tmp_path / "t.csv"
+    rc, out, err = call(["show", src, "--csv", table])
+    assert rc in (0, 1, 3), err
+    with open(table, newline="") as f:
+        rows = list(csv.DictReader(f))
+    texts = [r[k] for r in rows for k in ("model", "condition", "class", "verdict", "case_verdict")]
+    assert not [t for t in texts if t.startswith(("=", "+", "-", "@", "\t", "\r"))], texts
+    models = {r["model"] for r in rows}
+    assert "'=HYPERLINK(\"http://x\",\"y\")" in models and "'+1" in models, models
+    assert "'-2\tx" in {r["condition"] for r in rows}
+    floats = [float(r[k]) for r in rows for k in ("certified_lo", "exhibited_lo", "certified_lo_rel", "tol")]
+    assert any(v < 0 for v in floats)  # negative numbers are written, and read, as numbers
+    assert all(not r["certified_lo"].startswith("'") for r in rows)
+
+
 # ------------------------------------------------------------------ CI
 
 
