@@ -910,7 +910,7 @@ def plot_sweep(result: SweepResult, path, cases: Sequence[str] | None = None) ->
         lines = sorted({t for t in result.thresholds.get(name, []) if t is not None and t > 0})
         if lines and np.isfinite(tol).any():  # the exact boundaries: tol = m and tol = e
             ax.contour(x, y, tol, levels=lines, colors="k", linewidths=0.8, linestyles=["-", "--"][:len(lines)])
-        ax.set_title(name, fontsize=9)
+        ax.set_title(safe_text(name), fontsize=9)  # a case name from a file: never drawn raw
     for ax in list(axes.flat)[:n]:
         ax.set_xlabel(px)
         ax.set_ylabel(py)

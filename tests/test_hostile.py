@@ -825,6 +825,17 @@ def _hostile_text(d):
         k["description"] = "desc" + ESCAPES
 
 
+def _seen(argv) -> tuple[int, str, str]:
+    """``call`` with the warnings it raised added to stderr, where the command prints them
+    (matplotlib names a glyph it cannot draw by the character itself)."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rc, out, err = call(argv)
+    return rc, out, err + "".join(f"{w.message}\n" for w in caught)
+
+
 def _no_raw(rc, out, err, what):
     assert rc in (0, 1, 2, 3), (what, rc, err)
     for stream, text in (("stdout", out), ("stderr", err)):
@@ -857,7 +868,7 @@ def test_a_report_escapes_html_markdown_and_terminal_text(result, tmp_path):
     pytest.importorskip("matplotlib")
     src = _resealed(result, tmp_path, _hostile_text)
     to = tmp_path / "report"
-    rc, out, err = call(["report", src, "--to", to, "--quiet"])
+    rc, out, err = _seen(["report", src, "--to", to, "--quiet"])
     _no_raw(rc, out, err, "report")
     assert rc == 0, err
     md = (to / "report.md").read_text()
@@ -875,9 +886,11 @@ def test_a_report_escapes_html_markdown_and_terminal_text(result, tmp_path):
 def test_whatif_escapes_the_case_names_of_a_csv(tmp_path):
     src = tmp_path / "bounds.csv"
     src.write_text('case,lo,hi\n"\x1b]0;pwned\x07evil\x9b2J",-0.001,0.001\n=cmd|calc,-0.5,0.5\n')
+    pytest.importorskip("matplotlib")
     for argv in (["whatif", src, "--quiet"], ["window", src, "--quiet"],
-                 ["sweep", src, "--grid", "t_cl=0.5:3:3", "--csv", tmp_path / "sweep.csv", "--quiet"]):
-        rc, out, err = call(argv)
+                 ["sweep", src, "--grid", "t_cl=0.5:3:3", "--grid", "speed=20:30:2", "--csv",
+                  tmp_path / "sweep.csv", "--plot", tmp_path / "sweep.png", "--quiet"]):
+        rc, out, err = _seen(argv)
         _no_raw(rc, out, err, argv[0])
         assert rc == 0, err
     import csv
