@@ -65,7 +65,9 @@ class BuiltStudy:
     def network(self, name: str | None = None):
         for student, path, arch in self.students or (("", self.model_path, self.arch),):
             if name in (None, student):
-                refuse_code_from_file(arch, f"study {self.config.name}",  # its specs allow none; never
+                # a built study's students are student architectures (their specs refuse a
+                # torch class), and a class named by its files would stay unimported all the same
+                refuse_code_from_file(arch, f"study {self.config.name}",
                                       "certify the checkpoint with --model FILE --arch CLASS")
                 return load_network(path, arch)
         raise StudyError(f"study {self.config.name} has no student {name!r}")

@@ -72,9 +72,8 @@ def cmd_world(args) -> int:
     built = build_study(config, log=_log(args) or (lambda m: None),
                         into=Path(args.into) if args.into else None)
     print(f"study {config.name} built in {built.folder} ({time.perf_counter() - t0:.0f} s this run)")
-    from ..world.build import FEET
-
     from ..names import safe_text
+    from ..world.build import FEET
 
     for key, c in built.closed_loop["cases"].items():  # read back from the study's closedloop.json
         worst = f"{c['worst_cte_m'] / FEET:.2f} ft" if c["passed"] else "exceeds"
