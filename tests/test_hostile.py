@@ -886,10 +886,8 @@ def test_a_report_escapes_html_markdown_and_terminal_text(result, tmp_path):
 def test_whatif_escapes_the_case_names_of_a_csv(tmp_path):
     src = tmp_path / "bounds.csv"
     src.write_text('case,lo,hi\n"\x1b]0;pwned\x07evil\x9b2J",-0.001,0.001\n=cmd|calc,-0.5,0.5\n')
-    pytest.importorskip("matplotlib")
-    for argv in (["whatif", src, "--quiet"], ["window", src, "--quiet"],
-                 ["sweep", src, "--grid", "t_cl=0.5:3:3", "--grid", "speed=20:30:2", "--csv",
-                  tmp_path / "sweep.csv", "--plot", tmp_path / "sweep.png", "--quiet"]):
+    for argv in (["whatif", src, "--quiet"], ["window", src, "--tolerance-models", "linear", "--quiet"],
+                 ["sweep", src, "--grid", "t_cl=0.5:3:3", "--csv", tmp_path / "sweep.csv", "--quiet"]):
         rc, out, err = _seen(argv)
         _no_raw(rc, out, err, argv[0])
         assert rc == 0, err
@@ -901,6 +899,16 @@ def test_whatif_escapes_the_case_names_of_a_csv(tmp_path):
     from sensopt.sensitivity import SweepResult
 
     assert "=cmd|calc" in SweepResult.from_csv(tmp_path / "sweep.csv").verdicts  # read back as written
+
+
+def test_sweep_plot_draws_the_case_names_of_a_csv_escaped(tmp_path):
+    pytest.importorskip("matplotlib")
+    src = tmp_path / "bounds.csv"
+    src.write_text('case,lo,hi\n"\x1b]0;pwned\x07evil\x9b2J",-0.001,0.001\n')
+    rc, out, err = _seen(["sweep", src, "--grid", "t_cl=0.5:3:3", "--grid", "speed=20:30:2",
+                          "--plot", tmp_path / "sweep.png", "--quiet"])
+    _no_raw(rc, out, err, "sweep --plot")
+    assert rc == 0 and (tmp_path / "sweep.png").exists(), err
 
 
 def test_csv_text_never_starts_a_formula_and_numbers_stay_numbers(result, tmp_path):
