@@ -52,7 +52,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .names import safe_text
+from .names import csv_text, csv_text_read, safe_text
 from .results import ResultError
 from .tolerance import ToleranceError, ToleranceInputs
 from .verdict import CERTIFIED, INCONCLUSIVE, VIOLATED, decide
@@ -604,14 +604,13 @@ class WindowResult:
                 f"{n} ({self.nominal_verdicts[n]}, expected {self.expected[n]})" for n in self.mismatches))
         if not self.found:
             lines.append(f"  no T_cl in (0, {self.domain[1]:g}] s makes every verdict agree")
-            return "\n".join(lines)
+            return "\n".join(safe_text(line) for line in lines)  # case names come from files
         where = "containing the nominal" if self.at_nominal else "elsewhere (largest)"
         lines.append(f"  every verdict agrees on [{self.lo:.6g}, {self.hi:.6g}] s {where}; "
                      f"hi/lo = {self.ratio:.6g}")
         for label, end in (("lower", self.lo_end), ("upper", self.hi_end)):
             lines.append(f"  {label} end {end.t:.6g} s: " + "; ".join(end.why))
-        lines.append(self.format_horizons())
-        return "\n".join(lines)
+        return "\n".join([safe_text(line) for line in lines] + [self.format_horizons()])
 
     def format_horizons(self) -> str:
         """Per case: the T_cl up to which it is certified and beyond which it is violated."""
@@ -620,10 +619,10 @@ class WindowResult:
                 return "never"
             return "always" if v == 0 else ("beyond range" if math.isinf(v) else f"{v:.4g} s")
 
-        width = max([len(h.name) for h in self.horizons] + [4])
+        width = max([len(safe_text(h.name)) for h in self.horizons] + [4])
         rows = [f"  {'case'.ljust(width)}  certified up to  violated beyond  expected"]
         for h in self.horizons:
-            rows.append(f"  {h.name.ljust(width)}  {t(h.t_cert):15s}  {t(h.t_viol):15s}  "
+            rows.append(f"  {safe_text(h.name).ljust(width)}  {t(h.t_cert):15s}  {t(h.t_viol):15s}  "
                         f"{self.expected.get(h.name, '')}")
         return "\n".join(rows)
 
@@ -740,9 +739,10 @@ def _plain(v):
 
 
 def _cell(v) -> str:
-    """A CSV cell that reads back to the same number (repr of a float is exact)."""
+    """A CSV cell that reads back to the same number (repr of a float is exact); text is
+    quoted where a spreadsheet would read it as a formula (csv_text)."""
     v = _plain(v)
-    return repr(float(v)) if isinstance(v, numbers.Real) and not isinstance(v, bool) else str(v)
+    return repr(float(v)) if isinstance(v, numbers.Real) and not isinstance(v, bool) else csv_text(v)
 
 
 @dataclass
@@ -779,10 +779,10 @@ class SweepResult:
 
         f = io.StringIO(newline="")
         w = csv.writer(f)
-        w.writerow(list(self.params) + ["tol"] + list(self.verdicts))
+        w.writerow([csv_text(h) for h in list(self.params) + ["tol"] + list(self.verdicts)])
         for idx in np.ndindex(*self.shape):
             w.writerow([_cell(self.values[i][j]) for i, j in enumerate(idx)]
-                       + [_cell(self.tol[idx])] + [str(v[idx]) for v in self.verdicts.values()])
+                       + [_cell(self.tol[idx])] + [csv_text(v[idx]) for v in self.verdicts.values()])
         return write_text(path, f.getvalue())
 
     @classmethod
@@ -793,7 +793,7 @@ class SweepResult:
             rows = list(csv.reader(f))
         if not rows or "tol" not in rows[0]:
             raise SensitivityError(f"{path}: not a sweep table (no tol column)")
-        head = rows[0]
+        head = [csv_text_read(h) for h in rows[0]]
         k = head.index("tol") if n_params is None else n_params
         params, names = head[:k], head[k + 1:]
         try:
@@ -806,7 +806,8 @@ class SweepResult:
         if math.prod(shape) != len(pts):
             raise SensitivityError(f"{path}: {len(pts)} rows do not make the grid {shape}")
         tol = np.array(tols).reshape(shape)
-        verdicts = {n: np.array([r[k + 1 + j] for r in rows[1:]]).reshape(shape) for j, n in enumerate(names)}
+        verdicts = {n: np.array([csv_text_read(r[k + 1 + j]) for r in rows[1:]]).reshape(shape)
+                    for j, n in enumerate(names)}
         return cls(params, values, tol, verdicts)
 
 
@@ -909,7 +910,7 @@ def plot_sweep(result: SweepResult, path, cases: Sequence[str] | None = None) ->
         lines = sorted({t for t in result.thresholds.get(name, []) if t is not None and t > 0})
         if lines and np.isfinite(tol).any():  # the exact boundaries: tol = m and tol = e
             ax.contour(x, y, tol, levels=lines, colors="k", linewidths=0.8, linestyles=["-", "--"][:len(lines)])
-        ax.set_title(name, fontsize=9)
+        ax.set_title(safe_text(name), fontsize=9)  # a case name from a file: never drawn raw
     for ax in list(axes.flat)[:n]:
         ax.set_xlabel(px)
         ax.set_ylabel(py)
@@ -982,14 +983,14 @@ class WhatIfResult:
         ch = ", ".join(f"{k} {a:g} -> {b:g}" if isinstance(a, numbers.Real) and isinstance(b, numbers.Real)
                        else f"{k} {a!r} -> {b!r}" for k, (a, b) in self.changed_inputs.items()) or "nothing"
         lines = [f"what if {ch}: tol {self.tol_nominal:.6g} -> {self.tol_new:.6g} ({self.model})"]
-        w = max([len(c.name) for c in self.cases] + [4])
+        w = max([len(safe_text(c.name)) for c in self.cases] + [4])  # names from a file, escaped
 
         def num(v, unit):
             return "never" if v is None else ("beyond range" if v == math.inf else f"{v:.4g} {unit}")
         lines.append(f"  {'case'.ljust(w)}  {'nominal':<12}  {'new':<12}  max speed    max T_cl")
         for c in self.cases:
             mark = "*" if c.changed else " "
-            lines.append(f"{mark} {c.name.ljust(w)}  {c.verdict_nominal:<12}  {c.verdict_new:<12}  "
+            lines.append(f"{mark} {safe_text(c.name).ljust(w)}  {c.verdict_nominal:<12}  {c.verdict_new:<12}  "
                          f"{num(c.max_speed, 'm/s'):<11}  {num(c.max_tcl, 's')}")
         lines.append(f"  * verdict changed ({len(self.changes)} of {len(self.cases)}); max speed / T_cl: "
                      "the highest at which the case stays certified, the rest at the new inputs")

@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 from corpus.build import build
+from helpers import CLI_ARCH
 from sensopt import cli
 from sensopt.captures import CapturesError, read_captures
 from test_cli import CONDITIONS, P, _study_from_cli_args, base
@@ -680,6 +681,272 @@ def test_windowed_witnesses_belong_to_the_base_class(corpus, tmp_path, captures)
             assert 0.0 <= sq[0] <= 1.0
             tri = classes["triangle@window1"][side]
             assert len(tri) == case["poses"] and all(0.0 <= s <= 1.0 for s in tri), tri
+
+
+# ------------------------------------------------------------------ code named by files
+
+
+#: a Python file that leaves a mark when it is imported, and a torch class in it
+EVIL = textwrap.dedent("""\
+    from pathlib import Path
+
+    from torch import nn
+
+    Path(__file__).with_name("imported").write_text("code from a file ran")
+
+
+    class Net(nn.Sequential):
+        input_shape = (3, 9, 11)
+
+        def __init__(self):
+            super().__init__(nn.Flatten(), nn.Linear(3 * 9 * 11, 1))
+    """)
+
+
+def _evil(folder: Path) -> tuple[Path, Path]:
+    """(evil.py, the file its import writes)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "evil.py").write_text(EVIL)
+    return folder / "evil.py", folder / "imported"
+
+
+def _resealed(result, tmp_path, edit, name="resealed.json") -> Path:
+    """The tiny result edited and sealed again: its digest is one anyone can recompute."""
+    from sensopt.storage import write_json
+
+    d = json.loads(json.dumps(result["payload"]))
+    edit(d)
+    return write_json(tmp_path / name, d)
+
+
+def test_export_never_imports_a_torch_class_the_result_names(result, tmp_path):
+    pytest.importorskip("onnx")
+    from sensopt.export import export
+
+    evil, imported = _evil(tmp_path / "code")
+
+    def name_evil(d):
+        d["provenance"]["inputs"]["model"]["arch"] = f"{evil}:Net"
+
+    src = _resealed(result, tmp_path, name_evil)
+    argv = ["export", src, "--case", "fog", "--pose", 0, "--piece", 0, "--to", tmp_path / "out"]
+    refuses(argv, "torch class", "never imports code a file names", f"pass --arch {evil}:Net")
+    with pytest.raises(ValueError, match="never imports code a file names"):
+        export(src, "fog", 0, 0, tmp_path / "out")
+    assert not imported.exists(), "export imported the Python file a result names"
+    assert not (tmp_path / "out").exists()
+    # given again by the user, it is imported (and here refused: not the certified network)
+    refuses(argv + ["--arch", f"{evil}:Net"], "state dict does not match Net")
+    assert imported.exists()
+
+
+def _models_study(folder: Path, corpus, arch: str, certify: str = "") -> Path:
+    import torch
+
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.save({"1.weight": torch.full((1, 297), 0.01), "1.bias": torch.zeros(1)}, folder / "net.pt")
+    toml = folder / "sweep.toml"
+    toml.write_text(f'[inputs]\ncaptures = "{corpus["captures"]}"\n\n'
+                    f'[[models]]\npath = "net.pt"\narch = "{arch}"\n\n[certify]\npieces = 3\n{certify}')
+    return toml
+
+
+def test_a_models_study_imports_only_code_the_user_allows(corpus, tmp_path):
+    from sensopt.study import StudyError, load_models_study
+
+    evil, imported = _evil(tmp_path / "s")
+    toml = _models_study(tmp_path / "s", corpus, "evil.py:Net")
+    out = tmp_path / "r.json"
+    argv = ["certify", "--study", toml, "--quiet", "--fail-on", "never", "--out", out]
+    refuses(argv, "[[models]] 1", "torch class", "never imports code a file names", f"--allow-code {evil}")
+    refuses(argv + ["--allow-code", tmp_path / "other.py", "--allow-code", "evil"], "--allow-code")
+    with pytest.raises(StudyError, match="allow_code"):
+        load_models_study(toml)
+    assert not imported.exists() and not out.exists()
+    assert load_models_study(toml, allow_code=[evil]).models[0][2] == f"{evil}:Net"
+    assert not imported.exists()  # reading the study imports nothing either
+    succeeds(argv + ["--allow-code", evil])
+    assert imported.exists() and out.exists()
+    # a module is allowed by its dotted name, exactly
+    modular = _models_study(tmp_path / "m", corpus, "sensopt_no_such_module.sub:Net")
+    refuses(["certify", "--study", modular, "--quiet", "--allow-code", "sensopt_no_such_module"],
+            "--allow-code sensopt_no_such_module.sub")
+    refuses(["certify", "--model", corpus["model"], "--allow-code", evil], "--allow-code is for --study")
+
+
+@pytest.mark.parametrize("where", ["config", "study"])
+def test_a_scheduler_address_in_a_file_is_refused(corpus, tmp_path, where):
+    """A dask scheduler can send code for the client to run: only the command line (or the
+    Python call) names one; 'local' may stay in a file."""
+    from sensopt.options import CertifyOptions
+
+    line = 'scheduler = "tcp://127.0.0.1:9"\n'
+    if where == "config":
+        run = tmp_path / "run.toml"
+        run.write_text("[certify]\n" + line)
+        argv = args(corpus, "certify", "--config", run, "--out", tmp_path / "r.json")
+    else:
+        argv = ["certify", "--study", _models_study(tmp_path, corpus, CLI_ARCH, line), "--quiet"]
+    refuses(argv, "scheduler = 'tcp://127.0.0.1:9'", "never connects to one a file names", "--scheduler ADDRESS")
+    local = tmp_path / "local.toml"
+    local.write_text('[certify]\nscheduler = "local"\n')
+    assert CertifyOptions.from_toml(local).scheduler == "local"
+    assert CertifyOptions(scheduler="tcp://127.0.0.1:9").scheduler == "tcp://127.0.0.1:9"  # the Python call
+
+
+
+#: stand-ins for modules `python -m sensopt` imports once its own code runs
+PLANTED = ("argparse", "numpy", "torch", "tqdm", "highspy", "json", "csv")
+
+
+def test_python_m_sensopt_imports_nothing_from_the_working_folder(tmp_path):
+    for name in PLANTED:
+        (tmp_path / f"{name}.py").write_text(
+            f"open({str(tmp_path / ('planted-' + name))!r}, 'w').close()\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONSAFEPATH", "PYTHONPATH")}
+    for argv, want in ((["-m", "sensopt", "--version"], "sensopt"),
+                       (["-m", "sensopt.results"], '"$schema"')):
+        proc = subprocess.run([sys.executable, *argv], cwd=tmp_path, env=env, capture_output=True,
+                              text=True, timeout=120)
+        assert proc.returncode == 0 and want in proc.stdout, (argv, proc.stdout[-300:], proc.stderr[-600:])
+    ran = sorted(p.name for p in tmp_path.glob("planted-*"))
+    assert not ran, f"python -m sensopt imported from the working folder: {ran}"
+
+
+# ------------------------------------------------------------------ printed from files
+
+
+#: text that drives a terminal: colour, a window title (OSC ... BEL), a C1 CSI, a bidi override
+ESCAPES = "\x1b[31mRED\x1b]0;pwned\x07\x9b2J\u202eX"
+RAW = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\u202a-\u202e]")
+
+
+def _hostile_text(d):
+    d["study"] = "st" + ESCAPES
+    d["what"] = "<script>alert(1)</script>[a](javascript:alert(1))" + ESCAPES
+    d["provenance"]["created"] = "<b>when</b>" + ESCAPES
+    d["provenance"]["parameters"]["method"] = "crown" + ESCAPES
+    c = _target_case(d)
+    c["model"] = "=HYPERLINK(\"http://x\",\"y\")" + ESCAPES
+    c["condition"] = "<img src=x onerror=alert(1)>[a](javascript:alert(1))```"
+    for k in c["classes"].values():
+        k["status"] = ["budget" + ESCAPES, "converged"]
+        k["description"] = "desc" + ESCAPES
+
+
+def _seen(argv) -> tuple[int, str, str]:
+    """``call`` with the warnings it raised added to stderr, where the command prints them
+    (matplotlib names a glyph it cannot draw by the character itself)."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rc, out, err = call(argv)
+    return rc, out, err + "".join(f"{w.message}\n" for w in caught)
+
+
+def _no_raw(rc, out, err, what):
+    assert rc in (0, 1, 2, 3), (what, rc, err)
+    for stream, text in (("stdout", out), ("stderr", err)):
+        bad = [line for line in text.splitlines() if RAW.search(line)]
+        assert not bad, f"{what}: raw control text on {stream}: {bad[0][:200]!r}"
+
+
+def _hostile_cte(d):
+    """A consistent CTE record on the case whose names carry escapes (window prints each
+    case's CTE margin line with its names; a verdict that is not the one its numbers give is
+    refused by the self-check before anything is printed)."""
+    _hostile_text(d)
+    _target_case(d)["cte"] = {"verdict": "certified", "margin_m": 0.1, "certified_worst_cte_m": 0.2,
+                              "budget_m": 0.3, "classes": {"triangle": {"certified_worst_cte_m": 0.2,
+                                                                        "exhibited_worst_cte_m": 0.1}}}
+
+
+@pytest.mark.parametrize("command", ["show", "window"])
+def test_what_a_result_says_is_printed_escaped(result, tmp_path, command):
+    if command == "show":
+        rc, out, err = call(["show", _resealed(result, tmp_path, _hostile_text)])
+    else:
+        rc, out, err = call(_sensitivity_argv(command, _resealed(result, tmp_path, _hostile_cte)))
+    _no_raw(rc, out, err, command)
+    assert rc != 2, err  # read, and printed escaped
+    if command == "show":  # the header (study, method) and the class table (status)
+        assert "study st\\x1b[31mRED" in out and "method crown\\x1b" in out and "budget\\x1b" in out, out
+    else:  # the CTE margin line names the case, escaped
+        line = next(x for x in out.splitlines() if "margin +0.100 m" in x)
+        assert "\\x1b[31mRED" in line, line
+
+
+def test_a_report_escapes_html_markdown_and_terminal_text(result, tmp_path):
+    pytest.importorskip("matplotlib")
+    src = _resealed(result, tmp_path, _hostile_text)
+    to = tmp_path / "report"
+    rc, out, err = _seen(["report", src, "--to", to, "--quiet"])
+    _no_raw(rc, out, err, "report")
+    assert rc == 0, err
+    md = (to / "report.md").read_text()
+    assert not RAW.search(md), "raw control text in report.md"
+    for raw in ("<script", "<img", "<b>"):
+        assert raw not in md, f"{raw!r} left as markup in report.md"
+    assert "&lt;script&gt;" in md and "&lt;img src=x" in md
+    assert md.count("<pre>") == md.count("</pre>") >= 2  # the tables: no value can end their block
+    prose = re.sub(r"<pre>.*?</pre>", "", md, flags=re.S)  # Markdown is not read inside <pre>
+    assert "[a](javascript" not in prose and "\\[a\\](javascript" in prose
+    page = (to / "report.html").read_text()
+    assert "<script>alert" not in page and "<img src=x" not in page and not RAW.search(page)
+
+
+def test_whatif_escapes_the_case_names_of_a_csv(tmp_path):
+    src = tmp_path / "bounds.csv"
+    src.write_text('case,lo,hi\n"\x1b]0;pwned\x07evil\x9b2J",-0.001,0.001\n=cmd|calc,-0.5,0.5\n')
+    for argv in (["whatif", src, "--quiet"], ["window", src, "--tolerance-models", "linear", "--quiet"],
+                 ["sweep", src, "--grid", "t_cl=0.5:3:3", "--csv", tmp_path / "sweep.csv", "--quiet"]):
+        rc, out, err = _seen(argv)
+        _no_raw(rc, out, err, argv[0])
+        assert rc == 0, err
+    import csv
+
+    with open(tmp_path / "sweep.csv", newline="") as f:
+        head = next(csv.reader(f))
+    assert "'=cmd|calc" in head and not any(h.startswith(("=", "+", "-", "@")) for h in head), head
+    from sensopt.sensitivity import SweepResult
+
+    assert "=cmd|calc" in SweepResult.from_csv(tmp_path / "sweep.csv").verdicts  # read back as written
+
+
+def test_sweep_plot_draws_the_case_names_of_a_csv_escaped(tmp_path):
+    pytest.importorskip("matplotlib")
+    src = tmp_path / "bounds.csv"
+    src.write_text('case,lo,hi\n"\x1b]0;pwned\x07evil\x9b2J",-0.001,0.001\n')
+    rc, out, err = _seen(["sweep", src, "--grid", "t_cl=0.5:3:3", "--grid", "speed=20:30:2",
+                          "--plot", tmp_path / "sweep.png", "--quiet"])
+    _no_raw(rc, out, err, "sweep --plot")
+    assert rc == 0 and (tmp_path / "sweep.png").exists(), err
+
+
+def test_csv_text_never_starts_a_formula_and_numbers_stay_numbers(result, tmp_path):
+    import csv
+
+    def formulas(d):
+        c = _target_case(d)
+        c["model"], c["condition"] = '=HYPERLINK("http://x","y")', "@SUM(A1)"
+        other = next(x for x in d["cases"] if x is not c and not x["vacuous"])
+        other["model"], other["condition"] = "+1", "-2\tx"
+
+    src = _resealed(result, tmp_path, formulas)
+    table = tmp_path / "t.csv"
+    rc, out, err = call(["show", src, "--csv", table])
+    assert rc in (0, 1, 3), err
+    with open(table, newline="") as f:
+        rows = list(csv.DictReader(f))
+    texts = [r[k] for r in rows for k in ("model", "condition", "class", "verdict", "case_verdict")]
+    assert not [t for t in texts if t.startswith(("=", "+", "-", "@", "\t", "\r"))], texts
+    models = {r["model"] for r in rows}
+    assert "'=HYPERLINK(\"http://x\",\"y\")" in models and "'+1" in models, models
+    assert "'-2\tx" in {r["condition"] for r in rows}
+    floats = [float(r[k]) for r in rows for k in ("certified_lo", "exhibited_lo", "certified_lo_rel", "tol")]
+    assert any(v < 0 for v in floats)  # negative numbers are written, and read, as numbers
+    assert all(not r["certified_lo"].startswith("'") for r in rows)
 
 
 # ------------------------------------------------------------------ CI
