@@ -7,13 +7,40 @@ renders in 183 ms a frame with the default pools and in 23 ms with one thread ea
 pool therefore sets ``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS`` and ``MKL_NUM_THREADS``
 to 1 for as long as it may spawn (children copy the environment when they start), and
 each job sets torch's own thread count.
+
+A worker exits when its parent dies (killed with SIGKILL, say): each one watches, in a
+daemon thread, whether its parent is still the process that started the pool
+(:func:`exit_with_parent`), and ends itself within :data:`PARENT_POLL_S` seconds once it is
+not. Left to itself a pool's worker would wait for its next job forever: it holds the write
+end of its own job queue, so it never sees the queue close. (Linux's PR_SET_PDEATHSIG is
+not used: it fires when the *thread* that spawned the worker ends, which in a pool need not
+be the parent's end.)
 """
 from __future__ import annotations
 
 import os
+import threading
+import time
 from contextlib import contextmanager
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+#: seconds between a worker's looks at whether its parent is alive
+PARENT_POLL_S = 0.5
+
+
+def exit_with_parent(parent: int, poll: float = PARENT_POLL_S) -> None:
+    """In a worker: end this process (``os._exit``) once ``parent`` is no longer its parent
+    (the parent died, and the worker was handed to init or a subreaper). A pool's
+    ``initializer``; returns at once, the watch runs in a daemon thread."""
+    if os.getppid() != parent:  # the parent died before the watch began
+        os._exit(1)
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(poll)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="sensopt-parent-watch", daemon=True).start()
 
 
 @contextmanager
@@ -36,13 +63,15 @@ def one_thread_env():
 @contextmanager
 def one_thread_pool(workers: int):
     """A ``ProcessPoolExecutor`` of ``workers`` spawned processes whose thread pools are one
-    thread each; the caller's environment is restored afterwards."""
+    thread each, and which exit when this process dies (:func:`exit_with_parent`); the
+    caller's environment is restored afterwards."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     with one_thread_env(), ProcessPoolExecutor(
-            max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+            initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
         yield pool
 
 
-__all__ = ["THREAD_VARIABLES", "one_thread_env", "one_thread_pool"]
+__all__ = ["PARENT_POLL_S", "THREAD_VARIABLES", "exit_with_parent", "one_thread_env", "one_thread_pool"]

@@ -16,3 +16,55 @@ def test_workers_get_one_thread_and_the_parent_keeps_its_environment(monkeypatch
         seen = pool.submit(_env, 0).result()
     assert seen == {k: "1" for k in THREAD_VARIABLES}
     assert os.environ["OMP_NUM_THREADS"] == "7" and "OPENBLAS_NUM_THREADS" not in os.environ
+
+
+_POOL = """
+import sys, time
+from sensopt.workers import one_thread_pool
+with one_thread_pool(2) as pool:
+    for f in [pool.submit(time.sleep, 0.3) for _ in range(2)]:
+        f.result()
+    print(" ".join(map(str, pool._processes)), flush=True)
+    time.sleep(120)
+"""
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (an exited child that init has not reaped yet)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+    except OSError:  # no /proc: ask the process itself
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+
+def test_workers_exit_when_their_parent_is_killed():
+    """kill -9 of the process that owns the pool (certify --workers 2, the strength sweep)
+    leaves no worker waiting for a job forever."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    parent = subprocess.Popen([sys.executable, "-c", _POOL], stdout=subprocess.PIPE, text=True)
+    workers = []
+    try:
+        workers = [int(p) for p in parent.stdout.readline().split()]
+        assert len(workers) == 2, workers
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 5
+        while any(map(_running, workers)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(map(_running, workers)), f"workers {workers} outlived their parent"
+    finally:
+        parent.kill()
+        for w in workers:
+            if _running(w):
+                os.kill(w, signal.SIGKILL)  # the old behaviour: do not leave them behind
