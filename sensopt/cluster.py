@@ -12,7 +12,9 @@ dask is optional (the ``dask`` extra); without it ``--scheduler`` fails in one l
 """
 from __future__ import annotations
 
+import asyncio
 import logging
+import threading
 import uuid
 from contextlib import contextmanager
 
@@ -20,8 +22,10 @@ import numpy as np
 
 from .errors import SensoptError
 
-#: seconds to wait for a scheduler to answer before a one-line error
+#: seconds to wait for a scheduler to answer (connect and handshake) before a one-line error
 CONNECT_TIMEOUT_S = 10.0
+#: seconds to wait for a connected scheduler to have a worker before a one-line error
+WORKER_WAIT_S = 10.0
 #: the nanny's default MALLOC_TRIM_THRESHOLD_=65536 fixes glibc's mmap threshold at 128 KiB:
 #: every tensor of the bound engine is then mapped and faulted in afresh (measured: 5x the
 #: page faults, a case 1.9x slower); the local cluster's workers keep glibc's default
@@ -69,7 +73,12 @@ def dask_client(scheduler: str, workers: int = 1):
                     silence_logs=logging.ERROR, env=env)
             client = distributed.Client(cluster)
         else:
-            client = distributed.Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
+            import dask
+
+            _answers(scheduler, CONNECT_TIMEOUT_S)
+            with dask.config.set({"distributed.comm.timeouts.connect": f"{CONNECT_TIMEOUT_S}s"}):
+                client = distributed.Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
+            _has_workers(client, scheduler)
     except ClusterError:
         raise
     except Exception as exc:  # OSError, TimeoutError, ValueError from a bad address
@@ -84,6 +93,45 @@ def dask_client(scheduler: str, workers: int = 1):
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _answers(address: str, timeout: float) -> None:
+    """Connect to the scheduler and exchange dask's handshake within ``timeout`` seconds, or
+    raise: ``distributed.Client(timeout=...)`` bounds the TCP connect, but then waits for
+    the handshake without a limit (a port that accepts and never answers hangs it). Run in
+    a thread of its own, so that a caller inside an event loop (a notebook) can use it."""
+    from distributed.comm import connect
+
+    async def probe():
+        comm = await asyncio.wait_for(connect(address, timeout=timeout), timeout)
+        await comm.close()
+
+    failed = []
+
+    def run():
+        try:
+            asyncio.run(probe())
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            failed.append(exc)
+
+    t = threading.Thread(target=run, name="sensopt-scheduler-probe", daemon=True)
+    t.start()
+    t.join(timeout + 5.0)
+    if t.is_alive() or (failed and isinstance(failed[0], (TimeoutError, asyncio.TimeoutError))):
+        raise TimeoutError(f"no answer within {timeout:g} s (not a dask scheduler, or one too busy to answer)")
+    if failed:
+        raise failed[0]
+
+
+def _has_workers(client, address: str) -> None:
+    """A one-line error, not dask's TimeoutError traceback at the first task, for a
+    scheduler with no worker after :data:`WORKER_WAIT_S` seconds."""
+    try:
+        client.wait_for_workers(1, timeout=WORKER_WAIT_S)
+    except (TimeoutError, asyncio.TimeoutError):
+        client.close()
+        raise ClusterError(f"--scheduler: the scheduler at {address} has no workers after {WORKER_WAIT_S:g} s: "
+                           f"start some with `dask worker {address}`") from None
 
 
 def describe(client) -> str:
@@ -205,5 +253,5 @@ def on_dask(client, jobs):
             fut.cancel()
 
 
-__all__ = ["BLOCK_BATCHES", "CONNECT_TIMEOUT_S", "ClusterError", "blocks_of", "dask_client",
+__all__ = ["BLOCK_BATCHES", "CONNECT_TIMEOUT_S", "WORKER_WAIT_S", "ClusterError", "blocks_of", "dask_client",
            "network_from_plain", "on_dask", "plain_network", "require_dask", "run_block", "run_case"]

@@ -217,6 +217,75 @@ def test_a_bad_scheduler_address_is_a_quick_one_line_error(tiny, monkeypatch, ca
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "tcp://127.0.0.1:9" in err, err
 
 
+def _certify_on(tiny, address, capsys, limit_s: float = 15.0):
+    """certify --scheduler ADDRESS in a thread: (rc, stderr, seconds); fails if it hangs."""
+    import threading
+
+    argv = ["certify", "--model", str(tiny["model"]), "--arch", CLI_ARCH, "--captures", str(tiny["captures"]),
+            "--pieces", "3", "--quiet", "--scheduler", address]
+    done = {}
+    t0 = time.perf_counter()
+
+    def certify():
+        try:
+            done["rc"] = cli.main(argv)
+        except Exception as exc:  # noqa: BLE001 - the command would print a traceback
+            done["raised"] = f"{type(exc).__name__}: {exc}"
+
+    t = threading.Thread(target=certify, daemon=True)
+    t.start()
+    t.join(limit_s)
+    assert not t.is_alive(), f"certify --scheduler {address} still runs after {limit_s} s"
+    assert "raised" not in done, f"certify --scheduler {address} raised {done['raised']}"
+    return done.get("rc"), capsys.readouterr().err, time.perf_counter() - t0
+
+
+def test_a_scheduler_that_accepts_and_never_answers_times_out(tiny, monkeypatch, capsys):
+    """A port that accepts the connection and never speaks: one line within the timeout
+    (distributed's Client waited for its handshake forever)."""
+    pytest.importorskip("distributed")
+    import socket
+    import threading
+
+    import sensopt.cluster as cl
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(8)
+    held = []
+
+    def accept():
+        while True:
+            try:
+                held.append(server.accept()[0])
+            except OSError:  # closed: the test is over
+                return
+
+    threading.Thread(target=accept, daemon=True).start()
+    monkeypatch.setattr(cl, "CONNECT_TIMEOUT_S", 1.0)
+    address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
+    try:
+        rc, err, seconds = _certify_on(tiny, address, capsys)
+    finally:
+        server.close()
+        for c in held:
+            c.close()
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and address in err, err
+    assert "1 s" in err and seconds < 8, (seconds, err)
+
+
+def test_a_scheduler_with_no_workers_is_a_one_line_error(tiny, monkeypatch, capsys):
+    distributed = pytest.importorskip("distributed")
+    import sensopt.cluster as cl
+
+    monkeypatch.setattr(cl, "CONNECT_TIMEOUT_S", 1.0)
+    monkeypatch.setattr(cl, "WORKER_WAIT_S", 1.0, raising=False)  # (raising: the old code had none)
+    with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address=":0") as empty:
+        rc, err, seconds = _certify_on(tiny, empty.scheduler_address, capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert "no workers after 1 s" in err and f"dask worker {empty.scheduler_address}" in err, err
+
+
 def test_missing_dask_is_a_one_line_error_naming_the_extra(tiny, monkeypatch):
     from sensopt.cluster import ClusterError
 
