@@ -167,3 +167,29 @@ def test_implied_t_cl_agrees_with_horizon_for_under_every_model(expert_cal):
     for model, got in r.t_cl.items():
         want = horizon_for(r.b_crit, tolerance_inputs(P, LANE_WIDTH), model)
         assert got["note"] == "" and got["t_cl_s"] == pytest.approx(want, rel=1e-9), model
+
+
+def test_a_precision_below_the_floor_fails_before_driving():
+    """Bisection to 1e-300 never ended: halving stops making progress at float64's spacing."""
+    def never(states, active):
+        raise AssertionError("driven")
+
+    for tol in (1e-300, 1e-10):
+        with pytest.raises(CalibrationError, match="at least 1e-09"):
+            calibrate(TINY, never, P, tol=tol)
+
+
+def test_cli_precision_below_the_floor_is_one_line_before_the_build(monkeypatch, capsys):
+    import sensopt.study
+    import sensopt.world.calibrate as wc
+    from sensopt import cli
+
+    def never(*a, **k):
+        raise AssertionError("the study was built or calibrated before --precision was checked")
+
+    monkeypatch.setattr(sensopt.study, "build_study", never)
+    monkeypatch.setattr(wc, "calibrate_study", never)
+    rc = cli.main(["world", "calibrate", "highway", "--precision", "1e-300", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert "--precision" in err and "1e-09" in err, err

@@ -23,7 +23,8 @@ def add_parsers(sub) -> None:
                     help="comma-separated policies: expert and/or student names, or 'all' "
                          "(default expert; a student takes minutes: it renders a crop per tick)")
     wc.add_argument("--condition", default="clear", help="the condition students drive in (default clear)")
-    wc.add_argument("--precision", type=float, default=1e-4, help="bisection width on the bias (default 1e-4)")
+    wc.add_argument("--precision", type=float, default=1e-4,
+                    help="bisection width on the bias, at least 1e-9 (default 1e-4)")
     wc.add_argument("--out", help="write the JSON record (with provenance) here")
     wc.add_argument("--quiet", action="store_true")
     wd = wsub.add_parser("drive", help="drive a student round the study's laps through a disturbance "
@@ -84,13 +85,12 @@ def _calibrate(config, args) -> int:
     from ..provenance import provenance
     from ..report import write_json
     from ..study import build_study
-    from ..world.calibrate import calibrate_study
+    from ..world.calibrate import calibrate_study, check_precision
 
+    check_precision(args.precision, "--precision")  # before the build
     log = _log(args) or (lambda m: None)
     built = build_study(config, log=log)
     which = None if args.which == "all" else [w.strip() for w in args.which.split(",") if w.strip()]
-    if not args.precision > 0:
-        raise ValueError(f"--precision must be positive, got {args.precision}")
     rec = calibrate_study(built, which, log=log, condition=args.condition, tol=args.precision)
     print(f"T_cl calibration on {config.name} ({rec['route']} {'+'.join(rec['directions'])}, {rec['route_length_m']:.0f} m a loop, "
           f"budget {rec['budget_m']:.3f} m, {len(rec['offsets']) * len(rec['directions'])} laps per bias)")

@@ -45,6 +45,9 @@ from ..errors import SensoptError
 SIGNS = (("+", 1.0), ("-", -1.0))
 T_MIN, T_MAX = 1e-6, 1e6  # s, the range searched for an implied T_cl
 T_REL_TOL = 1e-12  # relative precision of the implied T_cl
+#: the finest bisection width on the bias: above float64's spacing at any bias up to b_max's
+#: limit (1e6, spacing 1.2e-10), so halving always makes progress and the search ends
+MIN_PRECISION = 1e-9
 
 
 class CalibrationError(SensoptError, ValueError):
@@ -199,12 +202,19 @@ class Calibration:
         return d
 
 
-def _number(name, v, hi=None):
+def _number(name, v, hi=None, lo=None):
     if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v <= 0:
         raise CalibrationError(f"{name} must be a positive finite number, got {v!r}")
     if hi is not None and v > hi:
         raise CalibrationError(f"{name} must be at most {hi}, got {v!r}")
+    if lo is not None and v < lo:
+        raise CalibrationError(f"{name} must be at least {lo:g}, got {v!r}")
     return float(v)
+
+
+def check_precision(v, name: str = "tol") -> float:
+    """The bisection width on the bias: positive, finite, at least :data:`MIN_PRECISION`."""
+    return _number(name, v, lo=MIN_PRECISION)
 
 
 def calibrate(route, policy, params: VehicleParams = VehicleParams(), lane_width: float = LANE_WIDTH,
@@ -230,7 +240,7 @@ def calibrate(route, policy, params: VehicleParams = VehicleParams(), lane_width
     policies = list(policy) if isinstance(policy, (list, tuple)) else [policy] * len(routes)
     if len(policies) != len(routes):
         raise CalibrationError(f"{len(policies)} policies for {len(routes)} routes")
-    tol = _number("tol", tol)
+    tol = check_precision(tol)
     b_max = _number("b_max", b_max, hi=1e6)
     b_start = min(_number("b_start", b_start), b_max)
     models = _models(models)
@@ -312,8 +322,9 @@ def calibrate(route, policy, params: VehicleParams = VehicleParams(), lane_width
                         st["done"] = True
                         continue
                     st["next"] = min(2 * b, b_max)
-            if st["hi"] is not None and st["hi"] - st["lo"] <= tol:
-                st["done"] = True
+            if st["hi"] is not None and (st["hi"] - st["lo"] <= tol
+                                         or not st["lo"] < 0.5 * (st["lo"] + st["hi"]) < st["hi"]):
+                st["done"] = True  # narrow enough, or no float left between the ends
 
     signs = {}
     for s, st in search.items():
