@@ -462,7 +462,7 @@ def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arc
     from .names import one_line, safe_text
     from .provenance import file_sha256, git_commit
     from .results import read_result
-    from .storage import write_bytes, write_json, write_text
+    from .storage import check_folder, check_run_files, write_bytes, write_json, write_text
     from .verdict import vnncomp_status
 
     _onnx()  # the missing extra is said before any work
@@ -477,6 +477,13 @@ def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arc
     if not (isinstance(piece, int) and 0 <= piece < n):
         raise ExportError(f"--piece {piece} is out of range: the result has {n} pieces per pose (0 to {n - 1})")
     network, caps, record = load_inputs(result, c, model, arch, captures)
+    stem = _stem(c, pose, piece)
+    folder = check_folder(to)
+    files = {"onnx": folder / f"{stem}.onnx", "query": folder / f"{stem}.vnnlib",
+             "claim": folder / f"{stem}-bound.vnnlib", "manifest": folder / f"{stem}.json"}
+    check_run_files([(f"the {k} file", f, False) for k, f in files.items()],  # before the bound
+                    [("the result", result_path), ("the model", record["model"]["path"]),
+                     ("the captures", record["captures"]["path"])])
     clear, cond = _segment(caps, c, stride, where)
     P = clear.shape[0]
     if not (isinstance(pose, int) and 0 <= pose < P):
@@ -493,10 +500,6 @@ def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arc
     p = export_piece(network, clear[pose], cond[pose], a, b, method, dtype, doc,
                      {"sensopt.result_sha256": result_sha, "sensopt.case": safe_text(c.name),
                       "sensopt.pose": pose, "sensopt.piece": f"{piece} of {n}"})
-    stem = _stem(c, pose, piece)
-    folder = Path(to)
-    files = {"onnx": folder / f"{stem}.onnx", "query": folder / f"{stem}.vnnlib",
-             "claim": folder / f"{stem}-bound.vnnlib", "manifest": folder / f"{stem}.json"}
     verdict = c.verdict
     comments = [
         f"sensopt export {__version__}, git {git.get('commit')}{' (dirty)' if git.get('dirty') else ''}",

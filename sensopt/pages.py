@@ -129,10 +129,10 @@ def write_report(result: dict, folder, *, captures=None, built=None) -> Path:
     base64 PNG data URIs, tables as ``<pre>``, no external CSS or JS) and the PNGs under
     ``folder/figures/``; returns ``folder``. See the module note for what each figure needs."""
     from . import figures as F
-    from .storage import write_atomic
+    from .storage import check_folder, write_atomic
 
-    folder = Path(folder)
-    figdir = folder / "figures"
+    folder = check_folder(folder)  # a link, or a figures/ that is one, would write outside it
+    figdir = check_folder(folder / "figures")
     figdir.mkdir(parents=True, exist_ok=True)
     cases = result.get("cases", [])
     live = _live(result)

@@ -12,6 +12,14 @@ wrote it (the ``code`` entry, which the digest covers too). :func:`read_json` re
 and refuses a file whose content was changed since it was written. The digest detects
 edits and corruption; it is not a signature: whoever can run sensopt can write a file
 with a matching digest.
+
+Outputs never replace inputs or special files (:func:`check_target`, :func:`check_folder`,
+:func:`check_run_files`): an output is a regular file or a new one (never a directory, a
+device such as ``/dev/null``, a FIFO, a socket or a link to one), an output folder is a
+real folder or a new one (never a link), and no output is the same file as an input of the
+run or as another output. The command line checks every path it is given before any work;
+inside :func:`protecting`, :func:`write_atomic` also refuses, at the last moment, to replace
+a file that :func:`protect` named as an input.
 """
 from __future__ import annotations
 
@@ -19,7 +27,10 @@ import functools
 import hashlib
 import json
 import os
+import shutil
+import stat
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -54,18 +65,112 @@ def _reason(exc: OSError) -> str:
     return exc.strerror or str(exc) or type(exc).__name__
 
 
-def check_target(path) -> Path:
-    """Refuse, before any work, an output path that can never be written: a directory, or
-    one below a regular file. (Permissions and space are found out when writing.)"""
-    path = Path(path)
-    if path.is_dir():
-        raise OutputError(f"cannot write {path}: it is a directory")
+def _not_regular(mode: int) -> str | None:
+    """What a file of this mode is, when it is not a regular file; None for a regular file."""
+    for test, what in ((stat.S_ISREG, None), (stat.S_ISDIR, "a directory"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return what
+    return "not a regular file"
+
+
+def _parents_are_folders(path: Path) -> None:
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():
                 raise OutputError(f"cannot write {path}: {parent} is a file, not a folder")
             break
+
+
+def check_target(path) -> Path:
+    """Refuse, before any work, an output path that can never be written or must not be:
+    one below a regular file, or an existing path that is not a regular file (a directory,
+    a device such as /dev/null, a FIFO, a socket, or a link to one of them): an output is a
+    regular file or a new one. (Permissions and space are found out when writing.)"""
+    path = Path(path)
+    try:
+        st = os.stat(path)  # through a link: what the name stands for
+    except (FileNotFoundError, NotADirectoryError):
+        st = None  # new (or a dangling link, which the write replaces)
+    except OSError as exc:
+        raise OutputError(f"cannot write {path}: {_reason(exc)}") from None
+    if st is not None:
+        what = _not_regular(st.st_mode)
+        if what is not None:
+            link = f" (a link to {os.path.realpath(path)})" if path.is_symlink() else ""
+            raise OutputError(f"cannot write {path}: it is {what}{link}; an output must be a regular "
+                              f"file or a new one")
+    _parents_are_folders(path)
     return path
+
+
+def check_folder(path) -> Path:
+    """Refuse an output folder that is a symbolic link (what is written into it would land
+    outside it) or an existing path that is not a folder; a new one is fine."""
+    path = Path(path)
+    if path.is_symlink():
+        raise OutputError(f"cannot write into {path}: it is a symbolic link (to {os.path.realpath(path)}); "
+                          f"an output folder must be a real folder or a new one")
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"cannot write into {path}: it is not a folder")
+    _parents_are_folders(path)
+    return path
+
+
+def same_file(a, b) -> bool:
+    """Whether two paths name the same file once links are resolved (the same device and
+    inode when both exist; the same resolved path otherwise)."""
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_run_files(outputs, inputs) -> None:
+    """Refuse, before any work, a run whose outputs could replace one of its inputs or each
+    other. ``outputs``: ``(label, path, is_folder)`` of every path the run writes;
+    ``inputs``: ``(label, path)`` of every file or folder it reads. Every output must also
+    pass :func:`check_target` (a file) or :func:`check_folder` (a folder)."""
+    outputs = [(label, Path(p), bool(folder)) for label, p, folder in outputs]
+    inputs = [(label, Path(p)) for label, p in inputs]
+    for i, (label, path, folder) in enumerate(outputs):
+        (check_folder if folder else check_target)(path)
+        for in_label, in_path in inputs:
+            if same_file(path, in_path):
+                raise OutputError(f"{label} {path} is the same file as {in_label} {in_path}: an output "
+                                  f"never replaces an input; write it elsewhere")
+        for other_label, other, _ in outputs[:i]:
+            if same_file(path, other):
+                raise OutputError(f"{label} {path} is the same file as {other_label} {other}: give each "
+                                  f"output its own path")
+
+
+_PROTECTED: list = []  # (label, path) of the inputs of the running command (see protecting)
+
+
+@contextmanager
+def protecting():
+    """While it lasts, the paths given to :func:`protect` are never replaced by
+    :func:`write_atomic` (the command line wraps every command in it)."""
+    saved = list(_PROTECTED)
+    try:
+        yield
+    finally:
+        _PROTECTED[:] = saved
+
+
+def protect(label: str, path) -> None:
+    """Name ``path`` an input of the running command: no write replaces it (within
+    :func:`protecting`)."""
+    _PROTECTED.append((label, Path(path)))
+
+
+def _refuse_protected(path: Path) -> None:
+    for label, p in _PROTECTED:
+        if same_file(path, p):
+            raise OutputError(f"cannot write {path}: it is the same file as {label} {p}, an input of "
+                              f"this run (an output never replaces an input)")
 
 
 def write_atomic(path, write: Callable, *, suffix: str = "") -> Path:
@@ -75,6 +180,7 @@ def write_atomic(path, write: Callable, *, suffix: str = "") -> Path:
     appends ``.npz`` to a name without it).
     """
     path = check_target(path)
+    _refuse_protected(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -114,6 +220,28 @@ def _fsync_folder(folder: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def copy_file(source, path) -> Path:
+    """Copy ``source`` to ``path`` as every write goes: atomically, never through a link."""
+    def write(f):
+        with open(source, "rb") as src:
+            shutil.copyfileobj(src, f)
+
+    return write_atomic(path, write)
+
+
+def save_fallback(failed: str, what: str, tag: str, write, *, suffix: str = "") -> OutputError:
+    """The error for a computed ``what`` that could not be written where asked (``failed``,
+    the first error's line): the data is saved through ``write(binary_file)`` to
+    ``sensopt-WHAT-TAG{suffix}`` in the temporary folder, and the one line names it (or says
+    that keeping it failed too)."""
+    target = Path(tempfile.gettempdir()) / f"sensopt-{what}-{tag}{suffix}"
+    try:
+        write_atomic(target, write, suffix=suffix)
+    except OutputError as again:
+        return OutputError(f"{failed}; keeping the {what} failed too ({again})")
+    return OutputError(f"{failed}; kept the computed {what} in {target} instead")
 
 
 def write_bytes(path, data: bytes) -> Path:
@@ -226,5 +354,6 @@ def parse_json(text: str, where: str, *, trust_edited: bool = False) -> dict:
     return payload
 
 
-__all__ = ["IntegrityError", "OutputError", "check_target", "code_version", "digest_of", "parse_json", "read_json", "seal",
-           "verify", "write_atomic", "write_bytes", "write_json", "write_npz", "write_text"]
+__all__ = ["IntegrityError", "OutputError", "check_folder", "check_run_files", "check_target", "code_version",
+           "copy_file", "digest_of", "parse_json", "protect", "protecting", "read_json", "same_file", "save_fallback",
+           "seal", "verify", "write_atomic", "write_bytes", "write_json", "write_npz", "write_text"]

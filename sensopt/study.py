@@ -25,7 +25,7 @@ from .captures import read_captures, write_captures
 from .names import check_name
 from .network import load_network
 from .provenance import file_sha256, spec_digest
-from .storage import write_atomic, write_text
+from .storage import check_folder, copy_file, same_file, write_atomic, write_text
 from .synthetic import SyntheticSpec, build_captures, train_student
 from .errors import SensoptError
 
@@ -305,10 +305,11 @@ def _build_world(config: StudyConfig, cache, log, into) -> BuiltStudy:
         found = _world_built(config, folder, digest)
     if into is None:
         return found
-    dest = Path(into)
-    dest.mkdir(parents=True, exist_ok=True)
+    dest = check_folder(into)  # a link would put the copy elsewhere
+    if dest.exists() and same_file(dest, folder):
+        return found
     for f in list(found.manifest["files"]) + ["manifest.json"]:
-        shutil.copyfile(folder / f, dest / f)
+        copy_file(folder / f, dest / f)  # atomic, and never through a link in the folder
     return _world_built(config, dest, digest)
 
 

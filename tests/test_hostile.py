@@ -606,6 +606,246 @@ def test_bounds_keeps_the_result_when_the_write_fails(corpus, tmp_path, monkeypa
             assert z[f"{name}/lo"].shape == (P, 3)
 
 
+# ------------------------------------------------------------------ outputs never replace inputs
+
+
+def _own_inputs(corpus, tmp_path) -> dict:
+    """Copies of the corpus model and captures (a failing test must not damage the corpus)."""
+    files = {k: tmp_path / Path(corpus[k]).name for k in ("model", "captures")}
+    for k, p in files.items():
+        shutil.copyfile(corpus[k], p)
+    return files
+
+
+def _no_work(monkeypatch):
+    import sensopt.cli.certify as cc
+
+    def never(*a, **k):
+        raise AssertionError("the inputs were loaded before the outputs were checked")
+
+    monkeypatch.setattr(cc, "_load_inputs", never)
+
+
+@pytest.mark.parametrize("command, flag, which", [
+    ("certify", "--out", "model"), ("certify", "--out", "captures"), ("bounds", "--out", "captures"),
+    ("bounds", "--out", "model"), ("certify", "--csv", "model"), ("certify", "--out", "link-to-model"),
+    ("certify", "--out", "config"),
+])
+def test_an_output_that_is_an_input_is_refused_before_any_work(corpus, tmp_path, monkeypatch, command, flag,
+                                                                which):
+    """certify --out model.pt replaced the checkpoint, bounds --out captures.npz the captures."""
+    files = _own_inputs(corpus, tmp_path)
+    files["config"] = tmp_path / "run.toml"
+    files["config"].write_text("[certify]\npieces = 3\n")
+    target = files.get(which)
+    if which == "link-to-model":
+        target = tmp_path / "r.json"
+        target.symlink_to(files["model"])
+    before = {k: p.read_bytes() for k, p in files.items()}
+    _no_work(monkeypatch)
+    extra = ["--config", files["config"]] if which == "config" else []
+    line = refuses(args(corpus, command, flag, target, *extra, **{k: files[k] for k in ("model", "captures")}),
+                   flag, "same file")
+    assert "input" in line, line
+    assert {k: p.read_bytes() for k, p in files.items()} == before
+
+
+def test_csv_equal_to_out_is_refused(corpus, tmp_path, monkeypatch):
+    _no_work(monkeypatch)
+    out = tmp_path / "r.json"
+    refuses(args(corpus, "certify", "--out", out, "--csv", out), "--csv", "--out")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["window", "sweep", "whatif"])
+def test_sensitivity_out_equal_to_its_source_is_refused(result, tmp_path, command):
+    src = tmp_path / "r.json"
+    shutil.copyfile(result["json"], src)
+    before = src.read_bytes()
+    refuses(_sensitivity_argv(command, src, "--out", src), "--out", "source")
+    assert src.read_bytes() == before
+    if command == "sweep":
+        refuses(_sensitivity_argv(command, src, "--csv", src), "--csv", "source")
+        assert src.read_bytes() == before
+
+
+def _special(tmp_path: Path, kind: str) -> Path:
+    if kind == "/dev/null":
+        return Path(os.devnull)
+    if kind == "fifo":
+        os.mkfifo(tmp_path / "fifo")
+        return tmp_path / "fifo"
+    if kind == "link-to-/dev/null":
+        (tmp_path / "null").symlink_to(os.devnull)
+        return tmp_path / "null"
+    if kind == "socket":
+        import socket
+        import tempfile
+
+        folder = Path(tempfile.mkdtemp(dir="/tmp" if Path("/tmp").is_dir() else None))  # a short path
+        s = socket.socket(socket.AF_UNIX)
+        s.bind(str(folder / "s"))
+        s.close()
+        return folder / "s"
+    raise ValueError(kind)
+
+
+@pytest.mark.parametrize("kind", ["/dev/null", "fifo", "link-to-/dev/null", "socket"])
+@pytest.mark.parametrize("command", ["certify", "bounds"])
+def test_an_output_that_is_a_special_file_is_refused(corpus, tmp_path, monkeypatch, command, kind):
+    """--out on a device or a FIFO replaced the node with a regular file and exited 0."""
+    if kind == "socket" and not hasattr(__import__("socket"), "AF_UNIX"):
+        pytest.skip("no Unix sockets here")
+    target = _special(tmp_path, kind)
+    mode = os.stat(target).st_mode
+    _no_work(monkeypatch)
+    line = refuses(args(corpus, command, "--out", target), str(target), "regular file")
+    _reason(line, "character device", "fifo", "socket")
+    assert os.stat(target).st_mode == mode  # the node is still there, as it was
+
+
+def _parts_folder(result, tmp_path) -> tuple[Path, list]:
+    out = tmp_path / "r.json"
+    argv = list(result["argv"])
+    argv[argv.index("--out") + 1] = str(out)
+    return out, argv
+
+
+def test_a_finished_run_keeps_a_file_of_the_users_in_its_parts_folder(result, tmp_path):
+    """The parts folder was deleted with everything in it (shutil.rmtree)."""
+    out, argv = _parts_folder(result, tmp_path)
+    parts = out.with_name(out.name + ".parts")
+    shutil.copytree(result["parts"], parts)
+    (parts / "notes.txt").write_text("mine\n")
+    (parts / "sub").mkdir()
+    _, err = succeeds(argv)
+    assert sorted(p.name for p in parts.iterdir()) == ["notes.txt", "sub"]
+    assert (parts / "notes.txt").read_text() == "mine\n"
+    assert "notes.txt" in err and "kept" in err, err
+    assert json.loads(out.read_text())["cases"]
+
+
+def test_a_linked_parts_folder_is_refused(corpus, tmp_path, monkeypatch):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    out = tmp_path / "r.json"
+    out.with_name("r.json.parts").symlink_to(elsewhere, target_is_directory=True)
+    _no_work(monkeypatch)
+    refuses(args(corpus, "certify", "--out", out), "r.json.parts", "symbolic link")
+    assert not list(elsewhere.iterdir()) and not out.exists()
+
+
+def test_report_into_a_linked_figures_folder_is_refused(result, tmp_path):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    to = tmp_path / "report"
+    to.mkdir()
+    (to / "figures").symlink_to(elsewhere, target_is_directory=True)
+    refuses(["report", result["json"], "--to", to, "--quiet"], "figures", "symbolic link")
+    link = tmp_path / "link"
+    link.symlink_to(elsewhere, target_is_directory=True)
+    refuses(["report", result["json"], "--to", link, "--quiet"], "link", "symbolic link")
+    assert not list(elsewhere.iterdir()) and not list(to.glob("report.*"))
+
+
+@pytest.mark.parametrize("argv", [
+    ["export", "{result}", "--case", "fog", "--pose", "0", "--piece", "0", "--to", "{link}"],
+    ["world", "build", "highway", "--into", "{link}", "--quiet"],
+], ids=["export", "world-build"])
+def test_an_output_folder_that_is_a_link_is_refused_before_any_work(result, tmp_path, monkeypatch, argv):
+    import sensopt.study
+
+    def never(*a, **k):
+        raise AssertionError("the study was built before its output folder was checked")
+
+    monkeypatch.setattr(sensopt.study, "build_study", never)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    link = tmp_path / "link"
+    link.symlink_to(elsewhere, target_is_directory=True)
+    refuses([a.format(result=result["json"], link=link) for a in argv], str(link), "symbolic link")
+    assert not list(elsewhere.iterdir())
+
+
+class _FullStdout(io.TextIOBase):
+    """A standard output whose every write fails as on a full disk (`> /dev/full`)."""
+
+    def write(self, s):
+        import errno
+
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    def flush(self):
+        pass
+
+
+def _fallback_named(line: str, folder: Path) -> Path:
+    tokens = [re.sub(r"[)\],;:.'\"]+$", "", t) for t in re.findall(r"[^\s'\"()\[]+", line)]
+    saved = [Path(t) for t in tokens if t and Path(t).is_file() and Path(t).parent == folder]
+    assert saved, f"no existing fallback file named in {line!r}"
+    return saved[0]
+
+
+def test_a_failed_write_to_stdout_keeps_the_result_and_exits_2(corpus, tmp_path, monkeypatch):
+    """--out - with a full stdout lost the certificate and exited 1 (read as 'violated')."""
+    import tempfile
+
+    from sensopt.storage import read_json
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "fallback"))
+    (tmp_path / "fallback").mkdir()
+    err = io.StringIO()
+    with contextlib.redirect_stdout(_FullStdout()), contextlib.redirect_stderr(err):
+        rc = cli.main([str(a) for a in args(corpus, "certify", "--out", "-")])
+    lines = [line for line in err.getvalue().splitlines() if line.startswith("sensopt:")]
+    assert rc == 2 and len(lines) == 1, err.getvalue()[-500:]
+    assert "standard output" in lines[0] and "No space left" in lines[0], lines[0]
+    saved = read_json(_fallback_named(lines[0], tmp_path / "fallback"))
+    assert {c["condition"] for c in saved["cases"]} == {"clear", *CONDITIONS}
+
+
+def test_a_failed_result_write_keeps_the_result(corpus, tmp_path, monkeypatch):
+    """The target passes the up-front check but the write fails once the cases are done."""
+    import tempfile
+
+    import sensopt.storage as storage
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "fallback"))
+    (tmp_path / "fallback").mkdir()
+    out = tmp_path / "r.json"
+    real = storage.write_text
+
+    def full_disk(path, *a, **k):
+        if Path(path) == out:
+            raise storage.OutputError(f"cannot write {path}: No space left on device")
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(storage, "write_text", full_disk)
+    line = refuses(args(corpus, "certify", "--out", out), str(out), "No space left")
+    saved = storage.read_json(_fallback_named(line, tmp_path / "fallback"))
+    assert {c["condition"] for c in saved["cases"]} == {"clear", *CONDITIONS}
+    assert out.with_name(out.name + ".parts").is_dir()  # the parts stay for a rerun
+
+
+def test_no_write_replaces_a_protected_input(tmp_path):
+    """The last-moment check of every write: within a command, its inputs are never replaced
+    (a report's figure, an export's file or a copied study file named like an input)."""
+    from sensopt import storage
+
+    mine = tmp_path / "input.json"
+    mine.write_text("{}")
+    with storage.protecting():
+        storage.protect("the result", mine)
+        with pytest.raises(storage.OutputError, match="same file as the result"):
+            storage.write_text(mine, "replaced")
+        with pytest.raises(storage.OutputError, match="same file"):
+            (tmp_path / "alias").symlink_to(mine)
+            storage.write_text(tmp_path / "alias", "replaced")
+    assert mine.read_text() == "{}"
+    storage.write_text(mine, "free again")  # outside the command
+    assert mine.read_text() == "free again"
+
+
 def _writer(path: str, k: int, n: int) -> list:
     from sensopt.report import write_json
 

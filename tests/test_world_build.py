@@ -221,3 +221,25 @@ def test_demo_drive_adds_the_driven_witness_column(built, capsys, monkeypatch):
                 want = {"square", "triangle"}
             assert {d["class"] for d in c["driven"]["driven"]} == want
     assert not (root / "demo-drive.json.drive.parts").exists()
+
+
+def test_into_never_writes_through_a_link_nor_into_a_linked_folder(built, tmp_path):
+    """--into copies atomically: a link in the folder is replaced, its target untouched
+    (shutil.copyfile wrote through it), and a folder that is a link is refused."""
+    from sensopt.storage import OutputError
+
+    config, b, root = built
+    outside = tmp_path / "outside.npz"
+    outside.write_bytes(b"not sensopt's")
+    dest = tmp_path / "copy"
+    dest.mkdir()
+    (dest / "captures.npz").symlink_to(outside)
+    got = build_study(config, cache=root / "cache", log=lambda m: None, into=dest)
+    assert outside.read_bytes() == b"not sensopt's"
+    assert not (dest / "captures.npz").is_symlink() and got.captures().sha256 == b.captures().sha256
+    link = tmp_path / "link"
+    link.symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    (tmp_path / "elsewhere").mkdir()
+    with pytest.raises(OutputError, match="symbolic link"):
+        build_study(config, cache=root / "cache", log=lambda m: None, into=link)
+    assert not list((tmp_path / "elsewhere").iterdir())

@@ -10,7 +10,8 @@
 
 Each family module adds its parsers (``add_parsers``) and names its command function
 (``set_defaults(func=...)``); :func:`main` parses, configures logging, refuses an
-unwritable output before any work and turns every one-line error into exit code 2.
+output that is unwritable, special or one of the run's inputs before any work
+(:func:`~sensopt.cli.common._guard`) and turns every one-line error into exit code 2.
 Families are imported when the parser is built; the heavy libraries (torch, casadi,
 highspy, matplotlib) only inside the commands that use them.
 """
@@ -21,7 +22,7 @@ import sys
 
 from .. import __version__
 from . import certify, export, results, sensitivity, world
-from .common import EXIT_CODES, FAIL_ON, _configure_logging, _load_inputs, _options, exit_code
+from .common import EXIT_CODES, FAIL_ON, _configure_logging, _guard, _load_inputs, _options, exit_code
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,15 +46,14 @@ def main(argv=None) -> int:
     """The command line; returns the exit code (see :data:`EXIT_CODES`)."""
     from ..errors import SensoptError
     from ..names import safe_text
-    from ..storage import check_target
+    from ..storage import protecting
 
     args = build_parser().parse_args(argv)
     _configure_logging(args)
     try:
-        for target in ("out", "csv", "plot"):  # refuse an unwritable output before any work
-            if getattr(args, target, None) not in (None, "-"):
-                check_target(getattr(args, target))
-        return args.func(args)
+        with protecting():  # no write of this command replaces one of its inputs
+            _guard(args)  # an output that is an input, another output or no regular file: before any work
+            return args.func(args)
     except (SensoptError, ValueError, FileNotFoundError) as exc:
         print(f"sensopt: error: {safe_text(exc)}", file=sys.stderr)
         return 2

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import _bound_args, _criterion_args, _defaults, _device, _finish, _input_args, _load_inputs, _log, _options, _out_path, _parts, _print_tables, _result_args, _tables_to, _tolerance_args
+from .common import _bound_args, _criterion_args, _defaults, _device, _finish, _guard, _input_args, _load_inputs, _log, _options, _out_path, _parts, _print_tables, _result_args, _tables_to, _tolerance_args
 
 
 def _cte_model_error_arg(p) -> None:
@@ -197,6 +197,11 @@ def _certify_models_study(args) -> int:
         raise ValueError(f"certify --study: {', '.join(given)} cannot be combined with a models study "
                          "(it names its inputs)")
     study = load_models_study(args.study)
+    arch_files = [p for _, _, arch in study.models if (p := _arch_file(arch))]
+    _guard(args, [("the study's captures", study.captures)]
+           + ([("the study's preprocess", study.preprocess)] if study.preprocess else [])
+           + [(f"the study's model {name}", path) for name, path, _ in study.models]
+           + [("the study's arch", p) for p in arch_files])
     options = _options(args, study.certify)  # the study's [certify], --config, then the flags
     pre = Preprocess.from_toml(study.preprocess) if study.preprocess else None
     captures = read_captures(study.captures, preprocess=pre)
@@ -224,6 +229,14 @@ def _certify_models_study(args) -> int:
     return _finish(args, out, payload, [_parts(out)])
 
 
+def _arch_file(arch) -> Path | None:
+    """The file an architecture names (a .toml, or file.py of file.py:Class), if one exists."""
+    if not isinstance(arch, str):
+        return None
+    head = arch.split(":", 1)[0]
+    return Path(head) if head.endswith((".toml", ".py")) and Path(head).exists() else None
+
+
 def cmd_bounds(args) -> int:
     import json
 
@@ -235,7 +248,7 @@ def cmd_bounds(args) -> int:
     from ..provenance import provenance
 
     from .. import params
-    from ..storage import OutputError, write_npz
+    from ..storage import OutputError, save_fallback, write_npz
 
     out = Path(args.out)
     o = _options(args)
@@ -267,15 +280,10 @@ def cmd_bounds(args) -> int:
         write_npz(out, **arrays)
     except OutputError as exc:  # the bounds are computed: keep them
         import hashlib
-        import tempfile
 
         tag = hashlib.sha256(record.encode()).hexdigest()[:12]
-        fallback = Path(tempfile.gettempdir()) / f"sensopt-bounds-{tag}.npz"
-        try:
-            write_npz(fallback, **arrays)
-        except OutputError as again:
-            raise OutputError(f"{exc}; keeping the bounds failed too ({again})") from None
-        raise OutputError(f"{exc}; the computed bounds were saved to {fallback} instead") from None
+        raise save_fallback(str(exc), "bounds", tag, lambda f: np.savez_compressed(f, **arrays),
+                            suffix=".npz") from None
     print(f"wrote {out}")
     return 0
 
@@ -288,10 +296,19 @@ def cmd_demo(args) -> int:
     from ..study import results_root
 
     config = load_study(args.study)
+    out = _out_path(args) if args.out else results_root() / f"demo-{config.name}.json"
+    names = [s.name for s in getattr(config.spec, "students", ())] if out else []
+    made = [(f"the resume folder of {name}", _parts(out, f".{name}"), True) for name in names]
+    if not args.out:  # the default result (main checked the folders of a given --out)
+        made += [("the default result", out, False), ("the resume folder", _parts(out), True),
+                 ("the drive folder", _parts(out, ".drive"), True)]
+    _guard(args, [("the study", config.path)], made)
     options = _options(args, config.certify)  # the study's [certify] table, then the flags
     built = build_study(config, log=_log(args) or (lambda m: None))
+    _guard(args, [("the study's captures", built.captures_path)]
+           + [(f"the study's student {name or 'model'}", path) for name, path, _ in
+              (built.students or (("", built.model_path, built.arch),))])
     captures = built.captures()
-    out = _out_path(args) if args.out else results_root() / f"demo-{config.name}.json"
     if args.workers is None and options.workers == _defaults().workers:  # the cores, one a condition
         options = options.replace(workers=max(1, min(os.cpu_count() or 1, len(captures.condition_names) + 1)))
     kind = ("synthetic stand-in for the built-in world; see README" if config.kind == "synthetic"

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 import logging
-import shutil
+import os
+import re
 import sys
 from pathlib import Path
 
@@ -206,6 +207,84 @@ def _parts(out: Path | None, tag: str = "") -> Path | None:
     return out.with_name(out.name + tag + ".parts") if out else None
 
 
+#: the files sensopt writes in a resume folder: a case ``KEY.json`` (16 hex digits,
+#: certification._case_key), a drive ``drive-KEY.json`` (20, world.confirm._drive_key), and
+#: the temporary file of either that a killed write leaves (storage.write_atomic)
+_KEY = r"(?:[0-9a-f]{16}|drive-[0-9a-f]{20})\.json"
+_PART = re.compile(rf"{_KEY}|\.{_KEY}\.[a-z0-9_]+\.tmp")
+
+
+def _drop_parts(folder: Path | None) -> None:
+    """A finished run's resume folder: its part files go, then the folder if that emptied
+    it; a file sensopt did not write stays, with the folder, and the log says so."""
+    from ..names import safe_text
+
+    if folder is None or folder.is_symlink() or not folder.is_dir():
+        return
+    kept = []
+    for f in sorted(folder.iterdir()):
+        if _PART.fullmatch(f.name) and f.is_file() and not f.is_symlink():
+            f.unlink()
+        else:
+            kept.append(f.name)
+    if kept:
+        logging.getLogger("sensopt").warning(
+            f"kept {safe_text(str(folder))}: it holds {len(kept)} file(s) sensopt did not write "
+            f"({', '.join(safe_text(k) for k in kept[:3])}{', ...' if len(kept) > 3 else ''}); its parts are removed")
+    else:
+        folder.rmdir()
+
+
+#: argparse dest -> the name an error gives a path the command reads; a value is a path, or
+#: one whose part before the first ':' is (--arch file.py:Class, --profile RESULT.json:CASE:CLASS)
+_INPUTS = {"model": "--model", "arch": "--arch", "captures": "--captures", "preprocess": "--preprocess",
+           "config": "--config", "study": "--study", "closed_loop": "--closed-loop", "drive": "--drive",
+           "cte": "--cte", "source": "the source", "result": "the result", "name": "the study",
+           "profile": "--profile"}
+#: argparse dest -> flag, of the files and the folders a command writes
+_OUTPUT_FILES = {"out": "--out", "csv": "--csv", "plot": "--plot"}
+_OUTPUT_FOLDERS = {"to": "--to", "into": "--into"}
+
+
+def _input_path(value) -> Path | None:
+    if not isinstance(value, str) or not value or value == "-":
+        return None
+    for candidate in (value, value.split(":", 1)[0]):
+        if candidate and os.path.exists(candidate):
+            return Path(candidate)
+    return None
+
+
+def _run_files(args) -> tuple[list, list]:
+    """(outputs as (label, path, is_folder), inputs as (label, path)) the flags name; for a
+    certify or demo run with --out, its resume folders too."""
+    inputs = [(label, p) for dest, label in _INPUTS.items() if (p := _input_path(getattr(args, dest, None)))]
+    outputs = [(label, Path(v), False) for dest, label in _OUTPUT_FILES.items()
+               if isinstance(v := getattr(args, dest, None), str) and v != "-"]
+    outputs += [(label, Path(v), True) for dest, label in _OUTPUT_FOLDERS.items()
+                if isinstance(v := getattr(args, dest, None), str)]
+    out = _out_path(args) if getattr(args, "command", None) in ("certify", "demo") else None
+    if out is not None:
+        outputs += [("the resume folder", _parts(out), True), ("the drive folder", _parts(out, ".drive"), True)]
+    return outputs, inputs
+
+
+def _guard(args, inputs=(), outputs=()) -> None:
+    """Refuse, before any work, a run that would write over one of its inputs (the same file
+    after resolving links), write one output over another, or write to a path that is not a
+    regular file or new (folders: not a real folder or new): the paths its flags name and
+    ``inputs`` / ``outputs`` a command found later (a study's files, a default path). The
+    inputs are also protected from every later write of the command (storage.protect)."""
+    from ..storage import check_run_files, protect
+
+    outs, ins = _run_files(args)
+    ins += [(label, Path(p)) for label, p in inputs]
+    outs += [o for o in ((label, Path(p), folder) for label, p, folder in outputs) if o not in outs]
+    check_run_files(outs, ins)
+    for label, p in ins:
+        protect(label, p)
+
+
 def _print_tables(cases: list, classes: bool) -> None:
     """Table 1 with the columns the cases support, then the summary or the class table."""
     from ..report import BETWEEN_NOTE, columns, format_classes, format_cte, format_table, summary
@@ -236,20 +315,59 @@ def _tables_to(args):
 
 
 def _finish(args, out: Path | None, payload: dict, parts: list) -> int:
-    """Write the result (a file, or stdout for ``--out -``) and ``--csv``; the exit code."""
-    from ..storage import json_text, write_json
+    """Write the result (a file, or stdout for ``--out -``) and ``--csv``; the exit code.
+    A result that cannot be written where asked is kept in a fallback file (exit 2)."""
+    import hashlib
 
+    from ..storage import OutputError, json_text, save_fallback, write_text
+
+    text = json_text(payload)
+    tag = hashlib.sha256(text.encode("utf-8")).hexdigest()[:12]
     if args.out == "-":
-        sys.stdout.write(json_text(payload))
+        _to_stdout(text, tag)
     elif out:
-        write_json(out, payload)
+        try:
+            write_text(out, text)
+        except OutputError as exc:  # the result is computed (and its parts kept): keep it
+            raise save_fallback(str(exc), "result", tag, lambda f: f.write(text.encode("utf-8")),
+                                suffix=".json") from None
         for p in parts:
-            if p and p.exists():
-                shutil.rmtree(p)
+            _drop_parts(p)
         print(f"wrote {out}")
     if getattr(args, "csv", None):
         _write_csv(args.csv, payload)
     return exit_code(payload["cases"], getattr(args, "fail_on", "inconclusive"))
+
+
+def _to_stdout(text: str, tag: str) -> None:
+    """``--out -``: the result on standard output. A reader that went away (EPIPE) is not
+    an error of ours (main); any other failed write (a full disk, an I/O error, a closed
+    stdout) keeps the result in a fallback file and is one line naming it."""
+    from ..storage import save_fallback
+
+    try:
+        if sys.stdout is None:
+            raise OSError("standard output is closed")
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        raise
+    except (OSError, ValueError) as exc:
+        _silence_stdout()
+        reason = (exc.strerror if isinstance(exc, OSError) else None) or str(exc) or type(exc).__name__
+        raise save_fallback(f"cannot write the result to standard output: {reason}", "result", tag,
+                            lambda f: f.write(text.encode("utf-8")), suffix=".json") from None
+
+
+def _silence_stdout() -> None:
+    """What is left in stdout's buffer goes to /dev/null, not to a failing write at exit."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)
 
 
 def _write_csv(path, payload: dict) -> None:

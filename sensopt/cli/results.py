@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .common import FAIL_ON, _print_tables, _stdout_to_stderr, _write_csv, exit_code
+from .common import FAIL_ON, _guard, _print_tables, _stdout_to_stderr, _write_csv, exit_code
 from .certify import cmd_demo
 
 
@@ -60,9 +60,10 @@ def cmd_report(args) -> int:
     from ..results import read_result
 
     src = _source_file(args.source, args.quiet, cte=args.cte)
+    folder = Path(args.to) if args.to else src.with_name(src.stem + "-report")
+    _guard(args, [("the source", src)], [] if args.to else [("the report folder", folder, True)])
     result = read_result(src, trust_edited=args.trust_edited)
     built = _built_of(result)
-    folder = Path(args.to) if args.to else src.with_name(src.stem + "-report")
     write_report(result.to_dict(), folder, built=built)
     print(f"wrote {folder / 'report.md'} and {folder / 'report.html'}"
           + ("" if built else " (no study to read frames and networks from: figures that need them are skipped)"))

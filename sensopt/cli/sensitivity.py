@@ -6,7 +6,7 @@ import argparse
 
 import numpy as np
 
-from .common import _write_record
+from .common import _guard, _write_record
 from .results import _source_file
 
 
@@ -70,6 +70,7 @@ def _sensitivity_inputs(args):
     from ..tolerance import ToleranceInputs
 
     src = _source_file(args.source, args.quiet)
+    _guard(args, [("the source", src)])  # a study's certificate, found or made just now
     cases, recorded = read_source(src, args.profile_class, trust_edited=args.trust_edited)
     nominal = recorded or ToleranceInputs()
     if args.vehicle:
