@@ -320,3 +320,21 @@ def test_certify_needs_its_inputs_or_a_study(tiny, capsys):
     assert rc == 2 and "--model" in err and "--study" in err
     rc, out, err = run(["certify", "--study", "x.toml", "--model", str(tiny["model"]), "--quiet"], capsys)
     assert rc == 2 and "--model" in err
+
+
+@pytest.mark.parametrize("target", ["seed1.pt", "caps.npz", "sweep.toml"])
+def test_a_models_study_never_writes_over_its_files(tmp_path, capsys, monkeypatch, target):
+    """--out naming a model, the captures or the study file itself is refused before the
+    models are loaded."""
+    import sensopt.network
+
+    toml = _models_study(tmp_path, 2)
+    before = (tmp_path / target).read_bytes()
+
+    def never(*a, **k):
+        raise AssertionError("a model was loaded before the outputs were checked")
+
+    monkeypatch.setattr(sensopt.network, "load_model", never)
+    rc, out, err = run(["certify", "--study", str(toml), "--quiet", "--out", str(tmp_path / target)], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "same file" in err, err
+    assert (tmp_path / target).read_bytes() == before
