@@ -669,7 +669,7 @@ def test_sensitivity_out_equal_to_its_source_is_refused(result, tmp_path, comman
         assert src.read_bytes() == before
 
 
-def _special(tmp_path: Path, kind: str) -> Path:
+def _special(tmp_path: Path, kind: str, request) -> Path:
     if kind == "/dev/null":
         return Path(os.devnull)
     if kind == "fifo":
@@ -683,6 +683,7 @@ def _special(tmp_path: Path, kind: str) -> Path:
         import tempfile
 
         folder = Path(tempfile.mkdtemp(dir="/tmp" if Path("/tmp").is_dir() else None))  # a short path
+        request.addfinalizer(lambda: shutil.rmtree(folder, ignore_errors=True))
         s = socket.socket(socket.AF_UNIX)
         s.bind(str(folder / "s"))
         s.close()
@@ -692,11 +693,11 @@ def _special(tmp_path: Path, kind: str) -> Path:
 
 @pytest.mark.parametrize("kind", ["/dev/null", "fifo", "link-to-/dev/null", "socket"])
 @pytest.mark.parametrize("command", ["certify", "bounds"])
-def test_an_output_that_is_a_special_file_is_refused(corpus, tmp_path, monkeypatch, command, kind):
+def test_an_output_that_is_a_special_file_is_refused(corpus, tmp_path, monkeypatch, request, command, kind):
     """--out on a device or a FIFO replaced the node with a regular file and exited 0."""
     if kind == "socket" and not hasattr(__import__("socket"), "AF_UNIX"):
         pytest.skip("no Unix sockets here")
-    target = _special(tmp_path, kind)
+    target = _special(tmp_path, kind, request)
     mode = os.stat(target).st_mode
     _no_work(monkeypatch)
     line = refuses(args(corpus, command, "--out", target), str(target), "regular file")
