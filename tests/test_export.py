@@ -168,6 +168,19 @@ def test_bad_case_pose_and_piece_are_one_line_errors(certified, capsys, tmp_path
     assert not list(tmp_path.iterdir())  # nothing written on a refusal
 
 
+def test_an_exported_file_never_replaces_the_result_it_reads(certified, capsys, tmp_path):
+    """The result saved where the manifest of the piece would go: refused before the bound,
+    the result unchanged."""
+    to = tmp_path / "to"
+    to.mkdir()
+    result = to / f"student-fog-pose{POSE}-piece{PIECE}.json"
+    shutil.copyfile(certified["result"], result)
+    before = result.read_bytes()
+    _one_line_failure(["export", result, "--case", "student/fog", "--pose", POSE, "--piece", PIECE,
+                       "--to", to], capsys, "same file", "the result")
+    assert result.read_bytes() == before and sorted(p.name for p in to.iterdir()) == [result.name]
+
+
 def test_a_result_certified_from_python_needs_model_and_arch(certified, capsys, tmp_path):
     from sensopt.captures import read_captures
     from sensopt.certification import certify_study
