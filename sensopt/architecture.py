@@ -24,7 +24,7 @@ import torch
 
 from .network import Conv2d, Flatten, Linear, Network, NetworkError, ReLU
 
-from ._compat import tomllib
+from ._compat import read_toml
 
 __all__ = ["StudentArch", "PRESETS", "parse_arch", "parse_arch_string", "load_arch_toml"]
 
@@ -247,15 +247,9 @@ _TOML_KEYS = {"channels", "kernels", "strides", "fc", "input"}
 def load_arch_toml(path: Union[str, os.PathLike]) -> StudentArch:
     """Read a ``[student]`` table (channels, kernels, strides, fc, input) from a TOML file."""
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise NetworkError(f"architecture file {path} not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise NetworkError(f"cannot read architecture file {path}: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise NetworkError(f"{path}: invalid TOML: {exc}") from None
+    if not os.path.lexists(path):
+        raise NetworkError(f"architecture file {path} not found")
+    data = read_toml(path, NetworkError, what="architecture file", invalid="invalid TOML")
     table = data.get("student")
     if not isinstance(table, dict):
         raise NetworkError(f"{path}: needs a [student] table")

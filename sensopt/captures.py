@@ -39,6 +39,7 @@ from typing import Iterable, Mapping, Optional, Union
 import numpy as np
 
 from . import params
+from ._compat import read_toml
 from .names import SAFE_NAME, one_line
 from .errors import SensoptError
 
@@ -68,6 +69,9 @@ CONDITION_NAME_RE = SAFE_NAME
 #: Most pixels (W x H) one PNG frame may declare; checked on its header before decoding.
 #: 2**26 = 8192 x 8192, below Pillow's own decompression-bomb limit.
 MAX_FRAME_PIXELS = 1 << 26
+#: the largest pixel index or size a preprocess spec may name (sizes are then checked
+#: against memory before anything is allocated)
+MAX_PIXELS_PER_SIDE = 1 << 20
 
 _IN_MEMORY = "in-memory captures"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -442,6 +446,8 @@ def _int_pair(where: str, key: str, value, positive: bool) -> Optional[tuple[int
     for v in (a, b):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
             raise CapturesError(where, f"{key} must be a pair of integers, got {value!r}")
+        if not -MAX_PIXELS_PER_SIDE <= v <= MAX_PIXELS_PER_SIDE:
+            raise CapturesError(where, f"{key} {v} is beyond {MAX_PIXELS_PER_SIDE} pixels")
         out.append(int(v))
     if positive:
         if out[0] < 1 or out[1] < 1:
@@ -492,17 +498,7 @@ class Preprocess:
     def from_toml(cls, path: PathLike) -> "Preprocess":
         """From a TOML file with top-level keys crop_rows, crop_cols, size."""
         where = str(path)
-        from ._compat import tomllib
-
-        try:
-            with open(path, "rb") as f:
-                data = tomllib.load(f)
-        except FileNotFoundError:
-            raise CapturesError(where, "no such file") from None
-        except OSError as e:
-            raise CapturesError(where, f"cannot read ({e.strerror or e})") from None
-        except tomllib.TOMLDecodeError as e:
-            raise CapturesError(where, f"not valid TOML ({e})") from None
+        data = read_toml(path, CapturesError, what="preprocess spec")
         return cls.from_dict(data, where=where)
 
     def output_shape(self, height: int, width: int, where: str = "preprocess") -> tuple[int, int]:
@@ -517,11 +513,37 @@ class Preprocess:
             return (r1 - r0, c1 - c0)
         return (self.size[1], self.size[0])
 
+    def memory(self, shape, where: str = "preprocess") -> int:
+        """Bytes that :meth:`apply` claims on frames of ``shape`` (N, C, H, W): the float64
+        input, the averaging matrices (and their integer temporaries), the half-averaged
+        frames and the output. The size is checked (and the crop) before anything is made."""
+        n, c, height, width = (int(d) for d in shape)
+        h_out, w_out = self.output_shape(height, width, where)
+        r0, r1 = self.crop_rows or (0, height)
+        c0, c1 = self.crop_cols or (0, width)
+        h_in, w_in = r1 - r0, c1 - c0
+        frames = n * c * (height * width + h_out * w_in + h_out * w_out)
+        return 8 * frames + 4 * 8 * (h_out * h_in + w_out * w_in)
+
+    def require_memory(self, shapes, where: str = "preprocess") -> None:
+        """Refuse, by the memory rule (:func:`sensopt.params.require_memory`), frames of
+        ``shapes`` that this spec would turn into more than the memory allowed."""
+        shapes = [tuple(s) for s in shapes]
+        total = sum(self.memory(s, where) for s in shapes)
+        if shapes:
+            n, c, height, width = shapes[0]
+            h, w = self.output_shape(height, width, where)
+            what = (f"preprocessing {len(shapes)} array(s) of {n}x{c}x{height}x{width} frames "
+                    f"to {w}x{h} (W x H)")
+            params.require_memory(what, total, lambda msg: CapturesError(where, msg))
+
     def apply(self, frames: np.ndarray, where: str = "preprocess") -> np.ndarray:
         """(N, C, Hfull, Wfull) -> (N, C, H, W) float64."""
+        shape = np.shape(frames)
+        if len(shape) != 4:
+            raise CapturesError(where, f"preprocess expects (N, C, H, W) frames, got shape {tuple(shape)}")
+        self.require_memory([shape], where)
         x = np.asarray(frames, dtype=np.float64)
-        if x.ndim != 4:
-            raise CapturesError(where, f"preprocess expects (N, C, H, W) frames, got shape {tuple(x.shape)}")
         height, width = x.shape[2], x.shape[3]
         h_out, w_out = self.output_shape(height, width, where)
         r0, r1 = self.crop_rows or (0, height)
@@ -653,13 +675,7 @@ def _npz_arrays(data: bytes, where: str, limit: int) -> dict[str, np.ndarray]:
 def _read_npz(path: Path, preprocess) -> Captures:
     where = str(path)
     limit = params.memory_limit()
-    try:
-        size = path.stat().st_size
-        if size > limit:
-            raise CapturesError(where, _over_limit("the file is", size, limit))
-        data = path.read_bytes()
-    except OSError as e:
-        raise CapturesError(where, f"cannot read ({e.strerror or e})") from None
+    data = params.read_input_bytes(path, "file", limit, lambda problem: CapturesError(where, problem))
     digest = hashlib.sha256(data).hexdigest()
     try:
         arrays = _npz_arrays(data, where, limit)
@@ -690,6 +706,8 @@ def _read_npz(path: Path, preprocess) -> Captures:
     )
     if preprocess is None:
         return caps
+    # the preprocessed arrays accumulate: their claims together (an upper bound), before the first
+    preprocess.require_memory([caps.clear.shape] * (1 + len(caps.conditions)), where)
     return Captures(
         clear=_unit_clip(preprocess.apply(caps.clear, where)),
         conditions={n: _unit_clip(preprocess.apply(a, where)) for n, a in caps.conditions.items()},
@@ -861,15 +879,15 @@ def _frame_files(folder: Path, label: str, where: str) -> dict[str, Path]:
 def _read_poses_csv(path: Path, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
     where = str(path)
     want = ["station", "x", "y", "yaw"]
+    cap = 1024 + 256 * n_frames  # a row of four numbers is far shorter
+    size = params.check_input_file(path, "pose table", None, lambda problem: CapturesError(where, problem))
+    if size > cap:
+        raise CapturesError(where, f"file of {size} bytes is too large for {n_frames} pose rows (station,x,y,yaw)")
+    text = params.read_input_text(path, "pose table", cap, lambda problem: CapturesError(where, problem),
+                                  encoding="utf-8")
     try:
-        size = path.stat().st_size
-        if size > 1024 + 256 * n_frames:  # a row of four numbers is far shorter
-            raise CapturesError(
-                where, f"file of {size} bytes is too large for {n_frames} pose rows (station,x,y,yaw)"
-            )
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = [r for r in csv.reader(f)]
-    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        rows = [r for r in csv.reader(io.StringIO(text, newline=""))]
+    except csv.Error as e:
         raise CapturesError(where, f"cannot read ({e})") from None
     numbered = [(i + 1, r) for i, r in enumerate(rows) if any(c.strip() for c in r)]
     if not numbered:
@@ -904,7 +922,8 @@ def _read_folder(folder: Path, preprocess: Optional[Preprocess]) -> Captures:
         raise CapturesError(where, "no condition folder (need e.g. fog/ next to clear/)")
     _check_condition_names(where, cond_names)  # before any frame is read
     spec_where = where
-    if preprocess is None and (folder / "preprocess.toml").is_file():
+    # present but not a regular file (a FIFO, a link to a device): refused when read, not skipped
+    if preprocess is None and os.path.lexists(folder / "preprocess.toml"):
         spec_where = str(folder / "preprocess.toml")
         preprocess = Preprocess.from_toml(spec_where)
 
@@ -935,17 +954,9 @@ def _read_folder(folder: Path, preprocess: Optional[Preprocess]) -> Captures:
         for i, name in enumerate(names):
             rel = f"{label}/{name}"
             path = folder / rel
-            try:
-                size = path.stat().st_size
-                if size > limit // 4:  # a PNG frame file this big is not a camera frame
-                    raise CapturesError(
-                        str(path),
-                        f"the PNG file is {params.gib(size)}, over a quarter of the memory limit "
-                        f"of {params.gib(limit)}; refusing to read it",
-                    )
-                raw = path.read_bytes()
-            except OSError as e:
-                raise CapturesError(str(path), f"unreadable PNG ({e.strerror or e})") from None
+            # a PNG frame file over a quarter of the memory limit is not a camera frame
+            raw = params.read_input_bytes(path, "PNG file", limit // 4,
+                                          lambda problem, at=str(path): CapturesError(at, problem))
             digest.update(rel.encode("utf-8") + b"\0" + str(len(raw)).encode("ascii") + b"\0")
             digest.update(raw)
             w, h = _png_size(raw, str(path))  # from the header: checked before decoding
@@ -979,7 +990,7 @@ def _read_folder(folder: Path, preprocess: Optional[Preprocess]) -> Captures:
         stacks[label] = out
 
     pose = station = None
-    if (folder / "poses.csv").is_file():
+    if os.path.lexists(folder / "poses.csv"):
         pose, station = _read_poses_csv(folder / "poses.csv", len(names))
     clear = _unit_clip(stacks.pop("clear"))
     conditions = {label: _unit_clip(stacks[label]) for label in cond_names}

@@ -19,12 +19,12 @@ from .bounds import PieceSet, PiecewiseBounds, PreparedNetwork, SegmentBounder, 
 from .bounds.margin import MARGIN_RULE
 from .branch import Budget, Refinement, window_mean
 from .criterion.profile import ProfileClass, maximise, parse_profile, parse_profiles
-from .family import Family, make_family
+from .family import Family, ends, make_family, require_finite_float32
 from .network import Network
 from .options import CertifyOptions
 from . import timing
 from .provenance import provenance
-from .tolerance import linear_tolerance
+from .tolerance import ToleranceError, linear_tolerance, window_poses
 from .verdict import SoundnessError, decide
 from .solvers import SolverError
 from .witness import search
@@ -389,6 +389,8 @@ def _plan(network, captures, o: CertifyOptions, conditions, inputs, ckpt, includ
     stride, gap, workers, method, solver, check = o.stride, o.gap, o.workers, o.method, o.solver, o.check_solvers
     caps = captures.select(stride=stride, conditions=wanted or None)
     pieces = params.pieces(o.pieces, caps.P)
+    # the family's ends in float32, as the network runs: NaN or inf there is refused now
+    require_finite_float32(network, ends(caps))
     dev = torch.device(params.device(o.device))
     if o.scheduler is not None and dev.type != "cpu":
         raise params.ParameterError(f"scheduler: the cluster's workers certify on their CPUs; "
@@ -556,15 +558,16 @@ def _resumed(part: Path, name: str, log) -> dict | None:
 def _window(window, caps, tol_inputs):
     """(W, how it was chosen) for the localised criterion; ``window`` as CertifyOptions
     normalised it: "off", "auto" or a whole number of poses."""
-    from .tolerance import window_poses
-
     if window == "off":
         return None, "off"
     if window == "auto":
         if caps.station is None or caps.P < 2:
             return None, "auto: skipped, the captures have no stations (pass --window N)"
         spacing = float(np.median(np.diff(caps.station)))
-        W = window_poses(tol_inputs, spacing)
+        try:
+            W = window_poses(tol_inputs, spacing)
+        except ToleranceError as exc:  # the stations' fault: say whose
+            raise ToleranceError(f"{caps.source or 'captures'}: window auto: {exc} (pass --window N)") from None
         return W, (f"auto: ceil(speed {tol_inputs.speed:g} m/s x T_cl {tol_inputs.t_cl:g} s / "
                    f"pose spacing {spacing:.3f} m) = {W}")
     return int(window), "set by the user"

@@ -61,6 +61,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SensoptError
+from .params import ParameterError, whole
+from .params import pieces as pieces_rule
 
 EXTRA = "sensopt[onnx]"
 OPSET = 13  # Clip with input bounds (11+), Gemm, Conv, pools: what converters to torch read
@@ -473,7 +475,14 @@ def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arc
     for need in ("pieces", "method"):
         if need not in params:
             raise ExportError(f"{where}: no provenance.parameters.{need}: the piece's bound cannot be recomputed")
-    n, stride, method = int(params["pieces"]), int(params.get("stride", 1)), str(params["method"])
+    # the recorded sizes are checked as certify checked them, before anything is allocated:
+    # a result recording 1e10 pieces is refused by the same memory rule
+    try:
+        n = pieces_rule(params["pieces"], c.poses if isinstance(c.poses, int) and c.poses > 0 else 1)
+        stride = whole("stride", params.get("stride", 1), 1)
+    except ParameterError as exc:
+        raise ExportError(f"{where}: provenance.parameters.{exc}") from None
+    method = str(params["method"])
     if not (isinstance(piece, int) and 0 <= piece < n):
         raise ExportError(f"--piece {piece} is out of range: the result has {n} pieces per pose (0 to {n - 1})")
     network, caps, record = load_inputs(result, c, model, arch, captures)

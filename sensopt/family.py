@@ -64,6 +64,35 @@ def require_frames_match(frame_shape, network) -> None:
         )
 
 
+def ends(captures) -> dict:
+    """The family's ends in a capture set: label -> frames, the clear frames (s = 0) and
+    each condition's (s = 1)."""
+    return {"the clear frames (s = 0)": captures.clear,
+            **{f"the {n} frames (s = 1)": captures.conditions[n] for n in captures.condition_names}}
+
+
+def require_finite_float32(network, frames, batch: int = 256) -> None:
+    """Refuse a network whose float32 evaluation at the family's ends is not finite.
+
+    ``frames``: label -> (P, C, H, W) arrays, the clear frames (s = 0) and each condition's
+    (s = 1). The networks sensopt certifies run in float32 where they are deployed, and a
+    float32 output that is NaN or inf at an end of the family (weights or activations
+    beyond float32's range) would be certified in float64 as if it were finite. The check
+    is one float32 forward pass per frame, ``batch`` frames at a time."""
+    net32 = network.to(device=torch.device("cpu"), dtype=torch.float32)
+    with torch.no_grad():
+        for label, x in frames.items():
+            x = np.asarray(x)
+            for k in range(0, len(x), batch):
+                y = net32.forward(torch.tensor(x[k:k + batch], dtype=torch.float32))
+                if not torch.isfinite(y).all():
+                    p = k + int(torch.nonzero(~torch.isfinite(y))[0, 0])
+                    raise FamilyError(
+                        f"the network's float32 output is not finite (NaN or inf) at pose {p} of "
+                        f"{label}: weights or activations beyond float32's range; a float64 "
+                        "certificate would not be about the network as it runs")
+
+
 def make_family(clear, cond, condition: str = "cond", device=None) -> Family:
     """The family x_p(s) = clear_p + s (cond_p - clear_p) of ``condition`` over P poses
     (arrays (P, C, H, W) in [0, 1], checked), in float64 on ``device``."""

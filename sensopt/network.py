@@ -7,11 +7,14 @@ data model in this file.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from numbers import Integral, Real
 from typing import Sequence, Union
 
 import torch
 import torch.nn.functional as F
+from . import params
 from .errors import SensoptError
 
 
@@ -36,12 +39,56 @@ def _pair(v) -> tuple[int, int]:
     return (int(a), int(b))
 
 
+def _whole_pair(kind: str, name: str, v, low: int) -> tuple[int, int]:
+    """``v`` (a whole number or a pair of them) as a pair of ints >= ``low``, else NetworkError."""
+    pair = (v, v) if isinstance(v, (Integral, Real)) else v
+    try:
+        a, b = pair
+    except (TypeError, ValueError):
+        raise NetworkError(f"{kind} {name} must be a whole number or a pair of them, got {v!r}") from None
+    out = []
+    for x in (a, b):
+        if isinstance(x, torch.Tensor) and x.numel() == 1:
+            x = x.item()
+        ok = isinstance(x, Integral) and not isinstance(x, bool)
+        if not ok and isinstance(x, Real) and not isinstance(x, bool):
+            ok = math.isfinite(x) and float(x).is_integer()
+        if not ok or x < low:
+            raise NetworkError(f"{kind} {name} must be whole numbers >= {low}, got {_shown(v)}")
+        out.append(int(x))
+    return (out[0], out[1])
+
+
+def _shown(v) -> str:
+    return str(tuple(v)) if isinstance(v, (tuple, list)) else repr(v)
+
+
+def _check_affine(kind: str, weight, bias, rank: int) -> None:
+    """A weight of ``rank`` dimensions, none empty, and a bias of one entry per output (the
+    types are checked where tensors are taken in: :func:`network_from_layers`)."""
+    w, b = getattr(weight, "shape", None), getattr(bias, "shape", None)
+    if w is None or b is None:
+        return
+    if len(w) != rank or min(w) < 1:
+        raise NetworkError(f"{kind} weight must have {rank} dimensions of sizes >= 1, got shape {tuple(w)}")
+    if tuple(b) != (w[0],):
+        raise NetworkError(f"{kind} bias has shape {tuple(b)}, for {w[0]} outputs")
+
+
 @dataclass(frozen=True, eq=False)
 class Conv2d:
+    """A 2-D convolution (group 1, dilation 1); the constructor checks the weight, a stride
+    >= 1 and a padding >= 0, so every reader (state dicts, modules, ONNX, traces) gets them."""
+
     weight: torch.Tensor  # (out, in, kh, kw)
     bias: torch.Tensor  # (out,)
     stride: tuple[int, int] = (1, 1)
     padding: tuple[int, int] = (0, 0)
+
+    def __post_init__(self):
+        _check_affine("Conv2d", self.weight, self.bias, 4)
+        object.__setattr__(self, "stride", _whole_pair("Conv2d", "stride", self.stride, 1))
+        object.__setattr__(self, "padding", _whole_pair("Conv2d", "padding", self.padding, 0))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.conv2d(x, self.weight, self.bias, self.stride, self.padding)
@@ -62,6 +109,9 @@ class Conv2d:
 class Linear:
     weight: torch.Tensor  # (out, in)
     bias: torch.Tensor  # (out,)
+
+    def __post_init__(self):
+        _check_affine("Linear", self.weight, self.bias, 2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.linear(x, self.weight, self.bias)
@@ -95,6 +145,17 @@ class Flatten:
         return (n,)
 
 
+def _check_pool(pool) -> None:
+    """A kernel >= 1, a stride >= 1 and a padding >= 0 of at most half the kernel (what
+    torch's pooling accepts)."""
+    kind = type(pool).__name__
+    object.__setattr__(pool, "kernel", _whole_pair(kind, "kernel", pool.kernel, 1))
+    object.__setattr__(pool, "stride", _whole_pair(kind, "stride", pool.stride, 1))
+    object.__setattr__(pool, "padding", _whole_pair(kind, "padding", pool.padding, 0))
+    if 2 * pool.padding[0] > pool.kernel[0] or 2 * pool.padding[1] > pool.kernel[1]:
+        raise NetworkError(f"{kind} padding {pool.padding} is more than half its kernel {pool.kernel}")
+
+
 def _pooled_shape(pool, shape) -> tuple[int, int, int]:
     """The output shape of a pooling record (kernel, stride, padding; floor mode)."""
     c, h, w = shape
@@ -110,6 +171,9 @@ class AvgPool2d:
     kernel: tuple[int, int]
     stride: tuple[int, int]
     padding: tuple[int, int] = (0, 0)
+
+    def __post_init__(self):
+        _check_pool(self)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # count_include_pad=True keeps the layer one fixed linear map.
@@ -128,16 +192,22 @@ class MaxPool2d:
     padding: tuple[int, int] = (0, 0)
 
     def __post_init__(self):
-        if 2 * self.padding[0] > self.kernel[0] or 2 * self.padding[1] > self.kernel[1]:
-            raise NetworkError(
-                f"MaxPool2d padding {self.padding} is more than half its kernel {self.kernel}"
-            )
+        _check_pool(self)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.max_pool2d(x, self.kernel, self.stride, self.padding)
 
     def out_shape(self, shape):
         return _pooled_shape(self, shape)
+
+
+def _require_sample_memory(what: str, shape) -> None:
+    """One sample of ``shape`` in float64 must fit the memory rule; the bound engine holds
+    many such per batch, so a shape that does not is refused before anything is made."""
+    n = 1
+    for d in shape:
+        n *= int(d)
+    params.require_memory(f"{what}, one sample of shape {tuple(shape)} in float64,", 8 * n, NetworkError)
 
 
 Layer = Union[Conv2d, Linear, ReLU, Flatten, AvgPool2d, MaxPool2d]
@@ -160,7 +230,10 @@ class Network:
         shape = tuple(int(d) for d in self.input_shape)
         if len(shape) != 3:
             raise NetworkError(f"input_shape must be (C,H,W), got {self.input_shape}")
+        if min(shape) < 1:
+            raise NetworkError(f"input_shape must be (C,H,W) of sizes >= 1, got {self.input_shape}")
         shapes = [shape]
+        _require_sample_memory("the input", shape)
         for i, layer in enumerate(self.layers):
             if not isinstance(layer, LAYER_TYPES):
                 kind = type(layer)
@@ -169,6 +242,7 @@ class Network:
                     "a Network holds sensopt.network Conv2d, Linear, ReLU, Flatten, AvgPool2d and MaxPool2d records"
                 )
             shape = layer.out_shape(shape)
+            _require_sample_memory(f"the output of layer {i} ({type(layer).__name__})", shape)
             shapes.append(shape)
         n_out = 1
         for d in shape:
@@ -308,8 +382,6 @@ def _check_unpacked_size(path: Path) -> None:
     """
     import zipfile
 
-    from . import params
-
     limit = params.memory_limit()
     try:
         size = path.stat().st_size
@@ -365,6 +437,8 @@ def load_state_dict_file(path: Union[str, os.PathLike]) -> dict[str, torch.Tenso
         raise NetworkError(f"checkpoint {path} not found")
     if not path.is_file():
         raise NetworkError(f"checkpoint {path} is not a file")
+    params.check_input_file(path, "checkpoint", params.memory_limit(),
+                            lambda problem: NetworkError(f"checkpoint {path}: {problem}"))
     _check_unpacked_size(path)
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
@@ -920,6 +994,9 @@ class LayerChain:
         self.input_shape = tuple(int(d) for d in input_shape)
         if len(self.input_shape) != 3 or min(self.input_shape) < 1:
             raise NetworkError(f"input_shape must be (C,H,W) of positive sizes, got {input_shape}")
+        # a normalisation keeps a few tensors of one sample: checked before any is made
+        params.require_memory(f"the input, one sample of shape {self.input_shape} in float64 (with its "
+                              "normalisation),", 8 * 4 * _numel(self.input_shape), NetworkError)
         self.shape = self.input_shape  # one sample of the live tensor
         self.layers: list = []
         self.pending = None  # (a, b), tensors of self.shape: the input normalisation so far

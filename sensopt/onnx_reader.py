@@ -35,6 +35,7 @@ from typing import Union
 import numpy as np
 import torch
 
+from . import params
 from .network import (
     BATCH,
     Conv2d,
@@ -83,27 +84,24 @@ def _onnx():
     return onnx
 
 
-def _check_size(path: Path) -> None:
-    """Refuse a file over the memory limit (or protobuf's 2 GiB) before parsing it."""
-    from . import params
-
+def _read_bytes(path: Path) -> bytes:
+    """The file's bytes: a regular file (not a FIFO or a device) within the memory limit and
+    protobuf's 2 GiB, checked before reading (:func:`sensopt.params.read_input_bytes`)."""
     limit = min(params.memory_limit(), 2**31 - 1)
-    size = path.stat().st_size
-    if size == 0:
+    data = params.read_input_bytes(path, "ONNX file", limit, lambda problem: NetworkError(f"{path}: {problem}"))
+    if not data:
         raise NetworkError(f"ONNX file {path} is empty")
-    if size > limit:
-        raise NetworkError(
-            f"ONNX file {path} is {size / 2**30:.3g} GiB, over the limit of "
-            f"{limit / 2**30:.3g} GiB (half of the memory this process may use, at most "
-            "protobuf's 2 GiB)"
-        )
+    return data
 
 
 def read_onnx(path: Union[str, os.PathLike], name: str | None = None) -> Network:
     """Read an ONNX file into a float64 Network (named ``name``, default the file's stem).
 
-    Only ``onnx.load`` touches the file (external data is refused, never fetched); nothing
-    in it is executed.
+    Only ``onnx.load_model_from_string`` parses the file's bytes (external data is refused,
+    never fetched); nothing in it is executed. A float32 (or narrower) graph is evaluated
+    in its own precision at the ends of the input box, all zeros and all ones, and refused
+    when that is not finite (:func:`check_float32`), as is a weight that float32 cannot
+    hold.
     """
     onnx = _onnx()
     path = Path(path)
@@ -111,9 +109,9 @@ def read_onnx(path: Union[str, os.PathLike], name: str | None = None) -> Network
         raise NetworkError(f"ONNX file {path} not found")
     if not path.is_file():
         raise NetworkError(f"ONNX file {path} is not a file")
-    _check_size(path)
+    data = _read_bytes(path)
     try:
-        model = onnx.load(str(path), load_external_data=False)
+        model = onnx.load_model_from_string(data)
     except MemoryError:
         raise NetworkError(f"cannot read ONNX file {path}: not enough memory") from None
     except Exception as exc:  # protobuf and onnx raise several types for a bad file
@@ -121,9 +119,122 @@ def read_onnx(path: Union[str, os.PathLike], name: str | None = None) -> Network
             f"cannot read ONNX file {path}: not an ONNX model ({type(exc).__name__}: {_one_line(exc)})"
         ) from None
     try:
-        return _Reader(onnx, model).read(path.stem if name is None else name)
+        reader = _Reader(onnx, model)
+        network = reader.read(path.stem if name is None else name)
+        if reader.elem_type != onnx.TensorProto.DOUBLE:  # the box's ends, all zeros and all ones
+            ones = np.ones((1,) + tuple(network.input_shape))
+            _check_finite(data, reader, network, {"the input box's end x = 0": 0 * ones,
+                                                  "the input box's end x = 1": ones})
+        return network
     except NetworkError as exc:
         raise NetworkError(f"{path.name}: {exc}") from None
+
+
+_F32 = np.finfo(np.float32)
+
+
+def _check_float32_weights(network: Network) -> None:
+    """Refuse weights (after every fold) that float32 cannot hold: beyond its range (they
+    become inf) or so small that they become 0. The file's graph computes in float32 (or
+    narrower), so sensopt's float64 network would not be what the file computes."""
+    for i, layer in enumerate(network.layers):
+        for part in ("weight", "bias"):
+            t = getattr(layer, part, None)
+            if t is None:
+                continue
+            big = float(t.abs().max()) if t.numel() else 0.0
+            if big > float(_F32.max):
+                raise NetworkError(
+                    f"layer {i} ({type(layer).__name__}) has a {part} of magnitude {big:.3g} (after "
+                    f"folding the graph's constants), beyond float32's {float(_F32.max):.3g}: the "
+                    "file's float32 graph computes inf there")
+            lost = int(((t != 0) & (t.to(torch.float32) == 0)).sum())
+            if lost:
+                raise NetworkError(
+                    f"layer {i} ({type(layer).__name__}) has {lost} nonzero {part} value(s) below "
+                    f"float32's smallest ({float(_F32.smallest_subnormal):.3g}) after folding: the "
+                    "file's float32 graph has 0 there")
+
+
+def _ort_outputs(data: bytes, x: np.ndarray, reader) -> np.ndarray | None:
+    """The file's own graph evaluated by onnxruntime in its input precision on ``x``
+    (N, C, H, W); None when onnxruntime is not installed or cannot run the graph."""
+    P = reader.onnx.TensorProto
+    dtype = {P.FLOAT: np.float32, P.FLOAT16: np.float16}.get(reader.elem_type)
+    if dtype is None:
+        return None
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return None
+    try:
+        so = ort.SessionOptions()
+        so.log_severity_level = 3
+        so.intra_op_num_threads = 1
+        sess = ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+        name = sess.get_inputs()[0].name
+        xs = x.astype(dtype)
+        step = reader.batch or len(xs)
+        if 16 * step * xs[0].size > params.memory_limit():  # a static batch too large to evaluate
+            return None
+        outs = []
+        for k in range(0, len(xs), step):
+            chunk = xs[k:k + step]
+            if len(chunk) < step:  # a static batch: pad with copies of the last sample
+                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], step - len(chunk), axis=0)])
+            with np.errstate(all="ignore"):
+                outs.append(np.asarray(sess.run(None, {name: chunk})[0], dtype=np.float64).reshape(-1))
+        return np.concatenate(outs)
+    except Exception:  # noqa: BLE001 - a graph onnxruntime cannot run: the torch check below
+        return None
+
+
+def _check_finite(data: bytes, reader, network: Network, frames: dict) -> None:
+    """Refuse a graph whose float32 evaluation on any of ``frames`` (label -> (N, C, H, W)
+    in [0, 1]) is not finite: by onnxruntime on the file itself when it is installed, and
+    always by the folded network cast to float32."""
+    net32 = network.to(dtype=torch.float32)
+    for label, x in frames.items():
+        x = np.asarray(x, dtype=np.float64)
+        got = _ort_outputs(data, x, reader)
+        how = "onnxruntime's float32 evaluation of the file"
+        if got is None or np.isfinite(got).all():
+            with torch.no_grad():
+                got = net32.forward(torch.tensor(x, dtype=torch.float32)).double().numpy()
+            how = "the network's float32 evaluation"
+        bad = int((~np.isfinite(got)).sum())
+        if bad:
+            raise NetworkError(
+                f"{how} is not finite (NaN or inf) on {bad} of {got.size} sample(s) at {label}: the "
+                "file computes in float32, so a float64 certificate would not be about what it "
+                "computes (an overflowing normalisation such as x / 1e-45?)")
+
+
+def check_float32(path, frames: dict) -> None:
+    """Refuse the ONNX file at ``path`` when its float32 (or narrower) graph is not finite
+    on ``frames`` (label -> (N, C, H, W) arrays in [0, 1]: the family's ends, the clear and
+    condition frames); a float64 graph is what sensopt certifies and is not checked."""
+    onnx = _onnx()
+    path = Path(path)
+    data = _read_bytes(path)
+    try:
+        reader = _Reader(onnx, onnx.load_model_from_string(data))
+        network = reader.read(path.stem)
+        if reader.elem_type != onnx.TensorProto.DOUBLE:
+            _check_finite(data, reader, network, frames)
+    except NetworkError as exc:
+        raise NetworkError(f"{path.name}: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - read_onnx read it once already
+        raise NetworkError(f"cannot read ONNX file {path}: {type(exc).__name__}: {_one_line(exc)}") from None
+
+
+def _record(kind, where: str, *args):
+    """A layer record; its constructor's checks (a stride or kernel >= 1, a padding >= 0)
+    name the node."""
+    try:
+        return kind(*args)
+    except NetworkError as exc:
+        raise NetworkError(f"{where}: {exc}") from None
 
 
 def _where(node, i: int) -> str:
@@ -194,6 +305,11 @@ class _Reader:
                 raise NetworkError(f"{what} has shape {shown}: C, H and W must be static")
             chw.append(int(d.dim_value))
         batch = int(dims[0].dim_value) if dims[0].HasField("dim_value") else None
+        self.elem_type = tt.elem_type
+        # before any per-sample tensor is made: a declared (N, 3, 1e5, 1e5) is refused here
+        numel = chw[0] * chw[1] * chw[2]
+        params.require_memory(f"{what} of shape {shown} (one sample, float64, with its normalisation)",
+                              8 * 4 * numel, NetworkError)
         return tuple(chw), batch
 
     def _const(self, name: str, what: str, where: str) -> np.ndarray:
@@ -287,7 +403,10 @@ class _Reader:
         if out != live:
             raise NetworkError(f"the graph output {ascii(out)} is not the last tensor computed "
                                f"({ascii(live)}); the graph is not a chain from input to output")
-        return chain.finish(name)
+        network = chain.finish(name)
+        if self.elem_type != self.onnx.TensorProto.DOUBLE:
+            _check_float32_weights(network)
+        return network
 
     def _attributes(self, node, where: str) -> dict:
         out = {}
@@ -394,7 +513,7 @@ class _Reader:
         if tuple(bias.shape) != (weight.shape[0],):
             raise NetworkError(f"{where}: a bias of shape {tuple(bias.shape)} for {weight.shape[0]} channels")
         stride = self._ints(attrs, "strides", (1, 1), where)
-        self.chain.layer(Conv2d(weight, bias, stride, self._pads(attrs, where)), where)
+        self.chain.layer(_record(Conv2d, where, weight, bias, stride, self._pads(attrs, where)), where)
 
     def _needs_vector(self, where: str) -> None:
         if len(self.chain.shape) != 1:
@@ -513,15 +632,11 @@ class _Reader:
             )
         if 2 * pads[0] > kernel[0] or 2 * pads[1] > kernel[1]:
             raise NetworkError(f"{where}: pads {list(pads)} are more than half the kernel {list(kernel)}")
-        self.chain.layer(AvgPool2d(kernel, stride, pads), where)
+        self.chain.layer(_record(AvgPool2d, where, kernel, stride, pads), where)
 
     def _op_MaxPool(self, node, ins, attrs, where):
         kernel, stride, pads = self._pool(attrs, where)
-        try:
-            record = MaxPool2d(kernel, stride, pads)
-        except NetworkError as exc:
-            raise NetworkError(f"{where}: {exc}") from None
-        self.chain.layer(record, where)
+        self.chain.layer(_record(MaxPool2d, where, kernel, stride, pads), where)
 
     def _op_BatchNormalization(self, node, ins, attrs, where):
         if attrs.get("training_mode", 0) != 0:
@@ -539,4 +654,4 @@ class _Reader:
         self.chain.batchnorm((mean, var, gamma, beta, float(attrs.get("epsilon", 1e-5))), where)
 
 
-__all__ = ["SUPPORTED", "read_onnx"]
+__all__ = ["SUPPORTED", "check_float32", "read_onnx"]

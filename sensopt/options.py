@@ -89,6 +89,9 @@ class CertifyOptions:
         if self.method not in METHODS:
             raise ParameterError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         profiles = _tuple("profiles", self.profiles)
+        if not profiles:  # never the defaults in silence
+            raise ParameterError(f"profiles {self.profiles!r} names no profile class "
+                                 "(leave the option out for the defaults)")
         try:
             parse_profiles(",".join(profiles))
         except ValueError as exc:
@@ -182,7 +185,7 @@ class CertifyOptions:
         from ._compat import read_toml
 
         path = Path(path)
-        doc = read_toml(path, ParameterError)
+        doc = read_toml(path, ParameterError, what="run file")
         extra = sorted(set(doc) - {"certify"})
         if extra:
             raise ParameterError(f"{path}: unknown table{'s' if len(extra) > 1 else ''} {', '.join(extra)}; "

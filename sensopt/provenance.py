@@ -11,9 +11,13 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .params import check_input_file
 
 
 def file_sha256(path) -> str:
+    """The sha256 of a regular file's bytes; anything else (a FIFO, a device) is refused
+    before it is read (:class:`~sensopt.params.InputFileError`): it would block or never end."""
+    check_input_file(path, "file to hash", cap=1 << 62)
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):

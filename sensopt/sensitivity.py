@@ -53,13 +53,15 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .names import safe_text
+from .params import TEXT_CAP, read_input_text, require_memory
 from .results import ResultError
-from .tolerance import ToleranceError, ToleranceInputs
+from .tolerance import RANGES, ToleranceError, ToleranceInputs, check_range
 from .verdict import CERTIFIED, INCONCLUSIVE, VIOLATED, decide
 from .errors import SensoptError
 
-T_MIN = 1e-3  # s: the shortest horizon looked at; a window reaching it is reported as open (lo = 0)
-T_MAX = 60.0  # s: the longest horizon looked at
+# s: the shortest and longest horizon looked at (the T_cl a ToleranceInputs may hold); a
+# window reaching T_MIN is reported as open (lo = 0)
+T_MIN, T_MAX = RANGES["t_cl"][:2]
 SPEED_RANGE = (0.1, 100.0)  # m/s: where whatif looks for the highest certified speed
 SCAN_POINTS = 241  # log-spaced scan points that bracket the crossings (about 50 a decade over T_cl)
 INVALID = "invalid"  # the sweep's verdict at inputs the model rejects (tol undefined)
@@ -169,12 +171,8 @@ def read_source(path, profile_class: str = "triangle", trust_edited: bool = Fals
 
 def _read(path, profile_class: str, trust_edited: bool, inputs: bool):
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except OSError as e:
-        raise SensitivityError(f"{path}: cannot read ({e.strerror or e})") from None
-    except UnicodeDecodeError:
-        raise SensitivityError(f"{path}: cannot read (not UTF-8 text)") from None
+    text = read_input_text(path, "result or case table", TEXT_CAP,
+                           lambda problem: SensitivityError(f"{path}: {problem}"))
     nominal = None
     if path.suffix.lower() == ".json" or (path.suffix.lower() != ".csv" and text.lstrip().startswith("{")):
         result = _load_result(path, text, trust_edited)
@@ -541,6 +539,7 @@ def flip_horizons(case: CaseBounds, tol_of: Callable[[float], float] | None = No
                   t_min: float = T_MIN, t_max: float = T_MAX) -> FlipHorizons:
     """The T_cl below which ``case`` is certified and above which it is violated.
     ``tol_of``: T_cl -> tol; by default ``tol_of_tcl(inputs, model, vehicle)``."""
+    _check_domain("t_cl", t_min, t_max)
     tol_of = tol_of or tol_of_tcl(inputs, model, vehicle)
     return _horizons(case, _Scan(tol_of, t_min, t_max))
 
@@ -628,6 +627,27 @@ class WindowResult:
         return "\n".join(rows)
 
 
+def _pair_of(v, what: str) -> tuple:
+    try:
+        a, b = v
+    except (TypeError, ValueError):
+        raise SensitivityError(f"{what} must be a pair (lowest, highest), got {v!r}") from None
+    return a, b
+
+
+def _check_domain(param: str, lo, hi) -> tuple:
+    """A scan domain [lo, hi] of ``param``: lo < hi, both inside the range a ToleranceInputs
+    may hold (tolerance.RANGES), so no scan point is outside what the tolerance accepts."""
+    for end in (lo, hi):
+        try:
+            check_range(param, end)
+        except ToleranceError as exc:
+            raise SensitivityError(f"the {param} domain [{lo!r}, {hi!r}]: {exc}") from None
+    if not lo < hi:
+        raise SensitivityError(f"the {param} domain [{lo!r}, {hi!r}] is empty (lowest must be below highest)")
+    return float(lo), float(hi)
+
+
 def _geo_mid(a: float, b: float) -> float:
     return math.sqrt(a * b)
 
@@ -651,7 +671,8 @@ def tcl_window(cases: Sequence[CaseBounds], tol_of: Callable[[float], float] | N
     cases = list(cases)
     if not cases:
         raise SensitivityError("tcl_window needs at least one case")
-    if not (t_min < nominal_tcl <= t_max):
+    t_min, t_max = _check_domain("t_cl", t_min, t_max)
+    if not _is_number(nominal_tcl) or not (t_min < nominal_tcl <= t_max):
         raise SensitivityError(f"nominal T_cl {nominal_tcl!r} s lies outside ({t_min:g}, {t_max:g}] s")
     label = "" if tol_of is not None else _model_name(model)
     tol_of = tol_of or tol_of_tcl(inputs, model, vehicle)
@@ -789,8 +810,8 @@ class SweepResult:
     def from_csv(cls, path, n_params: int | None = None) -> "SweepResult":
         """Read back what ``to_csv`` wrote. The parameters are the columns before ``tol``."""
         path = Path(path)
-        with open(path, newline="") as f:
-            rows = list(csv.reader(f))
+        text = read_input_text(path, "sweep table", TEXT_CAP, lambda problem: SensitivityError(f"{path}: {problem}"))
+        rows = list(csv.reader(io.StringIO(text, newline="")))
         if not rows or "tol" not in rows[0]:
             raise SensitivityError(f"{path}: not a sweep table (no tol column)")
         head = rows[0]
@@ -810,6 +831,29 @@ class SweepResult:
         return cls(params, values, tol, verdicts)
 
 
+#: the most points a sweep evaluates (each is one tolerance evaluation, about 0.25 ms for
+#: the linear model: a million take minutes)
+MAX_SWEEP_POINTS = 1_000_000
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+def require_sweep(sizes: dict, cases: int = 1) -> int:
+    """The number of points of a product grid (parameter -> number of values), refused
+    before anything is allocated above MAX_SWEEP_POINTS or by the memory rule (the tol
+    array, a verdict per case and point, and the records written of them)."""
+    n = math.prod(sizes.values()) if sizes else 0
+    shape = "x".join(str(k) for k in sizes.values())
+    if n > MAX_SWEEP_POINTS:
+        raise SensitivityError(f"a sweep grid of {shape} = {n} points is more than the "
+                               f"{MAX_SWEEP_POINTS} a sweep evaluates")
+    require_memory(f"a sweep grid of {shape} points with {cases} case(s)", n * 64 * (2 + cases),
+                   SensitivityError)
+    return n
+
+
 def sweep(cases: Sequence[CaseBounds], base_inputs: ToleranceInputs | None = None,
           grids: dict | None = None, model="linear", vehicle=None) -> SweepResult:
     """tol and each case's verdict at every point of the product of ``grids``
@@ -817,15 +861,21 @@ def sweep(cases: Sequence[CaseBounds], base_inputs: ToleranceInputs | None = Non
     base = base_inputs or ToleranceInputs()
     if not grids:
         raise SensitivityError("sweep needs at least one parameter grid, e.g. {'t_cl': [1, 1.5, 2]}")
+    names = [c.name for c in cases]
+    sizes = {p: int(np.size(vals)) for p, vals in grids.items()}
+    require_sweep(sizes, len(names))  # before a grid is copied or a point evaluated
     params, values = [], []
     for p, vals in grids.items():
         _check_param(p, base)
         vals = [_plain(v) for v in np.asarray(vals, dtype=object).ravel()]
         if not vals:
             raise SensitivityError(f"the grid of {p} is empty")
+        try:
+            check_range(p, vals)
+        except ToleranceError as exc:
+            raise SensitivityError(f"the grid of {p}: {exc}") from None
         params.append(p)
         values.append(vals)
-    names = [c.name for c in cases]
     if len(set(names)) != len(names):
         raise SensitivityError("case names must be distinct")
     clash = set(names) & (set(params) | {"tol"})
@@ -1003,9 +1053,11 @@ def whatif(cases: Sequence[CaseBounds], nominal_inputs: ToleranceInputs | None =
     and its highest certified speed and longest certified T_cl at the new inputs."""
     nominal = nominal_inputs or ToleranceInputs()
     new = new_inputs or nominal
+    speed_range = _check_domain("speed", *_pair_of(speed_range, "speed_range"))
+    tcl_range = _check_domain("t_cl", *_pair_of(tcl_range, "tcl_range"))
     f = tol_function(model, vehicle)
     tol_n, tol_new = f(nominal), f(new)
-    if not (tol_n >= 0 and tol_new >= 0):
+    if not (0 <= tol_n < math.inf and 0 <= tol_new < math.inf):
         raise SensitivityError(f"the tolerance model gives {tol_n!r} and {tol_new!r}: not tolerances")
     vs = _Scan(lambda v: f(dataclasses.replace(new, speed=v)), *speed_range)
     ts = _Scan(lambda t: f(dataclasses.replace(new, t_cl=t)), *tcl_range)

@@ -19,12 +19,14 @@ import functools
 import hashlib
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 from .errors import SensoptError
+from .params import MAX_NESTING, TEXT_CAP, bracket_depth, read_input_text
 
 INTEGRITY = "integrity"
 
@@ -199,25 +201,39 @@ def verify(payload, where: str) -> dict:
 def read_json(path, *, trust_edited: bool = False, what: str = "file") -> dict:
     """Read a sealed JSON record; refuse an edited or unsealed one unless ``trust_edited``.
 
-    Errors are one line (:class:`IntegrityError`, a ``ValueError``) naming the path.
+    The file must be a regular file of at most :data:`~sensopt.params.TEXT_CAP` bytes
+    (checked before reading). Errors are one line (:class:`IntegrityError`, a
+    ``ValueError``) naming the path.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise IntegrityError(str(path), f"no such {what}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        reason = _reason(exc) if isinstance(exc, OSError) else "not UTF-8 text"
-        raise IntegrityError(str(path), f"cannot read ({reason})") from None
+    if not os.path.lexists(path):
+        raise IntegrityError(str(path), f"no such {what}")
+    text = read_input_text(path, what, TEXT_CAP, lambda problem: IntegrityError(str(path), problem))
     return parse_json(text, str(path), trust_edited=trust_edited)
+
+
+def load_json_text(text: str, where: str):
+    """The JSON value in ``text``, its nesting checked (at most
+    :data:`~sensopt.params.MAX_NESTING` deep) before it is parsed, so a deeply nested
+    document is one line, not a RecursionError; text that is not JSON raises
+    :class:`IntegrityError` at ``where`` (and the line)."""
+    too_deep = f"arrays and objects nested more than {MAX_NESTING} deep (sensopt reads at most {MAX_NESTING})"
+    if bracket_depth(_JSON_STRING.sub("", text)) > MAX_NESTING:
+        raise IntegrityError(where, too_deep)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise IntegrityError(f"{where}:{e.lineno}", f"not JSON ({e.msg})") from None
+    except RecursionError:
+        raise IntegrityError(where, too_deep) from None
+
+
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
 
 
 def parse_json(text: str, where: str, *, trust_edited: bool = False) -> dict:
     """A sealed JSON record from its text (read by the caller); the checks of :func:`read_json`."""
-    try:
-        payload = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise IntegrityError(f"{where}:{e.lineno}", f"not JSON ({e.msg})") from None
+    payload = load_json_text(text, where)
     if not trust_edited:
         try:
             verify(payload, where)
@@ -226,5 +242,6 @@ def parse_json(text: str, where: str, *, trust_edited: bool = False) -> dict:
     return payload
 
 
-__all__ = ["IntegrityError", "OutputError", "check_target", "code_version", "digest_of", "parse_json", "read_json", "seal",
+__all__ = ["IntegrityError", "OutputError", "check_target", "code_version", "digest_of", "load_json_text",
+           "parse_json", "read_json", "seal",
            "verify", "write_atomic", "write_bytes", "write_json", "write_npz", "write_text"]

@@ -20,12 +20,12 @@ import torch
 from . import studies
 
 from .options import CertifyOptions
-from .params import ParameterError
+from .params import TEXT_CAP, ParameterError, read_input_text
 from .captures import read_captures, write_captures
 from .names import check_name
 from .network import load_network
 from .provenance import file_sha256, spec_digest
-from .storage import write_atomic, write_text
+from .storage import load_json_text, write_atomic, write_text
 from .synthetic import SyntheticSpec, build_captures, train_student
 from .errors import SensoptError
 
@@ -83,7 +83,7 @@ def load_study(name_or_path) -> StudyConfig:
         path = STUDIES_DIR / f"{name_or_path}.toml"
     if not path.exists():
         raise StudyError(f"unknown study {name_or_path!r}; available: {', '.join(available_studies())}")
-    doc = read_toml(path, StudyError)
+    doc = read_toml(path, StudyError, what="study file")
     for table, allowed in (("", {"study", "synthetic", "world", "students", "certify"}),
                            ("study", {"name", "kind"})):
         keys = doc if not table else doc.get(table, {})
@@ -206,7 +206,7 @@ def build_study(config: StudyConfig, cache: Path | None = None, log=None, into: 
     model_path = folder / f"synthetic_{re.sub(r'[^A-Za-z0-9_.-]+', '_', config.spec.arch)}.pt"
     if man_path.exists():
         try:
-            manifest = json.loads(man_path.read_text())
+            manifest = _read_record(man_path)
             ok = (file_sha256(cap_path) == manifest["captures_sha256"]
                   and file_sha256(model_path) == manifest["student_sha256"])
         except (OSError, ValueError, KeyError):
@@ -234,6 +234,12 @@ def build_study(config: StudyConfig, cache: Path | None = None, log=None, into: 
     return BuiltStudy(config, folder, cap_path, model_path, spec.arch, manifest)
 
 
+def _read_record(path: Path):
+    """A JSON file of a built study (its manifest, its closed-loop record): a regular file
+    within the text cap, nested at most MAX_NESTING deep; a ValueError otherwise."""
+    return load_json_text(read_input_text(path, "study record", TEXT_CAP), str(path))
+
+
 def shipped_folder(config: StudyConfig) -> Path:
     """Where a pre-built copy of a study ships in the repository: studies/<name>/."""
     return STUDIES_DIR / config.name
@@ -245,7 +251,7 @@ def _world_built(config, folder: Path, digest: str):
     if not man_path.exists():
         return None
     try:
-        manifest = json.loads(man_path.read_text())
+        manifest = _read_record(man_path)
         ok = manifest["digest"] == digest and all(
             file_sha256(folder / f) == h for f, h in manifest["files"].items())
     except (OSError, ValueError, KeyError):
@@ -254,14 +260,14 @@ def _world_built(config, folder: Path, digest: str):
         return False
     students = tuple((s.name, folder / f"{s.name}.pt", s.train.arch) for s in config.spec.students)
     return BuiltStudy(config, folder, folder / "captures.npz", students[0][1], students[0][2],
-                      manifest, students, json.loads((folder / "closedloop.json").read_text()))
+                      manifest, students, _read_record(folder / "closedloop.json"))
 
 
 def _drop_corrupt(folder: Path, digest: str, log) -> None:
     """Remove what a mismatching manifest says is stale, and what was built from it."""
     man = folder / "manifest.json"
     try:
-        old = json.loads(man.read_text())
+        old = _read_record(man)
         files, same_config = old["files"], old["digest"] == digest
     except (OSError, ValueError, KeyError):
         files, same_config = {}, True
@@ -345,7 +351,7 @@ def load_models_study(path) -> ModelsStudy:
     from ._compat import read_toml
 
     path = Path(path)
-    doc = read_toml(path, StudyError)
+    doc = read_toml(path, StudyError, what="study file")
     if "study" in doc:
         raise StudyError(f"{path}: a built study's definition ([study]); certify it with sensopt demo --study")
     unknown = sorted(set(doc) - {"inputs", "models", "certify"})

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from .params import require_memory
+
 CONDITIONS = ("fog", "night", "low_sun")
 
 
@@ -53,6 +55,14 @@ class SyntheticSpec:
                              f"got {list(self.conditions)}")
         if len(self.size) != 2 or not all(isinstance(v, int) and v > 0 for v in self.size):
             raise ValueError(f"size must be [W, H] in pixels, got {list(self.size)}")
+        # render() peaks at about 4.1 (night; clear: 2.4) float64 RGB arrays of every
+        # frame's supersampled pixels (measured); the frames kept are float64 RGB crops
+        W, H = self.size
+        pixels = W * self.supersample * H * self.supersample * 3
+        for name, peak, kept in (("poses", 5, 1 + len(self.conditions)), ("train_frames", 3, 1)):
+            n = getattr(self, name)
+            require_memory(f"{name} {n} (rendered at {W}x{H}, supersample {self.supersample})",
+                           8 * (peak * pixels + kept * 3 * W * H) * n, ValueError)
         arch = parse_arch(self.arch)
         W, H = self.size
         if tuple(arch.input_shape) != (3, H, W):

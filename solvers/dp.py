@@ -185,7 +185,10 @@ def maximise(g: PiecewiseUpper, kind: str, param: float | int | None = None,
         raise ValueError(f"a rate limit needs r >= 0, got {param!r}")
     P = g.P
     G = g.breakpoints()
-    if kind == "free" or (kind == "rate" and param >= 1.0):
+    # K >= P constant runs bound nothing on P poses: the free class (its table would be
+    # (P, K, candidates), so a K of 1e8 is never allocated)
+    if kind == "free" or (kind == "rate" and param >= 1.0) or (
+            kind == "segments" and param is not None and param >= P and int(param) == param):
         V = g.evaluate(G)
         j = V.argmax(axis=1)
         return DPResult(float(V[np.arange(P), j].sum()) + PAD, G[j], G.size)

@@ -143,8 +143,6 @@ def _cte(built, cases, out, args, student=None) -> None:
 
 
 def cmd_certify(args) -> int:
-    import json
-
     if args.study:
         return _certify_models_study(args)
     missing = [f"--{k}" for k in ("model", "captures") if getattr(args, k) is None]
@@ -155,10 +153,19 @@ def cmd_certify(args) -> int:
     out = _out_path(args)
     loop = None
     if args.closed_loop:
+        from ..params import TEXT_CAP, read_input_text
+        from ..storage import load_json_text
+
+        # a FIFO, a device or an oversized file is refused before reading, with its reason
+        text = read_input_text(args.closed_loop, "closed-loop record", TEXT_CAP,
+                               lambda problem: ValueError(f"--closed-loop {args.closed_loop}: {problem}"))
         try:
-            loop = json.loads(Path(args.closed_loop).read_text())
+            loop = load_json_text(text, args.closed_loop)
+        except ValueError as exc:
+            raise ValueError(f"--closed-loop {exc}") from None
+        try:
             loop["cases"]
-        except (OSError, ValueError, KeyError, TypeError):
+        except (KeyError, TypeError, IndexError):
             raise ValueError(f"--closed-loop {args.closed_loop}: not a closed-loop record "
                              f"(closedloop.json of a world study)") from None
     built, student = _drive_study(args.drive, network, captures, options.stride) if args.drive else (None, None)
@@ -210,6 +217,11 @@ def _certify_models_study(args) -> int:
         net, source = load_model(path, arch)
         net = Network(net.layers, net.input_shape, name)
         require_frames_match(captures.frame_shape, net)
+        if source.get("format") == "onnx":  # the file's own float32 graph at the family's ends
+            from ..family import ends
+            from ..onnx_reader import check_float32
+
+            check_float32(path, ends(captures))
         models.append((net, {"model": model_record(path, net, source, name=name), **shared}))
     out = _out_path(args)
     payload = certify_models(models, captures, options,

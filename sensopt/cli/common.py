@@ -151,6 +151,11 @@ def _load_inputs(args):
     pre = Preprocess.from_toml(args.preprocess) if args.preprocess else None
     captures = read_captures(args.captures, preprocess=pre)
     require_frames_match(captures.frame_shape, network)
+    if source.get("format") == "onnx":  # the file's own float32 graph at the family's ends
+        from ..family import ends
+        from ..onnx_reader import check_float32
+
+        check_float32(args.model, ends(captures))
     inputs = {
         "model": model_record(args.model, network, source),
         "captures": {"path": str(args.captures), "sha256": captures.sha256,

@@ -148,6 +148,10 @@ def _check_model(name: str, flag: str = "--tolerance-model") -> None:
 
 
 def _grid(spec: str):
+    """(parameter, values) of one --grid; N is checked against the sweep's point cap before
+    the values are made (a grid of 4e9 points is one line, not 32 GB)."""
+    from ..sensitivity import MAX_SWEEP_POINTS
+
     name, sep, values = spec.partition("=")
     name = name.strip().replace("-", "_")
     if not sep or not values:
@@ -155,11 +159,17 @@ def _grid(spec: str):
     try:
         if ":" in values:
             a, b, n = values.split(":")
-            if int(n) < 2:
+            n = int(n)
+            if n < 2:
                 raise ValueError
-            return name, np.linspace(float(a), float(b), int(n))
+            if n > MAX_SWEEP_POINTS:
+                raise ValueError(f"--grid {spec!r}: {n} values, more than the {MAX_SWEEP_POINTS} "
+                                 "points a sweep evaluates")
+            return name, np.linspace(float(a), float(b), n)
         return name, np.array([float(v) for v in values.split(",")])
-    except ValueError:
+    except ValueError as exc:
+        if str(exc).startswith("--grid"):
+            raise
         raise ValueError(f"--grid {spec!r}: use PARAM=START:STOP:N (N >= 2) or PARAM=v1,v2,...") from None
 
 
@@ -167,11 +177,14 @@ def cmd_sweep(args) -> int:
     from ..sensitivity import plot_sweep, sweep
 
     _check_model(args.model)
+    from ..sensitivity import require_sweep
+
     grids = {}
     for name, values in map(_grid, args.grid):
         if name in grids:
             raise ValueError(f"--grid {name} is given twice; give each parameter one grid")
         grids[name] = values
+        require_sweep({k: len(v) for k, v in grids.items()})  # the product, before the next grid
     cases, nominal, inputs = _sensitivity_inputs(args)
     base, _ = _overridden(nominal, args)
     res = sweep(cases, base, grids, model=args.model, vehicle=args.vehicle)

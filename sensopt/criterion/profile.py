@@ -30,6 +30,9 @@ import numpy as np
 from ..timing import timed
 
 SOLVERS = ("dp", "highs", "clarabel")
+#: the largest K of segments:K (exact in a float; any K at or above a case's poses is
+#: solved as min(K, poses), the same class)
+MAX_SEGMENTS = 2**53
 DEFAULT_PROFILES = "circle,square,triangle,rate:0.1,segments:3,monotone"
 
 
@@ -149,13 +152,17 @@ def parse_profile(spec: str) -> ProfileClass:
         if not math.isfinite(number):
             raise ValueError(f"profile class {spec!r}: {value!r} is not a finite number")
         if kind == "rate":
-            if not 0 <= number:
-                raise ValueError(f"profile class {spec!r}: a rate limit is >= 0")
+            # strengths lie in [0, 1]: a step limit above 1 limits nothing (write triangle)
+            if not 0 <= number <= 1:
+                raise ValueError(f"profile class {spec!r}: a rate limit R is in [0, 1] "
+                                 "(0 is square, 1 is triangle)")
             cls = ProfileClass("single") if number == 0 else (
                 ProfileClass("free") if number >= 1 else ProfileClass("rate", number))
         elif kind == "segments":
-            if number != int(number) or number < 1:
-                raise ValueError(f"profile class {spec!r}: K is a whole number >= 1")
+            # K is checked here, before anything is allocated; K at or above a case's poses
+            # is that case's triangle class, and the criterion solves it with min(K, poses)
+            if number != int(number) or not 1 <= number <= MAX_SEGMENTS:
+                raise ValueError(f"profile class {spec!r}: K is a whole number from 1 to {MAX_SEGMENTS}")
             cls = ProfileClass("single") if number == 1 else ProfileClass("segments", int(number))
         else:
             raise ValueError(f"unknown profile class {spec!r}; use circle, square, triangle, "
@@ -167,14 +174,16 @@ def parse_profile(spec: str) -> ProfileClass:
 
 
 def parse_profiles(text: str) -> list:
+    """The classes of a comma-separated list (None: the defaults); a list that names no
+    class (``""``, ``",,,"``) is an error, never the defaults."""
     out = []
-    for part in (text or DEFAULT_PROFILES).split(","):
+    for part in (DEFAULT_PROFILES if text is None else text).split(","):
         if part.strip():
             cls = parse_profile(part)
             if cls not in out:
                 out.append(cls)
     if not out:
-        raise ValueError("no profile class given")
+        raise ValueError(f"no profile class given in {text!r} (leave the option out for the defaults)")
     return out
 
 

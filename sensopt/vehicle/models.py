@@ -45,7 +45,7 @@ import casadi as ca
 import numpy as np
 
 from ..defaults import TOLERANCE_MODELS
-from ..tolerance import ToleranceError, ToleranceInputs, linear_tolerance
+from ..tolerance import RANGES, ToleranceError, ToleranceInputs, check_inputs, linear_tolerance
 from .presets import DYNAMIC_FIELDS, Vehicle, get_vehicle
 
 MODELS = TOLERANCE_MODELS
@@ -53,7 +53,7 @@ PARAMETERS = tuple(f.name for f in fields(ToleranceInputs))
 DYNAMIC_PARAMETERS = DYNAMIC_FIELDS
 DEFAULT_VEHICLE = "tesla_model_3"
 DEFAULT_NQ = 128  # integration steps of the dynamic model
-MAX_HORIZON_S = 60.0
+MIN_HORIZON_S, MAX_HORIZON_S = RANGES["t_cl"][:2]  # the horizons a ToleranceInputs may hold
 
 # the parameter vector every built function takes
 _P = PARAMETERS + DYNAMIC_PARAMETERS + ("wheelbase_ref",)
@@ -443,22 +443,13 @@ def tolerance(inputs: ToleranceInputs | None = None, model: str = "linear",
 
 
 def _validate_grid(cols: dict, n: int):
-    pos = PARAMETERS + DYNAMIC_PARAMETERS
-    for k in pos:
+    check_inputs({k: cols[k] for k in PARAMETERS})  # the one rule of ToleranceInputs, per point
+    for k in DYNAMIC_PARAMETERS:
         v = cols[k]
         bad = ~(np.isfinite(v) & (v > 0))
         if bad.any():
             i = int(np.argmax(bad))
             raise ToleranceError(f"{k} must be a positive finite number, got {float(v[i])!r} (grid point {i})")
-    bad = cols["lane_width"] <= cols["vehicle_width"]
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise ToleranceError(f"lane_width {cols['lane_width'][i]} m must exceed vehicle_width "
-                             f"{cols['vehicle_width'][i]} m (grid point {i})")
-    bad = cols["delta_max_deg"] >= 90
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise ToleranceError(f"delta_max_deg must be below 90, got {cols['delta_max_deg'][i]} (grid point {i})")
     bad = cols["cg_to_front"] >= cols["wheelbase_ref"]
     if bad.any():
         i = int(np.argmax(bad))
@@ -618,17 +609,19 @@ def horizon_for(tol_value: float, inputs: ToleranceInputs | None = None, model: 
     if model == "dynamic":
         inp, veh = _resolve(inputs, vehicle)
         _stiffness_ok(_pvec(inp, veh), model, nq, T=MAX_HORIZON_S)
-    return _invert("t_cl", tol_value, inputs, model, vehicle, nq, 1e-3, MAX_HORIZON_S, lin)
+    return _invert("t_cl", tol_value, inputs, model, vehicle, nq, MIN_HORIZON_S, MAX_HORIZON_S, lin)
 
 
 def speed_for(tol_value: float, inputs: ToleranceInputs | None = None, model: str = "linear",
               vehicle: Vehicle | str | None = None, *, nq: int = DEFAULT_NQ) -> float:
     """The highest speed (m/s) at which the model's tol is at least ``tol_value``, all other
     inputs held: tol falls with speed, so this is where tol(speed) = tol_value. Root-found on
-    log speed from the linear value; ToleranceError if there is none in (0.01, 1000] m/s."""
+    log speed from the linear value; ToleranceError if there is none in the speeds a
+    ToleranceInputs may hold (tolerance.RANGES: 0.01 to 100 m/s)."""
     def lin(inp, t):
         return math.sqrt(2 * inp.wheelbase * inp.cte_budget / (inp.t_cl ** 2 * t * inp.delta_max))
-    return _invert("speed", tol_value, inputs, model, vehicle, _check_nq(nq), 1e-2, 1e3, lin)
+    lo, hi, _ = RANGES["speed"]
+    return _invert("speed", tol_value, inputs, model, vehicle, _check_nq(nq), lo, hi, lin)
 
 
 def parameter_vector(inputs: ToleranceInputs | None = None, vehicle: Vehicle | str | None = None) -> dict:

@@ -27,7 +27,8 @@ import torch
 
 from ..captures import captures_from_arrays, write_captures
 from ..provenance import file_sha256
-from ..storage import write_atomic, write_npz, write_text
+from ..params import TEXT_CAP, check_input_file, read_input_text
+from ..storage import load_json_text, write_atomic, write_npz, write_text
 from .closedloop import LAP_OFFSETS, drive, expert_policy, start_states, student_policy, worst_cte_after
 from .conditions import CONDITIONS, get_condition
 from .plant import LoopSpec
@@ -147,6 +148,7 @@ def build_world(spec: WorldSpec, folder: Path, log=None) -> dict:
         laps = {d: expert_lap(spec, params, r) for d, r in zip(tour.directions, tour.routes)}
         write_npz(lap_file, compressed=False, **laps)
         timings["expert_s"] = time.perf_counter() - t0
+    check_input_file(lap_file, "world study file")
     with np.load(lap_file, allow_pickle=False) as z:
         poses = [z[d][:: spec.capture_every] for d in tour.directions]
     # 2. captures: every condition rendered at exactly the same poses
@@ -180,7 +182,7 @@ def build_world(spec: WorldSpec, folder: Path, log=None) -> dict:
         timings[f"train_{st.name}_s"] = time.perf_counter() - t0
     # 4. closed loop: every student in clear and every condition, three laps each
     loop_file = folder / "closedloop.json"
-    record = json.loads(loop_file.read_text()) if loop_file.exists() else {"cases": {}}
+    record = _read_json(loop_file) if loop_file.exists() else {"cases": {}}
     budget = cte_budget(params=params)
     for st in spec.students:
         model = _load_module(st, folder)
@@ -218,10 +220,16 @@ def build_world(spec: WorldSpec, folder: Path, log=None) -> dict:
     record["budget_m"] = budget
     _atomic_json(loop_file, record)
     tfile = folder / "timings.json"
-    done = json.loads(tfile.read_text()) if tfile.exists() else {}
+    done = _read_json(tfile) if tfile.exists() else {}
     done.update(timings)
     _atomic_json(tfile, done)
     return record
+
+
+def _read_json(path: Path):
+    """A JSON file of the build folder: a regular file within the text cap, nested at most
+    MAX_NESTING deep (checked before it is parsed); a ValueError otherwise."""
+    return load_json_text(read_input_text(path, "world study file", TEXT_CAP), str(path))
 
 
 def _max_or_none(values):
@@ -233,6 +241,7 @@ def _load_module(st: StudentSpec, folder: Path):
     from ..architecture import parse_arch
 
     model = parse_arch(st.train.arch).torch_module()
+    check_input_file(folder / f"{st.name}.pt", "world study file")
     model.load_state_dict(torch.load(folder / f"{st.name}.pt", map_location="cpu", weights_only=True))
     model.eval()
     return model
@@ -243,5 +252,5 @@ def manifest(spec: WorldSpec, folder: Path, digest: str) -> dict:
     tfile = folder / "timings.json"
     return {"digest": digest, "spec": spec.as_dict(),
             "files": {f: file_sha256(folder / f) for f in files},
-            "build_seconds": json.loads(tfile.read_text()) if tfile.exists() else {},
+            "build_seconds": _read_json(tfile) if tfile.exists() else {},
             "torch": torch.__version__, "threads": torch.get_num_threads()}

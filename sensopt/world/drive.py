@@ -58,6 +58,7 @@ from .conditions import CONDITIONS, Clear, ConditionError, Fog, LowSun, Night, g
 from .render import Camera, render_crop
 from .vehicle import cte_budget
 from ..errors import SensoptError
+from ..params import TEXT_CAP, read_input_text
 
 __all__ = [
     "DriveError",
@@ -235,13 +236,8 @@ def _split_result_spec(spec: str):
 
 def _read_csv_profile(spec: str, path: Path, tour) -> Profile:
     where = str(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise DriveError(f"profile {where}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else "not UTF-8 text"
-        raise DriveError(f"profile {where}: cannot read ({why})") from None
+    # a regular file within the text cap, checked before reading (a FIFO or /dev/zero is one line)
+    text = read_input_text(path, "profile table", TEXT_CAP, lambda problem: DriveError(f"profile {where}: {problem}"))
     rows = [(n, r) for n, r in enumerate(csv.reader(text.splitlines()), start=1)
             if r and any(c.strip() for c in r)]
     if not rows:

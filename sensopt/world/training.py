@@ -22,7 +22,8 @@ import numpy as np
 import torch
 
 from ..architecture import parse_arch
-from ..storage import write_atomic, write_npz, write_text
+from ..params import TEXT_CAP, check_input_file, read_input_text
+from ..storage import load_json_text, write_atomic, write_npz, write_text
 from .conditions import get_condition
 from .expert import teacher
 from .render import CropSpec, render_crop
@@ -173,6 +174,8 @@ def train_student(routes, spec: TrainSpec, crop: CropSpec, workdir, params=Vehic
         ckpt, gathered, summary = work / f"{stage}.pt", work / f"{stage}-poses.npz", work / f"{stage}.json"
         bc = [perturbed_poses(r, n, spec, rng) for r, n in zip(routes, share)] if k == 0 else None
         if ckpt.exists() and gathered.exists() and summary.exists():  # finished earlier
+            for f in (gathered, ckpt):
+                check_input_file(f, "training checkpoint")
             with np.load(gathered, allow_pickle=False) as z:
                 seen = 1 + max(_unkey(key)[0] for key in z.files)
                 if seen > len(routes):
@@ -184,7 +187,7 @@ def train_student(routes, spec: TrainSpec, crop: CropSpec, workdir, params=Vehic
                         labels = z[LABELS + key] if LABELS + key in z.files else None
                         data.add(routes[i], z[key], None if c == ALL else [c], labels)
             model.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=True))
-            history.append(json.loads(summary.read_text()))
+            history.append(load_json_text(read_input_text(summary, "training record", TEXT_CAP), str(summary)))
             log(f"  {stage}: resumed")
             continue
         new = {}
