@@ -816,7 +816,7 @@ def test_conv_scatter_and_gather_are_the_operator_and_its_transpose(stride, pad)
     from sensopt.bounds.compiled import compile_network
 
     rng = np.random.default_rng(stride * 10 + pad)
-    net = network_from_layers([Conv2d(_t(rng.normal(size=(2, 3, 3, 3))), _t(rng.normal(size=3)), (1, 1), (0, 0)), ReLU(),
+    net = network_from_layers([Conv2d(_t(rng.normal(size=(2, 3, 3, 3))), _t(rng.normal(size=2)), (1, 1), (0, 0)), ReLU(),
                                Conv2d(_t(rng.normal(size=(4, 2, 3, 3))), _t(rng.normal(size=4)), (stride, stride), (pad, pad)),
                                ReLU(), Flatten(), Linear(_t(rng.normal(size=(1, 4 * ((7 + 2 * pad - 3) // stride + 1) ** 2))), _t([0.0]))],
                               (3, 9, 9))

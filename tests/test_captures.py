@@ -792,3 +792,24 @@ def test_pillow_decompression_bomb_is_one_line(tmp_path, monkeypatch, max_pixels
 ])
 def test_bad_frames_in_memory_are_one_line(clear, fog, substring):
     raises(substring, captures_from_arrays, clear, {"fog": fog}, where="in-memory captures")
+
+
+# ------------------------------------------------------------------ sizes and special files
+
+
+def test_a_preprocess_size_beyond_the_memory_rule_is_refused_before_allocating(tmp_path):
+    """An npz --preprocess size of 40000^2: 115 GB of float64 frames, refused by the rule."""
+    pre = Preprocess(size=(200_000, 200_000))
+    raises("to 200000x200000 (W x H) would need about", pre.apply, np.zeros((1, 3, 9, 11)))
+    path = _save(tmp_path, "small.npz", clear=Z, fog=H)
+    msg = raises("would need about", read_captures, path, preprocess={"size": [40_000, 40_000]}, where=path)
+    assert "half of the memory" in msg
+    raises("size 2000000 is beyond", Preprocess, size=(2_000_000, 4))
+
+
+def test_a_poses_csv_that_is_not_a_regular_file_is_refused_not_skipped(tmp_path):
+    root = tmp_path / "run"
+    make_folder(root, P=2, conditions=("fog",))
+    (root / "poses.csv").unlink()
+    os.mkfifo(root / "poses.csv")
+    raises("not a regular file but a FIFO", read_captures, root, where=root / "poses.csv")

@@ -710,3 +710,250 @@ def test_ci_fails_when_no_test_is_collected(tmp_path):
     proc = _ci(tmp_path, 5)
     assert proc.returncode != 0, f"exit 0 although pytest collected nothing: {proc.stdout!r}"
     assert (proc.stdout + proc.stderr).strip(), "no message"
+
+
+# ------------------------------------------------------------------ sizes and values where they enter
+
+
+TOLERANCE_EXTREMES = [("--t-cl", "1e-200"), ("--t-cl", "1e200"), ("--speed", "1e-200"), ("--speed", "1e200"),
+                      ("--delta-max-deg", "1e-300"), ("--wheelbase", "1e300")]
+
+
+@pytest.mark.parametrize("flag, value", TOLERANCE_EXTREMES, ids=[f"{f}={v}" for f, v in TOLERANCE_EXTREMES])
+def test_certify_tolerance_input_outside_its_physical_range(corpus, tmp_path, flag, value):
+    """1e-200 s divided by zero and 1e200 s overflowed: the range is checked where it enters."""
+    out = tmp_path / "r.json"
+    refuses(args(corpus, "certify", "--out", out, flag, value), flag.lstrip("-").replace("-", "_"), "must be")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("flag, value", TOLERANCE_EXTREMES, ids=[f"{f}={v}" for f, v in TOLERANCE_EXTREMES])
+@pytest.mark.parametrize("command", ["window", "sweep", "whatif"])
+def test_sensitivity_tolerance_input_outside_its_physical_range(result, command, flag, value):
+    """whatif --t-cl 1e-200 used to give tol = inf and call every case certified."""
+    refuses(_sensitivity_argv(command, result["json"], flag, value), flag.lstrip("-").replace("-", "_"))
+
+
+@pytest.mark.parametrize("grid, needle", [
+    ("t_cl=1e-200:1:3", "t_cl"), ("speed=5,1e200", "speed"), ("t_cl=0:3:5", "t_cl"),
+])
+def test_sweep_grid_outside_the_ranges(result, grid, needle):
+    """(A grid over the point cap is the probe's "sweep" job: it would allocate on a regression.)"""
+    refuses(["sweep", result["json"], "--grid", grid, "--quiet"], needle)
+
+
+@pytest.mark.parametrize("spec, needle", [(",,,", "no profile class"), (" , ", "no profile class"),
+                                          ("rate:5", "rate"), ("segments:1e300", "segments")])
+def test_profile_lists_that_name_nothing_or_out_of_range(corpus, tmp_path, spec, needle):
+    """--profiles ,,, used to fall back to the defaults in silence."""
+    refuses(args(corpus, "certify", "--out", tmp_path / "r.json", "--profiles", spec), needle)
+
+
+@pytest.fixture(scope="module")
+def sized(corpus, tmp_path_factory) -> dict:
+    """Files whose sizes and values are hostile, next to the corpus' valid inputs."""
+    from sensopt.captures import captures_from_arrays, write_captures
+
+    d = tmp_path_factory.mktemp("sized")
+    out = {"dir": d}
+    good = read_captures(corpus["captures"])
+    out["stations"] = write_captures(d / "stations.npz", captures_from_arrays(
+        good.clear, dict(good.conditions), station=np.arange(good.P) * 5e-324))
+    deep_toml = d / "deep.toml"
+    deep_toml.write_text("[certify]\nprofiles = " + "[" * 5000 + "]" * 5000 + "\n")
+    out["deep_toml"] = deep_toml
+    dotted = d / "dotted.toml"
+    dotted.write_text("[certify]\n" + ".".join(["x"] * 5000) + " = 1\n")
+    out["dotted_toml"] = dotted
+    arch = d / "deep-arch.toml"
+    arch.write_text("[student]\nchannels = " + "[" * 5000 + "]" * 5000 + "\n")
+    out["deep_arch"] = arch
+    deep_json = d / "deep.json"
+    deep_json.write_text("[" * 100_000 + "]" * 100_000)
+    out["deep_json"] = deep_json
+    return out
+
+
+def test_station_spacing_of_5e_324_is_one_line(corpus, sized, tmp_path):
+    """ceil(speed x T_cl / 5e-324) overflowed; the window's auto poses name the captures."""
+    refuses(args(corpus, "certify", "--out", tmp_path / "r.json", captures=sized["stations"]),
+            "stations.npz", "spacing")
+
+
+@pytest.mark.parametrize("argv, key", [
+    (lambda c, s: args(c, "certify", "--config", s["deep_toml"]), "deep_toml"),
+    (lambda c, s: args(c, "certify", "--config", s["dotted_toml"]), "dotted_toml"),
+    (lambda c, s: ["certify", "--model", c["model"], "--arch", s["deep_arch"], "--captures", c["captures"],
+                   "--quiet"], "deep_arch"),
+    (lambda c, s: args(c, "certify", "--closed-loop", s["deep_json"]), "deep_json"),
+    (lambda c, s: ["show", s["deep_json"]], "deep_json"),
+    (lambda c, s: ["whatif", s["deep_json"], "--quiet"], "deep_json"),
+], ids=["config", "config-dotted-keys", "arch", "closed-loop", "show", "whatif"])
+def test_deeply_nested_toml_and_json_are_one_line(corpus, sized, argv, key):
+    """TOML nested 5,000 deep and JSON 100,000 deep ended in RecursionError."""
+    refuses(argv(corpus, sized), Path(sized[key]).name, "nested")
+
+
+# A real process for readers that could hang or eat the memory on a regression: every job
+# runs under an address-space limit (as _PROBE's) and an alarm, and prints one JSON line.
+_INPUT_PROBE = textwrap.dedent("""
+    import contextlib, io, json, resource, signal, sys, tracemalloc
+    import sensopt.cli, sensopt.certification, sensopt.bounds, sensopt.report, torch, numpy
+    try:
+        import onnxruntime  # noqa: F401  (mapped before the limit)
+    except ImportError:
+        pass
+
+    class Hung(BaseException):
+        pass
+
+    def ring(signum, frame):
+        raise Hung()
+
+    signal.signal(signal.SIGALRM, ring)
+    for name, job in json.loads(sys.argv[1]).items():
+        soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+        out, err = io.StringIO(), io.StringIO()
+        tracemalloc.start()
+        resource.setrlimit(resource.RLIMIT_AS, (job["as"], hard))
+        signal.alarm(job["alarm"])
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                try:
+                    rc = sensopt.cli.main(job["argv"])
+                except SystemExit as e:
+                    rc = e.code
+                except Hung:
+                    rc = f"still running after {job['alarm']} s (blocked on a FIFO or a device?)"
+                except BaseException as e:
+                    rc = f"raised {type(e).__name__}: {str(e)[:200]}"
+        finally:
+            signal.alarm(0)
+            resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+            peak = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+        print(json.dumps({"job": name, "rc": rc, "stdout": out.getvalue(), "stderr": err.getvalue(),
+                          "peak": peak}), flush=True)
+""")
+
+
+def _onnx_declaring(path: Path, shape) -> Path:
+    """A valid ONNX chain on an input declared ``shape``: a scale, an average pool over the
+    whole frame, a Gemm to one output (a few bytes; the declared sample is what is huge)."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+
+    c, h, w = shape[1:]
+    nodes = [helper.make_node("Mul", ["x", "k"], ["a"]),
+             helper.make_node("AveragePool", ["a"], ["p"], kernel_shape=[h, w]),
+             helper.make_node("Flatten", ["p"], ["f"]),
+             helper.make_node("Gemm", ["f", "G"], ["y"], transB=1)]
+    inits = {"k": np.array(0.5, np.float32), "G": np.ones((1, c), np.float32)}
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, list(shape))],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [shape[0], 1])],
+                              initializer=[numpy_helper.from_array(v, k) for k, v in inits.items()])
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), str(path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def input_probe(corpus, result, tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("input-probe")
+    named = {}
+    for name in ("captures.npz", "run.toml", "arch.toml", "result.json", "loop.json", "models.toml"):
+        named[name] = root / f"fifo-{name}"
+        os.mkfifo(named[name])
+    zero = root / "zero.toml"  # a link to /dev/zero with the name a TOML reader expects
+    zero.symlink_to("/dev/zero")
+    big = root / "big.toml"
+    big.write_text("size = [40000, 40000]\n")
+    cases = root / "cases.csv"
+    cases.write_text("case,lo,hi\na,-0.001,0.002\n")
+    syn = root / "syn.toml"
+    syn.write_text((REPO / "studies" / "synthetic.toml").read_text().replace("poses = 60", "poses = 1000000000000"))
+    payload = json.loads(json.dumps(result["payload"]))
+    payload["provenance"]["parameters"]["pieces"] = 10**10
+    r10 = root / "r10.json"
+    r10.write_text(json.dumps(payload))
+    onnx_big = _onnx_declaring(root / "wide.onnx", (1, 3, 100_000, 100_000))
+    base_args = [str(a) for a in args(corpus, "certify")]
+    jobs = {
+        # sizes: refused before allocating (or, for segments:K, solved as min(K, poses))
+        "segments": args(corpus, "certify", "--profiles", "segments:100000000"),
+        "sweep": ["sweep", cases, "--grid", "t_cl=0.5:3:4000000000", "--quiet"],
+        "preprocess": args(corpus, "certify", "--preprocess", big),
+        "synthetic": ["demo", "--study", syn, "--quiet"],
+        "onnx-shape": ["certify", "--model", onnx_big, "--captures", corpus["captures"], "--quiet"],
+        "export": ["export", r10, "--case", "fog", "--pose", "0", "--piece", "0", "--to",
+                   root / "export", "--trust-edited"],
+        # special files: refused before reading
+        "captures-fifo": args(corpus, "certify", captures=named["captures.npz"]),
+        "captures-zero": args(corpus, "certify", captures="/dev/zero"),
+        "config-fifo": base_args + ["--config", named["run.toml"]],
+        "config-zero": base_args + ["--config", zero],
+        "arch-fifo": ["certify", "--model", corpus["model"], "--arch", named["arch.toml"], "--captures",
+                      corpus["captures"], "--quiet"],
+        "arch-zero": ["certify", "--model", corpus["model"], "--arch", zero, "--captures", corpus["captures"],
+                      "--quiet"],
+        "preprocess-zero": args(corpus, "certify", "--preprocess", zero),
+        "closed-loop-fifo": base_args + ["--closed-loop", named["loop.json"]],
+        "study-fifo": ["certify", "--study", named["models.toml"], "--quiet"],
+        "show-fifo": ["show", named["result.json"]],
+        "show-zero": ["show", "/dev/zero"],
+        "whatif-zero": ["whatif", "/dev/zero", "--quiet"],
+    }
+    jobs = {k: {"argv": [str(a) for a in v], "as": 6 * 2**30, "alarm": 20} for k, v in jobs.items()}
+    try:
+        proc = subprocess.run([sys.executable, "-c", _INPUT_PROBE, json.dumps(jobs)], capture_output=True,
+                              text=True, timeout=PROBE_TIMEOUT + 20 * len(jobs) // 4, cwd=root)
+        stdout, stderr, note = proc.stdout, proc.stderr, f"exit {proc.returncode}"
+    except subprocess.TimeoutExpired as e:
+        stdout = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+        stderr = e.stderr.decode() if isinstance(e.stderr, bytes) else (e.stderr or "")
+        note = "killed by the timeout"
+    done = {}
+    for line in stdout.splitlines():
+        if line.startswith('{"job"'):
+            rec = json.loads(line)
+            done[rec["job"]] = rec
+    return {"done": done, "jobs": jobs, "note": note, "stderr": stderr[-2000:], "named": named}
+
+
+SIZE_JOBS = [("sweep", ["4000000000", "points"]), ("preprocess", ["captures.npz", "40000x40000", "GiB"]),
+             ("synthetic", ["syn.toml", "poses", "GiB"]), ("onnx-shape", ["wide.onnx", "100000", "GiB"]),
+             ("export", ["r10.json", "pieces", "GiB"])]
+
+
+@pytest.mark.parametrize("job, needles", SIZE_JOBS, ids=[j for j, _ in SIZE_JOBS])
+def test_sizes_are_refused_by_the_memory_rule_before_allocating(input_probe, job, needles):
+    """A sweep of 4e9 points, a preprocess size of 40000^2, a synthetic study of 1e12 poses,
+    an ONNX input declared (1, 3, 1e5, 1e5), a result of 1e10 pieces given to export."""
+    rec = _probed(input_probe, job)
+    assert_one_line(rec["rc"], rec["stdout"], rec["stderr"], *needles)
+    assert rec["peak"] < 256 * 2**20, f"allocated {rec['peak'] / 2**30:.2f} GiB before refusing"
+
+
+def test_segments_beyond_the_poses_is_the_triangle_class_without_its_table(input_probe):
+    """--profiles segments:100000000 on 3 poses: at least as many runs as poses bounds nothing,
+    so it is solved as the triangle class (its (P, K, candidates) table was 24 GiB)."""
+    rec = _probed(input_probe, "segments")
+    assert rec["rc"] == 0, rec["stderr"][-500:]
+    assert rec["peak"] < 256 * 2**20, f"allocated {rec['peak'] / 2**30:.2f} GiB"
+
+
+SPECIAL_JOBS = [
+    ("captures-fifo", "fifo-captures.npz", "FIFO"), ("captures-zero", "/dev/zero", "character device"),
+    ("config-fifo", "fifo-run.toml", "FIFO"), ("config-zero", "zero.toml", "character device"),
+    ("arch-fifo", "fifo-arch.toml", "FIFO"), ("arch-zero", "zero.toml", "character device"),
+    ("preprocess-zero", "zero.toml", "character device"), ("closed-loop-fifo", "fifo-loop.json", "FIFO"),
+    ("study-fifo", "fifo-models.toml", "FIFO"), ("show-fifo", "fifo-result.json", "FIFO"),
+    ("show-zero", "/dev/zero", "character device"), ("whatif-zero", "/dev/zero", "character device"),
+]
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/zero"), reason="no /dev/zero")
+@pytest.mark.parametrize("job, name, kind", SPECIAL_JOBS, ids=[j for j, _, _ in SPECIAL_JOBS])
+def test_special_files_as_inputs_are_refused_before_reading(input_probe, job, name, kind):
+    """/dev/zero was read until MemoryError and a FIFO hung: every input must be a regular file."""
+    rec = _probed(input_probe, job)
+    assert_one_line(rec["rc"], rec["stdout"], rec["stderr"], name, "not a regular file", kind)

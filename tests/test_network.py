@@ -25,6 +25,7 @@ from sensopt.network import (
     Conv2d,
     Flatten,
     Linear,
+    MaxPool2d,
     Network,
     NetworkError,
     ReLU,
@@ -777,3 +778,43 @@ def test_unsupported_layers_and_bad_records_in_memory():
         network_from_layers([Flatten(), Linear(torch.zeros(1, 4), torch.zeros(1).to_sparse())], (1, 2, 2))
     with raises("Linear at 1 weight is a meta tensor"):
         from_module(nn.Sequential(nn.Flatten(), nn.Linear(4, 1, device="meta")), (1, 2, 2))
+
+
+# ------------------------------------------------------------------ layer records check themselves
+
+
+W4 = torch.zeros(2, 3, 3, 3, dtype=torch.float64)
+B2 = torch.zeros(2, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: Conv2d(W4, B2, (0, 1)), "Conv2d stride must be whole numbers >= 1"),
+    (lambda: Conv2d(W4, B2, 1, (-1, 0)), "Conv2d padding must be whole numbers >= 0"),
+    (lambda: Conv2d(W4, B2, 1.5), "Conv2d stride"),
+    (lambda: Conv2d(W4, B2, "2"), "Conv2d stride"),
+    (lambda: Conv2d(torch.zeros(2, 3, 0, 3, dtype=torch.float64), B2), "sizes >= 1"),
+    (lambda: Conv2d(W4, torch.zeros(3, dtype=torch.float64)), "Conv2d bias has shape (3,), for 2 outputs"),
+    (lambda: Linear(torch.zeros(2, 3, dtype=torch.float64), torch.zeros(1, dtype=torch.float64)), "Linear bias"),
+    (lambda: Linear(torch.zeros(2, 3, 1, dtype=torch.float64), B2), "Linear weight must have 2 dimensions"),
+    (lambda: AvgPool2d((0, 0), (1, 1)), "AvgPool2d kernel must be whole numbers >= 1"),
+    (lambda: AvgPool2d((2, 2), (0, 1)), "AvgPool2d stride"),
+    (lambda: AvgPool2d((2, 2), (1, 1), (-1, 0)), "AvgPool2d padding"),
+    (lambda: AvgPool2d((2, 2), (1, 1), (2, 0)), "more than half its kernel"),
+    (lambda: MaxPool2d((2, 2), 0), "MaxPool2d stride"),
+    (lambda: MaxPool2d((0, 2), (1, 1)), "MaxPool2d kernel"),
+])
+def test_layer_records_refuse_strides_kernels_and_pads_out_of_range(make, match):
+    """A stride of 0 divided by zero in out_shape and a negative pad reached F.conv2d: every
+    reader (state dicts, modules, ONNX, traces) builds these records, so they check themselves."""
+    with raises(match):
+        make()
+
+
+def test_a_network_whose_sample_does_not_fit_the_memory_rule(monkeypatch):
+    monkeypatch.setattr(sensopt.params, "memory_limit", lambda: 2**20)
+    conv = Conv2d(torch.zeros(1, 1, 1, 1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64), 1, 200)
+    with raises("the output of layer 0 (Conv2d), one sample of shape (1, 401, 401)"):
+        Network((conv,), (1, 1, 1))
+    with raises("the input, one sample of shape (1, 400, 400)"):
+        Network((Flatten(), Linear(torch.zeros(1, 160000, dtype=torch.float64), torch.zeros(1, dtype=torch.float64))),
+                (1, 400, 400))

@@ -449,3 +449,109 @@ def test_a_models_study_lists_an_onnx_file_without_arch(tmp_path, capsys):
     assert [m["format"] for m in models] == ["state_dict", "onnx"] and models[1]["arch"] is None
     assert models[1]["name"] == "onnxed" and models[1]["sha256"] == file_sha256(tmp_path / "same.onnx")
     assert [c["model"] for c in d["cases"]] == ["student", "onnxed"]
+
+
+# -- sizes, strides, kernels and pads checked where they enter; float32 where the file computes ----
+
+@pytest.mark.parametrize("node, inits, match", [
+    (helper.make_node("Conv", ["x", "W"], ["c"], kernel_shape=[3, 3], strides=[0, 0], name="cv"),
+     {"W": _f32(2, 1, 3, 3)}, "Conv 'cv' (node 0): Conv2d stride must be whole numbers >= 1"),
+    (helper.make_node("Conv", ["x", "W"], ["c"], kernel_shape=[3, 3], pads=[-1, -1, -1, -1], name="cv"),
+     {"W": _f32(2, 1, 3, 3)}, "Conv 'cv' (node 0): Conv2d padding must be whole numbers >= 0"),
+    (helper.make_node("AveragePool", ["x"], ["c"], kernel_shape=[0, 0], name="ap"),
+     {}, "AveragePool 'ap' (node 0): AvgPool2d kernel must be whole numbers >= 1"),
+    (helper.make_node("AveragePool", ["x"], ["c"], kernel_shape=[2, 2], strides=[0, 1], name="ap"),
+     {}, "AvgPool2d stride"),
+    (helper.make_node("MaxPool", ["x"], ["c"], kernel_shape=[2, 2], strides=[0, 0], name="mp"),
+     {}, "MaxPool 'mp' (node 0): MaxPool2d stride must be whole numbers >= 1"),
+    (helper.make_node("MaxPool", ["x"], ["c"], kernel_shape=[2, 2], pads=[-1, -1, -1, -1], name="mp"),
+     {}, "MaxPool2d padding must be whole numbers >= 0"),
+], ids=["conv-stride-0", "conv-pads-negative", "avgpool-kernel-0", "avgpool-stride-0", "maxpool-stride-0",
+        "maxpool-pads-negative"])
+def test_strides_kernels_and_pads_out_of_range_are_refused_naming_the_node(node, inits, match, tmp_path):
+    """Strides 0 divided by zero in the shape arithmetic; kernel 0 and negative pads were read."""
+    nodes = [node, helper.make_node("Flatten", ["c"], ["f"]), helper.make_node("ReduceSum", ["f"], ["y"])]
+    raises(match, read_onnx, _save(tmp_path, nodes, inits))
+
+
+def test_a_declared_input_beyond_the_memory_rule_is_refused_before_any_sample_is_made(tmp_path):
+    """An input declared (N, 3, 1e5, 1e5): 240 GB of float64 for one sample."""
+    nodes = [helper.make_node("AveragePool", ["x"], ["p"], kernel_shape=[100_000, 100_000]),
+             helper.make_node("Flatten", ["p"], ["f"]), helper.make_node("Gemm", ["f", "G"], ["y"], transB=1)]
+    path = _save(tmp_path, nodes, {"G": _f32(1, 3)}, in_shape=("n", 3, 100_000, 100_000))
+    msg = raises("the input 'x' of shape ('n', 3, 100000, 100000)", read_onnx, path)
+    assert "GiB" in msg and "half of the memory" in msg
+
+
+def _scaled_conv(tmp_path, scales, w_scale=1.0, name="m.onnx"):
+    """x -> Mul by each of ``scales`` -> Conv (weight times ``w_scale``) -> Relu -> Gemm."""
+    nodes = [helper.make_node("Mul", ["x" if i == 0 else f"s{i - 1}", f"k{i}"], [f"s{i}"])
+             for i in range(len(scales))]
+    nodes += _conv_head(conv_in=f"s{len(scales) - 1}")
+    inits = {f"k{i}": np.array(k, np.float32) for i, k in enumerate(scales)}
+    inits.update(W=_f32(2, 1, 3, 3) * np.float32(w_scale), B=_f32(2, seed=1), G=_f32(1, 8, seed=2), H=_f32(1, seed=3))
+    return _save(tmp_path, nodes, inits, name=name)
+
+
+def test_weights_beyond_float32_after_folding_are_refused(tmp_path):
+    """x / 1e-45 folded as a normalisation: finite in float64, inf in the file's float32 graph."""
+    div = [helper.make_node("Div", ["x", "d"], ["n"])] + _conv_head(conv_in="n")
+    inits = {"d": np.array(1e-45, np.float32), "W": _f32(2, 1, 3, 3), "B": _f32(2, seed=1),
+             "G": _f32(1, 8, seed=2), "H": _f32(1, seed=3)}
+    raises("beyond float32", read_onnx, _save(tmp_path, div, inits))
+    raises("below float32's smallest", read_onnx, _scaled_conv(tmp_path, [1e-30], w_scale=1e-20, name="tiny.onnx"))
+    assert read_onnx(_scaled_conv(tmp_path, [0.5], name="fine.onnx")).layers  # an ordinary scale folds
+
+
+def test_a_graph_whose_own_float32_evaluation_overflows_at_the_box_ends_is_refused(tmp_path, monkeypatch):
+    """x * 1e30 * 1e30 is inf in float32 at x = 1 although the folded weights (1e60 * 1e-32)
+    are finite: onnxruntime evaluates the file itself."""
+    pytest.importorskip("onnxruntime")
+    path = _scaled_conv(tmp_path, [1e30, 1e30], w_scale=1e-32)
+    raises("onnxruntime's float32 evaluation of the file is not finite", read_onnx, path)
+    import sensopt.onnx_reader as reader
+
+    monkeypatch.setattr(reader, "_ort_outputs", lambda *a: None)  # no onnxruntime: the network in float32
+    assert read_onnx(path).layers
+
+
+def _difference_onnx(tmp_path):
+    """(1, 1, 1, 2) -> Conv 1e38 * (x0 - x1) -> Relu -> Conv x 10 -> Gemm: 0 on the box's
+    constant ends, inf in float32 wherever x0 - x1 > 0.43."""
+    nodes = [helper.make_node("Conv", ["x", "W1"], ["a"], kernel_shape=[1, 2]),
+             helper.make_node("Relu", ["a"], ["r"]),
+             helper.make_node("Conv", ["r", "W2"], ["b"], kernel_shape=[1, 1]),
+             helper.make_node("Flatten", ["b"], ["f"]),
+             helper.make_node("Gemm", ["f", "G"], ["y"], transB=1)]
+    inits = {"W1": np.array([[[[1e38, -1e38]]]], np.float32), "W2": np.array([[[[10.0]]]], np.float32),
+             "G": np.ones((1, 1), np.float32)}
+    return _save(tmp_path, nodes, inits, in_shape=(1, 1, 1, 2), name="diff.onnx")
+
+
+def _difference_captures(tmp_path):
+    clear = np.array([[[[0.9, 0.1]]], [[[0.2, 0.3]]]])
+    caps = tmp_path / "diff.npz"
+    write_captures(caps, captures_from_arrays(clear, {"fog": np.full_like(clear, 0.5)}, station=np.arange(2) * 5.0))
+    return caps
+
+
+def test_cli_refuses_an_onnx_graph_not_finite_at_the_familys_ends(tmp_path, capsys):
+    model, caps = _difference_onnx(tmp_path), _difference_captures(tmp_path)
+    assert read_onnx(model).layers  # finite at the box's ends, all zeros and all ones
+    rc = cli.main(["certify", "--model", str(model), "--captures", str(caps), "--pieces", "2", "--quiet",
+                   "--fail-on", "never", "--out", str(tmp_path / "r.json")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    assert "diff.onnx" in err and "float32" in err and "the clear frames (s = 0)" in err, err
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_api_refuses_a_network_not_finite_in_float32_at_the_familys_ends(tmp_path):
+    """The Python API has no file to run: the network itself is evaluated in float32."""
+    import sensopt
+    from sensopt.family import FamilyError
+
+    net = read_onnx(_difference_onnx(tmp_path))
+    caps = sensopt.read_captures(_difference_captures(tmp_path))
+    with pytest.raises(FamilyError, match=r"float32 output is not finite .* at pose 0 of the clear frames"):
+        sensopt.certify(net, caps, sensopt.CertifyOptions(pieces=2))

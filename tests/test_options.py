@@ -113,3 +113,10 @@ def test_certify_with_a_config_file_records_its_options(tmp_path, capsys):
     params = json.loads(out.read_text())["provenance"]["parameters"]
     assert params["pieces"] == 2 and params["options"]["pieces"] == 2
     assert params["options"]["profiles"] == ["square", "triangle"]
+
+
+@pytest.mark.parametrize("profiles", [",,,", "", [], " , "])
+def test_a_profile_list_naming_nothing_is_refused_not_the_defaults(profiles):
+    """--profiles ,,, used to certify the default classes in silence."""
+    with pytest.raises(ParameterError, match="profiles .* names no profile class"):
+        CertifyOptions(profiles=profiles)

@@ -1,8 +1,10 @@
 """Parameter checks: the domain of every parameter, and the memory rule behind sizes."""
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import signal
 
 import pytest
 
@@ -64,3 +66,76 @@ def test_sizes_are_checked_against_memory_before_allocating(monkeypatch):
         params.pieces(200_000_000, 133)
     with pytest.raises(ParameterError, match="batch"):
         params.batch(10**9, 5000)
+
+
+# ------------------------------------------------------------------ input files
+
+
+@contextlib.contextmanager
+def _within(seconds: int = 20):
+    """Fail (instead of hanging the suite) when the block is still running after ``seconds``:
+    a reader blocked on a FIFO is interrupted by SIGALRM."""
+    class Hung(BaseException):  # not an Exception: no reader's except clause swallows it
+        pass
+
+    def ring(signum, frame):
+        raise Hung()
+
+    old = signal.signal(signal.SIGALRM, ring)
+    signal.alarm(seconds)
+    try:
+        yield
+    except Hung:
+        pytest.fail(f"still reading after {seconds} s: the reader blocks on a FIFO or a device")
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def test_a_fifo_is_refused_before_it_is_opened_for_reading(tmp_path):
+    fifo = tmp_path / "captures.npz"
+    os.mkfifo(fifo)
+    with _within():
+        for check in (params.check_input_file, params.read_input_bytes, params.read_input_text):
+            with pytest.raises(params.InputFileError, match=r"captures.npz: the file is not a regular "
+                                                            r"file but a FIFO \(named pipe\)"):
+                check(fifo)
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/zero"), reason="no /dev/zero")
+def test_a_device_and_a_link_to_it_are_refused(tmp_path):
+    link = tmp_path / "result.json"
+    link.symlink_to("/dev/zero")
+    for path in ("/dev/zero", link):
+        with pytest.raises(params.InputFileError, match="not a regular file but a character device"):
+            params.read_input_bytes(path, "file", 2**40)
+
+
+def test_a_folder_a_missing_file_and_the_size_cap(tmp_path):
+    with pytest.raises(params.InputFileError, match="not a regular file but a directory"):
+        params.read_input_bytes(tmp_path)
+    with pytest.raises(params.InputFileError, match="no such file"):
+        params.read_input_bytes(tmp_path / "nope")
+    f = tmp_path / "run.toml"
+    f.write_bytes(b"x" * 101)
+    with pytest.raises(params.InputFileError, match="the run file is 101 bytes, over the limit of 100 bytes"):
+        params.read_input_bytes(f, "run file", 100)
+    assert params.read_input_bytes(f, "run file", 101) == b"x" * 101
+    assert params.read_input_text(f) == "x" * 101
+    f.write_bytes(b"\xff\xfe")
+    with pytest.raises(params.InputFileError, match="not UTF-8 text"):
+        params.read_input_text(f)
+    # the caller's own error class and wording
+    with pytest.raises(KeyError, match="the captures file is not a regular file"):
+        params.read_input_bytes(tmp_path, "captures file", error=KeyError)
+
+
+def test_nesting_depth_is_measured_without_recursion():
+    assert params.bracket_depth("") == 0
+    assert params.bracket_depth("[[{}], {}]") == 3
+    assert params.bracket_depth("[" * 200_000 + "]" * 200_000) == 200_000
+    deep = []
+    for _ in range(100_000):
+        deep = [deep]
+    assert params.data_depth(deep) > params.MAX_NESTING
+    assert params.data_depth({"a": [1, {"b": 2}]}) == 3

@@ -182,3 +182,43 @@ def test_default_profiles_and_dedup():
 def test_projection_lands_in_the_class(s, name):
     cls = parse_profile(name)
     assert cls.contains(cls.project(np.array(s)))
+
+
+# ------------------------------------------------------------------ class parameters where they enter
+
+
+@pytest.mark.parametrize("spec", ["rate:5", "rate:1.5", "segments:1e300", "segments:1e20"])
+def test_class_parameters_outside_their_range_are_refused(spec):
+    with pytest.raises(ValueError, match="profile class"):
+        parse_profile(spec)
+
+
+@pytest.mark.parametrize("text", [",,,", "", " , "])
+def test_a_list_naming_no_class_is_an_error_not_the_defaults(text):
+    with pytest.raises(ValueError, match="no profile class"):
+        parse_profiles(text)
+
+
+@given(uppers(max_poses=3))
+@settings(max_examples=30, deadline=None)
+def test_segments_at_or_beyond_the_poses_is_the_free_class(g):
+    free = dp.maximise(g, "free")
+    for k in (g.P, g.P + 1, 10**8):
+        r = dp.maximise(g, "segments", k)
+        assert r.value == free.value
+
+
+def test_segments_beyond_the_poses_allocates_no_table():
+    """The table of segments:K is (P, K, candidates): 10**6 runs on 3 poses held 100 MB."""
+    import tracemalloc
+
+    g = PiecewiseUpper(3, np.array([0, 0, 1, 2]), np.array([0, 0.5, 0, 0]), np.array([0.5, 1, 1, 1]),
+                       np.array([1.0, -1.0, 0.5, -0.5]), np.zeros(4), np.full(4, 1e6))
+    tracemalloc.start()
+    try:
+        value = dp.maximise(g, "segments", 10**6).value
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert value == dp.maximise(g, "free").value
+    assert peak < 4 * 2**20, f"{peak / 2**20:.0f} MiB"

@@ -429,3 +429,39 @@ def test_bad_json_rejected(tmp_path):
         read_cases(p)
     with pytest.raises(SensitivityError, match="cannot read"):
         read_cases(tmp_path / "missing.json")
+
+
+# ------------------------------------------------------------------ domains and grids where they enter
+
+
+@pytest.mark.parametrize("t_min, t_max", [(1e-300, 60.0), (1e-3, 1e200), (2.0, 1.0), (math.nan, 60.0)])
+def test_window_and_flip_horizons_refuse_a_domain_outside_the_t_cl_range(t_min, t_max):
+    """A domain reaching 1e200 s overflowed the tolerance (an OverflowError traceback)."""
+    with pytest.raises(SensitivityError, match="t_cl domain"):
+        tcl_window([case("a", 0.01)], nominal_tcl=1.0 if t_min < 1 else 1.5, inputs=BASE, t_min=t_min, t_max=t_max)
+    with pytest.raises(SensitivityError, match="t_cl domain"):
+        flip_horizons(case("a", 0.01), inputs=BASE, t_min=t_min, t_max=t_max)
+
+
+@pytest.mark.parametrize("ranges", [{"speed_range": (0.1, 1e200)}, {"speed_range": (1e-300, 10.0)},
+                                    {"tcl_range": (1e-3, 1e200)}, {"tcl_range": (5.0,)}])
+def test_whatif_refuses_scan_ranges_outside_the_inputs_ranges(ranges):
+    with pytest.raises(SensitivityError, match="domain|pair"):
+        whatif([case("a", 0.004, 0.002)], BASE, BASE, **ranges)
+
+
+def test_sweep_grid_values_must_lie_in_their_range():
+    with pytest.raises(SensitivityError, match=r"the grid of t_cl: t_cl must be between .* got 1e\+200"):
+        sweep([case("a", 0.01)], BASE, {"t_cl": [1.0, 1e200]})
+    with pytest.raises(SensitivityError, match="the grid of speed"):
+        sweep([case("a", 0.01)], BASE, {"speed": [5.0, "fast"]})
+
+
+def test_sweep_point_cap_and_memory_rule():
+    from sensopt.sensitivity import MAX_SWEEP_POINTS, require_sweep
+
+    assert require_sweep({"t_cl": 1000, "speed": 1000}) == 10**6 <= MAX_SWEEP_POINTS
+    with pytest.raises(SensitivityError, match="more than the 1000000"):
+        require_sweep({"t_cl": 1001, "speed": 1000})
+    with pytest.raises(SensitivityError, match="points"):
+        sweep([case("a", 0.01)], BASE, {"t_cl": np.zeros(10**6 + 1)})

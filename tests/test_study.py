@@ -317,3 +317,14 @@ def test_demo_unknown_study_exits_2(capsys, tmp_path):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1
     assert err[0].startswith("sensopt: error: ") and "no_such_study" in err[0]
+
+
+@pytest.mark.parametrize("old, new", [("poses = 4", "poses = 1000000000000"),
+                                      ("train_frames = 64", "train_frames = 1000000000000"),
+                                      ("poses = 4", "poses = 4\nsupersample = 100000")],
+                         ids=["poses", "train_frames", "supersample"])
+def test_synthetic_sizes_are_checked_by_the_memory_rule_when_loaded(tmp_path, old, new):
+    """A synthetic study of 1e12 poses passed every check and failed in the renderer."""
+    path = write_toml(tmp_path, TINY_TOML.replace(old, new))
+    study_error(lambda: load_study(path), "tiny.toml", new.split()[-3] if "supersample" in new else old.split()[0],
+                "GiB")

@@ -143,3 +143,63 @@ def test_tolerance_is_positive_and_linear_in_wheelbase_and_budget(L, v, t, deg, 
                         rel_tol=1e-12)
     assert math.isclose(tol * v ** 2 * t ** 2 * math.radians(deg) / (2 * L), extra / 2,
                         rel_tol=1e-9)
+
+
+# ------------------------------------------------------------------ physical ranges
+
+
+@pytest.mark.parametrize("name, bad", [("t_cl", 1e-200), ("t_cl", 1e200), ("t_cl", 61.0), ("speed", 1e-200),
+                                       ("speed", 1e200), ("speed", 100.5), ("wheelbase", 1e300),
+                                       ("delta_max_deg", 1e-300), ("vehicle_width", 1e-300),
+                                       ("lane_width", 1e300)])
+def test_every_input_is_in_its_physical_range(name, bad):
+    """1e-200 s and 1e200 s used to divide by zero or overflow; every input has a range."""
+    msg = tolerance_error(name, **{name: bad})
+    assert "must be" in msg
+
+
+def test_the_ranges_ends_are_accepted_and_give_a_finite_tol():
+    from sensopt.tolerance import RANGES
+
+    for name, (lo, hi, _) in RANGES.items():
+        top = math.nextafter(hi, 0) if name == "delta_max_deg" else hi
+        for v in (lo, top):
+            changes = {name: v}
+            if name == "vehicle_width":
+                changes["lane_width"] = v + 1.0
+            if name == "lane_width":  # wider than the narrowest vehicle
+                changes = {name: max(v, 2 * RANGES["vehicle_width"][0]),
+                           "vehicle_width": RANGES["vehicle_width"][0]}
+            tol = linear_tolerance(with_(**changes))
+            assert math.isfinite(tol) and tol > 0, (name, v, tol)
+
+
+def test_grids_are_checked_by_the_same_rule():
+    import numpy as np
+
+    from sensopt.tolerance import check_inputs
+
+    d = DEFAULTS.as_dict()
+    check_inputs({**d, "t_cl": np.array([1.0, 2.0])})
+    with pytest.raises(ToleranceError, match=r"t_cl must be between .* got 1e\+200 \(grid point 1\)"):
+        check_inputs({**d, "t_cl": np.array([1.0, 1e200])})
+    with pytest.raises(ToleranceError, match="lane_width"):
+        check_inputs({**d, "lane_width": np.array([3.5, 2.0])})
+
+
+def test_vehicle_models_grids_use_the_one_rule():
+    import numpy as np
+
+    from sensopt.vehicle import tolerance_grid
+
+    with pytest.raises(ToleranceError, match="speed must be between"):
+        tolerance_grid(speed=np.array([5.0, 1e200]))
+
+
+def test_window_poses_refuses_a_spacing_that_is_not_a_distance():
+    from sensopt.tolerance import window_poses
+
+    assert window_poses(DEFAULTS, 14.3) == 2
+    for spacing in (5e-324, 1e-9, 0.0, -5.0, math.nan, math.inf):
+        with pytest.raises(ToleranceError, match="spacing"):
+            window_poses(DEFAULTS, spacing)

@@ -201,9 +201,10 @@ def test_a_drive_covers_both_directions_and_s0_is_the_clear_lap_bit_for_bit(buil
 def test_demo_drive_adds_the_driven_witness_column(built, capsys, monkeypatch):
     config, b, root = built
     monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
-    # a horizon so long that the band (tol ~ 4e-8) holds no real deviation: fog is not certified
+    # the longest horizon and the highest speed a tolerance input may have: the band (tol ~ 9e-8)
+    # holds no real deviation, so fog is not certified
     run = root / "tight.toml"
-    run.write_text("[certify.tolerance]\nt_cl = 1000.0\n")
+    run.write_text("[certify.tolerance]\nt_cl = 60.0\nspeed = 100.0\n")
     out = root / "demo-drive.json"
     argv = ["demo", "--study", str(config.path), "--drive", "--out", str(out), "--quiet", "--config", str(run)]
     rc = main(argv)
