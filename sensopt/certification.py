@@ -19,7 +19,7 @@ from .bounds import PieceSet, PiecewiseBounds, PreparedNetwork, SegmentBounder, 
 from .bounds.margin import MARGIN_RULE
 from .branch import Budget, Refinement, window_mean
 from .criterion.profile import ProfileClass, maximise, parse_profile, parse_profiles
-from .family import Family, ends, make_family, require_finite_float32
+from .family import Family, ends, make_family, require_finite_float32, require_frames_match
 from .network import Network
 from .options import CertifyOptions
 from . import timing
@@ -390,6 +390,7 @@ def _plan(network, captures, o: CertifyOptions, conditions, inputs, ckpt, includ
     caps = captures.select(stride=stride, conditions=wanted or None)
     pieces = params.pieces(o.pieces, caps.P)
     # the family's ends in float32, as the network runs: NaN or inf there is refused now
+    require_frames_match(caps.frame_shape, network)
     require_finite_float32(network, ends(caps))
     dev = torch.device(params.device(o.device))
     if o.scheduler is not None and dev.type != "cpu":

@@ -1,7 +1,7 @@
-"""ONNX files read into a Network, without running anything from them.
+"""ONNX files read into a Network.
 
-``read_onnx(path)`` parses the file with ``onnx.load`` (no external data, no runtime, no
-custom ops) and reads its graph node by node into the layer records of
+``read_onnx(path)`` parses the file's bytes with ``onnx`` (no external data, no custom
+ops) and reads its graph node by node into the layer records of
 :mod:`sensopt.network`, through the same :class:`~sensopt.network.LayerChain` as the
 torch.fx reader. Supported (default domain):
 
@@ -25,6 +25,11 @@ torch.fx reader. Supported (default domain):
 The graph must be a chain from its one input (N, C, H, W; static C, H, W, any batch) to
 its one output, one number per sample. Every refusal is a one-line NetworkError naming
 the node's op type, its name and its position (the 0-based index in the graph's nodes).
+
+A graph in float32 (or narrower) is what the file computes, so once it is read and
+accepted it is checked in its own precision (:func:`check_float32`): its folded weights
+must be float32 numbers, and its output finite at the input box's ends (onnxruntime when
+installed, else the network cast to float32) and, on certify, at the family's ends.
 """
 from __future__ import annotations
 

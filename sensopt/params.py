@@ -213,7 +213,7 @@ def check_input_file(path, what: str = "file", cap: Optional[int] = None,
     try:
         st = os.stat(path)
     except FileNotFoundError:
-        fail("no such file")
+        fail("cannot read: no such file")
     except OSError as exc:
         fail(f"cannot read ({exc.strerror or exc})")
     return _check_mode(st, what, cap, fail)
@@ -235,7 +235,7 @@ def read_input_bytes(path, what: str = "file", cap: Optional[int] = None,
     try:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
-        fail("no such file")
+        fail("cannot read: no such file")
     except OSError as exc:
         fail(f"cannot read ({exc.strerror or exc})")
     try:

@@ -41,9 +41,10 @@ from .closedloop import LAP_OFFSETS, default_max_steps, drive, expert_policy, st
 from .roads import LANE_WIDTH, Route, get_route
 from .vehicle import VehicleParams, cte_budget
 from ..errors import SensoptError
+from ..tolerance import RANGES
 
 SIGNS = (("+", 1.0), ("-", -1.0))
-T_MIN, T_MAX = 1e-6, 1e6  # s, the range searched for an implied T_cl
+T_MIN, T_MAX = RANGES["t_cl"][:2]  # s, the range searched for an implied T_cl: what a ToleranceInputs holds
 T_REL_TOL = 1e-12  # relative precision of the implied T_cl
 
 
