@@ -22,7 +22,7 @@ from .criterion.profile import ProfileClass, maximise, parse_profile, parse_prof
 from .family import Family, ends, make_family, require_finite_float32, require_frames_match
 from .network import Network
 from .options import CertifyOptions
-from . import timing
+from . import params, timing
 from .provenance import provenance
 from .tolerance import ToleranceError, linear_tolerance, window_poses
 from .verdict import SoundnessError, decide
@@ -389,6 +389,8 @@ def _plan(network, captures, o: CertifyOptions, conditions, inputs, ckpt, includ
     stride, gap, workers, method, solver, check = o.stride, o.gap, o.workers, o.method, o.solver, o.check_solvers
     caps = captures.select(stride=stride, conditions=wanted or None)
     pieces = params.pieces(o.pieces, caps.P)
+    if o.max_pieces is not None:  # what branch and bound may grow a case to, checked as pieces are
+        params.require_memory(f"max_pieces {o.max_pieces}", float(o.max_pieces) * params.BYTES_PER_PIECE)
     # the family's ends in float32, as the network runs: NaN or inf there is refused now
     require_frames_match(caps.frame_shape, network)
     require_finite_float32(network, ends(caps))
@@ -472,6 +474,9 @@ def _run(plans, o: CertifyOptions, log, progress: bool) -> None:
         return
     cpu = all(p.dev.type == "cpu" for p in plans)
     if o.scheduler is not None or (o.workers > 1 and len(todo) > 1 and cpu):
+        # the processes started here: a local cluster starts them all, a pool one per case at most
+        if o.scheduler == "local" or o.scheduler is None:
+            params.workers(o.workers if o.scheduler == "local" else min(o.workers, len(todo)))
         nets = {id(p): _plain_network(p) for p in plans}
         jobs = [((plan, name, part), plan.keys[name], nets[id(plan)], name,
                  *_segment(plan.caps, name, memo), plan.tol, plan.case_kw)

@@ -138,6 +138,20 @@ def device(name: str) -> str:
 BYTES_PER_PIECE = 512
 
 
+# bytes one worker process holds before its first case: measured at 224 MiB after importing
+# torch and sensopt (a case adds its own, checked by the other estimates)
+BYTES_PER_WORKER = 256 * 2**20
+
+
+def workers(n: int) -> int:
+    """``n`` worker processes (each imports torch), checked against the memory estimate
+    before any is started."""
+    n = whole("workers", n, 1)
+    require_memory(f"workers {n} ({n} processes of about {BYTES_PER_WORKER >> 20} MiB each)",
+                   float(n) * BYTES_PER_WORKER)
+    return n
+
+
 def pieces(value, poses: int) -> int:
     """Pieces per pose, with the whole case's piece arrays checked against memory."""
     n = whole("pieces", value, 1)
@@ -299,7 +313,7 @@ def data_depth(obj) -> int:
     return best
 
 
-__all__ = ["BYTES_PER_PIECE", "FALLBACK_MEMORY_LIMIT", "InputFileError", "MAX_NESTING", "ParameterError",
+__all__ = ["BYTES_PER_PIECE", "BYTES_PER_WORKER", "FALLBACK_MEMORY_LIMIT", "InputFileError", "MAX_NESTING", "ParameterError",
            "TEXT_CAP", "batch", "bracket_depth", "check_input_file", "data_depth", "device", "gib",
            "memory_limit", "pieces", "positive", "read_input_bytes", "read_input_text", "require_memory",
-           "whole"]
+           "whole", "workers"]

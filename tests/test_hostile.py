@@ -957,3 +957,21 @@ def test_special_files_as_inputs_are_refused_before_reading(input_probe, job, na
     """/dev/zero was read until MemoryError and a FIFO hung: every input must be a regular file."""
     rec = _probed(input_probe, job)
     assert_one_line(rec["rc"], rec["stdout"], rec["stderr"], name, "not a regular file", kind)
+
+
+@pytest.mark.parametrize("extra, needle", [(("--max-pieces", "100000000000"), "max_pieces"),
+                                           (("--workers", "1000000", "--scheduler", "local"), "workers")],
+                         ids=["max-pieces", "workers"])
+def test_budgets_and_process_counts_are_checked_by_the_memory_rule(corpus, tmp_path, extra, needle):
+    """--max-pieces 1e11 let branch and bound grow a case past the memory; --scheduler local
+    --workers 1e6 started a million worker processes."""
+    if "--scheduler" in extra:
+        pytest.importorskip("distributed")
+    import sensopt.cluster
+
+    def never(*a, **k):
+        raise AssertionError("a cluster was started")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sensopt.cluster, "dask_client", never)
+        refuses(args(corpus, "certify", "--out", tmp_path / "r.json", *extra), needle, "GiB")
