@@ -253,14 +253,17 @@ def read_input_bytes(path, what: str = "file", cap: Optional[int] = None,
     except OSError as exc:
         fail(f"cannot read ({exc.strerror or exc})")
     try:
-        _check_mode(os.fstat(fd), what, cap, fail)
-        chunks, got = [], 0
+        size = _check_mode(os.fstat(fd), what, cap, fail)
+        # one read of the whole file (a single allocation) in the usual case; more only for a
+        # file over one read's 2 GiB or one that grew since it was checked (at most cap + 1)
+        chunks, got, want = [], 0, min(size, cap) + 1
         while got <= cap:
-            chunk = os.read(fd, min(cap + 1 - got, 1 << 24))
+            chunk = os.read(fd, min(want, cap + 1 - got, 0x7FFFF000))
             if not chunk:
                 break
             chunks.append(chunk)
             got += len(chunk)
+            want = max(size + 1 - got, 1 << 16)  # the rest, or a probe for growth past the size
     except OSError as exc:
         fail(f"cannot read ({exc.strerror or exc})")
     except MemoryError:
