@@ -840,7 +840,7 @@ _INPUT_PROBE = textwrap.dedent("""
 def _onnx_declaring(path: Path, shape) -> Path:
     """A valid ONNX chain on an input declared ``shape``: a scale, an average pool over the
     whole frame, a Gemm to one output (a few bytes; the declared sample is what is huge)."""
-    onnx = pytest.importorskip("onnx")
+    import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     c, h, w = shape[1:]
@@ -875,7 +875,9 @@ def input_probe(corpus, result, tmp_path_factory) -> dict:
     payload["provenance"]["parameters"]["pieces"] = 10**10
     r10 = root / "r10.json"
     r10.write_text(json.dumps(payload))
-    onnx_big = _onnx_declaring(root / "wide.onnx", (1, 3, 100_000, 100_000))
+    import importlib.util
+
+    has_onnx = importlib.util.find_spec("onnx") is not None
     base_args = [str(a) for a in args(corpus, "certify")]
     jobs = {
         # sizes: refused before allocating (or, for segments:K, solved as min(K, poses))
@@ -883,7 +885,6 @@ def input_probe(corpus, result, tmp_path_factory) -> dict:
         "sweep": ["sweep", cases, "--grid", "t_cl=0.5:3:4000000000", "--quiet"],
         "preprocess": args(corpus, "certify", "--preprocess", big),
         "synthetic": ["demo", "--study", syn, "--quiet"],
-        "onnx-shape": ["certify", "--model", onnx_big, "--captures", corpus["captures"], "--quiet"],
         "export": ["export", r10, "--case", "fog", "--pose", "0", "--piece", "0", "--to",
                    root / "export", "--trust-edited"],
         # special files: refused before reading
@@ -902,6 +903,9 @@ def input_probe(corpus, result, tmp_path_factory) -> dict:
         "show-zero": ["show", "/dev/zero"],
         "whatif-zero": ["whatif", "/dev/zero", "--quiet"],
     }
+    if has_onnx:
+        wide = _onnx_declaring(root / "wide.onnx", (1, 3, 100_000, 100_000))
+        jobs["onnx-shape"] = ["certify", "--model", wide, "--captures", corpus["captures"], "--quiet"]
     jobs = {k: {"argv": [str(a) for a in v], "as": 6 * 2**30, "alarm": 20} for k, v in jobs.items()}
     try:
         proc = subprocess.run([sys.executable, "-c", _INPUT_PROBE, json.dumps(jobs)], capture_output=True,
@@ -928,6 +932,8 @@ SIZE_JOBS = [("sweep", ["4000000000", "points"]), ("preprocess", ["captures.npz"
 def test_sizes_are_refused_by_the_memory_rule_before_allocating(input_probe, job, needles):
     """A sweep of 4e9 points, a preprocess size of 40000^2, a synthetic study of 1e12 poses,
     an ONNX input declared (1, 3, 1e5, 1e5), a result of 1e10 pieces given to export."""
+    if job not in input_probe["jobs"]:
+        pytest.skip("needs the onnx package")
     rec = _probed(input_probe, job)
     assert_one_line(rec["rc"], rec["stdout"], rec["stderr"], *needles)
     assert rec["peak"] < 256 * 2**20, f"allocated {rec['peak'] / 2**30:.2f} GiB before refusing"
