@@ -19,13 +19,13 @@ from .bounds import PieceSet, PiecewiseBounds, PreparedNetwork, SegmentBounder, 
 from .bounds.margin import MARGIN_RULE
 from .branch import Budget, Refinement, window_mean
 from .criterion.profile import ProfileClass, maximise, parse_profile, parse_profiles
-from .family import Family, make_family
+from .family import Family, ends, make_family, require_finite_float32, require_frames_match
 from .network import Network
 from .options import CertifyOptions
-from . import timing
+from . import params, timing
 from .provenance import provenance
 from .results import CaseRecord, ResultError
-from .tolerance import linear_tolerance
+from .tolerance import ToleranceError, linear_tolerance, window_poses
 from .verdict import SoundnessError, decide
 from .solvers import SolverError
 from .witness import search
@@ -411,6 +411,11 @@ def _plan(network, captures, o: CertifyOptions, conditions, inputs, ckpt, includ
     stride, gap, workers, method, solver, check = o.stride, o.gap, o.workers, o.method, o.solver, o.check_solvers
     caps = captures.select(stride=stride, conditions=wanted or None)
     pieces = params.pieces(o.pieces, caps.P)
+    if o.max_pieces is not None:  # what branch and bound may grow a case to, checked as pieces are
+        params.require_memory(f"max_pieces {o.max_pieces}", float(o.max_pieces) * params.BYTES_PER_PIECE)
+    # the family's ends in float32, as the network runs: NaN or inf there is refused now
+    require_frames_match(caps.frame_shape, network)
+    require_finite_float32(network, ends(caps))
     dev = torch.device(params.device(o.device))
     if o.scheduler is not None and dev.type != "cpu":
         raise params.ParameterError(f"scheduler: the cluster's workers certify on their CPUs; "
@@ -492,6 +497,9 @@ def _run(plans, o: CertifyOptions, log, progress: bool) -> None:
         return
     cpu = all(p.dev.type == "cpu" for p in plans)
     if o.scheduler is not None or (o.workers > 1 and len(todo) > 1 and cpu):
+        # the processes started here: a local cluster starts them all, a pool one per case at most
+        if o.scheduler == "local" or o.scheduler is None:
+            params.workers(o.workers if o.scheduler == "local" else min(o.workers, len(todo)))
         nets = {id(p): _plain_network(p) for p in plans}
         jobs = [((plan, name, part), plan.keys[name], nets[id(plan)], name,
                  *_segment(plan.caps, name, memo), plan.tol, plan.case_kw)
@@ -597,15 +605,16 @@ def _resumed(part: Path, plan: _Plan, name: str, log) -> dict | None:
 def _window(window, caps, tol_inputs):
     """(W, how it was chosen) for the localised criterion; ``window`` as CertifyOptions
     normalised it: "off", "auto" or a whole number of poses."""
-    from .tolerance import window_poses
-
     if window == "off":
         return None, "off"
     if window == "auto":
         if caps.station is None or caps.P < 2:
             return None, "auto: skipped, the captures have no stations (pass --window N)"
         spacing = float(np.median(np.diff(caps.station)))
-        W = window_poses(tol_inputs, spacing)
+        try:
+            W = window_poses(tol_inputs, spacing)
+        except ToleranceError as exc:  # the stations' fault: say whose
+            raise ToleranceError(f"{caps.source or 'captures'}: window auto: {exc} (pass --window N)") from None
         return W, (f"auto: ceil(speed {tol_inputs.speed:g} m/s x T_cl {tol_inputs.t_cl:g} s / "
                    f"pose spacing {spacing:.3f} m) = {W}")
     return int(window), "set by the user"
