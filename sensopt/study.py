@@ -282,24 +282,44 @@ def _drop_corrupt(folder: Path, digest: str, log) -> None:
     man.unlink(missing_ok=True)
 
 
+def _reuse_students(shipped: BuiltStudy, folder: Path, log) -> None:
+    """Start an empty cache folder from the shipped copy whose only stale part is its
+    closed-loop laps: its expert lap, captures and students (hash-checked against its
+    manifest) and its build timings, so that only the laps are driven again."""
+    files = [f for f in shipped.manifest["files"] if f != "closedloop.json"]
+    if folder.exists() and any((folder / f).exists() for f in files + ["closedloop.json"]):
+        return  # a build of its own is under way there: not mixed with the shipped one
+    log(f"the shipped {shipped.config.name} study's closed-loop laps were driven in float32: "
+        f"driving them again in float64 in {folder} (its students kept)")
+    folder.mkdir(parents=True, exist_ok=True)
+    for f in files:
+        shutil.copyfile(shipped.folder / f, folder / f)
+    seconds = {k: v for k, v in (shipped.manifest.get("build_seconds") or {}).items()
+               if not k.startswith("closedloop_")}
+    write_text(folder / "timings.json", json.dumps(seconds, indent=1))
+
+
 def _build_world(config: StudyConfig, cache, log, into) -> BuiltStudy:
     """Use the shipped copy when it matches; else build (or finish) in the cache.
 
     With ``into``, the finished study's files (those its manifest lists) are copied there,
     e.g. ``studies/<name>`` to refresh the copy that ships with the repository.
     """
-    from .world.build import build_world, manifest
+    from .world.build import build_world, laps_current, manifest
 
     digest = spec_digest(config.spec)
-    if into is None:
-        shipped = _world_built(config, shipped_folder(config), digest)
-        if shipped:
-            return shipped
+    shipped = _world_built(config, shipped_folder(config), digest)
+    if into is None and shipped and laps_current(shipped.closed_loop):
+        return shipped
     folder = (cache or cache_root()) / f"{config.name}-{digest}"
     found = _world_built(config, folder, digest)
+    if found and not laps_current(found.closed_loop):
+        found = None  # laps driven otherwise (float32): build_world drives them again
     if not found:
         if found is False:
             _drop_corrupt(folder, digest, log)
+        if shipped and not laps_current(shipped.closed_loop):
+            _reuse_students(shipped, folder, log)
         build_world(config.spec, folder, log=log)
         write_text(folder / "manifest.json", json.dumps(manifest(config.spec, folder, digest), indent=1))
         found = _world_built(config, folder, digest)

@@ -75,8 +75,10 @@ def cmd_world(args) -> int:
     from ..world.build import FEET
 
     for key, c in built.closed_loop["cases"].items():
+        verdict = c.get("verdict") or ("pass" if c["passed"] else "fail")
+        word = verdict.upper() if verdict in ("pass", "fail") else verdict
         worst = f"{c['worst_cte_m'] / FEET:.2f} ft" if c["passed"] else "exceeds"
-        print(f"  {key:32s} {'PASS' if c['passed'] else 'FAIL'}  worst |CTE| {worst}")
+        print(f"  {key:32s} {word}  worst |CTE| {worst}")
     return 0
 
 

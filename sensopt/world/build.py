@@ -12,8 +12,14 @@ file is already there, so a killed build resumes from what was finished:
     captures.npz      clear and every condition frame at every ``capture_every``-th pose (uint8)
     <student>/        training stages (behaviour cloning, DAgger rounds), resumable
     <student>.pt      the trained student (state dict; read back with weights_only=True)
-    closedloop.json   per student and condition: the laps of every direction, pass/fail, worst |CTE|
+    closedloop.json   per student and condition: the laps of every direction, each lap's
+                      verdict and margin to the budget, worst |CTE|, traces (to 1e-6 m)
     manifest.json     the config digest and the hashes of every file (written last)
+
+The closed-loop laps are driven in float64 (the student as the float64
+:class:`sensopt.network.Network` that drives and certificates use), so they are the same on
+any CPU to about 1e-12 m; the record says so (``precision``), and a record of laps driven
+otherwise (the float32 laps of earlier builds) is driven again, the students kept.
 """
 from __future__ import annotations
 
@@ -26,9 +32,11 @@ import numpy as np
 import torch
 
 from ..captures import captures_from_arrays, write_captures
+from ..network import load_network
 from ..provenance import file_sha256
 from ..storage import write_atomic, write_npz, write_text
-from .closedloop import LAP_OFFSETS, drive, expert_policy, start_states, student_policy, worst_cte_after
+from .closedloop import (LAP_OFFSETS, REPRODUCIBILITY_MARGIN_M, case_verdict, drive, expert_policy,
+                         start_states, student_policy, worst_cte_after)
 from .conditions import CONDITIONS, get_condition
 from .plant import LoopSpec
 from .render import CropSpec, render_crop
@@ -37,6 +45,8 @@ from .training import TrainSpec, train_student
 from .vehicle import VehicleParams, cte_budget
 
 FEET = 0.3048
+PRECISION = "float64"  # the closed loop's arithmetic, as closedloop.json records it
+TRACE_DECIMALS = 6  # closedloop.json keeps the CTE traces to 1e-6 m
 
 
 @dataclass(frozen=True)
@@ -180,41 +190,31 @@ def build_world(spec: WorldSpec, folder: Path, log=None) -> dict:
         timings[f"train_{st.name}_s"] = time.perf_counter() - t0
     # 4. closed loop: every student in clear and every condition, three laps each
     loop_file = folder / "closedloop.json"
-    record = json.loads(loop_file.read_text()) if loop_file.exists() else {"cases": {}}
+    record = json.loads(loop_file.read_text()) if loop_file.exists() else {}
+    if not laps_current(record):  # laps of another arithmetic: driven again
+        if record.get("cases"):
+            log(f"closed-loop laps of {folder.name} were not driven in {PRECISION}: driving them again")
+        record = {"cases": {}}
+    record["precision"] = PRECISION
+    record["reproducibility_margin_m"] = REPRODUCIBILITY_MARGIN_M
     budget = cte_budget(params=params)
     for st in spec.students:
-        model = _load_module(st, folder)
+        network = load_student(st, folder)
         for cond in ("clear",) + tuple(spec.conditions):
             key = f"{st.name}/{cond}"
             if key in record["cases"]:
                 continue
             t0 = time.perf_counter()
-            laps, where = [], []
-            for d, route in zip(tour.directions, tour.routes):
-                policy = student_policy(route, model, spec.crop, cond, dtype=torch.float32)
-                laps += drive(route, policy, start_states(route, LAP_OFFSETS[: spec.laps]), params,
-                              budget=budget, loop=spec.loop)
-                where += [d] * spec.laps
-            timings[f"closedloop_{key}_s"] = time.perf_counter() - t0
-            record["cases"][key] = {
-                "student": st.name, "condition": cond,
-                "passed": bool(all(r.passed for r in laps)),
-                "laps": [{"direction": d, "passed": bool(r.passed), "worst_cte_m": float(r.worst_cte),
-                          "worst_cte_after_1s_m": worst_cte_after(r.cte, r.fail_step, params.dt),
-                          "fail_step": r.fail_step, "steps": int(r.steps)} for d, r in zip(where, laps)],
-                "worst_cte_m": float(max(r.worst_cte for r in laps)),
-                "worst_cte_after_1s_m": _max_or_none(worst_cte_after(r.cte, r.fail_step, params.dt)
-                                                     for r in laps),
-                "traces": [np.round(r.cte, 4).tolist() for r in laps],
-                "seconds": time.perf_counter() - t0,
-            }
+            laps, where = drive_case(spec, network, cond)
+            record["cases"][key] = case_record(st.name, cond, laps, where, params.dt,
+                                               time.perf_counter() - t0)
+            timings[f"closedloop_{key}_s"] = record["cases"][key]["seconds"]
             _atomic_json(loop_file, record)  # after every case: a killed build keeps it
             c = record["cases"][key]
-            log(f"closed loop {key}: {'pass' if c['passed'] else 'FAIL'}, worst |CTE| "
+            log(f"closed loop {key}: {c['verdict']}, worst |CTE| "
                 f"{c['worst_cte_m'] / FEET:.2f} ft ({c['worst_cte_after_1s_m'] / FEET:.2f} ft after 1 s)"
                 if c["worst_cte_after_1s_m"] is not None else
-                f"closed loop {key}: {'pass' if c['passed'] else 'FAIL'}, worst |CTE| "
-                f"{c['worst_cte_m'] / FEET:.2f} ft")
+                f"closed loop {key}: {c['verdict']}, worst |CTE| {c['worst_cte_m'] / FEET:.2f} ft")
     record["budget_m"] = budget
     _atomic_json(loop_file, record)
     tfile = folder / "timings.json"
@@ -229,13 +229,51 @@ def _max_or_none(values):
     return max(vals) if vals else None
 
 
-def _load_module(st: StudentSpec, folder: Path):
-    from ..architecture import parse_arch
+def laps_current(record: dict) -> bool:
+    """Whether a closed-loop record's laps were driven as this builder drives them."""
+    return isinstance(record, dict) and record.get("precision") == PRECISION
 
-    model = parse_arch(st.train.arch).torch_module()
-    model.load_state_dict(torch.load(folder / f"{st.name}.pt", map_location="cpu", weights_only=True))
-    model.eval()
-    return model
+
+def load_student(st: StudentSpec, folder: Path):
+    """The trained student ``st`` of the study in ``folder`` as the closed loop drives it:
+    the float64 :class:`sensopt.network.Network` (weights_only state dict)."""
+    return load_network(folder / f"{st.name}.pt", st.train.arch)
+
+
+def drive_case(spec: WorldSpec, network, condition: str, max_steps: int | None = None):
+    """The laps of one closed-loop case as the builder drives them: ``network`` (the float64
+    student, :func:`load_student`) seeing ``condition``, the study's ``laps`` start offsets in
+    every direction of its tour, its loop and its budget. ``max_steps`` cuts every lap short
+    (for checks that re-drive the start of a lap). Returns (laps, direction of each lap)."""
+    params = spec.params
+    budget = cte_budget(params=params)
+    laps, where = [], []
+    for d, route in zip(spec.tour.directions, spec.tour.routes):
+        policy = student_policy(route, network, spec.crop, condition)
+        laps += drive(route, policy, start_states(route, LAP_OFFSETS[: spec.laps]), params,
+                      budget=budget, loop=spec.loop, max_steps=max_steps)
+        where += [d] * spec.laps
+    return laps, where
+
+
+def case_record(student: str, condition: str, laps, where, dt: float, seconds: float) -> dict:
+    """The closedloop.json entry of one case: per lap its verdict, its margin to the budget
+    (m, signed), worst |CTE| (with and without the first second), fail step and steps; the
+    case's verdict (:func:`.closedloop.case_verdict`) and the traces to 1e-6 m. ``passed``:
+    every lap passed in this drive, the margins aside."""
+    return {
+        "student": student, "condition": condition,
+        "passed": bool(all(r.passed for r in laps)),
+        "verdict": case_verdict(r.verdict for r in laps),
+        "laps": [{"direction": d, "passed": bool(r.passed), "verdict": r.verdict,
+                  "margin_m": float(r.margin), "worst_cte_m": float(r.worst_cte),
+                  "worst_cte_after_1s_m": worst_cte_after(r.cte, r.fail_step, dt),
+                  "fail_step": r.fail_step, "steps": int(r.steps)} for d, r in zip(where, laps)],
+        "worst_cte_m": float(max(r.worst_cte for r in laps)),
+        "worst_cte_after_1s_m": _max_or_none(worst_cte_after(r.cte, r.fail_step, dt) for r in laps),
+        "traces": [np.round(r.cte, TRACE_DECIMALS).tolist() for r in laps],
+        "seconds": seconds,
+    }
 
 
 def manifest(spec: WorldSpec, folder: Path, digest: str) -> dict:

@@ -10,6 +10,17 @@ that starts at that tick.
 A lap *fails* at the first tick whose |CTE| exceeds ``budget`` (the vehicle edge leaves the
 lane); it is then traced on until |CTE| exceeds ``stop_at`` (3 ft, the seed paper's
 off-road mark) or the traversal ends, whichever is first.
+
+Every lap carries its *margin* to the budget, ``budget - max |CTE|`` over all its traced
+ticks (positive: the lap stayed inside by that much; negative: it went out by that much),
+and its *verdict* (:func:`lap_verdict`): ``pass``, ``fail``, ``unfinished`` (stopped at
+``max_steps`` inside the lane) or, when ``|margin| <= REPRODUCIBILITY_MARGIN_M``, ``within
+reproducibility margin``: neither pass nor fail, because another CPU's rounding could put
+the lap on the other side of the budget. The loop is float64 throughout (the renderer, the
+plant and the student as a float64 :class:`sensopt.network.Network`), which kept every lap
+the same to about 1e-12 m across the numeric paths measured (docs/closedloop.md, "Laps that
+do not depend on the CPU"); a float32 student drifts by millimetres, because the renderer's texture
+cells and paint edges turn a tiny pose difference into a pixel step that the loop amplifies.
 """
 from __future__ import annotations
 
@@ -34,6 +45,40 @@ LAP_OFFSETS = (
 
 STOP_AT = 0.9144  # m, 3 ft
 
+# A lap verdict is reproducible when the lap's worst |CTE| keeps more than this from the
+# budget. The float64 loop, re-driven under changed numeric paths (1 and 2 threads,
+# ATEN_CPU_CAPABILITY default and avx2, oneDNN on and off and its ISA capped, MKL's
+# COMPATIBLE path, OpenBLAS's Prescott and Nehalem kernels, numpy's SIMD dispatch off),
+# moved no trace of a shipped lap by more than 1e-12 m over whole laps; 1e-6 m leaves a
+# factor of 1e6 for CPUs not measured (docs/closedloop.md). Traces are stored to 1e-6 m.
+REPRODUCIBILITY_MARGIN_M = 1e-6
+
+PASS, FAIL, UNFINISHED = "pass", "fail", "unfinished"
+WITHIN_MARGIN = "within reproducibility margin"
+VERDICTS = (PASS, FAIL, UNFINISHED, WITHIN_MARGIN)
+
+
+def lap_verdict(passed: bool, fail_step, margin: float,
+                reproducibility: float = REPRODUCIBILITY_MARGIN_M) -> str:
+    """The verdict of a lap from its outcome and its margin to the budget (m, signed): a
+    lap whose worst |CTE| is within ``reproducibility`` of the budget is neither pass nor
+    fail, whatever this run gave."""
+    if not math.isfinite(margin) or abs(margin) <= reproducibility:
+        return WITHIN_MARGIN
+    if passed:
+        return PASS
+    return FAIL if fail_step is not None else UNFINISHED
+
+
+def case_verdict(verdicts) -> str:
+    """The verdict of several laps: fail if one fails beyond the margin, else within the
+    reproducibility margin if one is, else unfinished if one is, else pass."""
+    v = list(verdicts)
+    for w in (FAIL, WITHIN_MARGIN, UNFINISHED):
+        if w in v:
+            return w
+    return PASS
+
 
 @dataclass(frozen=True)
 class LapResult:
@@ -41,7 +86,9 @@ class LapResult:
     [0, length)) are at tick k = 0 .. steps, so both have ``steps + 1`` entries; ``fail_step``
     is the first tick with |cte| > budget (index into ``cte``), None if there is none.
     ``worst_cte`` is max |cte| over ticks 0 .. fail_step (the whole lap when it passed).
-    ``passed``: no failure and the traversal completed."""
+    ``passed``: no failure and the traversal completed. ``margin``: the budget less max |cte|
+    over every traced tick (m; negative when the lap left the lane); ``verdict`` reads it
+    against :data:`REPRODUCIBILITY_MARGIN_M` (:func:`lap_verdict`)."""
 
     passed: bool
     worst_cte: float
@@ -49,6 +96,11 @@ class LapResult:
     steps: int
     cte: np.ndarray
     station: np.ndarray
+    margin: float = math.nan
+
+    @property
+    def verdict(self) -> str:
+        return lap_verdict(self.passed, self.fail_step, self.margin)
 
 
 def start_states(route, offsets=LAP_OFFSETS) -> np.ndarray:
@@ -175,6 +227,7 @@ def drive(route, policy, states0, params: VehicleParams = VehicleParams(), bias=
             steps=int(steps[i]),
             cte=c,
             station=np.asarray(stations[i]),
+            margin=float(budget - np.max(np.abs(c))),
         ))
     return results
 
@@ -238,9 +291,11 @@ def expert_policy(route, params: VehicleParams = VehicleParams(), lookahead=None
 def student_policy(route, network, crop, condition="clear", camera=None, dtype=None):
     """A :func:`drive` policy that steers a student from its crop: render -> network -> steer.
 
-    ``network`` is any callable from a (N, 3, H, W) tensor to (N,) or (N, 1) steering: the
-    builder's torch module (``dtype=torch.float32``) or a float64
-    :class:`sensopt.network.Network`; ``condition`` a name or a condition object.
+    ``network`` is any callable from a (N, 3, H, W) tensor to (N,) or (N, 1) steering; the
+    closed loop's is the float64 :class:`sensopt.network.Network` (the builder's, the
+    drives' and the certificate's), fed the float64 crops as they are (``dtype`` None). A
+    float32 module (``dtype=torch.float32``) makes the laps depend on the CPU by
+    millimetres (see the module's docstring). ``condition``: a name or a condition object.
     """
     import torch
 

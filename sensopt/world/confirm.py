@@ -37,6 +37,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .closedloop import FAIL, PASS, WITHIN_MARGIN
 from .drive import DriveError, drive_profile, witness_profile
 
 NOT_DRIVEN = ("circle",)  # s = 1 everywhere: the rendered condition, the closed-loop record's lap
@@ -55,6 +56,11 @@ class DrivenWitness:
     passed: bool
     worst_cte_m: float
     worst_cte_after_1s_m: float | None
+    verdict: str = ""  # the drive's (.closedloop.case_verdict); "" read as pass / fail
+
+    @property
+    def outcome(self) -> str:
+        return self.verdict or (PASS if self.passed else FAIL)
 
     def label(self) -> str:
         return (f"{self.profile_class} at s* = {self.s_star:.2f}" if self.s_star is not None
@@ -62,7 +68,8 @@ class DrivenWitness:
 
     def as_dict(self) -> dict:
         return {"class": self.profile_class, "side": self.side, "s_range": [self.s_min, self.s_max],
-                "s_star": self.s_star, "passed": self.passed, "worst_cte_m": self.worst_cte_m,
+                "s_star": self.s_star, "passed": self.passed, "verdict": self.outcome,
+                "worst_cte_m": self.worst_cte_m,
                 "worst_cte_after_1s_m": self.worst_cte_after_1s_m}
 
 
@@ -78,7 +85,14 @@ class Confirmation:
 
     @property
     def failures(self) -> list:
-        return [d for d in self.driven if not d.passed]
+        """The driven witnesses that leave the lane beyond the reproducibility margin."""
+        return [d for d in self.driven if not d.passed and d.outcome != WITHIN_MARGIN]
+
+    @property
+    def marginal(self) -> list:
+        """The driven witnesses whose worst |CTE| is within the reproducibility margin of
+        the budget: neither keeping nor leaving the lane on every CPU."""
+        return [d for d in self.driven if d.outcome == WITHIN_MARGIN]
 
     @property
     def between_test_cases(self) -> bool:
@@ -95,6 +109,8 @@ class Confirmation:
             first = self.failures[0].label()
             return (f"but {first} leaves the lane" if self.verdict == CERTIFIED
                     else f"confirmed by driving {first}")
+        if self.marginal:
+            return f"{self.marginal[0].label()} ends within the reproducibility margin of the lane edge"
         return "drives clean"
 
     def as_dict(self) -> dict:
@@ -129,10 +145,12 @@ def _student_sha(built, student: str) -> str:
 
 
 def _condition_passed(built, student: str, condition: str, parts, log) -> bool:
+    """Whether the rendered condition (s = 1) keeps the lane, beyond the reproducibility
+    margin (a case within it is not called a pass)."""
     rec = (built.closed_loop or {}).get("cases", {}).get(f"{student}/{condition}")
-    if rec is not None:
-        return bool(rec["passed"])
-    return _drive(built, student, condition, None, 1.0, parts, log)["passed"]
+    if rec is None:
+        rec = _drive(built, student, condition, None, 1.0, parts, log)
+    return bool(rec["passed"]) and rec.get("verdict", PASS) == PASS
 
 
 def _drive(built, student, condition, witness, constant, parts, log, about=None, caps=None,
@@ -155,7 +173,8 @@ def _drive(built, student, condition, witness, constant, parts, log, about=None,
             if log:
                 log(f"drive part {path.name} not reused ({exc}); driving again")
     result = drive_profile(built, student, condition, profile, log=log)
-    rec = {"passed": result.passed, "worst_cte_m": result.worst_cte_m,
+    rec = {"passed": result.passed, "verdict": result.verdict,
+           "lap_margins_m": [float(lap.margin_m) for lap in result.laps], "worst_cte_m": result.worst_cte_m,
            "worst_cte_after_1s_m": result.worst_cte_after_1s_m, "seconds": result.seconds}
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -187,7 +206,7 @@ def confirm_case(built, case: dict, parts=None, log=None, student=None) -> Confi
                      caps, sha)
         driven.append(DrivenWitness(cls, side, min(w), max(w), w[0] if single else None,
                                     bool(rec["passed"]), float(rec["worst_cte_m"]),
-                                    rec["worst_cte_after_1s_m"]))
+                                    rec["worst_cte_after_1s_m"], str(rec.get("verdict", ""))))
     return Confirmation(student, condition, case["verdict"], passed_at_one, tuple(driven))
 
 

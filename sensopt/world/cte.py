@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .closedloop import WITHIN_MARGIN
 from .confirm import _student_sha  # the student's file digest, as the drive parts key it
 from .vehicle import cte_budget
 
@@ -219,7 +220,8 @@ def drive_witness(spec, net, lap, condition, witness) -> dict:
     budget = cte_budget(params=spec.params)
     (r,) = drive(lap.route, policy, start_states(lap.route, [LAP_OFFSETS[1]]), spec.params,
                  budget=budget, loop=spec.loop)
-    return {"passed": bool(r.passed), "worst_cte_m": float(r.worst_cte), "fail_step": r.fail_step,
+    return {"passed": bool(r.passed), "verdict": r.verdict, "margin_m": float(r.margin),
+            "worst_cte_m": float(r.worst_cte), "fail_step": r.fail_step,
             "steps": int(r.steps), "cte_m": np.round(r.cte, 4).tolist()}
 
 
@@ -327,7 +329,7 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
         nonlinear["class"] = cname
     driven = [r["driven"] for r in classes_out.values() if "driven" in r]
     cert_worst = max(r["certified_worst_cte_m"] for r in classes_out.values())
-    leaves = [r for r in driven if not r["passed"]]
+    leaves = [r for r in driven if not r["passed"] and r.get("verdict") != WITHIN_MARGIN]  # beyond the margin
     verdict = "certified" if cert_worst <= budget else ("violated" if leaves else "inconclusive")
 
     def r4(a):

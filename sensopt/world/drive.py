@@ -53,7 +53,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .closedloop import LAP_OFFSETS, _where, drive, start_states, ticks_within, worst_cte_after
+from .closedloop import (FAIL, LAP_OFFSETS, PASS, REPRODUCIBILITY_MARGIN_M, _where, case_verdict, drive,
+                         lap_verdict, start_states, ticks_within, worst_cte_after)
 from .conditions import CONDITIONS, Clear, ConditionError, Fog, LowSun, Night, get_condition
 from .render import Camera, render_crop
 from .vehicle import cte_budget
@@ -523,7 +524,10 @@ class LapDrive:
     the strength read at the station of tick k: what the student saw there, for k < steps).
     ``worst_cte_m`` is max |cte| over ticks 0 .. fail_step (the whole lap when it passed);
     ``worst_cte_after_1s_m`` the same over ticks k >= ``skip`` (the first second, where the
-    start offset dominates, left out; None when no such tick is left)."""
+    start offset dominates, left out; None when no such tick is left). ``margin_m``: the
+    budget less max |cte| over every tick (negative once the lap left the lane); ``verdict``
+    reads it (:func:`.closedloop.lap_verdict`: pass, fail, unfinished, or within the
+    reproducibility margin)."""
 
     offset: tuple
     passed: bool
@@ -536,11 +540,17 @@ class LapDrive:
     station: np.ndarray  # on this lap's loop (not the tour station)
     s: np.ndarray
     direction: str = "forward"
+    margin_m: float = math.nan
+
+    @property
+    def verdict(self) -> str:
+        return lap_verdict(self.passed, self.fail_step, self.margin_m)
 
     def as_dict(self) -> dict:
         return {
             "direction": self.direction,
             "offset": {"lateral_m": float(self.offset[0]), "heading_rad": float(self.offset[1])},
+            "verdict": self.verdict, "margin_m": float(self.margin_m),
             "passed": bool(self.passed), "worst_cte_m": float(self.worst_cte_m),
             "worst_cte_after_1s_m": None if self.worst_cte_after_1s_m is None else float(self.worst_cte_after_1s_m),
             "fail_step": self.fail_step, "steps": int(self.steps), "ticks_skipped_first_1s": int(self.skip),
@@ -572,6 +582,12 @@ class DriveResult:
         return all(lap.passed for lap in self.laps)
 
     @property
+    def verdict(self) -> str:
+        """fail when a lap fails beyond the reproducibility margin, else within the margin
+        when a lap is, else unfinished or pass (:func:`.closedloop.case_verdict`)."""
+        return case_verdict(lap.verdict for lap in self.laps)
+
+    @property
     def worst_cte_m(self) -> float:
         return max(lap.worst_cte_m for lap in self.laps)
 
@@ -587,7 +603,7 @@ class DriveResult:
             "mode": "physical" if self.physical else "pixel blend (1 - s) * clear + s * cond",
             "physical": bool(self.physical), "profile": self.profile.as_dict(),
             "budget_m": float(self.budget_m), "dt_s": float(self.dt_s), "loop": dict(self.loop),
-            "passed": bool(self.passed), "worst_cte_m": float(self.worst_cte_m),
+            "passed": bool(self.passed), "verdict": self.verdict, "worst_cte_m": float(self.worst_cte_m),
             "worst_cte_after_1s_m": self.worst_cte_after_1s_m,
             "laps": [lap.as_dict() for lap in self.laps],
             "seconds": float(self.seconds), "renders": dict(self.renders),
@@ -677,7 +693,7 @@ def drive_profile(built, student, condition: str, profile, physical: bool = Fals
                         max_steps=max_steps)
         laps += [LapDrive(off, r.passed, r.worst_cte, worst_cte_after(r.cte, r.fail_step, loop.dt),
                           r.fail_step, r.steps, skip, r.cte, r.station, profile.s_at(at + r.station),
-                          direction)
+                          direction, r.margin)
                  for off, r in zip(offsets, results)]
     seconds = time.perf_counter() - t0
     renders = {"rendered": cache.misses - misses0, "from_cache": cache.hits - hits0}
@@ -688,26 +704,33 @@ def drive_profile(built, student, condition: str, profile, physical: bool = Fals
     return result
 
 
+def _word(verdict: str) -> str:
+    return {PASS: "pass", FAIL: "FAIL"}.get(verdict, verdict)
+
+
 def format_drive(result: DriveResult) -> str:
-    """A short table: per lap pass/fail, worst |CTE| after 1 s and overall, fail step, s range."""
+    """A short table: per lap its verdict and margin to the budget, worst |CTE| after 1 s and
+    overall, fail step, s range."""
     from ..names import safe_text
 
-    head = ["lap", "direction", "offset", "result", "worst |CTE| after 1 s", "worst |CTE|", "fail step", "steps", "s range"]
+    head = ["lap", "direction", "offset", "result", "margin", "worst |CTE| after 1 s", "worst |CTE|", "fail step",
+            "steps", "s range"]
     rows = []
     for i, lap in enumerate(result.laps):
         after = "-" if lap.worst_cte_after_1s_m is None else f"{lap.worst_cte_after_1s_m:.3f} m"
         s_used = lap.s[:-1] if len(lap.s) > 1 else lap.s
         rows.append([str(i), lap.direction, f"{lap.offset[0]:+.2f} m {math.degrees(lap.offset[1]):+.0f} deg",
-                     "pass" if lap.passed else "FAIL", after, f"{lap.worst_cte_m:.3f} m",
+                     _word(lap.verdict), f"{lap.margin_m:+.6f} m", after, f"{lap.worst_cte_m:.3f} m",
                      "-" if lap.fail_step is None else str(lap.fail_step), str(lap.steps),
                      f"[{float(np.min(s_used)):.3f}, {float(np.max(s_used)):.3f}]"])
     widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
     line = "  ".join(h.ljust(w) for h, w in zip(head, widths))
     out = [f"{safe_text(result.student)} in {safe_text(result.condition)} "
            f"({'physical strength' if result.physical else 'pixel blend'}), {result.profile.describe()}; "
-           f"budget {result.budget_m:.3f} m, {1 / result.dt_s:g} Hz",
+           f"budget {result.budget_m:.3f} m (a lap within {REPRODUCIBILITY_MARGIN_M:g} m of it: within "
+           f"reproducibility margin), {1 / result.dt_s:g} Hz",
            line, "-" * len(line)]
     out += ["  ".join(v.ljust(w) for v, w in zip(r, widths)) for r in rows]
-    out.append(f"{'PASS' if result.passed else 'FAIL'}: worst |CTE| {result.worst_cte_m:.3f} m; "
+    out.append(f"{_word(result.verdict).upper()}: worst |CTE| {result.worst_cte_m:.3f} m; "
                f"after the first second {'-' if result.worst_cte_after_1s_m is None else f'{result.worst_cte_after_1s_m:.3f} m'}")
     return "\n".join(out)
