@@ -242,8 +242,14 @@ def driven_column(c: dict) -> str:
 
 
 def _closed_loop(c):
+    # a record's verdict (a lap within the reproducibility margin is neither PASS nor FAIL);
+    # a record from before verdicts were recorded: its pass/fail
     k = c.get("closed_loop")
-    return "" if k is None else ("PASS" if k["passed"] else "FAIL")
+    if k is None:
+        return ""
+    words = {"pass": "PASS", "fail": "FAIL", "unfinished": "unfinished",
+             "within reproducibility margin": "within reproducibility margin"}
+    return words.get(k.get("verdict")) or ("PASS" if k["passed"] else "FAIL")
 
 
 def _closed_loop_worst(c):

@@ -289,8 +289,8 @@ def _reuse_students(shipped: BuiltStudy, folder: Path, log) -> None:
     files = [f for f in shipped.manifest["files"] if f != "closedloop.json"]
     if folder.exists() and any((folder / f).exists() for f in files + ["closedloop.json"]):
         return  # a build of its own is under way there: not mixed with the shipped one
-    log(f"the shipped {shipped.config.name} study's closed-loop laps were driven in float32: "
-        f"driving them again in float64 in {folder} (its students kept)")
+    log(f"the shipped {shipped.config.name} study's closed-loop laps were not driven in float64: "
+        f"driving them again in {folder} (its expert lap, captures and students kept)")
     folder.mkdir(parents=True, exist_ok=True)
     for f in files:
         shutil.copyfile(shipped.folder / f, folder / f)

@@ -46,13 +46,23 @@ def test_shipped_copy_matches_its_config_and_is_used(name):
     assert config.spec.tour.directions == ("forward", "reverse")
 
 
+# The expert's lap is float64 throughout, but which kernels compute it (numpy's SIMD
+# dispatch, the C library's) depends on the CPU: re-driven on an AVX2 machine, the shipped
+# laps (built on another CPU) differ from the stored ones by up to 1.4e-13 (m and rad), from
+# about tick 230 on; the captures are rendered from the stored poses, so they are unaffected.
+EXPERT_TOL = 1e-9
+
+
 @pytest.mark.parametrize("name", STUDIES)
-def test_expert_laps_are_reproduced_bit_for_bit(name):
+def test_expert_laps_are_reproduced(name):
+    """The expert's laps, driven again, are the stored ones to float64 rounding (EXPERT_TOL)."""
     config, folder = shipped(name)
     spec = config.spec
     with np.load(folder / "expert.npz") as z:
         for d, route in zip(spec.tour.directions, spec.tour.routes):
-            assert np.array_equal(expert_lap(spec, spec.params, route), z[d]), d
+            again = expert_lap(spec, spec.params, route)
+            assert again.shape == z[d].shape, d
+            assert np.max(np.abs(again - z[d])) <= EXPERT_TOL, d
 
 
 @pytest.mark.parametrize("name", STUDIES)

@@ -221,3 +221,87 @@ def test_demo_drive_adds_the_driven_witness_column(built, capsys, monkeypatch):
                 want = {"square", "triangle"}
             assert {d["class"] for d in c["driven"]["driven"]} == want
     assert not (root / "demo-drive.json.drive.parts").exists()
+
+
+def test_closed_loop_record_is_the_float64_drive_with_verdicts_and_margins(built):
+    """The record says how its laps were driven (float64) and gives every lap its verdict and
+    margin; an s = 0 drive (the float64 student, as drives and certificates use it) is the
+    clear case's laps: the same traces, verdicts and margins."""
+    from sensopt.world import drive as wd
+    from sensopt.world.build import TRACE_DECIMALS
+    from sensopt.world.closedloop import REPRODUCIBILITY_MARGIN_M
+
+    config, b, _ = built
+    rec = b.closed_loop
+    assert rec["precision"] == "float64" and rec["reproducibility_margin_m"] == REPRODUCIBILITY_MARGIN_M
+    case = rec["cases"]["clear-trained/clear"]
+    res = wd.drive_profile(b, "clear-trained", "fog", "0")
+    for lap, stored, trace in zip(res.laps, case["laps"], case["traces"]):
+        assert np.round(lap.cte, TRACE_DECIMALS).tolist() == trace
+        assert (lap.verdict, lap.margin_m, lap.fail_step) == (stored["verdict"], stored["margin_m"], stored["fail_step"])
+    assert res.verdict == case["verdict"]
+
+
+def _as_float32_record(folder):
+    """Make the folder's closed-loop record one an earlier (float32) build wrote: no
+    precision, no verdicts or margins, and a manifest that matches it."""
+    from sensopt.provenance import file_sha256
+
+    rec = json.loads((folder / "closedloop.json").read_text())
+    for key in ("precision", "reproducibility_margin_m"):
+        rec.pop(key)
+    for case in rec["cases"].values():
+        case.pop("verdict")
+        for lap in case["laps"]:
+            lap.pop("verdict"), lap.pop("margin_m")
+    (folder / "closedloop.json").write_text(json.dumps(rec))
+    man = json.loads((folder / "manifest.json").read_text())
+    man["files"]["closedloop.json"] = file_sha256(folder / "closedloop.json")
+    (folder / "manifest.json").write_text(json.dumps(man))
+    return man
+
+
+def test_float32_laps_are_driven_again_and_the_students_kept(built, monkeypatch):
+    import sensopt.world.build as wb
+
+    config, b, root = built
+    old = _as_float32_record(b.folder)
+    monkeypatch.setattr(wb, "train_student", lambda *a, **k: pytest.fail("retrained"))
+    logs = []
+    again = build_study(config, cache=root / "cache", log=logs.append)
+    assert again.folder == b.folder
+    assert again.closed_loop["precision"] == "float64"
+    assert all("verdict" in c for c in again.closed_loop["cases"].values())
+    assert any("driving them again" in m for m in logs)
+    for f in ("expert.npz", "captures.npz", "clear-trained.pt"):
+        assert again.manifest["files"][f] == old["files"][f]
+
+
+def test_a_shipped_copy_with_float32_laps_gives_its_students_to_the_cache(built, tmp_path, monkeypatch):
+    """A shipped copy whose only stale part is its float32 laps is not used as it is, nor
+    rebuilt from scratch: the cache starts from its expert lap, captures and students and
+    drives only the laps. The shipped copy itself is left as it was."""
+    import shutil
+
+    import sensopt.study as ss
+    import sensopt.world.build as wb
+
+    config, b, _ = built
+    ship = tmp_path / "shipped"
+    ship.mkdir()
+    for f in list(b.manifest["files"]) + ["manifest.json"]:
+        shutil.copyfile(b.folder / f, ship / f)
+    man = _as_float32_record(ship)
+    before = {f: (ship / f).read_bytes() for f in list(man["files"]) + ["manifest.json"]}
+    monkeypatch.setattr(ss, "shipped_folder", lambda c: ship)
+    monkeypatch.setattr(wb, "train_student", lambda *a, **k: pytest.fail("retrained"))
+    got = build_study(config, cache=tmp_path / "cache", log=lambda m: None)
+    assert got.folder.parent == tmp_path / "cache" and got.closed_loop["precision"] == "float64"
+    for f in ("expert.npz", "captures.npz", "clear-trained.pt"):
+        assert got.manifest["files"][f] == man["files"][f]
+    assert got.manifest["build_seconds"].get("expert_s") == man["build_seconds"].get("expert_s")
+    assert {f: (ship / f).read_bytes() for f in before} == before
+    # an up-to-date shipped copy is used as it is
+    for f in list(got.manifest["files"]) + ["manifest.json"]:
+        shutil.copyfile(got.folder / f, ship / f)
+    assert build_study(config, cache=tmp_path / "other", log=lambda m: None).folder == ship

@@ -507,6 +507,33 @@ def test_confirmation_words_and_the_failure_between_test_cases():
     assert DrivenWitness("rate:0.1", "lo", 0, 1, None, False, 1, 1).label() == "rate:0.1 witness"
 
 
+def test_a_witness_within_the_reproducibility_margin_neither_confirms_nor_drives_clean():
+    """A driven witness whose worst |CTE| is within the reproducibility margin of the budget
+    is no failure (no 'confirmed', no failure between the test cases) and no clean drive."""
+    from sensopt.world.closedloop import WITHIN_MARGIN
+    from sensopt.world.confirm import Confirmation, DrivenWitness
+
+    edge = DrivenWitness("square", "hi", 0.6, 0.6, 0.6, False, 0.668, 0.668, WITHIN_MARGIN)
+    clean = DrivenWitness("triangle", "hi", 0.0, 1.0, None, True, 0.2, 0.1, "pass")
+    conf = Confirmation("m", "fog", "violated", True, (clean, edge))
+    assert conf.failures == [] and not conf.between_test_cases
+    assert conf.summary == "square at s* = 0.60 ends within the reproducibility margin of the lane edge"
+    assert conf.as_dict()["driven"][1]["verdict"] == WITHIN_MARGIN
+    assert DrivenWitness("square", "hi", 0.6, 0.6, 0.6, False, 0.9, 0.9).outcome == "fail"  # an old record
+
+
+def test_a_drive_reports_each_laps_verdict_and_margin(study):
+    built, _ = study
+    res = wd.drive_profile(built, STUDENT, "fog", "0.5", max_steps=3)
+    assert res.verdict == "unfinished"  # three ticks in the lane
+    for lap in res.laps:
+        assert lap.margin_m == cte_budget(params=built.config.spec.params) - np.max(np.abs(lap.cte))
+        assert lap.as_dict()["verdict"] == lap.verdict and lap.as_dict()["margin_m"] == lap.margin_m
+    table = wd.format_drive(res)
+    assert "margin" in table and "reproducibility margin" in table
+    assert all(f"{lap.margin_m:+.6f} m" in table for lap in res.laps)
+
+
 def test_certify_drive_puts_the_driven_witnesses_beside_the_certificate(study, tmp_path, capsys, monkeypatch):
     built, root = study
     monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))

@@ -250,3 +250,58 @@ def test_pure_pursuit_on_the_centreline_of_an_arc():
         x, y, psi, k = r.centre(np.array([s]))
         u = pure_pursuit(r, np.stack([x, y, psi], axis=1), P, ld)
         assert u[0] == pytest.approx(math.atan(P.wheelbase * k[0]) / P.delta_max, abs=1e-9)
+
+
+# ------------------------------------------------------------------ verdicts and their margin
+def _zero(states, idx):
+    return np.zeros(idx.size)
+
+
+def test_every_lap_carries_its_margin_to_the_budget():
+    """margin = budget - max |cte| over every traced tick: positive for a lap that kept the
+    lane, negative (past the failing tick) for one that left it."""
+    r = get_route("arterial")
+    laps = drive(r, expert_policy(r, P), start_states(r, [(0.0, 0.0)]), P, max_steps=30)
+    laps += drive(r, _zero, start_states(r, [(0.0, 0.3)]), P, max_steps=30)  # heads off the road
+    kept, left = laps
+    for lap in laps:
+        assert lap.margin == BUDGET - np.max(np.abs(lap.cte))
+    assert kept.margin > 0 and kept.verdict == "unfinished" and not kept.passed
+    assert left.margin < -0.2 and left.verdict == "fail" and left.fail_step is not None
+    tiny = get_route("tiny")
+    full = drive(tiny, expert_policy(tiny, P), start_states(tiny, [(0.0, 0.0)]), P)[0]
+    assert full.passed and full.margin > 0 and full.verdict == "pass"
+
+
+def test_a_lap_within_the_reproducibility_margin_is_neither_pass_nor_fail():
+    """The same drive judged against a budget just above, just below and beyond its worst
+    |CTE|: within REPRODUCIBILITY_MARGIN_M of it the verdict is neither pass nor fail,
+    whatever the lap gave in this run."""
+    from sensopt.world.closedloop import REPRODUCIBILITY_MARGIN_M as M, WITHIN_MARGIN
+
+    r = get_route("tiny")
+    s0 = start_states(r, [(0.1, 0.0)])
+    worst = drive(r, expert_policy(r, P), s0, P)[0].worst_cte
+    seen = {}
+    for shift in (-2 * M, -0.5 * M, 0.0, 0.5 * M, 2 * M):
+        lap = drive(r, expert_policy(r, P), s0, P, budget=worst + shift)[0]
+        assert lap.margin == pytest.approx(shift, abs=1e-15)
+        assert lap.passed == (shift >= 0)  # what this run gave
+        seen[shift] = lap.verdict
+    assert seen == {-2 * M: "fail", -0.5 * M: WITHIN_MARGIN, 0.0: WITHIN_MARGIN, 0.5 * M: WITHIN_MARGIN,
+                    2 * M: "pass"}
+
+
+def test_verdict_rules():
+    from sensopt.world.closedloop import REPRODUCIBILITY_MARGIN_M as M, WITHIN_MARGIN, case_verdict, lap_verdict
+
+    assert lap_verdict(True, None, 0.3) == "pass"
+    assert lap_verdict(False, 12, -0.3) == "fail"
+    assert lap_verdict(False, None, 0.3) == "unfinished"
+    assert lap_verdict(True, None, M) == lap_verdict(False, 3, -M) == WITHIN_MARGIN
+    assert lap_verdict(True, None, float("nan")) == WITHIN_MARGIN
+    assert lap_verdict(True, None, M, reproducibility=0.0) == "pass"
+    assert case_verdict(["pass", WITHIN_MARGIN, "fail"]) == "fail"  # one lap out beyond the margin
+    assert case_verdict(["pass", WITHIN_MARGIN, "unfinished"]) == WITHIN_MARGIN
+    assert case_verdict(["pass", "unfinished"]) == "unfinished"
+    assert case_verdict(["pass", "pass"]) == "pass"

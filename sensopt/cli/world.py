@@ -75,8 +75,9 @@ def cmd_world(args) -> int:
     from ..world.build import FEET
 
     for key, c in built.closed_loop["cases"].items():
-        verdict = c.get("verdict") or ("pass" if c["passed"] else "fail")
-        word = verdict.upper() if verdict in ("pass", "fail") else verdict
+        word = {"pass": "PASS", "fail": "FAIL", "unfinished": "unfinished",
+                "within reproducibility margin": "within reproducibility margin"}.get(
+            c.get("verdict")) or ("PASS" if c["passed"] else "FAIL")
         worst = f"{c['worst_cte_m'] / FEET:.2f} ft" if c["passed"] else "exceeds"
         print(f"  {key:32s} {word}  worst |CTE| {worst}")
     return 0
