@@ -17,9 +17,10 @@ file is already there, so a killed build resumes from what was finished:
     manifest.json     the config digest and the hashes of every file (written last)
 
 The closed-loop laps are driven in float64 (the student as the float64
-:class:`sensopt.network.Network` that drives and certificates use), so they are the same on
-any CPU to about 1e-12 m; the record says so (``precision``), and a record of laps driven
-otherwise (the float32 laps of earlier builds) is driven again, the students kept.
+:class:`sensopt.network.Network` that drives and certificates use), which kept them the
+same to about 1e-12 m across every numeric path measured (docs/closedloop.md); the record
+says so (``precision``), and a record of laps driven otherwise (the float32 laps of earlier
+builds) is driven again, the students kept.
 """
 from __future__ import annotations
 

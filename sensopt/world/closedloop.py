@@ -55,7 +55,6 @@ REPRODUCIBILITY_MARGIN_M = 1e-6
 
 PASS, FAIL, UNFINISHED = "pass", "fail", "unfinished"
 WITHIN_MARGIN = "within reproducibility margin"
-VERDICTS = (PASS, FAIL, UNFINISHED, WITHIN_MARGIN)
 
 
 def lap_verdict(passed: bool, fail_step, margin: float,
