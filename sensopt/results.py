@@ -54,7 +54,8 @@ from typing import Mapping
 from .errors import SensoptError
 from .names import csv_text
 from .tolerance import ToleranceError, ToleranceInputs, linear_tolerance
-from .verdict import CERTIFIED, TIMEOUT, VERDICTS, VNNCOMP, SoundnessError, cte_verdict, decide
+from .verdict import (CERTIFIED, TIMEOUT, VERDICTS, VNNCOMP, SoundnessError, cte_verdict, decide,
+                      driven_leaves_lane)
 
 SCHEMA_VERSION = 1
 KIND = "sensopt.certificate"
@@ -284,7 +285,7 @@ def _check_cte(where: str, k) -> None:
             raise InconsistentResult(f"{at}: exhibited worst |CTE| {e!r} m exceeds the certified {c!r} m")
         cert.append(c)
         d = r.get("driven")
-        if isinstance(d, dict) and d.get("passed") is False:
+        if isinstance(d, dict) and driven_leaves_lane(d):
             leaves = True
     if not _close(worst, max(cert)):
         raise InconsistentResult(f"{where}: certified_worst_cte_m {worst!r} is not its classes' worst ({max(cert)!r})")

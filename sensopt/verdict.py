@@ -20,6 +20,8 @@ nothing.
 """
 from __future__ import annotations
 
+import math
+
 CERTIFIED = "certified"
 VIOLATED = "violated"
 INCONCLUSIVE = "inconclusive"
@@ -57,3 +59,44 @@ def cte_verdict(certified_worst_m: float, budget_m: float, driven_leaves_lane: b
     if certified_worst_m <= budget_m:
         return CERTIFIED
     return VIOLATED if driven_leaves_lane else INCONCLUSIVE
+
+
+# ----- laps driven in the world ------------------------------------------------------------
+# A lap verdict is reproducible when the lap's worst |CTE| keeps more than this from the
+# budget. The float64 loop, re-driven under changed numeric paths (1 and 2 threads,
+# ATEN_CPU_CAPABILITY default and avx2, oneDNN on and off and its ISA capped, MKL's
+# COMPATIBLE path, OpenBLAS's Prescott and Nehalem kernels, numpy's SIMD dispatch off),
+# moved no trace of a shipped lap by more than 1e-12 m over whole laps; 1e-6 m leaves a
+# factor of 1e6 for CPUs not measured (docs/closedloop.md). Traces are stored to 1e-6 m.
+REPRODUCIBILITY_MARGIN_M = 1e-6
+
+PASS, FAIL, UNFINISHED = "pass", "fail", "unfinished"
+WITHIN_MARGIN = "within reproducibility margin"
+
+
+def lap_verdict(passed: bool, fail_step, margin: float,
+                reproducibility: float = REPRODUCIBILITY_MARGIN_M) -> str:
+    """The verdict of a lap from its outcome and its margin to the budget (m, signed): a
+    lap whose worst |CTE| is within ``reproducibility`` of the budget is neither pass nor
+    fail, whatever this run gave."""
+    if not math.isfinite(margin) or abs(margin) <= reproducibility:
+        return WITHIN_MARGIN
+    if passed:
+        return PASS
+    return FAIL if fail_step is not None else UNFINISHED
+
+
+def case_verdict(verdicts) -> str:
+    """The verdict of several laps: fail if one fails beyond the margin, else within the
+    reproducibility margin if one is, else unfinished if one is, else pass."""
+    v = list(verdicts)
+    for w in (FAIL, WITHIN_MARGIN, UNFINISHED):
+        if w in v:
+            return w
+    return PASS
+
+
+def driven_leaves_lane(record) -> bool:
+    """Whether a driven record (a lap, or a witness's laps) left the lane beyond the
+    reproducibility margin: it did not pass and is not within the margin."""
+    return record.get("passed") is False and record.get("verdict") != WITHIN_MARGIN

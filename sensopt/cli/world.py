@@ -76,9 +76,12 @@ def cmd_world(args) -> int:
     from ..names import safe_text
     from ..world.build import FEET
 
-    for key, c in built.closed_loop["cases"].items():  # read back from the study's closedloop.json
+    for key, c in built.closed_loop["cases"].items():
+        word = {"pass": "PASS", "fail": "FAIL", "unfinished": "unfinished",
+                "within reproducibility margin": "within reproducibility margin"}.get(
+            c.get("verdict")) or ("PASS" if c["passed"] else "FAIL")
         worst = f"{c['worst_cte_m'] / FEET:.2f} ft" if c["passed"] else "exceeds"
-        print(f"  {safe_text(key):32s} {'PASS' if c['passed'] else 'FAIL'}  worst |CTE| {worst}")
+        print(f"  {safe_text(key):32s} {word}  worst |CTE| {worst}")
     return 0
 
 
