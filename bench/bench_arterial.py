@@ -33,16 +33,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sensopt.architecture import parse_arch
+from sensopt.network.architecture import parse_arch
 from sensopt.bounds import PreparedNetwork, bound_family
-from sensopt.branch import Budget
-from sensopt.captures import read_captures
-from sensopt.certification import certify_case
+from sensopt.certification.branch import Budget
+from sensopt.captures.record import read_captures
+from sensopt.certification.run import certify_case
 from sensopt.family import make_family
-from sensopt.network import load_network
-from sensopt.synthetic import SyntheticSpec, render, route_scenes
-from sensopt.tolerance import linear_tolerance
-from sensopt.witness import evaluate
+from sensopt.network.model import load_network
+from sensopt.study.synthetic import SyntheticSpec, render, route_scenes
+from sensopt.vehicle.inputs import linear_tolerance
+from sensopt.certification.witness import evaluate
 
 from bench_branch import seed_certificate  # the seed paper's method, as bench_branch times it
 

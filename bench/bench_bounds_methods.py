@@ -30,8 +30,8 @@ import torch
 
 from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.family import make_family
-from sensopt.network import load_network
-from sensopt.synthetic import SyntheticSpec, render, route_scenes
+from sensopt.network.model import load_network
+from sensopt.study.synthetic import SyntheticSpec, render, route_scenes
 
 NETS = [("S_clear_84x28.pth", "s_clear_84x28"), ("S_mixed_84x28_w3.pth", "s_mixed_84x28")]
 METHODS = ("forward", "fast", "crown", "alpha")
@@ -82,7 +82,7 @@ def cases(args):
 
 def study_nets(name, poses):
     """(arch, network, [(label, clear, cond)]) of a shipped world study's students."""
-    from sensopt.study import build_study, load_study
+    from sensopt.study.studies import build_study, load_study
 
     built = build_study(load_study(name))
     caps = built.captures()

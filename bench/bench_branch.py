@@ -39,14 +39,14 @@ import numpy as np
 import torch
 
 from sensopt.bounds import PieceSet, SegmentBounder, bound_family
-from sensopt.branch import Budget
-from sensopt.certification import certify_case
+from sensopt.certification.branch import Budget
+from sensopt.certification.run import certify_case
 from sensopt.criterion.profile import maximise, parse_profile
 from sensopt.family import make_family
-from sensopt.network import load_network
-from sensopt.synthetic import SyntheticSpec, render, route_scenes
-from sensopt.timing import stage_times
-from sensopt.tolerance import linear_tolerance
+from sensopt.network.model import load_network
+from sensopt.study.synthetic import SyntheticSpec, render, route_scenes
+from sensopt.core.timing import stage_times
+from sensopt.vehicle.inputs import linear_tolerance
 
 NETS = [("S_clear_84x28.pth", "s_clear_84x28"), ("S_mixed_84x28_w3.pth", "s_mixed_84x28")]
 CONDITIONS = ("fog", "night", "low_sun")

@@ -23,9 +23,9 @@ import torch
 
 from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.family import make_family
-from sensopt.network import load_network
-from sensopt.synthetic import SyntheticSpec, render, route_scenes
-from sensopt.witness import evaluate
+from sensopt.network.model import load_network
+from sensopt.study.synthetic import SyntheticSpec, render, route_scenes
+from sensopt.certification.witness import evaluate
 
 NETS = [("S_clear_84x28.pth", "s_clear_84x28"), ("S_mixed_84x28_w3.pth", "s_mixed_84x28")]
 

@@ -30,12 +30,12 @@ import time
 import numpy as np
 import torch
 
-from sensopt.results import findings
+from sensopt.results.records import findings
 
 
 def models(n: int):
     import sensopt
-    from sensopt.network import Conv2d, Linear, Network
+    from sensopt.network.model import Conv2d, Linear, Network
 
     base = sensopt.build_study(sensopt.load_study("highway")).network("clear-trained")
     out = [Network(base.layers, base.input_shape, "seed0")]
@@ -62,8 +62,8 @@ def main() -> None:
     a = ap.parse_args()
 
     import sensopt
-    from sensopt.certification import certify_models
-    from sensopt.cluster import dask_client
+    from sensopt.certification.run import certify_models
+    from sensopt.certification.cluster import dask_client
 
     caps = sensopt.build_study(sensopt.load_study("highway")).captures()
     nets = models(a.models)

@@ -25,7 +25,7 @@ import numpy as np
 import sensopt.bounds.crown as crown
 from sensopt.bounds.piecewise import SegmentBounder, auto_batch
 from sensopt.family import make_family
-from sensopt.study import build_study, load_study
+from sensopt.study.studies import build_study, load_study
 
 
 def main() -> None:

@@ -14,25 +14,25 @@ The public surface (imported on first use, so ``import sensopt`` stays light)::
 ``StudyResult`` records (``read_result`` reads a file, ``StudyResult.write`` writes one);
 every error sensopt explains is a ``SensoptError``. Lower levels: ``sensopt.bounds``
 (the bound engine), ``sensopt.criterion`` (profile classes), ``sensopt.solvers`` (LP/MILP/DP
-back ends), ``sensopt.world`` (the built-in lane-keeping world).
+back ends), ``sensopt.sim`` (the built-in lane-keeping world).
 """
 
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "load_network": "network", "Network": "network", "read_captures": "captures",
-    "Captures": "captures", "make_family": "family", "CertifyOptions": "options",
-    "ToleranceInputs": "tolerance", "linear_tolerance": "tolerance", "StudyResult": "results",
-    "read_result": "results", "ResultError": "results", "SensoptError": "errors",
-    "certify": "api", "window": "api", "write_report": "api", "verify": "api", "Verification": "rederive",
-    "load_study": "study", "build_study": "study",
-    "stage_times": "timing",
+    "load_network": "network.model", "Network": "network.model", "read_captures": "captures.record",
+    "Captures": "captures.record", "make_family": "family", "CertifyOptions": "certification.options",
+    "ToleranceInputs": "vehicle.inputs", "linear_tolerance": "vehicle.inputs",
+    "StudyResult": "results.records", "read_result": "results.records", "ResultError": "results.records",
+    "SensoptError": "core.errors", "certify": "api", "window": "api", "write_report": "api", "verify": "api",
+    "Verification": "export.rederive", "load_study": "study.studies", "build_study": "study.studies",
+    "stage_times": "core.timing",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
 
 
-_SUBPACKAGES = ("bounds", "criterion", "solvers", "vehicle", "world")
+_SUBPACKAGES = ("bounds", "criterion", "solvers", "vehicle", "sim", "closedloop")
 
 
 def __getattr__(name):

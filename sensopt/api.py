@@ -15,16 +15,16 @@ from pathlib import Path
 def certify(network, captures, options=None, *, conditions=None, checkpoint=None, log=None,
             progress: bool = False, inputs: dict | None = None):
     """Certify every condition of ``captures`` for ``network``; a
-    :class:`~sensopt.results.StudyResult`.
+    :class:`~sensopt.results.records.StudyResult`.
 
-    ``options``: a :class:`~sensopt.options.CertifyOptions` (default: its defaults).
+    ``options``: a :class:`~sensopt.certification.options.CertifyOptions` (default: its defaults).
     ``conditions``: condition names (default all, plus the vacuous clear row).
     ``checkpoint``: a folder where finished cases are kept, so an interrupted run resumes.
     ``log``: a function of one message line. ``inputs``: provenance of the inputs (their
     hashes are recorded; the network's fingerprint and the captures' digest always are).
     """
-    from .certification import certify_study
-    from .results import StudyResult
+    from .certification.run import certify_study
+    from .results.records import StudyResult
 
     payload = certify_study(network, captures, options, conditions=conditions, inputs=inputs,
                             checkpoint=checkpoint, log=log, progress=progress)
@@ -34,9 +34,9 @@ def certify(network, captures, options=None, *, conditions=None, checkpoint=None
 def window(result, profile_class: str = "triangle", model: str = "linear", vehicle=None):
     """The T_cl robustness window of a certificate (a StudyResult or a result file): where
     every verdict equals the truth the closed loop recorded (a
-    :class:`~sensopt.sensitivity.WindowResult`; ``.format()`` prints it)."""
-    from .results import StudyResult, read_result
-    from .sensitivity import case_bounds, tcl_window
+    :class:`~sensopt.sensitivity.core.WindowResult`; ``.format()`` prints it)."""
+    from .results.records import StudyResult, read_result
+    from .sensitivity.core import case_bounds, tcl_window
 
     if not isinstance(result, StudyResult):
         result = read_result(result)
@@ -48,8 +48,8 @@ def window(result, profile_class: str = "triangle", model: str = "linear", vehic
 def write_report(result, folder, *, captures=None, built=None) -> Path:
     """Write the report folder of a certificate (Markdown, a self-contained HTML page and the
     figures drawn from the run's own data); returns the folder."""
-    from . import pages
-    from .results import StudyResult, read_result
+    from .report import pages
+    from .results.records import StudyResult, read_result
 
     if not isinstance(result, StudyResult):
         result = read_result(result)
@@ -58,11 +58,11 @@ def write_report(result, folder, *, captures=None, built=None) -> Path:
 
 def verify(result, *, model=None, arch=None, captures=None, trust_edited: bool = False, log=None):
     """Re-derive the certificate in the file ``result`` from its hash-checked inputs (every
-    bound, the criterion, every witness replayed): a :class:`~sensopt.rederive.Verification`
+    bound, the criterion, every witness replayed): a :class:`~sensopt.export.rederive.Verification`
     (``.stands``, ``.first`` discrepancy, ``.line()``). ``model``, ``arch``, ``captures``:
     the files where they are now when they moved. Inputs missing or not the recorded ones
-    raise a one-line :class:`~sensopt.errors.SensoptError`."""
-    from .rederive import verify as _verify
+    raise a one-line :class:`~sensopt.core.errors.SensoptError`."""
+    from .export.rederive import verify as _verify
 
     return _verify(result, model=model, arch=arch, captures=captures, trust_edited=trust_edited, log=log)
 

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from .errors import SensoptError
+from .core.errors import SensoptError
 
 
 class FamilyError(SensoptError, ValueError):

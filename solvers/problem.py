@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import numpy as np
-from ..errors import SensoptError
+from ..core.errors import SensoptError
 
 __all__ = ["STATUSES", "SolverError", "Problem", "Solution", "coo"]
 

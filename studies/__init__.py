@@ -1,1 +1,1 @@
-"""Study definitions (TOML) shipped with sensopt; see ``sensopt.study`` for how they are built."""
+"""Study definitions (TOML) shipped with sensopt; see ``sensopt.study.studies`` for how they are built."""

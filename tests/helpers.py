@@ -15,7 +15,7 @@ def state_dict(arch: str, seed: int = 0) -> dict:
     """Random weights of the layout of ``arch`` (a student spec), reproducible by ``seed``."""
     import torch
 
-    from sensopt.architecture import parse_arch
+    from sensopt.network.architecture import parse_arch
 
     gen = torch.Generator().manual_seed(seed)
     return {k: torch.randn(shape, generator=gen) * 0.6
@@ -30,7 +30,7 @@ def cli_inputs(folder) -> dict:
     import numpy as np
     import torch
 
-    from sensopt.captures import captures_from_arrays, write_captures
+    from sensopt.captures.record import captures_from_arrays, write_captures
 
     folder = Path(folder)
     rng = np.random.default_rng(3)
@@ -59,8 +59,8 @@ def build_tiny_study(root, name: str, text: str, train=None):
     ``train``, it stands in for ``train_student`` (students made by hand). (config, built)."""
     import pytest
 
-    import sensopt.world.build as wb
-    from sensopt.study import build_study, load_study
+    import sensopt.sim.build as wb
+    from sensopt.study.studies import build_study, load_study
 
     toml = root / f"{name}.toml"
     toml.write_text(text)

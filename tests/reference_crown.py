@@ -1,6 +1,6 @@
 """A deliberately simple test oracle: dense textbook CROWN and an exact region walk.
 
-Nothing here is tuned or clever. A :class:`~sensopt.network.Network` is turned into a
+Nothing here is tuned or clever. A :class:`~sensopt.network.model.Network` is turned into a
 list of dense affine blocks ``z_1 = W_1 x + b_1``, ``z_k = W_k relu(z_{k-1}) + b_k``
 (consecutive affine layers are multiplied out; every layer's matrix is read off by
 applying the layer, without its bias, to the identity). The input is the segment
@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from sensopt.network import AvgPool2d, Conv2d, Flatten, Linear, Network, ReLU
+from sensopt.network.model import AvgPool2d, Conv2d, Flatten, Linear, Network, ReLU
 
 
 def _size(shape) -> int:

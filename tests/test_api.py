@@ -50,8 +50,8 @@ def test_import_sensopt_and_the_help_do_not_import_torch():
 
 
 def test_stage_times_count_the_stages_of_a_case():
-    from sensopt.branch import Budget
-    from sensopt.certification import certify_case
+    from sensopt.certification.branch import Budget
+    from sensopt.certification.run import certify_case
     from sensopt.family import make_family
     from test_criterion import random_network
 
@@ -88,8 +88,8 @@ def test_window_of_a_result(tmp_path):
 def test_branch_and_bound_shows_a_progress_bar_per_class_and_side(capsys):
     from test_criterion import random_network
 
-    from sensopt.branch import Budget
-    from sensopt.certification import certify_case
+    from sensopt.certification.branch import Budget
+    from sensopt.certification.run import certify_case
     from sensopt.family import make_family
 
     rng = np.random.default_rng(1)

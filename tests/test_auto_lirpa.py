@@ -45,10 +45,10 @@ import numpy as np
 import pytest
 import torch
 
-from sensopt.architecture import parse_arch
+from sensopt.network.architecture import parse_arch
 from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.family import make_family
-from sensopt.network import load_network, load_state_dict_file
+from sensopt.network.model import load_network, load_state_dict_file
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 CHECKPOINTS = SHARED / "peer-checkpoints"
@@ -304,7 +304,7 @@ def test_back_end_on_random_networks(label, case):
 
 def test_branch_and_bound_runs_on_the_back_end():
     _lirpa()
-    from sensopt.certification import certify_case
+    from sensopt.certification.run import certify_case
 
     net, clear, cond = RANDOM[0][1]
     fam = make_family(clear, cond, "cond")
@@ -322,7 +322,7 @@ def test_branch_and_bound_runs_on_the_back_end():
 def test_missing_auto_lirpa_is_a_one_line_error_naming_the_install(monkeypatch):
     from sensopt.bounds import SegmentBounder
     from sensopt.bounds.auto_lirpa import AutoLirpaError
-    from sensopt.errors import SensoptError
+    from sensopt.core.errors import SensoptError
 
     monkeypatch.setitem(sys.modules, "auto_LiRPA", None)  # import auto_LiRPA now fails
     net, clear, cond = RANDOM[0][1]
@@ -339,7 +339,7 @@ def test_methods_are_one_vocabulary():
     from sensopt.bounds import propagate
     from sensopt.bounds.compiled import compile_network
     from sensopt.cli import build_parser
-    from sensopt.options import METHODS, CertifyOptions
+    from sensopt.certification.options import METHODS, CertifyOptions
 
     assert set(BACK_END) <= set(METHODS)
     for method in BACK_END:
@@ -356,7 +356,7 @@ def test_methods_are_one_vocabulary():
 
 def test_torch_module_is_the_network():
     from sensopt.bounds.auto_lirpa import torch_module
-    from sensopt.network import AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, network_from_layers
+    from sensopt.network.model import AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, network_from_layers
 
     g = torch.Generator().manual_seed(5)
     r = lambda *shape: torch.randn(*shape, generator=g, dtype=torch.float64)  # noqa: E731

@@ -25,16 +25,7 @@ except ImportError:
 from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.bounds.simplify import simplify
 from sensopt.family import make_family
-from sensopt.network import (
-    AvgPool2d,
-    Conv2d,
-    Flatten,
-    Linear,
-    MaxPool2d,
-    ReLU,
-    load_network,
-    network_from_layers,
-)
+from sensopt.network.model import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, load_network, network_from_layers)
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 CHECKPOINTS = SHARED / "peer-checkpoints"

@@ -13,11 +13,11 @@ from hypothesis import strategies as st
 
 from sensopt.bounds import PieceSet, SegmentBounder, bound_family
 from sensopt.bounds.exact import as_upper, line_restriction
-from sensopt.branch import Budget
-from sensopt.certification import certify_case
+from sensopt.certification.branch import Budget
+from sensopt.certification.run import certify_case
 from sensopt.criterion.profile import maximise, parse_profile, parse_profiles
 from sensopt.family import make_family
-from sensopt.verdict import CERTIFIED, INCONCLUSIVE, TIMEOUT, VIOLATED
+from sensopt.core.verdict import CERTIFIED, INCONCLUSIVE, TIMEOUT, VIOLATED
 
 try:
     from .test_criterion import random_network
@@ -189,7 +189,7 @@ def test_inconclusive_only_when_tol_lies_inside_a_closed_gap():
     # put tol between exhibited and certified: with the gap closed that is inconclusive
     if o.cert_hi - o.exh_hi > 0 and o.exh_hi > 0 and o.exh_hi > -o.cert_lo:
         tol = (o.cert_hi + o.exh_hi) / 2
-        from sensopt.verdict import decide
+        from sensopt.core.verdict import decide
 
         assert decide(o.cert_lo, o.cert_hi, o.exh_lo, o.exh_hi, tol) in (INCONCLUSIVE, VIOLATED)
 
@@ -206,8 +206,8 @@ CKPTS = {"s_clear_84x28": SHARED / "peer-checkpoints" / "S_clear_84x28.pth",
 def test_requested_gap_is_reached_on_a_real_checkpoint(arch):
     if not CKPTS[arch].exists() or not STUDY.exists():
         pytest.skip("peer checkpoints or the shipped highway study are absent")
-    from sensopt.captures import read_captures
-    from sensopt.network import load_network
+    from sensopt.captures.record import read_captures
+    from sensopt.network.model import load_network
 
     net = load_network(CKPTS[arch], arch)
     caps = read_captures(STUDY).select(stride=8, conditions="night")

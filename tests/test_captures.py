@@ -19,20 +19,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-import sensopt.captures as captures_module
-import sensopt.params as params_module
-from sensopt.captures import (
-    CONDITION_NAME_RE,
-    MAX_FRAME_PIXELS,
-    Captures,
-    CapturesError,
-    Preprocess,
-    area_weights,
-    captures_from_arrays,
-    check_condition_name,
-    read_captures,
-    write_captures,
-)
+import sensopt.captures.record as captures_module
+import sensopt.core.params as params_module
+from sensopt.captures.record import (CONDITION_NAME_RE, MAX_FRAME_PIXELS, CapturesError, Preprocess, area_weights, captures_from_arrays, check_condition_name, read_captures, write_captures)
 
 REFERENCE = (
     Path(__file__).resolve().parents[2] / "shared" / "reference" / "captures_S_clear_fog_4poses.npz"
@@ -634,8 +623,8 @@ def _names_of_shipped_studies():
 
 
 def test_every_shipped_condition_name_is_valid():
-    from sensopt import synthetic
-    from sensopt.world import conditions as world_conditions
+    from sensopt.study import synthetic
+    from sensopt.sim import conditions as world_conditions
 
     names = set(synthetic.CONDITIONS) | set(world_conditions.CONDITIONS) | _names_of_shipped_studies()
     assert {"fog", "night", "low_sun"} <= names

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sensopt.certification
+import sensopt.certification.run
 from sensopt import cli
-from sensopt.architecture import parse_arch
-from sensopt.captures import captures_from_arrays, read_captures, write_captures
-from sensopt.certification import certify_study
-from sensopt.tolerance import ToleranceInputs, linear_tolerance
+from sensopt.network.architecture import parse_arch
+from sensopt.captures.record import captures_from_arrays, read_captures, write_captures
+from sensopt.certification.run import certify_study
+from sensopt.vehicle.inputs import ToleranceInputs, linear_tolerance
 from helpers import CLI_ARCH, cli_inputs
 
 ARCH = CLI_ARCH
@@ -268,7 +268,7 @@ def test_resume_takes_finished_cases_from_the_parts_folder(files, capsys, monkey
     def boom(*a, **k):
         raise AssertionError("certify_case called although the case was finished")
 
-    monkeypatch.setattr(sensopt.certification, "certify_case", boom)
+    monkeypatch.setattr(sensopt.certification.run, "certify_case", boom)
     rc, stdout, err = run(argv, capsys)
     assert rc == 0, err
     resumed = [line for line in err.splitlines() if "resumed" in line]
@@ -308,13 +308,13 @@ def _part_of(parts, condition):
 def _count_cases(monkeypatch) -> list:
     """Record the condition of every case that is computed (not resumed)."""
     calls = []
-    real = sensopt.certification.certify_case
+    real = sensopt.certification.run.certify_case
 
     def counting(network, family, *a, **k):
         calls.append(family.condition)
         return real(network, family, *a, **k)
 
-    monkeypatch.setattr(sensopt.certification, "certify_case", counting)
+    monkeypatch.setattr(sensopt.certification.run, "certify_case", counting)
     return calls
 
 
@@ -365,7 +365,7 @@ def test_a_part_from_another_models_run_renamed_into_the_parts_folder_is_recompu
 
 
 def test_a_resealed_part_with_a_flipped_verdict_is_recomputed(files, capsys, monkeypatch, caplog):
-    from sensopt.storage import write_json
+    from sensopt.core.storage import write_json
 
     out = files["dir"] / "r.json"
     argv = base(files, "certify", "--out", str(out), "--conditions", "fog")

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from sensopt import cli
-from sensopt.report import write_json
-from sensopt.results import stamp
-from sensopt.tolerance import linear_tolerance
+from sensopt.report.tables import write_json
+from sensopt.results.records import stamp
+from sensopt.vehicle.inputs import linear_tolerance
 
 TOL = linear_tolerance()
 CSV = f"""case,lo,hi,truth

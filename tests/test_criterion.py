@@ -18,12 +18,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sensopt.bounds import bound_family
-from sensopt.certification import CaseResult, Outcome, certify_case
+from sensopt.certification.run import CaseResult, Outcome, certify_case
 from sensopt.criterion import PROFILE_CLASSES, certified
 from sensopt.family import make_family
-from sensopt.network import Conv2d, Flatten, Linear, ReLU, network_from_layers
-from sensopt.branch import Budget
-from sensopt.verdict import CERTIFIED, INCONCLUSIVE, TIMEOUT, VIOLATED, SoundnessError, decide
+from sensopt.network.model import Conv2d, Flatten, Linear, ReLU, network_from_layers
+from sensopt.certification.branch import Budget
+from sensopt.core.verdict import CERTIFIED, INCONCLUSIVE, TIMEOUT, VIOLATED, SoundnessError, decide
 
 SEEDS = list(range(8))
 # the witness search ranks candidates on a float32 copy of the network, so it may settle on

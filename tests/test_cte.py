@@ -166,10 +166,10 @@ def test_a_windowed_class_is_refused_with_a_reason():
 
 def straight_lap(K=10, loop=None):
     """A nominal lap on the tiny route's first straight: centred, heading along x, u = 0."""
-    from sensopt.world.feedback import NominalLap
-    from sensopt.world.plant import LoopSpec, Plant
-    from sensopt.world.roads import get_route
-    from sensopt.world.vehicle import VehicleParams
+    from sensopt.closedloop.feedback import NominalLap
+    from sensopt.sim.plant import LoopSpec, Plant
+    from sensopt.sim.roads import get_route
+    from sensopt.sim.vehicle import VehicleParams
 
     loop = loop or LoopSpec.ideal()
     params = loop.params(VehicleParams())
@@ -186,7 +186,7 @@ def straight_lap(K=10, loop=None):
 
 
 def test_linearised_ideal_step_is_the_kinematic_closed_form():
-    from sensopt.world.errormodel import linearize
+    from sensopt.closedloop.errormodel import linearize
 
     lap, plant, p = straight_lap(4)
     A, B = linearize(plant, lap)
@@ -202,8 +202,8 @@ def straight_model(K, loop=None, k_e=0.0, k_psi=0.0):
     """The error model of :func:`straight_lap` under constant gains: (model, lap, plant, params)."""
     from types import SimpleNamespace
 
-    from sensopt.world.errormodel import error_model
-    from sensopt.world.feedback import Feedback
+    from sensopt.closedloop.errormodel import error_model
+    from sensopt.closedloop.feedback import Feedback
 
     lap, plant, p = straight_lap(K, loop)
     z = np.zeros(K)
@@ -226,8 +226,8 @@ def test_closed_loop_response_matches_a_direct_simulation_of_the_linear_loop():
     """With constant gains and the world's default loop (latency, actuator, tyres) the
     impulse response is the linear recursion driven tick by tick, and a stabilising gain
     brings a constant bias to a finite steady CTE."""
-    from sensopt.world.errormodel import linearize
-    from sensopt.world.plant import LoopSpec
+    from sensopt.closedloop.errormodel import linearize
+    from sensopt.sim.plant import LoopSpec
 
     K = 20
     m, lap, plant, _ = straight_model(K, LoopSpec(), -0.05, -0.5)

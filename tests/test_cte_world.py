@@ -24,11 +24,11 @@ def world(tmp_path_factory):
     """(fake built study, network, lap, feedback, model) on the highway loop."""
     import torch
 
-    from sensopt.architecture import parse_arch
-    from sensopt.network import load_network
-    from sensopt.study import load_study
-    from sensopt.world.errormodel import error_model
-    from sensopt.world.feedback import identify, nominal_lap
+    from sensopt.network.architecture import parse_arch
+    from sensopt.network.model import load_network
+    from sensopt.study.studies import load_study
+    from sensopt.closedloop.errormodel import error_model
+    from sensopt.closedloop.feedback import identify, nominal_lap
 
     root = tmp_path_factory.mktemp("ctehw")
     toml = root / "hw.toml"
@@ -71,7 +71,7 @@ def smooth_pursuit(spec, route):
 
 def compare(spec, policy, lap, model, fraction):
     """Driven constant and stepped biases against the model, on the straights and the arcs."""
-    from sensopt.world.errormodel import drive_bias
+    from sensopt.closedloop.errormodel import drive_bias
 
     K = lap.K
     b = fraction * min([v for v in model.critical_bias(0.668).values() if v] or [0.01])
@@ -95,10 +95,10 @@ def compare(spec, policy, lap, model, fraction):
 def test_error_model_matches_the_world_for_a_smooth_policy_on_straights_and_curves(loop):
     """The world's own loop (latency, lagged and rate-limited actuator, linear tyres) and a
     kinematic one: the model's CTE within 10% of the bias's effect at every tick."""
-    from sensopt.world.build import WorldSpec
-    from sensopt.world.errormodel import error_model
-    from sensopt.world.feedback import identify, nominal_lap
-    from sensopt.world.plant import LoopSpec
+    from sensopt.sim.build import WorldSpec
+    from sensopt.closedloop.errormodel import error_model
+    from sensopt.closedloop.feedback import identify, nominal_lap
+    from sensopt.sim.plant import LoopSpec
 
     lp = LoopSpec() if loop == "world" else LoopSpec(latency_ticks=0, rate_limit_deg_s=math.inf,
                                                      vehicle_model="kinematic", substeps=2)
@@ -120,7 +120,7 @@ def test_error_model_of_a_camera_policy_is_a_model_with_an_error(world):
 
 
 def test_every_class_certified_at_least_exhibited_and_the_verdict_follows_its_rule(world):
-    from sensopt.world.cte import CteOptions, LapModel, certify_cte
+    from sensopt.closedloop.cte import CteOptions, LapModel, certify_cte
 
     built, _, lap, fb, model = world
     rec = certify_cte(built, "handmade", "fog", CteOptions(pieces=2, grid=5, model_error="envelope"),
@@ -184,8 +184,8 @@ def test_strength_sweep_refuses_bad_options_in_one_line(argv, needle, capsys):
 
 
 def test_sweep_points_interleave_kinds_and_cover_the_studies_own_strengths():
-    from sensopt.world.conditions import get_condition
-    from sensopt.world.strengths import SWEEP, points
+    from sensopt.sim.conditions import get_condition
+    from sensopt.closedloop.strengths import SWEEP, points
 
     pts = points()
     assert len(pts) == 18 and [p[0] for p in pts[:3]] == list(SWEEP)

@@ -16,12 +16,12 @@ import pytest
 import torch
 
 from sensopt import cli
-from sensopt.captures import read_captures
-from sensopt.certification import certify_models, certify_study
-from sensopt.network import load_network
-from sensopt.options import CertifyOptions
-from sensopt.architecture import parse_arch
-from sensopt.results import findings
+from sensopt.captures.record import read_captures
+from sensopt.certification.run import certify_models, certify_study
+from sensopt.network.model import load_network
+from sensopt.certification.options import CertifyOptions
+from sensopt.network.architecture import parse_arch
+from sensopt.results.records import findings
 from helpers import CLI_ARCH, cli_inputs, one_line_error, state_dict
 
 
@@ -30,7 +30,7 @@ def cluster():
     distributed = pytest.importorskip("distributed")
     import logging
 
-    from sensopt.workers import one_thread_env
+    from sensopt.core.workers import one_thread_env
 
     with one_thread_env() as env:
         lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
@@ -66,7 +66,7 @@ BLOCKED = CertifyOptions(pieces=6, batch=2)
 def test_pose_blocks_assemble_the_very_bounds_of_one_call(tiny, one_thread):
     """Initial bounds block by block (as the workers make them) equal one call's, bit for bit."""
     from sensopt.bounds import bound_family
-    from sensopt.cluster import blocks_of, plain_network, run_block
+    from sensopt.certification.cluster import blocks_of, plain_network, run_block
     from sensopt.family import make_family
 
     clear, cond = tiny["caps"].segment("fog")
@@ -145,7 +145,7 @@ def run(argv, capsys):
 
 
 def test_a_models_study_through_dask_equals_the_in_process_run(tmp_path, cluster, capsys, one_thread):
-    from sensopt.results import read_result
+    from sensopt.results.records import read_result
 
     toml = _models_study(tmp_path, 3)
     a, b = tmp_path / "here.json", tmp_path / "dask.json"
@@ -169,7 +169,7 @@ def test_a_models_study_through_dask_equals_the_in_process_run(tmp_path, cluster
 
 def test_a_models_study_is_one_model_per_certify_study(tmp_path, one_thread):
     """certify_models of several networks: each model's cases as certify_study makes them."""
-    from sensopt.network import Network
+    from sensopt.network.model import Network
 
     f = cli_inputs(tmp_path)
     caps = read_captures(f["captures"])
@@ -187,13 +187,13 @@ def test_a_models_study_is_one_model_per_certify_study(tmp_path, one_thread):
 
 
 def _seeded(seed):
-    from sensopt.network import from_state_dict
+    from sensopt.network.model import from_state_dict
 
     return from_state_dict(state_dict(CLI_ARCH, seed), parse_arch(CLI_ARCH)).layers
 
 
 def test_workers_receive_plain_data_that_rebuilds_the_network_bit_for_bit(tiny):
-    from sensopt.cluster import network_from_plain, plain_network
+    from sensopt.certification.cluster import network_from_plain, plain_network
 
     d = plain_network(tiny["network"])
     for kind, fields in d["layers"]:
@@ -204,7 +204,7 @@ def test_workers_receive_plain_data_that_rebuilds_the_network_bit_for_bit(tiny):
 
 def test_a_bad_scheduler_address_is_a_quick_one_line_error(tiny, monkeypatch, capsys):
     pytest.importorskip("distributed")
-    import sensopt.cluster as cl
+    import sensopt.certification.cluster as cl
 
     monkeypatch.setattr(cl, "CONNECT_TIMEOUT_S", 1.0)
     t0 = time.perf_counter()
@@ -247,7 +247,7 @@ def test_a_scheduler_that_accepts_and_never_answers_times_out(tiny, monkeypatch,
     import socket
     import threading
 
-    import sensopt.cluster as cl
+    import sensopt.certification.cluster as cl
 
     server = socket.socket()
     server.bind(("127.0.0.1", 0))
@@ -276,7 +276,7 @@ def test_a_scheduler_that_accepts_and_never_answers_times_out(tiny, monkeypatch,
 
 def test_a_scheduler_with_no_workers_is_a_one_line_error(tiny, monkeypatch, capsys):
     distributed = pytest.importorskip("distributed")
-    import sensopt.cluster as cl
+    import sensopt.certification.cluster as cl
 
     monkeypatch.setattr(cl, "CONNECT_TIMEOUT_S", 1.0)
     monkeypatch.setattr(cl, "WORKER_WAIT_S", 1.0, raising=False)  # (raising: the old code had none)
@@ -287,7 +287,7 @@ def test_a_scheduler_with_no_workers_is_a_one_line_error(tiny, monkeypatch, caps
 
 
 def test_missing_dask_is_a_one_line_error_naming_the_extra(tiny, monkeypatch):
-    from sensopt.cluster import ClusterError
+    from sensopt.certification.cluster import ClusterError
 
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
     one_line_error("sensopt[dask]", certify_study, tiny["network"], tiny["caps"],
@@ -296,7 +296,7 @@ def test_missing_dask_is_a_one_line_error_naming_the_extra(tiny, monkeypatch):
 
 @pytest.mark.parametrize("value", ["", "tcp://a b", 3])
 def test_a_bad_scheduler_option_names_it(value):
-    from sensopt.params import ParameterError
+    from sensopt.core.params import ParameterError
 
     one_line_error("scheduler", CertifyOptions, scheduler=value, exc=ParameterError)
 
@@ -326,7 +326,7 @@ def test_certify_needs_its_inputs_or_a_study(tiny, capsys):
 def test_a_models_study_never_writes_over_its_files(tmp_path, capsys, monkeypatch, target):
     """--out naming a model, the captures or the study file itself is refused before the
     models are loaded."""
-    import sensopt.network
+    import sensopt.network.model
 
     toml = _models_study(tmp_path, 2)
     before = (tmp_path / target).read_bytes()
@@ -334,7 +334,7 @@ def test_a_models_study_never_writes_over_its_files(tmp_path, capsys, monkeypatc
     def never(*a, **k):
         raise AssertionError("a model was loaded before the outputs were checked")
 
-    monkeypatch.setattr(sensopt.network, "load_model", never)
+    monkeypatch.setattr(sensopt.network.model, "load_model", never)
     rc, out, err = run(["certify", "--study", str(toml), "--quiet", "--out", str(tmp_path / target)], capsys)
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "same file" in err, err
     assert (tmp_path / target).read_bytes() == before

@@ -16,10 +16,10 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 from sensopt import cli  # noqa: E402
-from sensopt import vnnlib  # noqa: E402
-from sensopt.export import clamp_ends, evaluation_error, export_piece, onnx_model  # noqa: E402
-from sensopt.network import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, load_network,  # noqa: E402
-                             network_from_layers)
+from sensopt.export import vnnlib  # noqa: E402
+from sensopt.export.piece import clamp_ends, evaluation_error, export_piece, onnx_model  # noqa: E402
+from sensopt.network.model import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, load_network,  # noqa: E402
+                                   network_from_layers)
 
 POSE, PIECE, PIECES = 1, 1, 3
 
@@ -70,7 +70,7 @@ def _ort(sess, s) -> np.ndarray:
 
 def _reference(certified, s):
     """sensopt's float64 network at clear + s (fog - clear) for pose POSE."""
-    from sensopt.captures import read_captures
+    from sensopt.captures.record import read_captures
 
     net = load_network(certified["model"], CLI_ARCH)
     caps = read_captures(certified["captures"])
@@ -129,7 +129,7 @@ def test_the_onnx_file_passes_the_checker_and_says_what_it_computes(exported):
 
 
 def test_the_manifest_and_comments_record_the_hashes(certified, exported):
-    from sensopt.provenance import file_sha256
+    from sensopt.core.provenance import file_sha256
 
     m = exported["manifest"]
     assert m["result"]["sha256"] == file_sha256(certified["result"])
@@ -182,10 +182,10 @@ def test_an_exported_file_never_replaces_the_result_it_reads(certified, capsys, 
 
 
 def test_a_result_certified_from_python_needs_model_and_arch(certified, capsys, tmp_path):
-    from sensopt.captures import read_captures
-    from sensopt.certification import certify_study
-    from sensopt.options import CertifyOptions
-    from sensopt.storage import write_json
+    from sensopt.captures.record import read_captures
+    from sensopt.certification.run import certify_study
+    from sensopt.certification.options import CertifyOptions
+    from sensopt.core.storage import write_json
 
     net = load_network(certified["model"], CLI_ARCH)
     payload = certify_study(net, read_captures(certified["captures"]),
@@ -199,9 +199,9 @@ def test_a_result_certified_from_python_needs_model_and_arch(certified, capsys, 
 
 
 def test_vnncomp_words_beside_the_verdicts(certified):
-    from sensopt.results import ResultError, StudyResult, read_result
-    from sensopt.storage import write_json
-    from sensopt.verdict import VNNCOMP
+    from sensopt.results.records import ResultError, StudyResult, read_result
+    from sensopt.core.storage import write_json
+    from sensopt.core.verdict import VNNCOMP
 
     assert VNNCOMP == {"certified": "unsat", "violated": "sat", "inconclusive": "unknown", "timeout": "timeout"}
     doc = json.loads(certified["result"].read_text())
@@ -379,7 +379,7 @@ def test_auto_lirpa_re_proves_the_exported_query(exported):
 def test_a_study_result_names_each_case_s_model_by_its_file(tmp_path):
     from types import SimpleNamespace
 
-    from sensopt.export import _model_entry
+    from sensopt.export.piece import _model_entry
 
     inputs = {"models": [{"path": "/s/clear-trained.pt", "sha256": "a"}, {"path": "/s/mixed-trained.pt", "sha256": "b"}],
               "captures": {}}

@@ -1,4 +1,4 @@
-"""The figures of sensopt.figures and the report folder of sensopt.pages, on hand-made records:
+"""The figures of sensopt.report.figures and the report folder of sensopt.report.pages, on hand-made records:
 every figure is a valid PNG, the drawn data are the records' numbers, and a report embeds
 every figure it drew and says which it skipped and why."""
 import base64
@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from sensopt.results import stamp
+from sensopt.results.records import stamp
 
 TOL = 0.012011003952118
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -97,13 +97,13 @@ def _close(fig):
 
 
 def test_importing_figures_imports_neither_matplotlib_nor_torch():
-    code = "import sys, sensopt.figures, sensopt.pages; print('matplotlib' in sys.modules, 'torch' in sys.modules)"
+    code = "import sys, sensopt.report.figures, sensopt.report.pages; print('matplotlib' in sys.modules, 'torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False"]
 
 
 def test_certificates_draw_one_bar_per_case_and_class_spanning_the_certified_interval(result, tmp_path):
-    from sensopt import figures as F
+    from sensopt.report import figures as F
 
     fig = F.certificates_figure(result["cases"])
     try:
@@ -133,7 +133,7 @@ def test_certificates_draw_one_bar_per_case_and_class_spanning_the_certified_int
 
 
 def test_family_strip_shows_every_condition_and_the_blends(captures, tmp_path):
-    from sensopt import figures as F
+    from sensopt.report import figures as F
 
     fig = F.family_strip_figure(captures.clear, captures.conditions, 2, "fog", steps=5)
     try:
@@ -152,7 +152,7 @@ def test_family_strip_shows_every_condition_and_the_blends(captures, tmp_path):
 
 
 def test_route_colours_each_pose_by_its_value_in_units_of_tol(captures, tmp_path):
-    from sensopt import figures as F
+    from sensopt.report import figures as F
 
     dev = np.array([0.1, -0.3, 0.5, 0.0, -0.2]) * TOL
     fig = F.route_figure(captures.pose[:, :2], dev, TOL)
@@ -172,7 +172,7 @@ def test_route_colours_each_pose_by_its_value_in_units_of_tol(captures, tmp_path
 
 
 def test_cte_trace_draws_the_records_per_tick_values_against_the_budget(tmp_path):
-    from sensopt import figures as F
+    from sensopt.report import figures as F
 
     rec = _cte_record()
     t = rec["laps"][0]["trace"]
@@ -197,8 +197,8 @@ def test_cte_trace_draws_the_records_per_tick_values_against_the_budget(tmp_path
 
 
 def test_tcl_window_figure_follows_each_cases_flip_horizons(tmp_path):
-    from sensopt import figures as F
-    from sensopt.sensitivity import CaseBounds, tcl_window
+    from sensopt.report import figures as F
+    from sensopt.sensitivity.core import CaseBounds, tcl_window
 
     tol_of = lambda t: TOL * (1.85 / t) ** 2  # noqa: E731  tol ~ T^-2 like the linear model
     cases = [CaseBounds("a/fog", -0.5 * TOL, 0.1 * TOL, -0.45 * TOL, 0.05 * TOL, True),
@@ -222,7 +222,7 @@ def test_tcl_window_figure_follows_each_cases_flip_horizons(tmp_path):
 
 
 def test_report_embeds_every_figure_it_drew_and_says_what_it_skipped(result, captures, tmp_path):
-    from sensopt.pages import write_report
+    from sensopt.report.pages import write_report
 
     result["cases"][0]["cte"] = _cte_record()
     result["cases"][1]["cte"] = _cte_record(with_trace=False) | {"condition": "night"}
@@ -249,7 +249,7 @@ def test_report_embeds_every_figure_it_drew_and_says_what_it_skipped(result, cap
 
 
 def test_report_without_captures_or_cte_skips_those_figures_with_the_reason(result, tmp_path):
-    from sensopt.pages import write_report
+    from sensopt.report.pages import write_report
 
     result["provenance"] = {}
     out = write_report(result, tmp_path / "rep")

@@ -28,7 +28,7 @@ import pytest
 from corpus.build import build
 from helpers import CLI_ARCH
 from sensopt import cli
-from sensopt.captures import CapturesError, read_captures
+from sensopt.captures.record import CapturesError, read_captures
 from test_cli import CONDITIONS, P, _study_from_cli_args, base
 
 REPO = Path(__file__).resolve().parents[1]
@@ -215,7 +215,7 @@ def test_bad_checkpoint_one_line(corpus, tmp_path, key, command):
 
 
 def test_malicious_pickle_is_refused_by_the_loader_itself(corpus):
-    from sensopt.network import NetworkError, load_state_dict_file
+    from sensopt.network.model import NetworkError, load_state_dict_file
 
     for key in ("ckpt_malicious", "ckpt_malicious_raw"):
         with pytest.raises(NetworkError) as info:
@@ -593,7 +593,7 @@ def test_bounds_keeps_the_result_when_the_write_fails(corpus, tmp_path, monkeypa
     computed (a full disk): the result is saved to a fallback the one line names."""
     import tempfile
 
-    import sensopt.storage as storage
+    import sensopt.core.storage as storage
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "fallback"))
     (tmp_path / "fallback").mkdir()
@@ -764,12 +764,12 @@ def test_report_into_a_linked_figures_folder_is_refused(result, tmp_path):
     ["world", "build", "highway", "--into", "{link}", "--quiet"],
 ], ids=["export", "world-build"])
 def test_an_output_folder_that_is_a_link_is_refused_before_any_work(result, tmp_path, monkeypatch, argv):
-    import sensopt.study
+    import sensopt.study.studies
 
     def never(*a, **k):
         raise AssertionError("the study was built before its output folder was checked")
 
-    monkeypatch.setattr(sensopt.study, "build_study", never)
+    monkeypatch.setattr(sensopt.study.studies, "build_study", never)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     link = tmp_path / "link"
@@ -801,7 +801,7 @@ def test_a_failed_write_to_stdout_keeps_the_result_and_exits_2(corpus, tmp_path,
     """--out - with a full stdout lost the certificate and exited 1 (read as 'violated')."""
     import tempfile
 
-    from sensopt.storage import read_json
+    from sensopt.core.storage import read_json
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "fallback"))
     (tmp_path / "fallback").mkdir()
@@ -819,7 +819,7 @@ def test_a_failed_result_write_keeps_the_result(corpus, tmp_path, monkeypatch):
     """The target passes the up-front check but the write fails once the cases are done."""
     import tempfile
 
-    import sensopt.storage as storage
+    import sensopt.core.storage as storage
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "fallback"))
     (tmp_path / "fallback").mkdir()
@@ -841,7 +841,7 @@ def test_a_failed_result_write_keeps_the_result(corpus, tmp_path, monkeypatch):
 def test_no_write_replaces_a_protected_input(tmp_path):
     """The last-moment check of every write: within a command, its inputs are never replaced
     (a report's figure, an export's file or a copied study file named like an input)."""
-    from sensopt import storage
+    from sensopt.core import storage
 
     mine = tmp_path / "input.json"
     mine.write_text("{}")
@@ -858,7 +858,7 @@ def test_no_write_replaces_a_protected_input(tmp_path):
 
 
 def _writer(path: str, k: int, n: int) -> list:
-    from sensopt.report import write_json
+    from sensopt.report.tables import write_json
 
     errors = []
     for i in range(n):
@@ -953,7 +953,7 @@ def _evil(folder: Path) -> tuple[Path, Path]:
 
 def _resealed(result, tmp_path, edit, name="resealed.json") -> Path:
     """The tiny result edited and sealed again: its digest is one anyone can recompute."""
-    from sensopt.storage import write_json
+    from sensopt.core.storage import write_json
 
     d = json.loads(json.dumps(result["payload"]))
     edit(d)
@@ -962,7 +962,7 @@ def _resealed(result, tmp_path, edit, name="resealed.json") -> Path:
 
 def test_export_never_imports_a_torch_class_the_result_names(result, tmp_path):
     pytest.importorskip("onnx")
-    from sensopt.export import export
+    from sensopt.export.piece import export
 
     evil, imported = _evil(tmp_path / "code")
 
@@ -993,7 +993,7 @@ def _models_study(folder: Path, corpus, arch: str, certify: str = "") -> Path:
 
 
 def test_a_models_study_imports_only_code_the_user_allows(corpus, tmp_path):
-    from sensopt.study import StudyError, load_models_study
+    from sensopt.study.studies import StudyError, load_models_study
 
     evil, imported = _evil(tmp_path / "s")
     toml = _models_study(tmp_path / "s", corpus, "evil.py:Net")
@@ -1019,7 +1019,7 @@ def test_a_models_study_imports_only_code_the_user_allows(corpus, tmp_path):
 def test_a_scheduler_address_in_a_file_is_refused(corpus, tmp_path, where):
     """A dask scheduler can send code for the client to run: only the command line (or the
     Python call) names one; 'local' may stay in a file."""
-    from sensopt.options import CertifyOptions
+    from sensopt.certification.options import CertifyOptions
 
     line = 'scheduler = "tcp://127.0.0.1:9"\n'
     if where == "config":
@@ -1046,7 +1046,7 @@ def test_python_m_sensopt_imports_nothing_from_the_working_folder(tmp_path):
             f"open({str(tmp_path / ('planted-' + name))!r}, 'w').close()\n")
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONSAFEPATH", "PYTHONPATH")}
     for argv, want in ((["-m", "sensopt", "--version"], "sensopt"),
-                       (["-m", "sensopt.results"], '"$schema"')):
+                       (["-m", "sensopt.results.records"], '"$schema"')):
         proc = subprocess.run([sys.executable, *argv], cwd=tmp_path, env=env, capture_output=True,
                               text=True, timeout=120)
         assert proc.returncode == 0 and want in proc.stdout, (argv, proc.stdout[-300:], proc.stderr[-600:])
@@ -1150,7 +1150,7 @@ def test_whatif_escapes_the_case_names_of_a_csv(tmp_path):
     with open(tmp_path / "sweep.csv", newline="") as f:
         head = next(csv.reader(f))
     assert "'=cmd|calc" in head and not any(h.startswith(("=", "+", "-", "@")) for h in head), head
-    from sensopt.sensitivity import SweepResult
+    from sensopt.sensitivity.core import SweepResult
 
     assert "=cmd|calc" in SweepResult.from_csv(tmp_path / "sweep.csv").verdicts  # read back as written
 
@@ -1269,7 +1269,7 @@ def test_profile_lists_that_name_nothing_or_out_of_range(corpus, tmp_path, spec,
 @pytest.fixture(scope="module")
 def sized(corpus, tmp_path_factory) -> dict:
     """Files whose sizes and values are hostile, next to the corpus' valid inputs."""
-    from sensopt.captures import captures_from_arrays, write_captures
+    from sensopt.captures.record import captures_from_arrays, write_captures
 
     d = tmp_path_factory.mktemp("sized")
     out = {"dir": d}
@@ -1490,11 +1490,11 @@ def test_budgets_and_process_counts_are_checked_by_the_memory_rule(corpus, tmp_p
     --workers 1e6 started a million worker processes."""
     if "--scheduler" in extra:
         pytest.importorskip("distributed")
-    import sensopt.cluster
+    import sensopt.certification.cluster
 
     def never(*a, **k):
         raise AssertionError("a cluster was started")
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(sensopt.cluster, "dask_client", never)
+        mp.setattr(sensopt.certification.cluster, "dask_client", never)
         refuses(args(corpus, "certify", "--out", tmp_path / "r.json", *extra), needle, "GiB")

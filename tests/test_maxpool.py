@@ -18,7 +18,7 @@ from sensopt.bounds import bound_family
 from sensopt.bounds.compiled import compile_network
 from sensopt.bounds.exact import line_restriction
 from sensopt.family import make_family
-from sensopt.network import MaxPool2d, NetworkError, from_module, network_from_layers
+from sensopt.network.model import MaxPool2d, NetworkError, from_module, network_from_layers
 
 try:
     from .test_bounds import SMALLER, assert_contains_samples, sample
@@ -122,7 +122,7 @@ def test_a_pooled_network_from_onnx_and_from_a_traced_module_bounds_soundly(tmp_
         from .helpers import export_onnx
     except ImportError:
         from helpers import export_onnx
-    from sensopt.onnx_reader import read_onnx
+    from sensopt.network.onnx_reader import read_onnx
 
     class Pooled(nn.Module):  # its own forward, so from_module traces it
         def __init__(self):

@@ -17,25 +17,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import nn
 
-from sensopt.architecture import PRESETS, StudentArch, parse_arch
-import sensopt.captures
-import sensopt.params
-from sensopt.network import (
-    AvgPool2d,
-    Conv2d,
-    Flatten,
-    Linear,
-    MaxPool2d,
-    Network,
-    NetworkError,
-    ReLU,
-    from_module,
-    from_state_dict,
-    load_network,
-    load_state_dict_file,
-    network_from_layers,
-    weights_sha256,
-)
+from sensopt.network.architecture import PRESETS, StudentArch, parse_arch
+import sensopt.captures.record
+import sensopt.core.params
+from sensopt.network.model import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, Network, NetworkError, ReLU, from_module, from_state_dict, load_network, load_state_dict_file, network_from_layers, weights_sha256)
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "shared" / "peer-checkpoints"
 SMALL = "student:c=2,3;k=3,3;s=2,1;fc=4;in=3x9x11"
@@ -836,7 +821,7 @@ def test_checkpoint_that_inflates_past_the_memory_limit(tmp_path, monkeypatch):
             z.writestr(info.filename, src.read(info.filename))
     assert bomb.stat().st_size < 64 * 1024
     assert load_state_dict_file(bomb)["w"].numel() == 2**20
-    monkeypatch.setattr(sensopt.params, "memory_limit", lambda: 2**20)
+    monkeypatch.setattr(sensopt.core.params, "memory_limit", lambda: 2**20)
     with raises(f"checkpoint {bomb} unpacks to 0.00391 GiB, over the memory limit of 0.000977 GiB"):
         load_state_dict_file(bomb)
 
@@ -887,7 +872,7 @@ def test_layer_records_refuse_strides_kernels_and_pads_out_of_range(make, match)
 
 
 def test_a_network_whose_sample_does_not_fit_the_memory_rule(monkeypatch):
-    monkeypatch.setattr(sensopt.params, "memory_limit", lambda: 2**20)
+    monkeypatch.setattr(sensopt.core.params, "memory_limit", lambda: 2**20)
     conv = Conv2d(torch.zeros(1, 1, 1, 1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64), 1, 200)
     with raises("the output of layer 0 (Conv2d), one sample of shape (1, 401, 401)"):
         Network((conv,), (1, 1, 1))

@@ -13,17 +13,15 @@ onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
 from sensopt import cli  # noqa: E402
-from sensopt.architecture import parse_arch  # noqa: E402
+from sensopt.network.architecture import parse_arch  # noqa: E402
 from sensopt.bounds import bound_family  # noqa: E402
-from sensopt.captures import captures_from_arrays, write_captures  # noqa: E402
+from sensopt.captures.record import captures_from_arrays, write_captures  # noqa: E402
 from sensopt.family import make_family  # noqa: E402
-from sensopt.network import (  # noqa: E402
-    AvgPool2d, Conv2d, Linear, MaxPool2d, NetworkError, from_module, from_state_dict, load_model,
-    load_network,
-)
-from sensopt.onnx_reader import read_onnx  # noqa: E402
-from sensopt.provenance import file_sha256  # noqa: E402
-from sensopt.tracing import from_traced  # noqa: E402
+from sensopt.network.model import (AvgPool2d, Conv2d, Linear, MaxPool2d, NetworkError, from_module,  # noqa: E402
+                                   from_state_dict, load_model, load_network)
+from sensopt.network.onnx_reader import read_onnx  # noqa: E402
+from sensopt.core.provenance import file_sha256  # noqa: E402
+from sensopt.network.tracing import from_traced  # noqa: E402
 from helpers import (NORMALISATIONS, Normalised, PilotNet, SmallPilotNet, export_onnx,  # noqa: E402
                      cli_inputs, one_line_error, state_dict)  # noqa: E402
 
@@ -509,7 +507,7 @@ def test_a_graph_whose_own_float32_evaluation_overflows_at_the_box_ends_is_refus
     pytest.importorskip("onnxruntime")
     path = _scaled_conv(tmp_path, [1e30, 1e30], w_scale=1e-32)
     raises("onnxruntime's float32 evaluation of the file is not finite", read_onnx, path)
-    import sensopt.onnx_reader as reader
+    import sensopt.network.onnx_reader as reader
 
     monkeypatch.setattr(reader, "_ort_outputs", lambda *a: None)  # no onnxruntime: the network in float32
     assert read_onnx(path).layers

@@ -6,10 +6,11 @@ import json
 
 import pytest
 
-from sensopt import cli, defaults
-from sensopt.options import DEFAULTS, CertifyOptions
-from sensopt.params import ParameterError
-from sensopt.tolerance import ToleranceInputs, linear_tolerance
+from sensopt import cli
+from sensopt.vehicle import defaults
+from sensopt.certification.options import DEFAULTS, CertifyOptions
+from sensopt.core.params import ParameterError
+from sensopt.vehicle.inputs import ToleranceInputs, linear_tolerance
 
 
 def test_defaults_are_the_seed_papers():
@@ -22,7 +23,7 @@ def test_defaults_are_the_seed_papers():
 
 def test_the_world_vehicle_and_the_presets_read_the_same_numbers():
     from sensopt.vehicle import get_vehicle
-    from sensopt.world.vehicle import VehicleParams
+    from sensopt.sim.vehicle import VehicleParams
 
     v = VehicleParams()
     tesla = get_vehicle("tesla_model_3")

@@ -8,8 +8,8 @@ import signal
 
 import pytest
 
-import sensopt.params as params
-from sensopt.params import ParameterError
+import sensopt.core.params as params
+from sensopt.core.params import ParameterError
 
 
 def test_memory_limit_rule(monkeypatch):

@@ -10,9 +10,8 @@ import pytest
 
 from helpers import CLI_ARCH, SELF_CONTRADICTIONS, cli_inputs
 from sensopt import cli
-from sensopt.results import (KIND, SCHEMA_VERSION, ResultError, StudyResult, json_schema, read_result,
-                             schema_path)
-from sensopt.storage import write_json
+from sensopt.results.records import (KIND, SCHEMA_VERSION, ResultError, StudyResult, json_schema, read_result, schema_path)
+from sensopt.core.storage import write_json
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +48,7 @@ def test_a_written_result_reads_back_typed_and_loses_nothing(certified):
 def test_the_shipped_schema_is_the_generated_one_and_a_real_result_validates(certified):
     jsonschema = pytest.importorskip("jsonschema")
     shipped = json.loads(schema_path().read_text())
-    assert shipped == json_schema(), "regenerate: python -m sensopt.results > sensopt/schema/result-v1.json"
+    assert shipped == json_schema(), "regenerate: python -m sensopt.results.records > sensopt/results/schema/result-v1.json"
     doc = json.loads(certified["path"].read_text())
     jsonschema.validate(doc, shipped)
     doc["cases"][1]["classes"]["triangle"]["certified"] = [0.1]
@@ -145,7 +144,7 @@ def test_out_dash_writes_the_json_to_stdout_and_tables_to_stderr(certified, caps
     doc = json.loads(out)  # nothing but the JSON on stdout
     assert doc["schema_version"] == SCHEMA_VERSION and "triangle" in err
     assert not (certified["dir"] / "-").exists()
-    from sensopt.storage import verify
+    from sensopt.core.storage import verify
 
     verify(doc, "stdout")  # sealed like a file
 
@@ -170,7 +169,7 @@ def test_a_resealed_result_that_contradicts_itself_is_refused_by_every_reader(ce
                                                                               change, needle):
     import re
 
-    from sensopt.results import InconsistentResult
+    from sensopt.results.records import InconsistentResult
 
     doc = json.loads(certified["path"].read_text())
     doc.pop("integrity")

@@ -11,13 +11,13 @@ import sys
 import numpy as np
 import pytest
 
-from sensopt.captures import read_captures
-from sensopt.study import build_study, load_study, shipped_folder, spec_digest
-from sensopt.world.build import PRECISION, TRACE_DECIMALS, drive_case, expert_lap, load_student
-from sensopt.world.closedloop import REPRODUCIBILITY_MARGIN_M, case_verdict, lap_verdict
-from sensopt.world.conditions import get_condition
-from sensopt.world.render import render_crop
-from sensopt.world.vehicle import cte_budget
+from sensopt.captures.record import read_captures
+from sensopt.study.studies import build_study, load_study, shipped_folder, spec_digest
+from sensopt.sim.build import PRECISION, TRACE_DECIMALS, drive_case, expert_lap, load_student
+from sensopt.sim.laps import REPRODUCIBILITY_MARGIN_M, case_verdict, lap_verdict
+from sensopt.sim.conditions import get_condition
+from sensopt.sim.render import render_crop
+from sensopt.sim.vehicle import cte_budget
 
 STUDIES = ("highway", "arterial")
 REDRIVE_TICKS = 25  # the first five seconds of a lap: the start offset and the first recovery
@@ -141,8 +141,8 @@ mkldnn, threads, ticks = sys.argv[1] == "1", int(sys.argv[2]), int(sys.argv[3])
 torch.backends.mkldnn.enabled = mkldnn
 torch.set_num_threads(threads)
 from numpy._core import _multiarray_umath as umath
-from sensopt.study import load_study, shipped_folder
-from sensopt.world.build import drive_case, load_student
+from sensopt.study.studies import load_study, shipped_folder
+from sensopt.sim.build import drive_case, load_student
 config = load_study("highway")
 spec, folder = config.spec, shipped_folder(config)
 laps = drive_case(spec, load_student(spec.students[0], folder), spec.conditions[0], max_steps=ticks)[0]

@@ -6,15 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-import sensopt.study
+import sensopt.study.studies
 from sensopt import cli
-from sensopt.captures import read_captures
-from sensopt.provenance import file_sha256
-from sensopt.options import CertifyOptions
-from sensopt.study import StudyError, available_studies, build_study, cache_root, load_study
-from sensopt.synthetic import CONDITIONS, SyntheticSpec, build_captures, render, route_scenes
+from sensopt.captures.record import read_captures
+from sensopt.core.provenance import file_sha256
+from sensopt.certification.options import CertifyOptions
+from sensopt.study.studies import StudyError, available_studies, build_study, cache_root, load_study
+from sensopt.study.synthetic import CONDITIONS, SyntheticSpec, build_captures, render, route_scenes
 
 TINY_ARCH = "student:c=2,2;k=3,3;s=2,2;fc=4;in=3x9x11"
 TINY_TOML = f"""
@@ -64,7 +63,7 @@ def forbid(monkeypatch, *names):
         raise AssertionError("the cached study was rebuilt")
 
     for name in names:
-        monkeypatch.setattr(sensopt.study, name, boom)
+        monkeypatch.setattr(sensopt.study.studies, name, boom)
 
 
 # ------------------------------------------------------------------ configs

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sensopt.tolerance import ToleranceError, ToleranceInputs, linear_tolerance
+from sensopt.vehicle.inputs import ToleranceError, ToleranceInputs, linear_tolerance
 
 DEFAULTS = ToleranceInputs()
 
@@ -159,7 +159,7 @@ def test_every_input_is_in_its_physical_range(name, bad):
 
 
 def test_the_ranges_ends_are_accepted_and_give_a_finite_tol():
-    from sensopt.tolerance import RANGES
+    from sensopt.vehicle.inputs import RANGES
 
     for name, (lo, hi, _) in RANGES.items():
         top = math.nextafter(hi, 0) if name == "delta_max_deg" else hi
@@ -177,7 +177,7 @@ def test_the_ranges_ends_are_accepted_and_give_a_finite_tol():
 def test_grids_are_checked_by_the_same_rule():
     import numpy as np
 
-    from sensopt.tolerance import check_inputs
+    from sensopt.vehicle.inputs import check_inputs
 
     d = DEFAULTS.as_dict()
     check_inputs({**d, "t_cl": np.array([1.0, 2.0])})
@@ -197,7 +197,7 @@ def test_vehicle_models_grids_use_the_one_rule():
 
 
 def test_window_poses_refuses_a_spacing_that_is_not_a_distance():
-    from sensopt.tolerance import window_poses
+    from sensopt.vehicle.inputs import window_poses
 
     assert window_poses(DEFAULTS, 14.3) == 2
     for spacing in (5e-324, 1e-9, 0.0, -5.0, math.nan, math.inf):

@@ -14,15 +14,13 @@ from torch import nn
 import helpers
 from helpers import NORMALISATIONS, Normalised, PilotNet, SmallPilotNet, one_line_error, state_dict
 from sensopt import cli
-from sensopt.architecture import parse_arch
+from sensopt.network.architecture import parse_arch
 from sensopt.bounds import bound_family
-from sensopt.captures import captures_from_arrays, write_captures
+from sensopt.captures.record import captures_from_arrays, write_captures
 from sensopt.family import make_family
-from sensopt.network import (
-    MaxPool2d, NetworkError, from_module, from_state_dict, load_model, load_network,
-)
-from sensopt.provenance import file_sha256
-from sensopt.tracing import from_traced
+from sensopt.network.model import (MaxPool2d, NetworkError, from_module, from_state_dict, load_model, load_network)
+from sensopt.core.provenance import file_sha256
+from sensopt.network.tracing import from_traced
 
 HELPERS = Path(helpers.__file__).resolve()
 

@@ -9,9 +9,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from sensopt.tolerance import ToleranceError, ToleranceInputs, linear_tolerance
-from sensopt.vehicle import (MODELS, PRESETS, TolResult, Vehicle, get_vehicle, horizon_for,
-                             speed_for, tolerance, tolerance_grid)
+from sensopt.vehicle.inputs import ToleranceError, ToleranceInputs, linear_tolerance
+from sensopt.vehicle import (MODELS, PRESETS, TolResult, Vehicle, get_vehicle, horizon_for, speed_for, tolerance, tolerance_grid)
 from sensopt.vehicle.models import DYNAMIC_PARAMETERS, PARAMETERS, THETA_PEAK
 from helpers import one_line_error as _one_line_error
 

@@ -10,7 +10,7 @@ import pytest
 
 from helpers import CLI_ARCH, SELF_CONTRADICTIONS, cli_inputs, state_dict
 from sensopt import cli
-from sensopt.storage import write_json
+from sensopt.core.storage import write_json
 
 HIGHWAY = Path(__file__).resolve().parents[1] / "studies" / "highway"
 
@@ -88,7 +88,7 @@ COHERENT_LIES = [
 
 @pytest.mark.parametrize("change, needle", [c[1:] for c in COHERENT_LIES], ids=[c[0] for c in COHERENT_LIES])
 def test_a_coherent_lie_is_found_by_re_deriving_it(tiny, tmp_path, capsys, change, needle):
-    from sensopt.results import read_result
+    from sensopt.results.records import read_result
 
     bad = resealed(tiny, tmp_path, change)
     read_result(bad)  # it agrees with itself

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from sensopt.workers import THREAD_VARIABLES, one_thread_pool
+from sensopt.core.workers import THREAD_VARIABLES, one_thread_pool
 
 
 def _env(_):
@@ -62,7 +62,7 @@ def test_workers_never_import_from_the_working_folder(tmp_path, monkeypatch):
 
 _POOL = """
 import sys, time
-from sensopt.workers import one_thread_pool
+from sensopt.core.workers import one_thread_pool
 with one_thread_pool(2) as pool:
     for f in [pool.submit(time.sleep, 0.3) for _ in range(2)]:
         f.result()

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from helpers import build_tiny_study
-from sensopt.captures import read_captures
+from sensopt.captures.record import read_captures
 from sensopt.cli import exit_code, main
-from sensopt.study import StudyError, build_study, load_study
-from sensopt.world.conditions import get_condition
-from sensopt.world.render import render_crop
-from sensopt.world.roads import get_route
+from sensopt.study.studies import StudyError, build_study, load_study
+from sensopt.sim.conditions import get_condition
+from sensopt.sim.render import render_crop
+from sensopt.sim.roads import get_route
 
 TINY = """
 [study]
@@ -91,7 +91,7 @@ def test_captures_are_rendered_at_the_same_poses_of_both_directions(built):
 
 def test_rebuild_is_free_and_resumes(built, monkeypatch):
     config, b, root = built
-    import sensopt.world.build as wb
+    import sensopt.sim.build as wb
 
     monkeypatch.setattr(wb, "train_student", lambda *a, **k: pytest.fail("retrained"))
     again = build_study(config, cache=root / "cache", log=lambda m: None)
@@ -160,7 +160,7 @@ def test_certify_joins_a_closed_loop_record(built, capsys):
 def test_training_resumes_finished_stages(built, monkeypatch):
     import torch
 
-    import sensopt.world.training as tr
+    import sensopt.sim.training as tr
 
     config, b, _ = built
     st = config.spec.students[0]
@@ -178,9 +178,9 @@ def test_training_resumes_finished_stages(built, monkeypatch):
 
 
 def test_a_drive_covers_both_directions_and_s0_is_the_clear_lap_bit_for_bit(built):
-    from sensopt.world import drive as wd
-    from sensopt.world.closedloop import LAP_OFFSETS, drive, start_states, student_policy
-    from sensopt.world.vehicle import cte_budget
+    from sensopt.closedloop import drive as wd
+    from sensopt.sim.laps import LAP_OFFSETS, drive, start_states, student_policy
+    from sensopt.sim.vehicle import cte_budget
 
     config, b, _ = built
     spec = config.spec
@@ -227,7 +227,7 @@ def test_demo_drive_adds_the_driven_witness_column(built, capsys, monkeypatch):
 def test_into_never_writes_through_a_link_nor_into_a_linked_folder(built, tmp_path):
     """--into copies atomically: a link in the folder is replaced, its target untouched
     (shutil.copyfile wrote through it), and a folder that is a link is refused."""
-    from sensopt.storage import OutputError
+    from sensopt.core.storage import OutputError
 
     config, b, root = built
     outside = tmp_path / "outside.npz"
@@ -250,9 +250,9 @@ def test_closed_loop_record_is_the_float64_drive_with_verdicts_and_margins(built
     """The record says how its laps were driven (float64) and gives every lap its verdict and
     margin; an s = 0 drive (the float64 student, as drives and certificates use it) is the
     clear case's laps: the same traces, verdicts and margins."""
-    from sensopt.world import drive as wd
-    from sensopt.world.build import TRACE_DECIMALS
-    from sensopt.world.closedloop import REPRODUCIBILITY_MARGIN_M
+    from sensopt.closedloop import drive as wd
+    from sensopt.sim.build import TRACE_DECIMALS
+    from sensopt.sim.laps import REPRODUCIBILITY_MARGIN_M
 
     config, b, _ = built
     rec = b.closed_loop
@@ -268,7 +268,7 @@ def test_closed_loop_record_is_the_float64_drive_with_verdicts_and_margins(built
 def _as_float32_record(folder):
     """Make the folder's closed-loop record one an earlier (float32) build wrote: no
     precision, no verdicts or margins, and a manifest that matches it."""
-    from sensopt.provenance import file_sha256
+    from sensopt.core.provenance import file_sha256
 
     rec = json.loads((folder / "closedloop.json").read_text())
     for key in ("precision", "reproducibility_margin_m"):
@@ -285,7 +285,7 @@ def _as_float32_record(folder):
 
 
 def test_float32_laps_are_driven_again_and_the_students_kept(built, monkeypatch):
-    import sensopt.world.build as wb
+    import sensopt.sim.build as wb
 
     config, b, root = built
     old = _as_float32_record(b.folder)
@@ -306,8 +306,8 @@ def test_a_shipped_copy_with_float32_laps_gives_its_students_to_the_cache(built,
     drives only the laps. The shipped copy itself is left as it was."""
     import shutil
 
-    import sensopt.study as ss
-    import sensopt.world.build as wb
+    import sensopt.study.studies as ss
+    import sensopt.sim.build as wb
 
     config, b, _ = built
     ship = tmp_path / "shipped"

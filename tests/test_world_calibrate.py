@@ -9,14 +9,11 @@ import numpy as np
 import pytest
 
 import sensopt.vehicle
-from sensopt.world.build import WorldSpec
-from sensopt.world.calibrate import (
-    CalibrationError, calibrate, calibrate_study, implied_t_cl, linear_t_cl, solve_t_cl,
-    tolerance_inputs,
-)
-from sensopt.world.closedloop import LAP_OFFSETS, drive, expert_policy, start_states
-from sensopt.world.roads import LANE_WIDTH, get_route
-from sensopt.world.vehicle import VehicleParams, cte_budget
+from sensopt.sim.build import WorldSpec
+from sensopt.closedloop.calibrate import (CalibrationError, calibrate, calibrate_study, implied_t_cl, linear_t_cl, solve_t_cl, tolerance_inputs)
+from sensopt.sim.laps import LAP_OFFSETS, drive, expert_policy, start_states
+from sensopt.sim.roads import LANE_WIDTH, get_route
+from sensopt.sim.vehicle import VehicleParams, cte_budget
 
 P = VehicleParams()
 TINY = get_route("tiny")
@@ -180,14 +177,14 @@ def test_a_precision_below_the_floor_fails_before_driving():
 
 
 def test_cli_precision_below_the_floor_is_one_line_before_the_build(monkeypatch, capsys):
-    import sensopt.study
-    import sensopt.world.calibrate as wc
+    import sensopt.study.studies
+    import sensopt.closedloop.calibrate as wc
     from sensopt import cli
 
     def never(*a, **k):
         raise AssertionError("the study was built or calibrated before --precision was checked")
 
-    monkeypatch.setattr(sensopt.study, "build_study", never)
+    monkeypatch.setattr(sensopt.study.studies, "build_study", never)
     monkeypatch.setattr(wc, "calibrate_study", never)
     rc = cli.main(["world", "calibrate", "highway", "--precision", "1e-300", "--quiet"])
     err = capsys.readouterr().err

@@ -22,15 +22,15 @@ import torch
 
 from helpers import build_tiny_study, one_line_error
 from sensopt.cli import main
-from sensopt.storage import read_json, write_json
-from sensopt.options import CertifyOptions
-from sensopt.study import load_study
-from sensopt.world import drive as wd
-from sensopt.world.closedloop import LAP_OFFSETS, drive, start_states, student_policy
-from sensopt.world.conditions import get_condition
-from sensopt.world.render import render_crop
-from sensopt.world.roads import get_route
-from sensopt.world.vehicle import cte_budget
+from sensopt.core.storage import read_json, write_json
+from sensopt.certification.options import CertifyOptions
+from sensopt.study.studies import load_study
+from sensopt.closedloop import drive as wd
+from sensopt.sim.laps import LAP_OFFSETS, drive, start_states, student_policy
+from sensopt.sim.conditions import get_condition
+from sensopt.sim.render import render_crop
+from sensopt.sim.roads import get_route
+from sensopt.sim.vehicle import cte_budget
 
 STUDENT = "handmade"
 ARCH = "student:c=2,2,2;fc=4;in=3x21x77"
@@ -69,7 +69,7 @@ pieces = 2
 
 def handmade_student(route, train, crop, work, params, log, loop=None):
     """Stands in for training: the state dict of the grass-balance steerer (see above)."""
-    from sensopt.architecture import parse_arch
+    from sensopt.network.architecture import parse_arch
 
     sd = {k: torch.zeros_like(v) for k, v in parse_arch(train.arch).torch_module().state_dict().items()}
     sd["conv.0.weight"][0, 1] = 1 / 25  # greenness, 5 x 5 mean
@@ -222,8 +222,8 @@ def test_csv_profile_interpolates_along_station_and_wraps(study, tmp_path):
 @pytest.fixture(scope="module")
 def result_json(study):
     """A real certify result on the study's captures (small: two classes, two pieces)."""
-    from sensopt.certification import certify_study
-    from sensopt.provenance import file_sha256
+    from sensopt.certification.run import certify_study
+    from sensopt.core.provenance import file_sha256
 
     built, root = study
     caps = built.captures()
@@ -280,7 +280,7 @@ def test_cli_drives_a_witness_and_writes_a_sealed_record(study, result_json, tmp
     assert prov["inputs"]["student"]["sha256"] == files[f"{STUDENT}.pt"]
     assert prov["inputs"]["captures"]["sha256"] == files["captures.npz"] == built.captures().sha256
     assert prov["inputs"]["study"]["digest"] == built.manifest["digest"]
-    from sensopt.provenance import file_sha256
+    from sensopt.core.provenance import file_sha256
 
     assert prov["inputs"]["result"]["sha256"] == file_sha256(path)
     p = prov["parameters"]
@@ -444,8 +444,8 @@ TIGHT_T_CL = "60"  # a horizon so long that the band (tol ~ 1e-5) holds no real 
 
 @pytest.fixture(scope="module")
 def tight_result(study):
-    from sensopt.certification import certify_study
-    from sensopt.tolerance import ToleranceInputs
+    from sensopt.certification.run import certify_study
+    from sensopt.vehicle.inputs import ToleranceInputs
 
     built, _ = study
     caps = built.captures()
@@ -456,7 +456,7 @@ def tight_result(study):
 
 
 def test_confirm_drives_every_witness_of_a_case_that_is_not_certified(study, tight_result, tmp_path, monkeypatch):
-    from sensopt.world import confirm as wc
+    from sensopt.closedloop import confirm as wc
 
     built, _ = study
     payload = tight_result
@@ -491,7 +491,7 @@ def test_confirm_drives_every_witness_of_a_case_that_is_not_certified(study, tig
 
 
 def test_confirmation_words_and_the_failure_between_test_cases():
-    from sensopt.world.confirm import Confirmation, DrivenWitness
+    from sensopt.closedloop.confirm import Confirmation, DrivenWitness
 
     fail = DrivenWitness("square", "hi", 0.6, 0.6, 0.6, False, 0.9, 0.9)
     clean = DrivenWitness("triangle", "hi", 0.0, 1.0, None, True, 0.2, 0.1)
@@ -510,8 +510,8 @@ def test_confirmation_words_and_the_failure_between_test_cases():
 def test_a_witness_within_the_reproducibility_margin_neither_confirms_nor_drives_clean():
     """A driven witness whose worst |CTE| is within the reproducibility margin of the budget
     is no failure (no 'confirmed', no failure between the test cases) and no clean drive."""
-    from sensopt.world.closedloop import WITHIN_MARGIN
-    from sensopt.world.confirm import Confirmation, DrivenWitness
+    from sensopt.sim.laps import WITHIN_MARGIN
+    from sensopt.closedloop.confirm import Confirmation, DrivenWitness
 
     edge = DrivenWitness("square", "hi", 0.6, 0.6, 0.6, False, 0.668, 0.668, WITHIN_MARGIN)
     clean = DrivenWitness("triangle", "hi", 0.0, 1.0, None, True, 0.2, 0.1, "pass")

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from sensopt.world.closedloop import LAP_OFFSETS, drive, expert_policy, start_states
-from sensopt.world.plant import LoopSpec, Plant
-from sensopt.world.roads import get_route
-from sensopt.world.vehicle import VehicleError, VehicleParams, step
+from sensopt.sim.laps import LAP_OFFSETS, drive, expert_policy, start_states
+from sensopt.sim.plant import LoopSpec, Plant
+from sensopt.sim.roads import get_route
+from sensopt.sim.vehicle import VehicleError, VehicleParams, step
 from sensopt.vehicle import get_vehicle
 from helpers import one_line_error
 
@@ -127,7 +127,7 @@ def test_the_vehicle_period_must_be_the_loops():
 
 @pytest.mark.parametrize("name", ["highway", "arterial", "highway-reverse", "arterial-reverse"])
 def test_the_teacher_keeps_its_lane_from_the_pose_alone_where_pure_pursuit_does_not(name):
-    from sensopt.world.expert import pure_pursuit, teacher
+    from sensopt.sim.expert import pure_pursuit, teacher
 
     route = get_route(name)
     loop = LoopSpec()
@@ -141,7 +141,7 @@ def test_the_teacher_keeps_its_lane_from_the_pose_alone_where_pure_pursuit_does_
 
 
 def test_under_the_ideal_loop_the_teacher_is_pure_pursuit_bit_for_bit():
-    from sensopt.world.expert import pure_pursuit, teacher
+    from sensopt.sim.expert import pure_pursuit, teacher
 
     route = get_route("arterial")
     x, y, psi, _ = route.centre(np.linspace(0, route.length, 50, endpoint=False))

@@ -6,19 +6,11 @@ import math
 import numpy as np
 import pytest
 
-from sensopt.captures import area_weights
-from sensopt.world import render as R
-from sensopt.world.conditions import (
-    CONDITIONS,
-    Clear,
-    ConditionError,
-    Fog,
-    LowSun,
-    Night,
-    get_condition,
-)
-from sensopt.world.render import Camera, CropSpec, render_crop, render_frame
-from sensopt.world.roads import Straight, get_route
+from sensopt.captures.record import area_weights
+from sensopt.sim import render as R
+from sensopt.sim.conditions import CONDITIONS, Clear, ConditionError, Fog, LowSun, Night, get_condition
+from sensopt.sim.render import Camera, CropSpec, render_crop, render_frame
+from sensopt.sim.roads import Straight, get_route
 
 HIGHWAY = get_route("highway")
 ARTERIAL = get_route("arterial")

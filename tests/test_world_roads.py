@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from sensopt.world.roads import Arc, RouteError, Straight, Tour, closed_route, get_route
+from sensopt.sim.roads import Arc, RouteError, Straight, Tour, closed_route, get_route
 
 
 @pytest.mark.parametrize("name", ["highway", "arterial", "tiny", "highway-reverse", "arterial-reverse"])

@@ -9,12 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sensopt.world.closedloop import (
-    LAP_OFFSETS, STOP_AT, LapResult, drive, expert_policy, start_states,
-)
-from sensopt.world.expert import default_lookahead, pure_pursuit
-from sensopt.world.roads import get_route
-from sensopt.world.vehicle import VehicleParams, cte_budget, step, wrap_angle
+from sensopt.sim.laps import LAP_OFFSETS, STOP_AT, LapResult, drive, expert_policy, start_states
+from sensopt.sim.expert import default_lookahead, pure_pursuit
+from sensopt.sim.roads import get_route
+from sensopt.sim.vehicle import VehicleParams, cte_budget, step, wrap_angle
 from helpers import one_line_error
 
 P = VehicleParams()
@@ -277,7 +275,7 @@ def test_a_lap_within_the_reproducibility_margin_is_neither_pass_nor_fail():
     """The same drive judged against a budget just above, just below and beyond its worst
     |CTE|: within REPRODUCIBILITY_MARGIN_M of it the verdict is neither pass nor fail,
     whatever the lap gave in this run."""
-    from sensopt.world.closedloop import REPRODUCIBILITY_MARGIN_M as M, WITHIN_MARGIN
+    from sensopt.sim.laps import REPRODUCIBILITY_MARGIN_M as M, WITHIN_MARGIN
 
     r = get_route("tiny")
     s0 = start_states(r, [(0.1, 0.0)])
@@ -293,7 +291,7 @@ def test_a_lap_within_the_reproducibility_margin_is_neither_pass_nor_fail():
 
 
 def test_verdict_rules():
-    from sensopt.world.closedloop import REPRODUCIBILITY_MARGIN_M as M, WITHIN_MARGIN, case_verdict, lap_verdict
+    from sensopt.sim.laps import REPRODUCIBILITY_MARGIN_M as M, WITHIN_MARGIN, case_verdict, lap_verdict
 
     assert lap_verdict(True, None, 0.3) == "pass"
     assert lap_verdict(False, 12, -0.3) == "fail"

@@ -20,7 +20,7 @@ from abc import ABC, abstractmethod
 import torch
 import torch.nn.functional as F
 
-from ..network import AvgPool2d, Conv2d, Flatten, Linear
+from ..network.model import AvgPool2d, Conv2d, Flatten, Linear
 
 
 def _output_padding(in_shape, out_shape, kernel, stride, padding) -> tuple[int, int]:

@@ -47,7 +47,7 @@ from contextlib import contextmanager, redirect_stdout
 import numpy as np
 import torch
 
-from ..errors import SensoptError
+from ..core.errors import SensoptError
 
 #: our method name -> auto_LiRPA's ``compute_bounds`` method
 METHODS = {"auto_lirpa_crown": "CROWN", "auto_lirpa_alpha": "CROWN-Optimized"}
@@ -94,7 +94,7 @@ def torch_module(network) -> torch.nn.Sequential:
     A ReLU right after a ReLU is dropped (``relu(relu(z)) = relu(z)``), as the engine's
     compiler drops it, so the ReLUs left match its blocks one to one.
     """
-    from .. import network as N
+    from ..network import model as N
 
     dev, dt = network.device, network.dtype
     mods: list = []

@@ -1,6 +1,6 @@
 """A network prepared for bounding: affine blocks separated by ReLUs.
 
-``compile_network`` turns a :class:`~sensopt.network.Network` into blocks
+``compile_network`` turns a :class:`~sensopt.network.model.Network` into blocks
 ``z_1 = A_1 x``, ``z_k = A_k relu(z_{k-1})``, the output being ``z_K``. Each block is a
 chain of bounded affine operators (``affine.py``); consecutive affine layers belong to one
 block, so the first block is exact on a segment: ``z_1(s) = A_1 clear + s A_1' (cond - clear)``.
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from ..network import AFFINE, MaxPool2d, Network, NetworkError, ReLU
+from ..network.model import AFFINE, MaxPool2d, Network, NetworkError, ReLU
 from .affine import BoundAffine, BoundAvgPool2d, BoundConv2d, BoundFlatten, BoundLinear, bound_affine
 from . import maxpool
 

@@ -56,7 +56,7 @@ from .first_relu import FirstRelu, sparse_operator
 from .margin import rounding_model
 from .relu import ReluRelaxation, relax_step
 
-from ..options import ENGINE_METHODS, METHODS  # noqa: E402,F401 (the vocabulary lives with the options)
+from ..certification.options import ENGINE_METHODS, METHODS  # noqa: E402,F401 (the vocabulary lives with the options)
 
 
 @dataclass

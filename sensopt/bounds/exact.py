@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from ..family import Family, require_frames_match
-from ..network import Network
+from ..network.model import Network
 from .compiled import CompiledNetwork, compile_network
 
 DEDUP = 1e-12  # crossings closer than this to a kept breakpoint are merged into it
@@ -154,7 +154,7 @@ def line_restriction(network_or_compiled, family: Family, batch: int = 2048,
                      tol: float = DEDUP) -> LineRestriction:
     """The exact piecewise linear f_p(s) on [0, 1] for every pose of ``family``.
 
-    ``network_or_compiled``: a :class:`~sensopt.network.Network` (compiled in float64,
+    ``network_or_compiled``: a :class:`~sensopt.network.model.Network` (compiled in float64,
     without simplification), a float64 :class:`CompiledNetwork`, or a PreparedNetwork
     (its simplified float64 network). ``batch`` is how many images one forward pass takes.
     """

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import torch
 
-from ..network import Conv2d, MaxPool2d, NetworkError
+from ..network.model import Conv2d, MaxPool2d, NetworkError
 from .affine import BoundConv2d
 
 
@@ -119,7 +119,7 @@ def lower(layer: MaxPool2d, in_shape, out_shape, nonneg: bool, device, dtype) ->
 def relu_first(layers: list) -> list:
     """``layers`` with every MaxPool2d that a ReLU follows, and that no ReLU precedes,
     swapped with that ReLU (the same function: max commutes with relu)."""
-    from ..network import ReLU
+    from ..network.model import ReLU
 
     out = list(layers)
     for i in range(len(out) - 1):

@@ -13,12 +13,12 @@ import numpy as np
 import torch
 
 from ..family import Family, require_frames_match
-from ..network import Network
+from ..network.model import Network
 from .compiled import compile_network
 from .crown import ENGINE_METHODS, METHODS, propagate
 from .margin import point_error, safety_factor, safety_margin
 from .simplify import simplify
-from ..timing import count, timed
+from ..core.timing import count, timed
 
 
 @dataclass(frozen=True)
@@ -143,7 +143,7 @@ class SegmentBounder:
             from .auto_lirpa import require
 
             require(method)
-        from .. import params
+        from ..core import params
 
         max_elems = params.whole("max_elems", max_elems, 1)
         require_frames_match(tuple(family.clear.shape[1:]), network)
@@ -319,7 +319,7 @@ def bound_family(network, family: Family, pieces=16, method: str = "crown",
     ``blocks``: the pairs already bounded elsewhere, in order (``SegmentBounder.block`` of
     each of :func:`pair_blocks`' ranges, e.g. on a cluster's workers): assembled, not bounded.
     """
-    from .. import params
+    from ..core import params
 
     if np.isscalar(pieces):  # sized against memory before anything is allocated
         params.pieces(pieces, family.P)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..network import Conv2d, Flatten, Linear, Network, ReLU
+from ..network.model import Conv2d, Flatten, Linear, Network, ReLU
 
 
 @dataclass(frozen=True)

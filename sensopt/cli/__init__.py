@@ -44,9 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """The command line; returns the exit code (see :data:`EXIT_CODES`)."""
-    from ..errors import SensoptError
-    from ..names import safe_text
-    from ..storage import protecting
+    from ..core.errors import SensoptError
+    from ..core.names import safe_text
+    from ..core.storage import protecting
 
     args = build_parser().parse_args(argv)
     _configure_logging(args)

@@ -88,7 +88,7 @@ def add_parsers(sub) -> None:
 
 
 def _certify(network, captures, inputs, conditions, options, args, parts: Path | None):
-    from ..certification import certify_study
+    from ..certification.run import certify_study
 
     return certify_study(network, captures, options, conditions=conditions, inputs=inputs,
                          checkpoint=parts, log=_log(args),
@@ -107,7 +107,7 @@ def _join_closed_loop(loop: dict | None, cases: list) -> None:
 def _drive_study(name, network, captures, stride, flag="--drive"):
     """The built world study ``name`` whose student ``network`` is and whose captures are
     ``captures`` (for ``certify --drive`` and ``--cte``); a one-line error otherwise."""
-    from ..study import build_study, load_study
+    from ..study.studies import build_study, load_study
 
     if stride != 1:
         raise ValueError(f"{flag} needs every captured pose (--stride 1): a witness is placed "
@@ -131,7 +131,7 @@ def _confirm(built, cases, out, args, student=None) -> None:
     """Drive the witnesses of the cases that are not certified (``case['driven']``)."""
     import tempfile
 
-    from ..world.confirm import confirm_cases
+    from ..closedloop.confirm import confirm_cases
 
     parts = _parts(out, ".drive") or Path(tempfile.gettempdir()) / f"sensopt-drive-{built.config.name}"
     confirm_cases(built, cases, parts, _log(args), student)
@@ -139,8 +139,8 @@ def _confirm(built, cases, out, args, student=None) -> None:
 
 def _cte(built, cases, out, args, student=None) -> None:
     """Certify the CTE of every non-vacuous case (``case['cte']``)."""
-    from ..study import cache_root
-    from ..world.cte import CteOptions, cte_cases
+    from ..study.studies import cache_root
+    from ..closedloop.cte import CteOptions, cte_cases
 
     parts = cache_root() / "cte"  # the identified models are a cache, kept between runs
     cte_cases(built, cases, CteOptions(model_error=args.cte_model_error), parts, _log(args), student)
@@ -160,8 +160,8 @@ def cmd_certify(args) -> int:
     out = _out_path(args)
     loop = None
     if args.closed_loop:
-        from ..params import TEXT_CAP, read_input_text
-        from ..storage import load_json_text
+        from ..core.params import TEXT_CAP, read_input_text
+        from ..core.storage import load_json_text
 
         # a FIFO, a device or an oversized file is refused before reading, with its reason
         text = read_input_text(args.closed_loop, "closed-loop record", TEXT_CAP,
@@ -198,12 +198,12 @@ def cmd_certify(args) -> int:
 
 def _certify_models_study(args) -> int:
     """certify --study: every model of a models study, the cases side by side."""
-    from ..captures import Preprocess, read_captures
-    from ..certification import certify_models
+    from ..captures.record import Preprocess, read_captures
+    from ..certification.run import certify_models
     from ..family import require_frames_match
-    from ..network import Network, load_model
-    from ..provenance import file_sha256, model_record
-    from ..study import load_models_study
+    from ..network.model import Network, load_model
+    from ..core.provenance import file_sha256, model_record
+    from ..study.studies import load_models_study
 
     given = [f"--{k.replace('_', '-')}" for k in ("model", "arch", "captures", "preprocess", "conditions",
                                                    "closed_loop", "drive", "cte") if getattr(args, k)]
@@ -231,7 +231,7 @@ def _certify_models_study(args) -> int:
         require_frames_match(captures.frame_shape, net)
         if source.get("format") == "onnx":  # the file's own float32 graph at the family's ends
             from ..family import ends
-            from ..onnx_reader import check_float32
+            from ..network.onnx_reader import check_float32
 
             check_float32(path, ends(captures))
         models.append((net, {"model": model_record(path, net, source, name=name), **shared}))
@@ -263,11 +263,11 @@ def cmd_bounds(args) -> int:
     from ..bounds.margin import MARGIN_RULE
     from ..bounds.piecewise import PreparedNetwork
     from ..family import make_family
-    from ..names import safe_text
-    from ..provenance import provenance
+    from ..core.names import safe_text
+    from ..core.provenance import provenance
 
-    from .. import params
-    from ..storage import OutputError, save_fallback, write_npz
+    from ..core import params
+    from ..core.storage import OutputError, save_fallback, write_npz
 
     out = Path(args.out)
     o = _options(args)
@@ -309,10 +309,10 @@ def cmd_bounds(args) -> int:
 
 def cmd_demo(args) -> int:
     """Build or reuse a study, certify every student on its captures, print Table 1."""
-    from ..provenance import file_sha256
-    from ..study import build_study, load_study
+    from ..core.provenance import file_sha256
+    from ..study.studies import build_study, load_study
 
-    from ..study import results_root
+    from ..study.studies import results_root
 
     config = load_study(args.study)
     out = _out_path(args) if args.out else results_root() / f"demo-{config.name}.json"
@@ -364,7 +364,7 @@ def cmd_demo(args) -> int:
         prov["inputs"]["models"] = [r["provenance"]["inputs"]["model"] for r in runs]
         prov["inputs"].pop("model")
         prov["inputs"].pop("network", None)
-    from ..results import stamp
+    from ..results.records import stamp
 
     payload = stamp({"what": runs[0]["what"], "notes": runs[0]["notes"], "tol": runs[0]["tol"],
                      "study": config.name, "cases": cases, "provenance": prov})

@@ -11,7 +11,7 @@ from pathlib import Path
 
 
 def _tolerance_args(p: argparse.ArgumentParser) -> None:
-    from .. import defaults as d
+    from ..vehicle import defaults as d
 
     g = p.add_argument_group("tolerance inputs (defaults: the seed paper's Tesla Model 3 at 20 mph)")
     g.add_argument("--wheelbase", type=float, help=f"m (default {d.WHEELBASE_M})")
@@ -23,13 +23,13 @@ def _tolerance_args(p: argparse.ArgumentParser) -> None:
 
 
 def _defaults():
-    from ..options import DEFAULTS
+    from ..certification.options import DEFAULTS
 
     return DEFAULTS
 
 
 def _bound_args(p: argparse.ArgumentParser) -> None:
-    from ..options import METHODS
+    from ..certification.options import METHODS
 
     D = _defaults()
     p.add_argument("--pieces", type=int, help=f"equal pieces of s in [0,1] per pose (default {D.pieces})")
@@ -88,8 +88,8 @@ _TOLERANCE_FLAGS = ("wheelbase", "vehicle_width", "lane_width", "speed", "t_cl",
 def _options(args, base=None):
     """The run's CertifyOptions: ``base`` (the defaults, or a study's [certify] table), then
     ``--config``, then every flag given on the command line; a bad value names its flag."""
-    from ..options import CertifyOptions
-    from ..params import ParameterError
+    from ..certification.options import CertifyOptions
+    from ..core.params import ParameterError
 
     o = base if base is not None else CertifyOptions()
     if getattr(args, "config", None):
@@ -137,16 +137,16 @@ def _result_args(p) -> None:
 
 
 def _device(name: str) -> str:
-    from ..params import device
+    from ..core.params import device
 
     return device(name)
 
 
 def _load_inputs(args):
-    from ..captures import Preprocess, read_captures
+    from ..captures.record import Preprocess, read_captures
     from ..family import require_frames_match
-    from ..network import load_model
-    from ..provenance import file_sha256, model_record
+    from ..network.model import load_model
+    from ..core.provenance import file_sha256, model_record
 
     network, source = load_model(args.model, args.arch)
     pre = Preprocess.from_toml(args.preprocess) if args.preprocess else None
@@ -154,7 +154,7 @@ def _load_inputs(args):
     require_frames_match(captures.frame_shape, network)
     if source.get("format") == "onnx":  # the file's own float32 graph at the family's ends
         from ..family import ends
-        from ..onnx_reader import check_float32
+        from ..network.onnx_reader import check_float32
 
         check_float32(args.model, ends(captures))
     inputs = {
@@ -222,7 +222,7 @@ _PART = re.compile(rf"{_KEY}|\.{_KEY}\.[a-z0-9_]+\.tmp")
 def _drop_parts(folder: Path | None) -> None:
     """A finished run's resume folder: its part files go, then the folder if that emptied
     it; a file sensopt did not write stays, with the folder, and the log says so."""
-    from ..names import safe_text
+    from ..core.names import safe_text
 
     if folder is None or folder.is_symlink() or not folder.is_dir():
         return
@@ -280,7 +280,7 @@ def _guard(args, inputs=(), outputs=()) -> None:
     regular file or new (folders: not a real folder or new): the paths its flags name and
     ``inputs`` / ``outputs`` a command found later (a study's files, a default path). The
     inputs are also protected from every later write of the command (storage.protect)."""
-    from ..storage import check_run_files, protect
+    from ..core.storage import check_run_files, protect
 
     outs, ins = _run_files(args)
     ins += [(label, Path(p)) for label, p in inputs]
@@ -292,7 +292,7 @@ def _guard(args, inputs=(), outputs=()) -> None:
 
 def _print_tables(cases: list, classes: bool) -> None:
     """Table 1 with the columns the cases support, then the summary or the class table."""
-    from ..report import BETWEEN_NOTE, columns, format_classes, format_cte, format_table, summary
+    from ..report.tables import BETWEEN_NOTE, columns, format_classes, format_cte, format_table, summary
 
     print(format_table(cases, columns(cases)))
     if any((c.get("driven") or {}).get("between_test_cases") for c in cases):
@@ -324,7 +324,7 @@ def _finish(args, out: Path | None, payload: dict, parts: list) -> int:
     A result that cannot be written where asked is kept in a fallback file (exit 2)."""
     import hashlib
 
-    from ..storage import OutputError, json_text, save_fallback, write_text
+    from ..core.storage import OutputError, json_text, save_fallback, write_text
 
     text = json_text(payload)
     tag = hashlib.sha256(text.encode("utf-8")).hexdigest()[:12]
@@ -348,7 +348,7 @@ def _to_stdout(text: str, tag: str) -> None:
     """``--out -``: the result on standard output. A reader that went away (EPIPE) is not
     an error of ours (main); any other failed write (a full disk, an I/O error, a closed
     stdout) keeps the result in a fallback file and is one line naming it."""
-    from ..storage import save_fallback
+    from ..core.storage import save_fallback
 
     try:
         if sys.stdout is None:
@@ -376,8 +376,8 @@ def _silence_stdout() -> None:
 
 
 def _write_csv(path, payload: dict) -> None:
-    from ..results import StudyResult
-    from ..storage import write_text
+    from ..results.records import StudyResult
+    from ..core.storage import write_text
 
     write_text(path, StudyResult.from_dict(payload, "result").to_csv())
     print(f"wrote {path}", file=sys.stderr)
@@ -420,8 +420,8 @@ class _stdout_to_stderr:
 
 
 def _write_record(args, what: str, record: dict, inputs: dict, parameters: dict) -> None:
-    from ..provenance import provenance
-    from ..report import write_json
+    from ..core.provenance import provenance
+    from ..report.tables import write_json
 
     if args.out:
         write_json(args.out, {"what": what, **record, "provenance": provenance(inputs, parameters)})

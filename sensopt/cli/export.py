@@ -28,7 +28,7 @@ def add_parsers(sub) -> None:
 
 
 def cmd_export(args) -> int:
-    from ..export import export
+    from ..export.piece import export
 
     m = export(args.result, args.case, args.pose, args.piece, args.to, model=args.model, arch=args.arch,
                captures=args.captures, dtype="float64" if args.float64 else "float32",

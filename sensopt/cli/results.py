@@ -48,7 +48,7 @@ def add_parsers(sub) -> None:
 
 def cmd_verify(args) -> int:
     """Re-derive a certificate: one line, exit 0 when it stands, 1 when it does not."""
-    from ..rederive import verify
+    from ..export.rederive import verify
 
     v = verify(args.result, model=args.model, arch=args.arch, captures=args.captures,
                trust_edited=args.trust_edited, log=_log(args))
@@ -58,8 +58,8 @@ def cmd_verify(args) -> int:
 
 def cmd_show(args) -> int:
     """Reprint a saved certificate; nothing is evaluated (no torch)."""
-    from ..names import safe_text
-    from ..results import read_result
+    from ..core.names import safe_text
+    from ..results.records import read_result
 
     result = read_result(args.result, trust_edited=args.trust_edited)
     payload = result.to_dict()
@@ -80,8 +80,8 @@ def cmd_show(args) -> int:
 
 def cmd_report(args) -> int:
     """The report folder of a result (or of a study's certificate)."""
-    from ..pages import write_report
-    from ..results import read_result
+    from ..report.pages import write_report
+    from ..results.records import read_result
 
     src = _source_file(args.source, args.quiet, cte=args.cte)
     folder = Path(args.to) if args.to else src.with_name(src.stem + "-report")
@@ -101,7 +101,7 @@ def _source_file(source: str, quiet: bool, cte: bool = False) -> Path:
     src = Path(source)
     if src.exists():
         return src
-    from ..study import available_studies, results_root
+    from ..study.studies import available_studies, results_root
 
     if source not in available_studies() and not source.endswith(".toml"):
         raise ValueError(f"{source}: neither a file nor a study name "
@@ -125,7 +125,7 @@ def _source_file(source: str, quiet: bool, cte: bool = False) -> Path:
 
 def _built_of(result):
     """The built study a result certified (its captures' digest must match), or None."""
-    from ..study import StudyError, available_studies, build_study, load_study
+    from ..study.studies import StudyError, available_studies, build_study, load_study
 
     if not result.study or result.study not in available_studies():
         return None
@@ -141,12 +141,12 @@ def _certificate_current(path: Path, study: str) -> bool:
     """A saved study certificate is reused when the study's config, captures and every
     model file still hash to what its provenance recorded, with this sensopt's commit."""
 
-    from ..provenance import file_sha256, git_commit
-    from ..study import build_study, load_study
+    from ..core.provenance import file_sha256, git_commit
+    from ..study.studies import build_study, load_study
 
     if not path.exists():
         return False
-    from ..results import read_result
+    from ..results.records import read_result
 
     try:
         prov = read_result(path).provenance

@@ -37,7 +37,7 @@ def _override_args(p: argparse.ArgumentParser) -> None:
 
 def add_parsers(sub) -> None:
     """window, sweep, whatif."""
-    from ..defaults import TOLERANCE_MODELS as MODELS
+    from ..vehicle.defaults import TOLERANCE_MODELS as MODELS
 
     models = ",".join(MODELS)
     w = sub.add_parser("window", help="T_cl robustness window: where every verdict equals the truth")
@@ -65,9 +65,9 @@ def add_parsers(sub) -> None:
 
 def _sensitivity_inputs(args):
     """(cases, nominal inputs, provenance inputs) from a result file, a CSV or a study."""
-    from ..provenance import file_sha256
-    from ..sensitivity import read_source
-    from ..tolerance import ToleranceInputs
+    from ..core.provenance import file_sha256
+    from ..sensitivity.core import read_source
+    from ..vehicle.inputs import ToleranceInputs
 
     src = _source_file(args.source, args.quiet)
     _guard(args, [("the source", src)])  # a study's certificate, found or made just now
@@ -91,7 +91,7 @@ def _overridden(nominal, args):
 
 
 def cmd_window(args) -> int:
-    from ..sensitivity import tcl_window
+    from ..sensitivity.core import tcl_window
 
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     for m in models or [""]:
@@ -116,8 +116,8 @@ def cmd_window(args) -> int:
 
 def _cte_margins(path, args) -> list:
     """The CTE criterion's "window" of a result that has one: no T_cl, a margin in metres."""
-    from ..names import safe_text
-    from ..results import ResultError, read_result
+    from ..core.names import safe_text
+    from ..results.records import ResultError, read_result
 
     try:
         result = read_result(path, trust_edited=args.trust_edited)
@@ -142,7 +142,7 @@ def _cte_margins(path, args) -> list:
 
 
 def _check_model(name: str, flag: str = "--tolerance-model") -> None:
-    from ..defaults import TOLERANCE_MODELS as MODELS
+    from ..vehicle.defaults import TOLERANCE_MODELS as MODELS
 
     if name not in MODELS:
         raise ValueError(f"{flag} {name!r}: not a tolerance model; choose one of {', '.join(MODELS)}")
@@ -151,7 +151,7 @@ def _check_model(name: str, flag: str = "--tolerance-model") -> None:
 def _grid(spec: str):
     """(parameter, values) of one --grid; N is checked against the sweep's point cap before
     the values are made (a grid of 4e9 points is one line, not 32 GB)."""
-    from ..sensitivity import MAX_SWEEP_POINTS
+    from ..sensitivity.core import MAX_SWEEP_POINTS
 
     name, sep, values = spec.partition("=")
     name = name.strip().replace("-", "_")
@@ -175,11 +175,11 @@ def _grid(spec: str):
 
 
 def cmd_sweep(args) -> int:
-    from ..names import safe_text
-    from ..sensitivity import plot_sweep, sweep
+    from ..core.names import safe_text
+    from ..sensitivity.core import plot_sweep, sweep
 
     _check_model(args.model)
-    from ..sensitivity import require_sweep
+    from ..sensitivity.core import require_sweep
 
     grids = {}
     for name, values in map(_grid, args.grid):
@@ -211,7 +211,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_whatif(args) -> int:
-    from ..sensitivity import whatif
+    from ..sensitivity.core import whatif
 
     _check_model(args.model)
     cases, nominal, inputs = _sensitivity_inputs(args)

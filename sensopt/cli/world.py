@@ -58,7 +58,7 @@ def add_parsers(sub) -> None:
 
 
 def cmd_world(args) -> int:
-    from ..study import build_study, load_study
+    from ..study.studies import build_study, load_study
 
     config = load_study(args.name)
     if config.kind != "world":
@@ -73,8 +73,8 @@ def cmd_world(args) -> int:
     built = build_study(config, log=_log(args) or (lambda m: None),
                         into=Path(args.into) if args.into else None)
     print(f"study {config.name} built in {built.folder} ({time.perf_counter() - t0:.0f} s this run)")
-    from ..names import safe_text
-    from ..world.build import FEET
+    from ..core.names import safe_text
+    from ..sim.build import FEET
 
     for key, c in built.closed_loop["cases"].items():
         word = {"pass": "PASS", "fail": "FAIL", "unfinished": "unfinished",
@@ -86,10 +86,10 @@ def cmd_world(args) -> int:
 
 
 def _calibrate(config, args) -> int:
-    from ..provenance import provenance
-    from ..report import write_json
-    from ..study import build_study
-    from ..world.calibrate import calibrate_study, check_precision
+    from ..core.provenance import provenance
+    from ..report.tables import write_json
+    from ..study.studies import build_study
+    from ..closedloop.calibrate import calibrate_study, check_precision
 
     check_precision(args.precision, "--precision")  # before the build
     log = _log(args) or (lambda m: None)
@@ -119,10 +119,10 @@ def _calibrate(config, args) -> int:
 
 
 def _strengths(config, args) -> int:
-    from ..provenance import provenance
-    from ..report import write_json
-    from ..study import build_study, cache_root
-    from ..world.strengths import SWEEP, run_sweep
+    from ..core.provenance import provenance
+    from ..report.tables import write_json
+    from ..study.studies import build_study, cache_root
+    from ..closedloop.strengths import SWEEP, run_sweep
 
     log = _log(args)
     built = build_study(config, log=log or (lambda m: None))
@@ -158,10 +158,10 @@ def _strengths(config, args) -> int:
 
 
 def _drive(config, args) -> int:
-    from ..provenance import provenance
-    from ..storage import write_json
-    from ..study import build_study
-    from ..world.drive import check_condition, check_student, drive_profile, format_drive, parse_profile_spec
+    from ..core.provenance import provenance
+    from ..core.storage import write_json
+    from ..study.studies import build_study
+    from ..closedloop.drive import (check_condition, check_student, drive_profile, format_drive, parse_profile_spec)
 
     check_student(config, args.model)  # before any build
     check_condition(args.condition)

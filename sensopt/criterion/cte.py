@@ -1,6 +1,6 @@
 """The worst cross-track error over a profile class, through a linear closed-loop model.
 
-The model (:class:`sensopt.world.errormodel.ErrorModel`) says the CTE at tick k is
+The model (:class:`sensopt.closedloop.errormodel.ErrorModel`) says the CTE at tick k is
 
     CTE_k = cte0_k + sum_j H[k, j] D_j(s_j) (+ a model-error term, |.| <= env_k),
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..timing import timed
+from ..core.timing import timed
 
 SOLVERS = ("dp", "highs", "clarabel")
 #: the largest K of segments:K (exact in a float; any K at or above a case's poses is

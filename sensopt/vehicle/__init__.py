@@ -11,9 +11,20 @@ paper's closed form), ``kinematic`` (nonlinear kinematic bicycle, root-found) an
 ``tolerance_grid`` for vectorised sweeps and ``horizon_for`` / ``speed_for`` to invert tol
 for T_cl or speed. docs/vehicles.md describes both.
 """
-from .models import (DYNAMIC_PARAMETERS, MODELS, PARAMETERS, GridResult, TolResult, horizon_for,
-                     speed_for, tolerance, tolerance_grid)
 from .presets import PRESETS, Vehicle, get_vehicle
+
+#: the tolerance models' names, imported from models.py (and CasADi) on first use, so the
+#: records below them (tolerance inputs, the nominal vehicle) stay light to import
+_MODELS = ("DYNAMIC_PARAMETERS", "MODELS", "PARAMETERS", "GridResult", "TolResult", "horizon_for",
+           "speed_for", "tolerance", "tolerance_grid")
+
+
+def __getattr__(name):
+    if name in _MODELS:
+        from . import models
+
+        return getattr(models, name)
+    raise AttributeError(f"module 'sensopt.vehicle' has no attribute {name!r}")
 
 __all__ = ["DYNAMIC_PARAMETERS", "GridResult", "MODELS", "PARAMETERS", "PRESETS", "TolResult",
            "Vehicle", "get_vehicle", "horizon_for", "speed_for", "tolerance", "tolerance_grid"]

@@ -44,8 +44,8 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from ..defaults import TOLERANCE_MODELS
-from ..tolerance import RANGES, ToleranceError, ToleranceInputs, check_inputs, linear_tolerance
+from .defaults import TOLERANCE_MODELS
+from .inputs import RANGES, ToleranceError, ToleranceInputs, check_inputs, linear_tolerance
 from .presets import DYNAMIC_FIELDS, Vehicle, get_vehicle
 
 MODELS = TOLERANCE_MODELS

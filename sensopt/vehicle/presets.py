@@ -33,8 +33,8 @@ import math
 import numbers
 from dataclasses import asdict, dataclass
 
-from .. import defaults as _d
-from ..tolerance import ToleranceError, ToleranceInputs
+from . import defaults as _d
+from .inputs import ToleranceError, ToleranceInputs
 
 DYNAMIC_FIELDS = ("mass", "yaw_inertia", "cg_to_front", "cornering_front", "cornering_rear")
 

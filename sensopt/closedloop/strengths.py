@@ -1,0 +1,282 @@
+"""A sweep of condition strength: both criteria against driven laps, point by point.
+
+For every condition kind and every value of its physical parameter in :data:`SWEEP`
+(fog density, sun altitude, night ambient; the study's own value among them), and every
+student of a world study:
+
+* **lap mean**: the condition rendered at the study's captured poses (stored as 8-bit
+  frames, as the study's captures are), the per-pose bounds on ``lap_pieces`` pieces, and
+  the triangle class's certified worst |mean D| (:func:`sensopt.criterion.certified`); its
+  verdict at a horizon T_cl is ``certified`` when that is within tol(T_cl);
+* **CTE**: :func:`.cte.certify_cte`'s machinery on every tick of the student's nominal
+  laps, with ``cte_pieces`` pieces, for the triangle class: certified and exhibited worst
+  |CTE|; ``certified`` when within the budget;
+* **driven**: the rendered condition (s = 1 at every tick) driven round the centre-start
+  lap of every direction, and, when those keep the lane, the CTE triangle witness driven
+  round its direction's lap. The point *passes* when every driven lap keeps the lane.
+
+The summary counts, over the points, how often each verdict agrees with the driven laps
+(``certified`` with a pass, not certified with a failure): the CTE verdict, and the lap
+mean at its best single T_cl (the horizon that makes it agree most often, searched over
+every threshold the data allows). It also checks that the certified worst CTE is never
+below the driven worst CTE. Points are written to ``parts`` as they finish, so a killed
+sweep resumes.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+SWEEP = {
+    "fog": ("density", (0.004, 0.008, 0.015, 0.03, 0.05, 0.08)),
+    "low_sun": ("altitude_deg", (40.0, 25.0, 15.0, 10.0, 7.0, 4.0)),
+    "night": ("ambient", (0.9, 0.7, 0.5, 0.35, 0.22, 0.1)),
+}
+
+
+def points(conditions=None) -> list:
+    """(kind, parameter, value) of every sweep point, the kinds interleaved (so a sweep cut
+    short has covered every kind about equally)."""
+    kinds = [k for k in SWEEP if not conditions or k in conditions]
+    n = max(len(SWEEP[k][1]) for k in kinds) if kinds else 0
+    return [(k, SWEEP[k][0], SWEEP[k][1][i]) for i in range(n) for k in kinds if i < len(SWEEP[k][1])]
+
+
+def _cond(kind, param, value):
+    from ..sim.conditions import get_condition
+
+    return replace(get_condition(kind), **{param: value})
+
+
+_MODELS, _CLEAR, _CAPTURES = {}, {}, {}  # per process: what every point of a study shares
+
+
+def _models(built, student, parts):
+    from .cte import lap_models
+
+    key = (built.config.name, student)
+    if key not in _MODELS:
+        _MODELS[key] = lap_models(built, student, parts)
+    return _MODELS[key]
+
+
+def _clear_frames(built, student, models) -> list:
+    """The clear crops at every tick of each direction's nominal lap (rendered once)."""
+    from ..sim.conditions import get_condition
+    from ..sim.render import render_crop
+
+    key = (built.config.name, student)
+    if key not in _CLEAR:
+        _CLEAR[key] = [render_crop(lm.lap.route, lm.lap.pose[: lm.lap.K], get_condition("clear"),
+                                   built.config.spec.crop) for lm in models]
+    return _CLEAR[key]
+
+
+def _captures(built):
+    if built.config.name not in _CAPTURES:
+        _CAPTURES[built.config.name] = built.captures()
+    return _CAPTURES[built.config.name]
+
+
+def _lap_mean(built, net, cond, pieces, method):
+    from ..bounds import bound_family
+    from ..criterion import certified
+    from ..family import make_family
+    from ..sim.render import render_crop
+
+    spec = built.config.spec
+    caps = _captures(built)
+    tour = spec.tour
+    k, st = tour.split(np.asarray(caps.station))
+    frames = np.empty_like(caps.clear)
+    for i, route in enumerate(tour.routes):
+        m = k == i
+        if m.any():
+            frames[m] = render_crop(route, np.asarray(caps.pose)[m], cond, spec.crop)
+    frames = np.round(frames * 255.0) / 255.0  # the study's captures are 8-bit
+    fam = make_family(caps.clear, frames, type(cond).__name__.lower())
+    pb = bound_family(net, fam, pieces=pieces, method=method)
+    tri = certified("triangle", pb)
+    return {"certified_worst": max(abs(tri.lo), abs(tri.hi)), "lo": tri.lo, "hi": tri.hi,
+            "circle_mean": float((pb.f1 - pb.f0).mean())}
+
+
+def cte_part(spec, net, models, cond, pieces, method, budget, refine_rounds, margin, clear=None):
+    """Per direction (lap model, triangle CteOutcome) with the validated model-error
+    allowance ``margin``, refined until the verdict against ``budget`` is decided (or
+    ``refine_rounds`` are spent); ``clear``: each direction's clear tick crops, if at hand."""
+    from .cte import CteOptions, cte_problem
+
+    out = []
+    for lm, cl in zip(models, clear or [None] * len(models)):
+        prob, bounder, _, _ = cte_problem(spec, net, lm, cond, CteOptions(pieces=pieces, method=method,
+                                                                          grid=pieces + 1), margin, cl)
+        if refine_rounds:
+            prob.refine(bounder, budget=budget, rounds=refine_rounds)
+        out.append((lm, prob.triangle()))
+    return out
+
+
+def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, method="fast",
+                refine_rounds=12, parts=None) -> dict:
+    """One point of the sweep (see the module note); a JSON-ready record."""
+    from .cte import drive_witness, validated_margin
+    from ..sim.vehicle import cte_budget
+
+    t0 = time.perf_counter()
+    spec = built.config.spec
+    net = built.network(student)
+    cond = _cond(kind, param, value)
+    budget = cte_budget(params=spec.params)
+    models = _models(built, student, parts)
+    lap_mean = _lap_mean(built, net, cond, lap_pieces, method)
+    margin = validated_margin(models)
+    per = cte_part(spec, net, models, cond, cte_pieces, method, budget, refine_rounds, margin,
+                   _clear_frames(built, student, models))
+    driven = []
+    for lm, _ in per:
+        r = drive_witness(spec, net, lm.lap, cond, np.ones(lm.lap.K))
+        r.pop("cte_m")
+        driven.append({"what": f"s = 1, {lm.lap.direction}", **r})
+    lm, tri = max(per, key=lambda t: t[1].worst())
+    if all(d["passed"] for d in driven):
+        side = tri.worse_side("exhibited")
+        w = (tri.hi if side == "hi" else tri.lo).witness
+        r = drive_witness(spec, net, lm.lap, cond, w)
+        r.pop("cte_m")
+        driven.append({"what": f"triangle witness ({side}), {lm.lap.direction}", **r})
+    cert = max(t.worst() for _, t in per)
+    return {
+        "student": student, "kind": kind, "parameter": param, "value": value,
+        "lap_mean": lap_mean,
+        "cte": {"certified_worst_cte_m": cert, "exhibited_worst_cte_m": max(t.worst("exhibited") for _, t in per),
+                "certified_without_model_error_m": max(t.worst("model") for _, t in per),
+                "model_error_m": margin,
+                "certified": bool(cert <= budget), "budget_m": budget},
+        "driven": driven, "passed": all(d["passed"] for d in driven),
+        "driven_worst_cte_m": max(d["worst_cte_m"] for d in driven),
+        "options": {"cte_pieces": cte_pieces, "lap_pieces": lap_pieces, "method": method,
+                    "refine_rounds": refine_rounds},
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def summarise(records: list, params) -> dict:
+    """Agreement counts of both criteria with the driven laps, and the CTE soundness check."""
+    from ..vehicle.inputs import linear_tolerance
+    from .calibrate import tolerance_inputs
+
+    n = len(records)
+    passed = np.array([r["passed"] for r in records])
+    cte_ok = np.array([r["cte"]["certified"] for r in records])
+    agree_cte = int(np.sum(cte_ok == passed))
+    lm = np.array([r["lap_mean"]["certified_worst"] for r in records])
+    # the lap mean certifies at T_cl when lm <= tol(T_cl): every threshold between the data
+    cuts = np.concatenate([[0.0], np.sort(lm), [np.inf]])
+    best = (-1, None)
+    for i in range(len(cuts) - 1):
+        thr = 0.5 * (cuts[i] + cuts[i + 1]) if math.isfinite(cuts[i + 1]) else cuts[i] * 2 + 1e-9
+        agree = int(np.sum((lm <= thr) == passed))
+        if agree > best[0]:
+            best = (agree, thr)
+    agree_lm, thr = best
+    t_cl = None
+    if thr and thr > 0:
+        from .calibrate import linear_t_cl  # tol = 2 L B / (v^2 T^2 delta_max) inverted
+
+        t_cl = linear_t_cl(thr, params)
+    tol_185 = linear_tolerance(tolerance_inputs(params, t_cl=1.85))
+    agree_185 = int(np.sum((lm <= tol_185) == passed))
+    below = [r for r in records if r["cte"]["certified_worst_cte_m"] < r["driven_worst_cte_m"]]
+    return {"points": n, "driven_pass": int(passed.sum()),
+            "cte_agrees": agree_cte, "lap_mean_best_agrees": agree_lm, "lap_mean_best_tol": thr,
+            "lap_mean_best_t_cl_s": t_cl, "lap_mean_1.85s_agrees": agree_185, "tol_1.85s": tol_185,
+            "certified_below_driven": len(below),
+            "certified_below_driven_points": [f"{r['student']} {r['kind']} {r['parameter']}={r['value']}"
+                                              for r in below]}
+
+
+def _prebuild(args):
+    name, student, parts = args
+    import torch
+
+    torch.set_num_threads(1)
+    from ..study.studies import build_study, load_study
+
+    _models(build_study(load_study(name)), student, parts)
+
+
+def _job(args):
+    name, student, kind, param, value, opts, parts = args
+    import torch
+
+    torch.set_num_threads(1)
+    from ..study.studies import build_study, load_study
+
+    built = build_study(load_study(name))
+    return sweep_point(built, student, kind, param, value, parts=parts, **opts)
+
+
+def run_sweep(built, students=None, conditions=None, parts=None, workers: int = 1, log=None,
+              **opts) -> dict:
+    """Every point of every student (resumed from ``parts``); ``{"points", "summary"}``."""
+    import hashlib
+    import json
+
+    from ..core.storage import read_json, write_json
+
+    students = list(students or [s for s, _, _ in built.students])
+    parts = Path(parts) if parts else None
+    from ..core.workers import one_thread_pool
+
+    if workers > 1 and parts is not None and len(students) > 1:
+        with one_thread_pool(min(workers, len(students))) as ex:
+            list(ex.map(_prebuild, [(built.config.name, s, str(parts)) for s in students]))
+    jobs, records, keys = [], {}, []
+    if workers <= 1:
+        for student in students:
+            _models(built, student, parts)  # identified (and cached) once
+    for (kind, param, value), student in ((p, s) for p in points(conditions) for s in students):
+        key = hashlib.sha256(json.dumps([built.config.name, (built.manifest or {}).get("digest"),
+                                         student, kind, param, value, opts], sort_keys=True)
+                             .encode()).hexdigest()[:20]
+        keys.append(key)
+        path = parts / f"strength-{key}.json" if parts else None
+        if path is not None and path.exists():
+            try:
+                records[key] = read_json(path, what="sweep part")
+                continue
+            except ValueError:
+                pass
+        jobs.append((key, (built.config.name, student, kind, param, value, opts,
+                           str(parts) if parts else None)))
+
+    def done(key, rec):
+        records[key] = rec
+        if parts is not None:
+            write_json(parts / f"strength-{key}.json", rec)
+        if log:
+            log(f"{rec['student']} {rec['kind']} {rec['parameter']}={rec['value']}: driven "
+                f"{'pass' if rec['passed'] else 'FAIL'} (worst {rec['driven_worst_cte_m']:.3f} m), "
+                f"CTE certified {rec['cte']['certified_worst_cte_m']:.3f} m, lap mean "
+                f"{rec['lap_mean']['certified_worst']:.5f} [{rec['seconds']:.0f} s]")
+
+    if workers > 1 and len(jobs) > 1:
+        from concurrent.futures import as_completed
+
+        with one_thread_pool(workers) as ex:
+            futs = {ex.submit(_job, j): k for k, j in jobs}
+            for f in as_completed(futs):
+                done(futs[f], f.result())
+    else:
+        for key, j in jobs:
+            done(key, sweep_point(built, *j[1:5], parts=parts, **opts))
+    recs = [records[k] for k in keys]
+    return {"points": recs, "summary": summarise(recs, built.config.spec.params)}
+
+
+__all__ = ["SWEEP", "points", "run_sweep", "summarise", "sweep_point"]

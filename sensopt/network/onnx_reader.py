@@ -1,0 +1,651 @@
+"""ONNX files read into a Network.
+
+``read_onnx(path)`` parses the file's bytes with ``onnx`` (no external data, no custom
+ops) and reads its graph node by node into the layer records of
+:mod:`sensopt.network.model`, through the same :class:`~sensopt.network.model.LayerChain` as the
+torch.fx reader. Supported (default domain):
+
+- Conv (2-D, group 1, dilation 1, symmetric pads or auto_pad NOTSET/VALID), Gemm
+  (transA 0, transB 0 or 1, alpha and beta folded), MatMul by a constant (plus an Add of
+  a constant, the bias);
+- Relu, Flatten (axis 1), Reshape to (batch, -1) (its target a constant or computed by
+  Shape, Gather, Unsqueeze, Squeeze, Concat and Cast from a tensor's shape); Squeeze or
+  Reshape of the one output per sample to (batch,), as the last op;
+- AveragePool (ceil_mode 0; with padding only count_include_pad=1, which is what
+  sensopt's AvgPool2d computes), MaxPool (ceil_mode 0, dilation 1, only the first
+  output used);
+- BatchNormalization (inference), folded into the Conv/Gemm before it, or an input
+  normalisation when no Conv/Gemm comes before it;
+- Add, Sub, Mul, Div of a constant (scalar, per channel or per element): the input
+  normalisation before the first Conv/Gemm, or an offset or scale right after one, both
+  folded exactly (a shift is never folded into a padded Conv: refused);
+- Identity and Dropout (inference: dropped); constants from initializers and Constant
+  nodes.
+
+The graph must be a chain from its one input (N, C, H, W; static C, H, W, any batch) to
+its one output, one number per sample. Every refusal is a one-line NetworkError naming
+the node's op type, its name and its position (the 0-based index in the graph's nodes).
+
+A graph in float32 (or narrower) is what the file computes, so once it is read and
+accepted it is checked in its own precision (:func:`check_float32`): its folded weights
+must be float32 numbers, and its output finite at the input box's ends (onnxruntime when
+installed, else the network cast to float32) and, on certify, at the family's ends.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Union
+
+import numpy as np
+import torch
+
+from ..core import params
+from .model import (BATCH, Conv2d, LayerChain, Linear, MaxPool2d, AvgPool2d, Network, NetworkError, ReLU, _one_line)
+
+SUPPORTED = ("Conv, Gemm, MatMul, Relu, Flatten, Reshape, AveragePool, MaxPool, "
+             "BatchNormalization, Identity, Dropout, Constant and Add/Sub/Mul/Div by constants")
+
+#: ops that compute a reshape target from a tensor's shape
+_SHAPE_OPS = ("Shape", "Gather", "Unsqueeze", "Squeeze", "Concat", "Cast")
+
+#: the attributes each supported op may carry (anything else is refused, not ignored)
+_ATTRS = {
+    "Conv": {"auto_pad", "dilations", "group", "kernel_shape", "pads", "strides"},
+    "Gemm": {"alpha", "beta", "transA", "transB"},
+    "MatMul": set(), "Relu": set(), "Identity": set(), "Add": set(), "Sub": set(),
+    "Mul": set(), "Div": set(),
+    "Flatten": {"axis"},
+    "Squeeze": {"axes"},
+    "Reshape": {"allowzero"},
+    "AveragePool": {"auto_pad", "ceil_mode", "count_include_pad", "dilations", "kernel_shape",
+                    "pads", "strides"},
+    "MaxPool": {"auto_pad", "ceil_mode", "dilations", "kernel_shape", "pads", "storage_order",
+                "strides"},
+    "BatchNormalization": {"epsilon", "momentum", "training_mode", "spatial"},
+    "Dropout": {"ratio", "seed", "is_test"},
+}
+
+
+def _onnx():
+    try:
+        import onnx
+        import onnx.numpy_helper  # noqa: F401
+    except ImportError:
+        raise NetworkError(
+            "reading ONNX files needs the onnx package: pip install 'sensopt[onnx]'"
+        ) from None
+    return onnx
+
+
+def _read_bytes(path: Path) -> bytes:
+    """The file's bytes: a regular file (not a FIFO or a device) within the memory limit and
+    protobuf's 2 GiB, checked before reading (:func:`sensopt.core.params.read_input_bytes`)."""
+    limit = min(params.memory_limit(), 2**31 - 1)
+    data = params.read_input_bytes(path, "ONNX file", limit, lambda problem: NetworkError(f"{path}: {problem}"))
+    if not data:
+        raise NetworkError(f"ONNX file {path} is empty")
+    return data
+
+
+def read_onnx(path: Union[str, os.PathLike], name: str | None = None) -> Network:
+    """Read an ONNX file into a float64 Network (named ``name``, default the file's stem).
+
+    Only ``onnx.load_model_from_string`` parses the file's bytes (external data is refused,
+    never fetched); nothing in it is executed. A float32 (or narrower) graph is evaluated
+    in its own precision at the ends of the input box, all zeros and all ones, and refused
+    when that is not finite (:func:`check_float32`), as is a weight that float32 cannot
+    hold.
+    """
+    onnx = _onnx()
+    path = Path(path)
+    if not path.exists():
+        raise NetworkError(f"ONNX file {path} not found")
+    if not path.is_file():
+        raise NetworkError(f"ONNX file {path} is not a file")
+    data = _read_bytes(path)
+    try:
+        model = onnx.load_model_from_string(data)
+    except MemoryError:
+        raise NetworkError(f"cannot read ONNX file {path}: not enough memory") from None
+    except Exception as exc:  # protobuf and onnx raise several types for a bad file
+        raise NetworkError(
+            f"cannot read ONNX file {path}: not an ONNX model ({type(exc).__name__}: {_one_line(exc)})"
+        ) from None
+    try:
+        reader = _Reader(onnx, model)
+        network = reader.read(path.stem if name is None else name)
+        if reader.elem_type != onnx.TensorProto.DOUBLE:  # the box's ends, all zeros and all ones
+            ones = np.ones((1,) + tuple(network.input_shape))
+            _check_finite(data, reader, network, {"the input box's end x = 0": 0 * ones,
+                                                  "the input box's end x = 1": ones})
+        return network
+    except NetworkError as exc:
+        raise NetworkError(f"{path.name}: {exc}") from None
+
+
+_F32 = np.finfo(np.float32)
+
+
+def _check_float32_weights(network: Network) -> None:
+    """Refuse weights (after every fold) that float32 cannot hold: beyond its range (they
+    become inf) or so small that they become 0. The file's graph computes in float32 (or
+    narrower), so sensopt's float64 network would not be what the file computes."""
+    for i, layer in enumerate(network.layers):
+        for part in ("weight", "bias"):
+            t = getattr(layer, part, None)
+            if t is None:
+                continue
+            big = float(t.abs().max()) if t.numel() else 0.0
+            if big > float(_F32.max):
+                raise NetworkError(
+                    f"layer {i} ({type(layer).__name__}) has a {part} of magnitude {big:.3g} (after "
+                    f"folding the graph's constants), beyond float32's {float(_F32.max):.3g}: the "
+                    "file's float32 graph computes inf there")
+            lost = int(((t != 0) & (t.to(torch.float32) == 0)).sum())
+            if lost:
+                raise NetworkError(
+                    f"layer {i} ({type(layer).__name__}) has {lost} nonzero {part} value(s) below "
+                    f"float32's smallest ({float(_F32.smallest_subnormal):.3g}) after folding: the "
+                    "file's float32 graph has 0 there")
+
+
+def _ort_outputs(data: bytes, x: np.ndarray, reader) -> np.ndarray | None:
+    """The file's own graph evaluated by onnxruntime in its input precision on ``x``
+    (N, C, H, W); None when onnxruntime is not installed or cannot run the graph."""
+    P = reader.onnx.TensorProto
+    dtype = {P.FLOAT: np.float32, P.FLOAT16: np.float16}.get(reader.elem_type)
+    if dtype is None:
+        return None
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return None
+    try:
+        so = ort.SessionOptions()
+        so.log_severity_level = 3
+        so.intra_op_num_threads = 1
+        sess = ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+        name = sess.get_inputs()[0].name
+        xs = x.astype(dtype)
+        step = reader.batch or len(xs)
+        if 16 * step * xs[0].size > params.memory_limit():  # a static batch too large to evaluate
+            return None
+        outs = []
+        for k in range(0, len(xs), step):
+            chunk = xs[k:k + step]
+            if len(chunk) < step:  # a static batch: pad with copies of the last sample
+                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], step - len(chunk), axis=0)])
+            with np.errstate(all="ignore"):
+                outs.append(np.asarray(sess.run(None, {name: chunk})[0], dtype=np.float64).reshape(-1))
+        return np.concatenate(outs)
+    except Exception:  # noqa: BLE001 - a graph onnxruntime cannot run: the torch check below
+        return None
+
+
+def _check_finite(data: bytes, reader, network: Network, frames: dict) -> None:
+    """Refuse a graph whose float32 evaluation on any of ``frames`` (label -> (N, C, H, W)
+    in [0, 1]) is not finite: by onnxruntime on the file itself when it is installed, and
+    always by the folded network cast to float32."""
+    net32 = network.to(dtype=torch.float32)
+    for label, x in frames.items():
+        x = np.asarray(x, dtype=np.float64)
+        got = _ort_outputs(data, x, reader)
+        how = "onnxruntime's float32 evaluation of the file"
+        if got is None or np.isfinite(got).all():
+            with torch.no_grad():
+                got = net32.forward(torch.tensor(x, dtype=torch.float32)).double().numpy()
+            how = "the network's float32 evaluation"
+        bad = int((~np.isfinite(got)).sum())
+        if bad:
+            raise NetworkError(
+                f"{how} is not finite (NaN or inf) on {bad} of {got.size} sample(s) at {label}: the "
+                "file computes in float32, so a float64 certificate would not be about what it "
+                "computes (an overflowing normalisation such as x / 1e-45?)")
+
+
+def check_float32(path, frames: dict) -> None:
+    """Refuse the ONNX file at ``path`` when its float32 (or narrower) graph is not finite
+    on ``frames`` (label -> (N, C, H, W) arrays in [0, 1]: the family's ends, the clear and
+    condition frames); a float64 graph is what sensopt certifies and is not checked."""
+    onnx = _onnx()
+    path = Path(path)
+    data = _read_bytes(path)
+    try:
+        reader = _Reader(onnx, onnx.load_model_from_string(data))
+        network = reader.read(path.stem)
+        if reader.elem_type != onnx.TensorProto.DOUBLE:
+            _check_finite(data, reader, network, frames)
+    except NetworkError as exc:
+        raise NetworkError(f"{path.name}: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - read_onnx read it once already
+        raise NetworkError(f"cannot read ONNX file {path}: {type(exc).__name__}: {_one_line(exc)}") from None
+
+
+def _record(kind, where: str, *args):
+    """A layer record; its constructor's checks (a stride or kernel >= 1, a padding >= 0)
+    name the node."""
+    try:
+        return kind(*args)
+    except NetworkError as exc:
+        raise NetworkError(f"{where}: {exc}") from None
+
+
+def _where(node, i: int) -> str:
+    op = ascii(node.op_type)[1:-1][:60]
+    return f"{op} {ascii(node.name)[:80]} (node {i})" if node.name else f"{op} (node {i})"
+
+
+class _Reader:
+    def __init__(self, onnx, model):
+        self.onnx = onnx
+        graph = model.graph
+        self.graph = graph
+        if len(graph.sparse_initializer):
+            raise NetworkError("sparse initializers are not supported")
+        self.consts: dict = {}  # name -> np.ndarray
+        for t in graph.initializer:
+            self.consts[t.name] = self._array(t, f"initializer {ascii(t.name)}")
+        inputs = [v for v in graph.input if v.name not in self.consts]
+        if len(inputs) != 1:
+            names = ", ".join(ascii(v.name) for v in inputs[:4])
+            raise NetworkError(f"the graph has {len(inputs)} inputs ({names}); sensopt reads one image input")
+        if len(graph.output) != 1:
+            raise NetworkError(f"the graph has {len(graph.output)} outputs; sensopt needs one (the steering output)")
+        self.input = inputs[0].name
+        self.input_shape, self.batch = self._input_shape(inputs[0])
+        self.shapes: dict = {}  # shape values: name -> (list of ints and BATCH, rank 0 or 1)
+        self.used = {name for node in graph.node for name in node.input if name}
+        self.used.update(v.name for v in graph.output)
+
+    # -- constants ---------------------------------------------------------------------------
+
+    def _array(self, tensor, what: str) -> np.ndarray:
+        if tensor.data_location == self.onnx.TensorProto.EXTERNAL:
+            raise NetworkError(f"{what} is stored in an external file; sensopt reads only "
+                               "self-contained ONNX files")
+        try:
+            arr = self.onnx.numpy_helper.to_array(tensor)
+        except Exception as exc:
+            raise NetworkError(f"{what} cannot be read: {type(exc).__name__}: {_one_line(exc)}") from None
+        if arr.dtype.kind == "f":
+            bad = int((~np.isfinite(arr)).sum())
+            if bad:
+                raise NetworkError(f"{what} holds {bad} NaN/inf value(s) of {arr.size}")
+        return arr
+
+    def _input_shape(self, value_info):
+        what = f"the input {ascii(value_info.name)}"
+        t = value_info.type
+        if not t.HasField("tensor_type"):
+            raise NetworkError(f"{what} is not a tensor")
+        tt = t.tensor_type
+        P = self.onnx.TensorProto
+        if tt.elem_type not in (P.FLOAT, P.DOUBLE, P.FLOAT16, P.BFLOAT16):
+            raise NetworkError(
+                f"{what} has element type {P.DataType.Name(tt.elem_type)}; sensopt reads "
+                "floating-point images"
+            )
+        if not tt.HasField("shape"):
+            raise NetworkError(f"{what} declares no shape; export it with a static (N, C, H, W)")
+        dims = list(tt.shape.dim)
+        shown = "(" + ", ".join(str(d.dim_value) if d.HasField("dim_value") else
+                                (ascii(d.dim_param) if d.dim_param else "?") for d in dims) + ")"
+        if len(dims) != 4:
+            raise NetworkError(f"{what} has shape {shown}; sensopt reads (N, C, H, W) images")
+        chw = []
+        for d in dims[1:]:
+            if not d.HasField("dim_value") or d.dim_value < 1:
+                raise NetworkError(f"{what} has shape {shown}: C, H and W must be static")
+            chw.append(int(d.dim_value))
+        batch = int(dims[0].dim_value) if dims[0].HasField("dim_value") else None
+        self.elem_type = tt.elem_type
+        # before any per-sample tensor is made: a declared (N, 3, 1e5, 1e5) is refused here
+        numel = chw[0] * chw[1] * chw[2]
+        params.require_memory(f"{what} of shape {shown} (one sample, float64, with its normalisation)",
+                              8 * 4 * numel, NetworkError)
+        return tuple(chw), batch
+
+    def _const(self, name: str, what: str, where: str) -> np.ndarray:
+        if name not in self.consts:
+            raise NetworkError(f"{where}: its {what} {ascii(name)} must be a constant "
+                               "(an initializer or a Constant node)")
+        return self.consts[name]
+
+    def _float(self, name: str, what: str, where: str) -> torch.Tensor:
+        arr = self._const(name, what, where)
+        if arr.dtype.kind != "f":
+            raise NetworkError(f"{where}: its {what} has dtype {arr.dtype}, not floating point")
+        return torch.from_numpy(np.array(arr, dtype=np.float64))
+
+    def _constant_node(self, node, where: str) -> None:
+        attrs = {a.name: a for a in node.attribute}
+        if "value" in attrs:
+            arr = self._array(attrs["value"].t, f"{where}: its value")
+        elif "value_float" in attrs:
+            arr = np.array(attrs["value_float"].f, dtype=np.float32)
+        elif "value_floats" in attrs:
+            arr = np.array(list(attrs["value_floats"].floats), dtype=np.float32)
+        elif "value_int" in attrs:
+            arr = np.array(attrs["value_int"].i, dtype=np.int64)
+        elif "value_ints" in attrs:
+            arr = np.array(list(attrs["value_ints"].ints), dtype=np.int64)
+        else:
+            kinds = ", ".join(sorted(attrs)) or "no value"
+            raise NetworkError(f"{where}: a constant of kind {kinds} is not supported")
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            raise NetworkError(f"{where}: holds NaN/inf values")
+        self.consts[node.output[0]] = arr
+
+    # -- the walk ----------------------------------------------------------------------------
+
+    def read(self, name: str) -> Network:
+        chain = LayerChain(self.input_shape)
+        self.chain = chain
+        live = self.input
+        data = {live: chain.shape}  # every computed tensor -> its per-sample shape
+        for i, node in enumerate(self.graph.node):
+            where = _where(node, i)
+            if node.domain not in ("", "ai.onnx"):
+                raise NetworkError(f"unsupported {where} from the op domain {ascii(node.domain)}")
+            op = node.op_type
+            if op == "Constant":
+                self._constant_node(node, where)
+                continue
+            ins = list(node.input)
+            computed = [n for n in ins if n in data]
+            if op == "Shape" and len(computed) == 1:
+                self._shape_op(node, where, data)
+                continue
+            if not computed:
+                if op in _SHAPE_OPS and any(n in self.shapes for n in ins):
+                    self._shape_op(node, where, data)
+                    continue
+                unknown = [n for n in ins if n and n not in self.consts and n not in self.shapes]
+                if unknown:
+                    raise NetworkError(f"{where} reads {ascii(unknown[0])}, which no earlier node "
+                                       "computes (the graph is not sorted or not a chain)")
+                raise NetworkError(f"unsupported {where}: it computes from constants only; "
+                                   "sensopt reads constants from initializers and Constant nodes")
+            if len(computed) > 1:
+                if op in ("Add", "Sum"):
+                    raise NetworkError(
+                        f"{where} adds two computed tensors ({ascii(computed[0])} and "
+                        f"{ascii(computed[1])}): a residual (skip) connection; a sensopt Network "
+                        "is a chain of layers"
+                    )
+                raise NetworkError(f"{where} combines {len(computed)} computed tensors; a sensopt "
+                                   "Network is a chain of layers")
+            if computed[0] != live:
+                raise NetworkError(
+                    f"{where} reads {ascii(computed[0])}, not the output of the node before it "
+                    f"({ascii(live)}): the graph branches, and a sensopt Network is a chain of layers"
+                )
+            if op not in _ATTRS:
+                raise NetworkError(f"unsupported {where}; sensopt reads a chain of {SUPPORTED}")
+            attrs = self._attributes(node, where)
+            getattr(self, "_op_" + op)(node, ins, attrs, where)
+            for k, out in enumerate(node.output[1:], start=1):
+                if out and out in self.used:
+                    raise NetworkError(f"{where}: its output {k} ({ascii(out)}) is used; only the "
+                                       "first output is supported")
+            if not node.output or not node.output[0]:
+                raise NetworkError(f"{where} has no output")
+            live = node.output[0]
+            data[live] = chain.shape
+        out = self.graph.output[0].name
+        if out != live:
+            raise NetworkError(f"the graph output {ascii(out)} is not the last tensor computed "
+                               f"({ascii(live)}); the graph is not a chain from input to output")
+        network = chain.finish(name)
+        if self.elem_type != self.onnx.TensorProto.DOUBLE:
+            _check_float32_weights(network)
+        return network
+
+    def _attributes(self, node, where: str) -> dict:
+        out = {}
+        for a in node.attribute:
+            if a.name not in _ATTRS[node.op_type]:
+                raise NetworkError(f"{where}: attribute {ascii(a.name)} is not supported")
+            value = self.onnx.helper.get_attribute_value(a)
+            out[a.name] = value.decode("ascii", "replace") if isinstance(value, bytes) else value
+        return out
+
+    # -- shape arithmetic (reshape targets) --------------------------------------------------
+
+    def _shape_value(self, name: str, where: str):
+        if name in self.shapes:
+            return self.shapes[name]
+        arr = self._const(name, "operand", where)
+        if arr.dtype.kind not in "iu" or arr.ndim > 1:
+            raise NetworkError(f"{where}: operand {ascii(name)} is not an integer scalar or vector")
+        return ([int(v) for v in arr.reshape(-1)], arr.ndim)
+
+    def _shape_op(self, node, where: str, data: dict) -> None:
+        op = node.op_type
+        attrs = {a.name: self.onnx.helper.get_attribute_value(a) for a in node.attribute}
+        ins = [n for n in node.input]
+        if op == "Shape":
+            dims = [BATCH] + list(data[ins[0]])
+            start, end = attrs.get("start", 0), attrs.get("end", len(dims))
+            value = (dims[start:end], 1)
+        elif op == "Gather":
+            dims, rank = self._shape_value(ins[0], where)
+            idx, idx_rank = self._shape_value(ins[1], where)
+            if rank != 1 or attrs.get("axis", 0) != 0:
+                raise NetworkError(f"unsupported {where}: a gather from a shape must use axis 0")
+            try:
+                picked = [dims[k] for k in idx]
+            except IndexError:
+                raise NetworkError(f"{where}: index {idx} out of range of {len(dims)} dims") from None
+            value = (picked, idx_rank)
+        elif op == "Unsqueeze":
+            dims, rank = self._shape_value(ins[0], where)
+            axes = attrs.get("axes") or (self._shape_value(ins[1], where)[0] if len(ins) > 1 else [])
+            if rank != 0 or list(axes) not in ([0], [-1]):
+                raise NetworkError(f"unsupported {where}: only a scalar unsqueezed to a vector")
+            value = (dims, 1)
+        elif op == "Squeeze":
+            dims, rank = self._shape_value(ins[0], where)
+            if rank != 1 or len(dims) != 1:
+                raise NetworkError(f"unsupported {where}: only a 1-vector squeezed to a scalar")
+            value = (dims, 0)
+        elif op == "Concat":
+            if attrs.get("axis", 0) not in (0, -1):
+                raise NetworkError(f"unsupported {where}: a concat of shapes must use axis 0")
+            dims = []
+            for name in ins:
+                part, rank = self._shape_value(name, where)
+                if rank != 1:
+                    raise NetworkError(f"unsupported {where}: concatenates a scalar")
+                dims += part
+            value = (dims, 1)
+        else:  # Cast: of integers to integers, a no-op on shape values
+            P = self.onnx.TensorProto
+            if attrs.get("to") not in (P.INT64, P.INT32):
+                raise NetworkError(f"unsupported {where}: a cast of a shape to a non-integer type")
+            value = self._shape_value(ins[0], where)
+        self.shapes[node.output[0]] = value
+
+    # -- ops on the live tensor --------------------------------------------------------------
+
+    def _pads(self, attrs, where: str, rank: int = 2):
+        auto = attrs.get("auto_pad", "NOTSET")
+        if auto not in ("NOTSET", "VALID"):
+            raise NetworkError(f"{where}: auto_pad={auto} is not supported (only NOTSET or VALID)")
+        pads = list(attrs.get("pads", [0] * 2 * rank))
+        if auto == "VALID" and any(pads):
+            raise NetworkError(f"{where}: auto_pad=VALID with pads {pads}")
+        if len(pads) != 2 * rank:
+            raise NetworkError(f"{where}: pads {pads} are not for a 2-D op")
+        if pads[:rank] != pads[rank:]:
+            raise NetworkError(f"{where}: asymmetric pads {pads} are not supported (begin must equal end)")
+        return tuple(int(p) for p in pads[:rank])
+
+    @staticmethod
+    def _ints(attrs, key: str, default, where: str):
+        value = tuple(int(v) for v in attrs.get(key, default))
+        if len(value) != 2:
+            raise NetworkError(f"{where}: {key} {list(value)} is not for a 2-D op")
+        return value
+
+    def _op_Conv(self, node, ins, attrs, where):
+        if len(ins) < 2:
+            raise NetworkError(f"{where}: needs a tensor and a weight")
+        weight = self._float(ins[1], "weight", where)
+        if weight.dim() != 4:
+            raise NetworkError(f"{where}: a weight of shape {tuple(weight.shape)}; only 2-D convolutions")
+        if attrs.get("group", 1) != 1:
+            raise NetworkError(f"{where}: group={attrs['group']} is not supported (only 1)")
+        if any(d != 1 for d in attrs.get("dilations", [1, 1])):
+            raise NetworkError(f"{where}: dilations={list(attrs['dilations'])} is not supported (only 1)")
+        kernel = self._ints(attrs, "kernel_shape", weight.shape[2:], where)
+        if kernel != tuple(weight.shape[2:]):
+            raise NetworkError(f"{where}: kernel_shape {list(kernel)} differs from the weight's {list(weight.shape[2:])}")
+        bias = self._float(ins[2], "bias", where) if len(ins) > 2 and ins[2] else \
+            torch.zeros(weight.shape[0], dtype=torch.float64)
+        if tuple(bias.shape) != (weight.shape[0],):
+            raise NetworkError(f"{where}: a bias of shape {tuple(bias.shape)} for {weight.shape[0]} channels")
+        stride = self._ints(attrs, "strides", (1, 1), where)
+        self.chain.layer(_record(Conv2d, where, weight, bias, stride, self._pads(attrs, where)), where)
+
+    def _needs_vector(self, where: str) -> None:
+        if len(self.chain.shape) != 1:
+            raise NetworkError(f"{where}: needs a flattened input (batch, features), gets one sample "
+                               f"of shape {self.chain.shape}; flatten first")
+
+    def _op_Gemm(self, node, ins, attrs, where):
+        if attrs.get("transA", 0) != 0:
+            raise NetworkError(f"{where}: transA={attrs['transA']} is not supported (only 0)")
+        if len(ins) < 2:
+            raise NetworkError(f"{where}: needs a tensor and a weight")
+        if ins[0] in self.consts:
+            raise NetworkError(f"{where}: multiplies a constant by the tensor (the tensor must be A)")
+        self._needs_vector(where)
+        b = self._float(ins[1], "weight B", where)
+        if b.dim() != 2:
+            raise NetworkError(f"{where}: B of shape {tuple(b.shape)} is not a matrix")
+        weight = (b if attrs.get("transB", 0) else b.T) * float(attrs.get("alpha", 1.0))
+        self.chain.layer(Linear(weight.contiguous(), torch.zeros(weight.shape[0], dtype=torch.float64)), where)
+        if len(ins) > 2 and ins[2]:
+            c = self._float(ins[2], "bias C", where) * float(attrs.get("beta", 1.0))
+            self.chain.arithmetic("add", c, where)
+
+    def _op_MatMul(self, node, ins, attrs, where):
+        if len(ins) != 2:
+            raise NetworkError(f"{where}: needs a tensor and a weight")
+        if ins[0] in self.consts:
+            raise NetworkError(f"{where}: multiplies a constant by the tensor (the tensor must come first)")
+        self._needs_vector(where)
+        b = self._float(ins[1], "weight", where)
+        if b.dim() != 2:
+            raise NetworkError(f"{where}: a weight of shape {tuple(b.shape)} is not a matrix")
+        self.chain.layer(Linear(b.T.contiguous(), torch.zeros(b.shape[1], dtype=torch.float64)), where)
+
+    def _elementwise(self, op: str, ins, where):
+        first = ins[0] not in self.consts
+        other = ins[1] if first else ins[0]
+        self.chain.arithmetic(op, self._float(other, "constant operand", where), where,
+                              constant_first=not first)
+
+    def _op_Add(self, node, ins, attrs, where):
+        self._elementwise("add", ins, where)
+
+    def _op_Sub(self, node, ins, attrs, where):
+        self._elementwise("sub", ins, where)
+
+    def _op_Mul(self, node, ins, attrs, where):
+        self._elementwise("mul", ins, where)
+
+    def _op_Div(self, node, ins, attrs, where):
+        self._elementwise("div", ins, where)
+
+    def _op_Relu(self, node, ins, attrs, where):
+        self.chain.layer(ReLU(), where)
+
+    def _op_Identity(self, node, ins, attrs, where):
+        pass
+
+    def _op_Dropout(self, node, ins, attrs, where):
+        if attrs.get("is_test", 1) == 0:
+            raise NetworkError(f"{where}: is_test=0 (training) is not supported")
+        if len(ins) > 2 and ins[2]:
+            mode = self._const(ins[2], "training_mode", where)
+            if bool(np.any(mode)):
+                raise NetworkError(f"{where}: training_mode is true; sensopt reads inference graphs")
+
+    def _op_Flatten(self, node, ins, attrs, where):
+        rank = len(self.chain.shape) + 1
+        axis = int(attrs.get("axis", 1))
+        if not -rank <= axis < rank or axis % rank != 1:
+            raise NetworkError(f"{where}: axis={axis} is not supported (only 1: per sample)")
+        self.chain.reshape([BATCH, -1], where)
+
+    def _op_Squeeze(self, node, ins, attrs, where):
+        axes = attrs.get("axes")
+        if axes is None and len(ins) > 1 and ins[1]:
+            axes = self._shape_value(ins[1], where)[0]
+        rank = len(self.chain.shape) + 1
+        if axes is not None and any(not -rank <= a < rank or a % rank == 0 for a in axes):
+            raise NetworkError(f"{where}: axes {list(axes)} squeeze the batch dimension")
+        self.chain.squeeze(where)
+
+    def _op_Reshape(self, node, ins, attrs, where):
+        if len(ins) < 2:
+            raise NetworkError(f"{where}: no target shape")
+        target, rank = self._shape_value(ins[1], where)
+        if rank != 1:
+            raise NetworkError(f"{where}: the target shape is not a vector")
+        dims_in = [BATCH] + list(self.chain.shape)
+        dims = []
+        for k, d in enumerate(target):
+            if d == 0 and not attrs.get("allowzero", 0):
+                d = dims_in[k] if k < len(dims_in) else d
+            if k == 0 and self.batch is not None and d == self.batch:
+                d = BATCH
+            dims.append(d)
+        self.chain.reshape(dims, where)
+
+    def _pool(self, attrs, where):
+        if attrs.get("ceil_mode", 0) != 0:
+            raise NetworkError(f"{where}: ceil_mode=1 is not supported")
+        if any(d != 1 for d in attrs.get("dilations", [1, 1])):
+            raise NetworkError(f"{where}: dilations={list(attrs['dilations'])} is not supported (only 1)")
+        if "kernel_shape" not in attrs:
+            raise NetworkError(f"{where}: has no kernel_shape")
+        kernel = self._ints(attrs, "kernel_shape", (), where)
+        stride = self._ints(attrs, "strides", (1, 1), where)
+        return kernel, stride, self._pads(attrs, where)
+
+    def _op_AveragePool(self, node, ins, attrs, where):
+        kernel, stride, pads = self._pool(attrs, where)
+        if any(pads) and attrs.get("count_include_pad", 0) != 1:
+            raise NetworkError(
+                f"{where}: count_include_pad=0 with pads {list(pads)} averages fewer values at "
+                "the borders; sensopt's AvgPool2d counts the padding (count_include_pad=1)"
+            )
+        if 2 * pads[0] > kernel[0] or 2 * pads[1] > kernel[1]:
+            raise NetworkError(f"{where}: pads {list(pads)} are more than half the kernel {list(kernel)}")
+        self.chain.layer(_record(AvgPool2d, where, kernel, stride, pads), where)
+
+    def _op_MaxPool(self, node, ins, attrs, where):
+        kernel, stride, pads = self._pool(attrs, where)
+        self.chain.layer(_record(MaxPool2d, where, kernel, stride, pads), where)
+
+    def _op_BatchNormalization(self, node, ins, attrs, where):
+        if attrs.get("training_mode", 0) != 0:
+            raise NetworkError(f"{where}: training_mode=1 is not supported (inference only)")
+        if attrs.get("spatial", 1) != 1:
+            raise NetworkError(f"{where}: spatial=0 is not supported")
+        if len(ins) != 5:
+            raise NetworkError(f"{where}: needs scale, bias, mean and variance")
+        names = ("scale", "bias", "mean", "variance")
+        gamma, beta, mean, var = (self._float(n, w, where) for n, w in zip(ins[1:], names))
+        if not (gamma.dim() == 1 and gamma.shape == beta.shape == mean.shape == var.shape):
+            raise NetworkError(f"{where}: scale, bias, mean and variance must be vectors of one length")
+        if len(self.chain.shape) not in (1, 3):
+            raise NetworkError(f"{where}: gets one sample of shape {self.chain.shape}")
+        self.chain.batchnorm((mean, var, gamma, beta, float(attrs.get("epsilon", 1e-5))), where)
+
+
+__all__ = ["SUPPORTED", "check_float32", "read_onnx"]

@@ -1,0 +1,362 @@
+"""A report folder from a result JSON: ``report.md``, a self-contained ``report.html`` and the
+figures of :mod:`sensopt.report.figures` under ``figures/``.
+
+    from sensopt.report.pages import write_report
+    write_report(json.load(open("result.json")), "report/", built=build_study(load_study("highway")))
+
+Everything is drawn from the result's records. Two figures need more than the result: the
+family strip needs the captured frames (``captures``), and the route's per-pose deviation
+needs the students (``built``: a :class:`sensopt.study.studies.BuiltStudy`, whose captures are used
+when ``captures`` is not given); without a network the route is coloured by the witness
+strength instead. Figures whose inputs are missing are skipped, and the report says which
+and why.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ..core.names import printable
+
+TITLE = "sensopt report"
+
+# Markdown that a value from a result could carry: raw HTML and entities (< > &), links and
+# images ([ ]), code spans (`) and the escape character itself
+_MD_ESCAPE = re.compile(r"([\\`\[\]])")
+
+
+def _md(text) -> str:
+    """Text from a result as Markdown prose: shown as it is, never rendered as markup
+    (control characters escaped, HTML's ``< > &`` as entities, ``\\ ` [ ]`` with a
+    backslash)."""
+    return html.escape(_MD_ESCAPE.sub(r"\\\1", printable(text)), quote=False)
+
+
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", str(text)).strip("_") or "x"
+
+
+def _live(result: dict) -> list:
+    return [c for c in result.get("cases", []) if not c.get("vacuous")]
+
+
+def _worst_case(cases: list) -> dict:
+    return max(cases, key=lambda c: max(abs(v) for v in c["classes"]["triangle"]["certified_rel"]))
+
+
+def _exhibited_witness(k: dict) -> tuple:
+    """(side, profile) of a class's exhibited extreme of larger magnitude."""
+    el, eh = k["exhibited_rel"]
+    side = "hi" if abs(eh) >= abs(el) else "lo"
+    return side, np.asarray(k[f"witness_{side}"], dtype=np.float64)
+
+
+# ------------------------------------------------------------------ tables
+
+
+def tables(result: dict) -> dict:
+    """The report's text tables: ``table1`` (with the columns the cases support), ``summary``,
+    ``classes`` and (when cases have CTE records) ``cte``, as :mod:`sensopt.report.tables` formats them."""
+    from .tables import columns, format_classes, format_cte, format_table, summary
+
+    cases = result.get("cases", [])
+    out = {"table1": format_table(cases, columns(cases)), "summary": summary(cases),
+           "classes": format_classes(cases)}
+    if any(c.get("cte") for c in cases):
+        out["cte"] = format_cte(cases)
+    return out
+
+
+# ------------------------------------------------------------------ figure inputs
+
+
+def window_record(result: dict, profile_class: str = "triangle", model: str = "linear") -> dict:
+    """The T_cl window (``WindowResult.as_dict()``) of a result, at the tolerance inputs it
+    was certified with; ValueError with the reason when it cannot be computed."""
+    from ..api import window
+    from ..results.records import StudyResult
+    from ..sensitivity.core import SensitivityError
+
+    try:
+        return window(StudyResult.from_dict(result), profile_class, model).as_dict()
+    except (SensitivityError, ValueError) as e:
+        raise ValueError(f"cannot compute the T_cl window: {e}") from None
+
+
+def per_pose_deviation(network, captures, case: dict, profile_class: str = "triangle") -> np.ndarray:
+    """(P,) D_p(s_p) = f(x_p(s_p)) - f(x_p(0)) / tol at the class's exhibited witness s_p
+    (worse side), replayed on ``network`` in float64: the per-pose terms whose road average
+    is the class's exhibited value."""
+    from ..family import make_family
+    from ..certification.witness import evaluate
+
+    k = case["classes"][profile_class]
+    _, s = _exhibited_witness(k)
+    fam = make_family(captures.clear, captures.conditions[case["condition"]], case["condition"])
+    f = evaluate(network.forward, fam, np.stack([np.zeros_like(s), s], axis=1))
+    return (f[:, 1] - f[:, 0]) / case["tol"]
+
+
+def _plan(built, captures) -> tuple:
+    """(pose xy (P, 2), centre-line polylines, their labels) for the route figure. On a tour
+    of several directions every direction after the first is drawn shifted in y (the loops
+    share their first straight, where the poses would lie on one another); the labels say
+    by how much. Without a world study: the poses as captured and no centre line."""
+    xy = np.asarray(captures.pose, dtype=np.float64)[:, :2].copy()
+    try:
+        tour = built.config.spec.tour
+    except AttributeError:
+        return xy, None, None
+    lines, labels = [], []
+    k = np.zeros(len(xy), dtype=int) if captures.station is None else tour.split(captures.station)[0]
+    for i, (r, name) in enumerate(zip(tour.routes, tour.directions)):
+        x, y, _, _ = r.centre(np.linspace(0.0, r.length, 600))
+        lines.append(np.stack([x, y], axis=1))
+        labels.append(name)
+    span = max(float(np.ptp(np.concatenate(lines)[:, 1])), 1.0)
+    shift = round(0.12 * span, -1) or 10.0
+    for i in range(1, len(lines)):
+        lines[i][:, 1] -= i * shift
+        xy[k == i, 1] -= i * shift
+        labels[i] += f"\n(drawn {i * shift:g} m lower)"
+    return xy, lines, labels
+
+
+# ------------------------------------------------------------------ the report
+
+
+def _md_figure(rel: str, caption: str) -> str:
+    return f"![{Path(rel).stem}]({rel})\n\n*{caption}*\n"
+
+
+def _data_uri(path: Path) -> str:
+    return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+
+
+def write_report(result: dict, folder, *, captures=None, built=None) -> Path:
+    """Write ``folder/report.md``, ``folder/report.html`` (self-contained: figures embedded as
+    base64 PNG data URIs, tables as ``<pre>``, no external CSS or JS) and the PNGs under
+    ``folder/figures/``; returns ``folder``. See the module note for what each figure needs."""
+    from . import figures as F
+    from ..core.storage import check_folder, write_atomic
+
+    folder = check_folder(folder)  # a link, or a figures/ that is one, would write outside it
+    figdir = check_folder(folder / "figures")
+    figdir.mkdir(parents=True, exist_ok=True)
+    cases = result.get("cases", [])
+    live = _live(result)
+    if captures is None and built is not None:
+        captures = built.captures()
+    drawn, skipped = [], []  # (file, caption), (figure, reason)
+
+    def draw(name, caption, make):
+        try:
+            make(figdir / name)
+            drawn.append((name, caption))
+        except ValueError as e:
+            skipped.append((name, str(e)))
+
+    # 1. certificates
+    if live:
+        tol = live[0]["tol"]
+        draw("certificates.png", f"Per case and profile class: the certified interval of the road-averaged bias "
+             f"(bar, in units of tol = {tol:.6f}) against the corridor [-1, 1], the replayed witnesses "
+             f"(markers at the exhibited values of both sides; s* of the square in its label) and the verdicts.",
+             lambda p: F.certificates(cases, p))
+        if any(F.is_windowed(n) for c in live for n in c["classes"]):
+            draw("certificates_windowed.png", "The same for the windowed classes (CLASS@windowW): the worst mean "
+                 "over W consecutive poses instead of the lap mean, in units of tol.",
+                 lambda p: F.certificates(cases, p, windowed=True, title="Windowed classes: certified worst mean "
+                                          "over W consecutive poses (bars) and replayed witnesses, in units of tol"))
+    else:
+        skipped.append(("certificates.png", "every case is vacuous (clear against clear)"))
+
+    # 2. the T_cl window
+    def window(p):
+        w = window_record(result)
+        F.tcl_window(w, p)
+        return w
+
+    win = {}
+    draw("tcl_window.png", "Each case's lap-mean (triangle) verdict as a function of T_cl under the linear "
+         "tolerance model: certified up to the T_cl where tol meets the certified bound, violated beyond the one "
+         "where it meets the exhibited value; hatched: the window where every verdict equals the closed-loop "
+         "truth (or the nominal verdict where no closed loop is recorded); dashed: the nominal T_cl.",
+         lambda p: win.update(window(p)))
+
+    # 3. the family strip and 4. the route need the captures
+    match = None
+    if captures is None:
+        reason = "no captures given (pass captures= or built=)"
+        skipped += [("family_strip.png", reason), ("route.png", reason)]
+    elif not live:
+        skipped += [("family_strip.png", "every case is vacuous"), ("route.png", "every case is vacuous")]
+    else:
+        P = captures.P
+        match = all(c["poses"] == P for c in live)
+        worst = _worst_case(live)
+        dev, dev_note = {}, ""
+        if match and built is not None:
+            try:
+                nets = {}
+                for c in live:
+                    if c["model"] not in nets:
+                        nets[c["model"]] = built.network(c["model"])
+                    v = per_pose_deviation(nets[c["model"]], captures, c)
+                    dev[f"{c['model']} / {c['condition']}: road mean {v.mean():+.3f}"] = v
+            except (ValueError, KeyError) as e:  # a student or a condition the study does not have
+                dev, dev_note = {}, f" (no per-pose deviation: {e})"
+        cond = worst["condition"] if worst["condition"] in captures.conditions else next(iter(captures.conditions))
+        if dev:
+            pose = int(np.argmax(np.abs(dev[next(k for k in dev if k.startswith(f"{worst['model']} / "
+                                                                         f"{worst['condition']}:"))])))
+        else:  # no per-pose deviation to pick the pose by
+            pose = P // 3
+        station = None if captures.station is None else float(captures.station[pose])
+        draw("family_strip.png", f"Top: the clear frame and every condition at pose {pose} as the network sees them; "
+             f"bottom: the family x(s) = clear + s ({cond} - clear) at six strengths (the case with the largest "
+             f"certified triangle bound, {worst['model']} / {cond}).",
+             lambda p: F.family_strip(captures.clear, dict(captures.conditions), p, pose, cond, 6, station))
+        if not match:
+            skipped.append(("route.png", f"the cases have {sorted({c['poses'] for c in live})} poses, the captures "
+                                         f"{P} (a strided run): the poses cannot be placed"))
+        elif captures.pose is None:
+            skipped.append(("route.png", "the captures have no poses (x, y, heading)"))
+        else:
+            xy, lines, names = _plan(built, captures)
+            if dev:
+                caption = ("The captured poses of the route in plan, per case coloured by the per-pose deviation "
+                           "D_p(s_p) / tol of the triangle's exhibited witness (worse side) replayed on the student: "
+                           "the terms whose road average (in each panel's title) is the exhibited value; each panel its own scale.")
+                draw("route.png", caption, lambda p: F.route(xy, None, p, panels=dev, line_xy=lines,
+                                                             line_labels=names, diverging=True,
+                                                             label="D_p(s_p) / tol", title="Per-pose deviation of "
+                                                             "the triangle's exhibited witness, in units of tol"))
+            else:
+                prof = {f"{c['model']} / {c['condition']}": _exhibited_witness(c["classes"]["triangle"])[1]
+                        for c in live}
+                caption = ("The captured poses of the route in plan, per case coloured by the strength s_p of the "
+                           "triangle's exhibited witness (worse side); no network was given, so not by the "
+                           "deviation" + dev_note + ".")
+                draw("route.png", caption, lambda p: F.route(xy, None, p, panels=prof, line_xy=lines,
+                                                             line_labels=names, diverging=False,
+                                                             label="witness strength s_p",
+                                                             title="Triangle witness strength per pose"))
+
+    # 5. the CTE traces
+    with_cte = [c for c in cases if c.get("cte") and not c["cte"].get("vacuous")]
+    if not with_cte:
+        skipped.append(("cte_*.png", "no case has a CTE record (certify with --cte)"))
+    elif len(with_cte) < len(live):
+        skipped.append(("cte_*.png", "no CTE record for " + ", ".join(
+            f"{c['model']}/{c['condition']}" for c in live if not (c.get("cte") and not c["cte"].get("vacuous")))))
+    for c in with_cte:
+        name = f"cte_{_slug(c['model'])}_{_slug(c['condition'])}.png"
+        if not F.has_traces(c["cte"]):
+            skipped.append((name, f"{c['model']}/{c['condition']}: the CTE record has no per-tick traces "
+                                  f"(laps[].trace; written by certify_cte since the figures were added)"))
+            continue
+        draw(name, f"{c['model']} / {c['condition']}: the CTE along the lap per direction (m) against the budget "
+             f"+-{c['cte']['budget_m']:.3f} m: the clear lap, the certified envelope (triangle, model-error "
+             f"allowance included), the exhibited worst through the model and the driven witnesses.",
+             lambda p, c=c: F.cte_trace(c["cte"], p))
+
+    tabs = tables(result) if cases else {}
+    md, body = _markdown(result, tabs, drawn, skipped, win), _html(result, tabs, drawn, skipped, win, figdir)
+    write_atomic(folder / "report.md", lambda f: f.write(md.encode("utf-8")))
+    write_atomic(folder / "report.html", lambda f: f.write(body.encode("utf-8")))
+    return folder
+
+
+def _head(result: dict) -> list:
+    prov = result.get("provenance") or {}
+    study = result.get("study")
+    name = study.get("name") if isinstance(study, dict) else study
+    lines = []
+    if result.get("what"):
+        lines.append(printable(result["what"]))
+    facts = []
+    if name:
+        facts.append(f"study {printable(name)}")
+    if prov.get("created"):
+        facts.append(f"created {printable(prov['created'])}")
+    if result.get("tol") is not None:
+        facts.append(f"tol = {result['tol']:.6f}")
+    cases = result.get("cases", [])
+    facts.append(f"{len(cases)} cases ({sum(1 for c in cases if c.get('vacuous'))} vacuous)")
+    lines.append("; ".join(facts))
+    return lines
+
+
+def _window_line(win: dict) -> str:
+    if not win:
+        return ""
+    if not win.get("found"):
+        return f"T_cl window: no T_cl makes every verdict agree (nominal {win['nominal_tcl']:g} s)."
+    where = "containing" if win.get("at_nominal") else "not containing"
+    return (f"T_cl window: every lap-mean verdict agrees with the closed loop for T_cl in "
+            f"[{win['lo']:.3g}, {win['hi']:.3g}] s ({where} the nominal {win['nominal_tcl']:g} s).")
+
+
+SECTIONS = (("Table 1: the certificate per case", "table1"), ("Summary", "summary"),
+            ("Every profile class", "classes"), ("The CTE criterion (no T_cl)", "cte"))
+
+
+def _markdown(result, tabs, drawn, skipped, win) -> str:
+    """report.md: every text that can hold a value from the result goes through :func:`_md`
+    (prose) or, for the tables, sits HTML-escaped in a ``<pre>`` block (shown as it is)."""
+    out = [f"# {TITLE}", ""] + [f"{_md(x)}  " for x in _head(result)] + [""]
+    for title, key in SECTIONS:
+        if key == "summary" and key in tabs:
+            out += [f"## {title}", "", _md(tabs[key]), ""]
+        elif key in tabs:
+            out += [f"## {title}", "", "<pre>", html.escape(tabs[key], quote=False), "</pre>", ""]
+    if win:
+        out += [_md(_window_line(win)), ""]
+    out += ["## Figures", ""]
+    for name, caption in drawn:
+        out += [_md_figure(f"figures/{name}", _md(caption))]
+    if skipped:
+        out += ["## Skipped figures", ""]
+        out += [f"- `{name}`: {_md(why)}" for name, why in skipped]  # names: sensopt's own (slugs)
+        out.append("")
+    return "\n".join(out)
+
+
+CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
+       "pre{background:#f6f6f6;padding:.8em;overflow-x:auto;font-size:12px}"
+       "figure{margin:1.5em 0}img{max-width:100%}figcaption{font-size:13px;color:#444}"
+       ".skip{color:#8a4b00}")
+
+
+def _html(result, tabs, drawn, skipped, win, figdir: Path) -> str:
+    e = html.escape
+    out = ["<!DOCTYPE html>", "<html><head><meta charset=\"utf-8\">", f"<title>{e(TITLE)}</title>",
+           f"<style>{CSS}</style></head><body>", f"<h1>{e(TITLE)}</h1>"]
+    out += [f"<p>{e(x)}</p>" for x in _head(result)]
+    for title, key in SECTIONS:
+        if key == "summary" and key in tabs:
+            out += [f"<h2>{e(title)}</h2>", f"<p>{e(tabs[key])}</p>"]
+        elif key in tabs:
+            out += [f"<h2>{e(title)}</h2>", f"<pre>{e(tabs[key])}</pre>"]
+    if win:
+        out.append(f"<p>{e(_window_line(win))}</p>")
+    out.append("<h2>Figures</h2>")
+    for name, caption in drawn:
+        out.append(f"<figure><img alt=\"{e(name)}\" src=\"{_data_uri(figdir / name)}\">"
+                   f"<figcaption>{e(caption)}</figcaption></figure>")
+    if skipped:
+        out.append("<h2>Skipped figures</h2><ul>")
+        out += [f"<li class=\"skip\"><code>{e(name)}</code>: {e(why)}</li>" for name, why in skipped]
+        out.append("</ul>")
+    out.append("</body></html>")
+    return "\n".join(out)
+
+
+__all__ = ["per_pose_deviation", "tables", "window_record", "write_report"]
