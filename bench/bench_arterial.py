@@ -36,7 +36,7 @@ import torch
 from sensopt.network.architecture import parse_arch
 from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.certification.branch import Budget
-from sensopt.captures.record import read_captures
+from sensopt.captures import read_captures
 from sensopt.certification.run import certify_case
 from sensopt.family import make_family
 from sensopt.network.model import load_network

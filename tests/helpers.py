@@ -30,7 +30,7 @@ def cli_inputs(folder) -> dict:
     import numpy as np
     import torch
 
-    from sensopt.captures.record import captures_from_arrays, write_captures
+    from sensopt.captures import captures_from_arrays, write_captures
 
     folder = Path(folder)
     rng = np.random.default_rng(3)

@@ -206,7 +206,7 @@ CKPTS = {"s_clear_84x28": SHARED / "peer-checkpoints" / "S_clear_84x28.pth",
 def test_requested_gap_is_reached_on_a_real_checkpoint(arch):
     if not CKPTS[arch].exists() or not STUDY.exists():
         pytest.skip("peer checkpoints or the shipped highway study are absent")
-    from sensopt.captures.record import read_captures
+    from sensopt.captures import read_captures
     from sensopt.network.model import load_network
 
     net = load_network(CKPTS[arch], arch)

@@ -19,9 +19,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-import sensopt.captures.record as captures_module
+import sensopt.captures.folder as folder_module
 import sensopt.core.params as params_module
-from sensopt.captures.record import (CONDITION_NAME_RE, MAX_FRAME_PIXELS, CapturesError, Preprocess, area_weights, captures_from_arrays, check_condition_name, read_captures, write_captures)
+from sensopt.captures import (CONDITION_NAME_RE, MAX_FRAME_PIXELS, CapturesError, Preprocess, area_weights, captures_from_arrays, check_condition_name, read_captures, write_captures)
 
 REFERENCE = (
     Path(__file__).resolve().parents[2] / "shared" / "reference" / "captures_S_clear_fog_4poses.npz"
@@ -744,7 +744,7 @@ def test_png_folder_memory_estimate_precedes_decoding(tmp_path, monkeypatch):
     def no_decoding(*args):
         raise AssertionError("a frame was decoded")
 
-    monkeypatch.setattr(captures_module, "_decode_png", no_decoding)
+    monkeypatch.setattr(folder_module, "decode_png", no_decoding)
     _limit(monkeypatch, 100_000)
     raises("3 poses x 3 folders of 64x48 frames (as 64x48 float64) need", read_captures, root, where=root)
     raises("(as 16x6 float64) need", read_captures, root, Preprocess(size=(16, 6)))

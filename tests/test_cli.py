@@ -12,7 +12,7 @@ import pytest
 import sensopt.certification.run
 from sensopt import cli
 from sensopt.network.architecture import parse_arch
-from sensopt.captures.record import captures_from_arrays, read_captures, write_captures
+from sensopt.captures import captures_from_arrays, read_captures, write_captures
 from sensopt.certification.run import certify_study
 from sensopt.vehicle.inputs import ToleranceInputs, linear_tolerance
 from helpers import CLI_ARCH, cli_inputs

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from sensopt import cli
-from sensopt.captures.record import read_captures
+from sensopt.captures import read_captures
 from sensopt.certification.run import certify_models, certify_study
 from sensopt.network.model import load_network
 from sensopt.certification.options import CertifyOptions

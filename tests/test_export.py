@@ -70,7 +70,7 @@ def _ort(sess, s) -> np.ndarray:
 
 def _reference(certified, s):
     """sensopt's float64 network at clear + s (fog - clear) for pose POSE."""
-    from sensopt.captures.record import read_captures
+    from sensopt.captures import read_captures
 
     net = load_network(certified["model"], CLI_ARCH)
     caps = read_captures(certified["captures"])
@@ -182,7 +182,7 @@ def test_an_exported_file_never_replaces_the_result_it_reads(certified, capsys, 
 
 
 def test_a_result_certified_from_python_needs_model_and_arch(certified, capsys, tmp_path):
-    from sensopt.captures.record import read_captures
+    from sensopt.captures import read_captures
     from sensopt.certification.run import certify_study
     from sensopt.certification.options import CertifyOptions
     from sensopt.core.storage import write_json

@@ -28,7 +28,7 @@ import pytest
 from corpus.build import build
 from helpers import CLI_ARCH
 from sensopt import cli
-from sensopt.captures.record import CapturesError, read_captures
+from sensopt.captures import CapturesError, read_captures
 from test_cli import CONDITIONS, P, _study_from_cli_args, base
 
 REPO = Path(__file__).resolve().parents[1]
@@ -1269,7 +1269,7 @@ def test_profile_lists_that_name_nothing_or_out_of_range(corpus, tmp_path, spec,
 @pytest.fixture(scope="module")
 def sized(corpus, tmp_path_factory) -> dict:
     """Files whose sizes and values are hostile, next to the corpus' valid inputs."""
-    from sensopt.captures.record import captures_from_arrays, write_captures
+    from sensopt.captures import captures_from_arrays, write_captures
 
     d = tmp_path_factory.mktemp("sized")
     out = {"dir": d}

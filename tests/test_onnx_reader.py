@@ -15,7 +15,7 @@ from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 from sensopt import cli  # noqa: E402
 from sensopt.network.architecture import parse_arch  # noqa: E402
 from sensopt.bounds import bound_family  # noqa: E402
-from sensopt.captures.record import captures_from_arrays, write_captures  # noqa: E402
+from sensopt.captures import captures_from_arrays, write_captures  # noqa: E402
 from sensopt.family import make_family  # noqa: E402
 from sensopt.network.model import (AvgPool2d, Conv2d, Linear, MaxPool2d, NetworkError, from_module,  # noqa: E402
                                    from_state_dict, load_model, load_network)

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from sensopt.captures.record import read_captures
+from sensopt.captures import read_captures
 from sensopt.study.studies import build_study, load_study, shipped_folder, spec_digest
 from sensopt.sim.build import PRECISION, TRACE_DECIMALS, drive_case, expert_lap, load_student
 from sensopt.sim.laps import REPRODUCIBILITY_MARGIN_M, case_verdict, lap_verdict

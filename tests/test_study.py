@@ -9,7 +9,7 @@ import pytest
 
 import sensopt.study.studies
 from sensopt import cli
-from sensopt.captures.record import read_captures
+from sensopt.captures import read_captures
 from sensopt.core.provenance import file_sha256
 from sensopt.certification.options import CertifyOptions
 from sensopt.study.studies import StudyError, available_studies, build_study, cache_root, load_study

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from helpers import build_tiny_study
-from sensopt.captures.record import read_captures
+from sensopt.captures import read_captures
 from sensopt.cli import exit_code, main
 from sensopt.study.studies import StudyError, build_study, load_study
 from sensopt.sim.conditions import get_condition

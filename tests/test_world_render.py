@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from sensopt.captures.record import area_weights
+from sensopt.captures import area_weights
 from sensopt.sim import render as R
 from sensopt.sim.conditions import CONDITIONS, Clear, ConditionError, Fog, LowSun, Night, get_condition
 from sensopt.sim.render import Camera, CropSpec, render_crop, render_frame

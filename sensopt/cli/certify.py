@@ -198,7 +198,7 @@ def cmd_certify(args) -> int:
 
 def _certify_models_study(args) -> int:
     """certify --study: every model of a models study, the cases side by side."""
-    from ..captures.record import Preprocess, read_captures
+    from ..captures import Preprocess, read_captures
     from ..certification.run import certify_models
     from ..family import require_frames_match
     from ..network.model import Network, load_model

@@ -367,7 +367,7 @@ def _check_hash(what: str, path, got: str, want: str) -> None:
 def load_inputs(result, case, model=None, arch=None, captures=None):
     """(network, captures, record) of ``case``: the recorded files, or the overrides for
     moved ones, each checked against the result's hashes."""
-    from ..captures.record import Preprocess, read_captures
+    from ..captures import Preprocess, read_captures
     from ..core.names import safe_text
     from ..network.model import load_model, refuse_code_from_file, torch_class_of
     from ..core.provenance import file_sha256, model_record

@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..captures.record import captures_from_arrays, write_captures
+from ..captures.npz import write_captures
+from ..captures.record import captures_from_arrays
 from ..network.model import load_network
 from ..core.provenance import file_sha256
 from ..core.params import TEXT_CAP, check_input_file, read_input_text

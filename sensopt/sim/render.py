@@ -23,7 +23,7 @@ and tree-line shadows. Values are clipped to [0, 1].
 
 :func:`render_frame` renders one full frame (3, height, width); :func:`render_crop` renders
 only the rows of a :class:`CropSpec` for a batch of poses and area-downsamples them with
-:func:`sensopt.captures.record.area_weights`, exactly as cropping and downsampling the full frame
+:func:`sensopt.captures.preprocess.area_weights`, exactly as cropping and downsampling the full frame
 would. Both are deterministic (no random state) and share one per-ray code path.
 
 Speed: the rays of a camera and their pose-independent quantities (ground distances, fog
@@ -40,7 +40,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..captures.record import area_weights
+from ..captures.preprocess import area_weights
 from .conditions import Clear, ConditionError, Fog, LowSun, Night, get_condition
 from .roads import Route, Straight, get_route
 from ..core.errors import SensoptError

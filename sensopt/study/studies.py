@@ -21,7 +21,8 @@ from .. import studies
 
 from ..certification.options import CertifyOptions
 from ..core.params import TEXT_CAP, ParameterError, read_input_text
-from ..captures.record import read_captures, write_captures
+from ..captures.npz import write_captures
+from ..captures.read import read_captures
 from ..core.names import check_name, safe_text
 from ..network.model import code_of, load_network, refuse_code_from_file
 from ..core.provenance import file_sha256, spec_digest

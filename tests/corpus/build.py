@@ -37,7 +37,7 @@ from helpers import CLI_ARCH as ARCH, state_dict  # noqa: E402  (the CLI tests' 
 
 P = 3  # poses of the CLI tests' captures
 
-from sensopt.captures.record import captures_from_arrays, write_captures  # noqa: E402
+from sensopt.captures import captures_from_arrays, write_captures  # noqa: E402
 
 FRAME = (3, 9, 11)  # the frame the tiny student takes (ARCH's in=3x9x11)
 
