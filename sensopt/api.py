@@ -34,9 +34,9 @@ def certify(network, captures, options=None, *, conditions=None, checkpoint=None
 def window(result, profile_class: str = "triangle", model: str = "linear", vehicle=None):
     """The T_cl robustness window of a certificate (a StudyResult or a result file): where
     every verdict equals the truth the closed loop recorded (a
-    :class:`~sensopt.sensitivity.core.WindowResult`; ``.format()`` prints it)."""
+    :class:`~sensopt.sensitivity.WindowResult`; ``.format()`` prints it)."""
     from .results.records import StudyResult, read_result
-    from .sensitivity.core import case_bounds, tcl_window
+    from .sensitivity import case_bounds, tcl_window
 
     if not isinstance(result, StudyResult):
         result = read_result(result)

@@ -198,7 +198,7 @@ def test_cte_trace_draws_the_records_per_tick_values_against_the_budget(tmp_path
 
 def test_tcl_window_figure_follows_each_cases_flip_horizons(tmp_path):
     from sensopt.report import figures as F
-    from sensopt.sensitivity.core import CaseBounds, tcl_window
+    from sensopt.sensitivity import CaseBounds, tcl_window
 
     tol_of = lambda t: TOL * (1.85 / t) ** 2  # noqa: E731  tol ~ T^-2 like the linear model
     cases = [CaseBounds("a/fog", -0.5 * TOL, 0.1 * TOL, -0.45 * TOL, 0.05 * TOL, True),

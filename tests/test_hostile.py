@@ -1150,7 +1150,7 @@ def test_whatif_escapes_the_case_names_of_a_csv(tmp_path):
     with open(tmp_path / "sweep.csv", newline="") as f:
         head = next(csv.reader(f))
     assert "'=cmd|calc" in head and not any(h.startswith(("=", "+", "-", "@")) for h in head), head
-    from sensopt.sensitivity.core import SweepResult
+    from sensopt.sensitivity import SweepResult
 
     assert "=cmd|calc" in SweepResult.from_csv(tmp_path / "sweep.csv").verdicts  # read back as written
 

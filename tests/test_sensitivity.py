@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from sensopt.report.tables import write_json
 from sensopt.results.records import KIND, SCHEMA_VERSION
-from sensopt.sensitivity.core import (INVALID, T_MAX, CaseBounds, SensitivityError, SweepResult, flip_horizons, plot_sweep, read_cases, sweep, tcl_window, tol_of_tcl, verdict_at, whatif)
+from sensopt.sensitivity import (INVALID, T_MAX, CaseBounds, SensitivityError, SweepResult, flip_horizons, plot_sweep, read_cases, sweep, tcl_window, tol_of_tcl, verdict_at, whatif)
 from sensopt.vehicle.inputs import ToleranceInputs, linear_tolerance
 
 BASE = ToleranceInputs()
@@ -459,7 +459,7 @@ def test_sweep_grid_values_must_lie_in_their_range():
 
 
 def test_sweep_point_cap_and_memory_rule():
-    from sensopt.sensitivity.core import MAX_SWEEP_POINTS, require_sweep
+    from sensopt.sensitivity import MAX_SWEEP_POINTS, require_sweep
 
     assert require_sweep({"t_cl": 1000, "speed": 1000}) == 10**6 <= MAX_SWEEP_POINTS
     with pytest.raises(SensitivityError, match="more than the 1000000"):

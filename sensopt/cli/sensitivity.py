@@ -66,7 +66,7 @@ def add_parsers(sub) -> None:
 def _sensitivity_inputs(args):
     """(cases, nominal inputs, provenance inputs) from a result file, a CSV or a study."""
     from ..core.provenance import file_sha256
-    from ..sensitivity.core import read_source
+    from ..sensitivity import read_source
     from ..vehicle.inputs import ToleranceInputs
 
     src = _source_file(args.source, args.quiet)
@@ -91,7 +91,7 @@ def _overridden(nominal, args):
 
 
 def cmd_window(args) -> int:
-    from ..sensitivity.core import tcl_window
+    from ..sensitivity import tcl_window
 
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     for m in models or [""]:
@@ -151,7 +151,7 @@ def _check_model(name: str, flag: str = "--tolerance-model") -> None:
 def _grid(spec: str):
     """(parameter, values) of one --grid; N is checked against the sweep's point cap before
     the values are made (a grid of 4e9 points is one line, not 32 GB)."""
-    from ..sensitivity.core import MAX_SWEEP_POINTS
+    from ..sensitivity import MAX_SWEEP_POINTS
 
     name, sep, values = spec.partition("=")
     name = name.strip().replace("-", "_")
@@ -176,10 +176,10 @@ def _grid(spec: str):
 
 def cmd_sweep(args) -> int:
     from ..core.names import safe_text
-    from ..sensitivity.core import plot_sweep, sweep
+    from ..sensitivity import plot_sweep, sweep
 
     _check_model(args.model)
-    from ..sensitivity.core import require_sweep
+    from ..sensitivity import require_sweep
 
     grids = {}
     for name, values in map(_grid, args.grid):
@@ -211,7 +211,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_whatif(args) -> int:
-    from ..sensitivity.core import whatif
+    from ..sensitivity import whatif
 
     _check_model(args.model)
     cases, nominal, inputs = _sensitivity_inputs(args)

@@ -504,7 +504,7 @@ def tcl_window_figure(window: dict, title: str | None = None):
 
 
 def tcl_window(window: dict, path, title: str | None = None) -> Path:
-    """Each case's verdict as a function of T_cl (``sensopt.sensitivity.core.tcl_window(...)
+    """Each case's verdict as a function of T_cl (``sensopt.sensitivity.tcl_window(...)
     .as_dict()``): certified for T_cl up to its ``t_cert``, violated beyond its ``t_viol``,
     inconclusive between, on a log T_cl axis; the window where every verdict agrees with
     the expected one (hatched, its ends drawn) and the nominal T_cl (dashed)."""

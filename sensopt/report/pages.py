@@ -81,7 +81,7 @@ def window_record(result: dict, profile_class: str = "triangle", model: str = "l
     was certified with; ValueError with the reason when it cannot be computed."""
     from ..api import window
     from ..results.records import StudyResult
-    from ..sensitivity.core import SensitivityError
+    from ..sensitivity import SensitivityError
 
     try:
         return window(StudyResult.from_dict(result), profile_class, model).as_dict()
