@@ -372,6 +372,43 @@ def test_read_cases_json(tmp_path):
         read_cases(p, profile_class="circle")
 
 
+def test_case_bounds_are_a_view_of_the_result_records(tmp_path):
+    """A result's CaseBounds is read off its typed CaseRecord and ClassOutcome (issue 22)."""
+    from sensopt.results.records import read_result
+
+    p, _ = result_json(tmp_path)
+    result = read_result(p)
+    for name, cls in (("m1/fog", "triangle"), ("m2/night", "square")):
+        rec = result.case(name)
+        b = CaseBounds.of(rec, cls)
+        k = rec.classes[cls]
+        assert (b.name, (b.lo, b.hi), (b.exh_lo, b.exh_hi)) == (rec.name, k.certified, k.exhibited)
+    assert CaseBounds.of(result.case("m1/fog")).truth is False
+    assert CaseBounds.of(result.case("m2/fog")).truth is None  # closed_loop: null
+    assert read_cases(p) == [CaseBounds.of(c) for c in result.cases if not c.vacuous]
+    with pytest.raises(SensitivityError, match=r"^m1/fog: no profile class 'circle' \(has: triangle, square\)$"):
+        CaseBounds.of(result.case("m1/fog"), "circle")
+
+
+def test_crossings_are_refined_by_scipy_brentq(monkeypatch):
+    """The threshold crossings come from scipy's Brent (no root finder of sensopt's own),
+    to the old xtol: the linear model's crossing T = T0 sqrt(tol0 / m) to 1e-13 in log T."""
+    import scipy.optimize
+
+    calls = []
+    real = scipy.optimize.brentq
+
+    def spy(f, a, b, **kw):
+        calls.append(kw)
+        return real(f, a, b, **kw)
+
+    monkeypatch.setattr(scipy.optimize, "brentq", spy)
+    c = CaseBounds("a", -0.01, 0.02, -0.005, 0.015)
+    h = flip_horizons(c, inputs=BASE)
+    assert calls and all(kw["xtol"] == 1e-13 for kw in calls)
+    assert abs(math.log(h.t_cert / t_at(0.02))) < 1e-12 and abs(math.log(h.t_viol / t_at(0.015))) < 1e-12
+
+
 def test_records_write_as_json(tmp_path):
     p, _ = result_json(tmp_path)
     cs = read_cases(p)
