@@ -27,7 +27,7 @@ def test_the_world_vehicle_and_the_presets_read_the_same_numbers():
 
     v = VehicleParams()
     tesla = get_vehicle("tesla_model_3")
-    assert (v.wheelbase, v.width, v.speed, v.delta_max_deg) == (
+    assert (v.wheelbase, v.vehicle_width, v.speed, v.delta_max_deg) == (
         defaults.WHEELBASE_M, defaults.VEHICLE_WIDTH_M, defaults.SPEED_MS, defaults.DELTA_MAX_DEG)
     assert tesla.inputs() == ToleranceInputs()
 

@@ -43,10 +43,57 @@ def test_presets_validate_and_say_where_their_numbers_come_from():
         assert veh.source.strip()
         assert "placeholder" not in veh.source
         inp = veh.inputs()
-        assert inp.vehicle_width == veh.width and inp.wheelbase == veh.wheelbase
+        assert inp.vehicle_width == veh.vehicle_width and inp.wheelbase == veh.wheelbase
         assert 0 < veh.cg_to_front < veh.wheelbase
         # every preset understeers a little (stable at any speed), 0.5-2 deg/g
         assert 0.5 < veh.understeer_gradient_deg_per_g < 2.0, name
+
+
+def test_one_vehicle_record_with_one_set_of_names():
+    """The simulator, the presets, the tolerance inputs and models share one Vehicle record
+    and its field names (issue 22)."""
+    from sensopt.sim.plant import LoopSpec
+    from sensopt.sim.vehicle import VehicleParams
+    from sensopt.vehicle import GEOMETRY, NOMINAL, ToleranceInputs
+
+    world = VehicleParams()
+    assert world.vehicle is NOMINAL is TESLA and LoopSpec().dynamics() is TESLA
+    inp = ToleranceInputs.of(PRESETS["suv"], speed=12.0)
+    fields = {f.name for f in dataclasses.fields(Vehicle)}
+    for k in GEOMETRY:  # the same numbers under the same names, everywhere
+        assert k in fields and k in inp.as_dict()
+        assert getattr(world, k) == getattr(TESLA, k) == getattr(DEFAULTS, k)
+        assert getattr(inp, k) == getattr(PRESETS["suv"], k)
+    assert inp == PRESETS["suv"].inputs(speed=12.0)
+    # dynamics where known: a vehicle without them serves every model but the dynamic one
+    bare = Vehicle("bare", 3.005, 2.164, 70.0)
+    assert not bare.has_dynamics
+    assert tolerance(vehicle=bare).tol == tolerance().tol
+    assert tolerance(model="kinematic", vehicle=bare, grad=False).tol == tolerance(model="kinematic", grad=False).tol
+    one_line_error("has no single-track dynamics", tolerance, None, "dynamic", bare)
+    one_line_error("or none; missing yaw_inertia", Vehicle, "half", 3.0, 2.0, 30.0, mass=1500.0,
+                   cg_to_front=1.2, cornering_front=1e5, cornering_rear=1e5)
+
+
+def test_one_bicycle_the_dynamic_models_linear_part_is_its_linearisation():
+    """models.py integrates the single-track matrix exactly; the plant and the nonlinear check
+    integrate the rates it linearises: one bicycle (sensopt.vehicle.bicycle)."""
+    from sensopt.sim.plant import LoopSpec, Plant
+    from sensopt.sim.vehicle import VehicleParams
+    from sensopt.vehicle.bicycle import rear_axle_velocity, single_track_matrix, single_track_rates
+
+    veh, v = TESLA, 13.0
+    dyn = (v, veh.cg_to_front, veh.cg_to_rear, veh.mass, veh.yaw_inertia, veh.cornering_front, veh.cornering_rear)
+    s = ca.SX.sym("s", 3)  # v_y, r, delta
+    rates = ca.vertcat(*single_track_rates(s[0], s[1], s[2], *dyn))
+    jac = np.array(ca.Function("rates_jacobian", [s], [ca.jacobian(rates, s)])(np.array([0.3, -0.1, 0.05])))
+    np.testing.assert_allclose(jac, np.array(single_track_matrix(*dyn)), rtol=1e-12, atol=1e-12)
+    # the plant's derivative is the bicycle's, on numpy arrays
+    plant = Plant(LoopSpec(), dataclasses.replace(VehicleParams(speed=v), dt=LoopSpec().dt))
+    yaw, vy, r, d = np.array([0.2]), np.array([0.3]), np.array([-0.1]), np.array([0.05])
+    got = plant._deriv(yaw, vy, r, d)
+    want = (*rear_axle_velocity(yaw, vy, r, v, veh.cg_to_rear), r, *single_track_rates(vy, r, d, *dyn))
+    assert all(np.array_equal(a, b) for a, b in zip(got, want))
 
 
 def test_estimated_dynamics_follow_the_stated_rules():

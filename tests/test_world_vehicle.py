@@ -31,19 +31,22 @@ def angle_diff(a, b):
 
 # ------------------------------------------------------------------ parameters
 def test_defaults_and_budget():
-    assert (P.wheelbase, P.width, P.speed, P.dt, P.delta_max_deg) == (3.005, 2.164, 8.9408, 0.2, 70.0)
+    assert (P.wheelbase, P.vehicle_width, P.speed, P.dt, P.delta_max_deg) == (3.005, 2.164, 8.9408, 0.2, 70.0)
     assert BUDGET == pytest.approx(0.668, abs=1e-12)
     assert cte_budget(3.7, P) == pytest.approx((3.7 - 2.164) / 2)
     one_line_error("must exceed", cte_budget, 2.0, P)
 
 
 @pytest.mark.parametrize("field, value, match", [
-    ("wheelbase", 0.0, "wheelbase"), ("width", -1.0, "width"), ("speed", float("nan"), "speed"),
+    ("wheelbase", 0.0, "wheelbase"), ("vehicle_width", -1.0, "vehicle_width"), ("speed", float("nan"), "speed"),
     ("dt", float("inf"), "dt"), ("delta_max_deg", True, "delta_max_deg"), ("speed", "9", "speed"),
     ("delta_max_deg", 90.0, "below 90"),
 ])
 def test_bad_params_one_line(field, value, match):
-    one_line_error(match, dataclasses.replace, P, **{field: value})
+    if field in ("speed", "dt"):  # how the vehicle is driven
+        one_line_error(match, dataclasses.replace, P, **{field: value})
+    else:  # the vehicle's own numbers, checked by its record
+        one_line_error(match, dataclasses.replace, P.vehicle, **{field: value})
 
 
 def test_bad_inputs_one_line():

@@ -39,9 +39,10 @@ import numpy as np
 
 from ..sim.laps import LAP_OFFSETS, default_max_steps, drive, expert_policy, start_states, student_policy
 from ..sim.roads import LANE_WIDTH, Route, get_route
+from .. import vehicle as vehicle_models
 from ..sim.vehicle import VehicleParams, cte_budget
 from ..core.errors import SensoptError
-from ..vehicle.inputs import RANGES
+from ..vehicle.inputs import RANGES, ToleranceInputs
 
 SIGNS = (("+", 1.0), ("-", -1.0))
 T_MIN, T_MAX = RANGES["t_cl"][:2]  # s, the range searched for an implied T_cl: what a ToleranceInputs holds
@@ -62,11 +63,7 @@ class CalibrationError(SensoptError, ValueError):
 def tolerance_inputs(params: VehicleParams = VehicleParams(), lane_width: float = LANE_WIDTH,
                      t_cl: float = 1.0):
     """The :class:`~sensopt.vehicle.inputs.ToleranceInputs` of the world's vehicle in its lane."""
-    from ..vehicle.inputs import ToleranceInputs
-
-    return ToleranceInputs(wheelbase=params.wheelbase, vehicle_width=params.width,
-                           lane_width=lane_width, speed=params.speed, t_cl=t_cl,
-                           delta_max_deg=params.delta_max_deg)
+    return ToleranceInputs.of(params.vehicle, lane_width, params.speed, t_cl)
 
 
 def linear_t_cl(b: float, params: VehicleParams = VehicleParams(), lane_width: float = LANE_WIDTH) -> float:
@@ -124,8 +121,6 @@ def solve_t_cl(b: float, tol_of, t0: float = 1.0, rel: float = T_REL_TOL):
 
 
 def _models(models):
-    import sensopt.vehicle as vehicle_models
-
     known = tuple(vehicle_models.MODELS)  # at call time: models added later appear here
     if models is None:
         return known
@@ -140,8 +135,6 @@ def _models(models):
 def implied_t_cl(b: float, params: VehicleParams = VehicleParams(), lane_width: float = LANE_WIDTH,
                  models=None) -> dict:
     """Per tolerance model: ``{"t_cl_s": T or None, "tol_check": tol(T), "note": str}``."""
-    import sensopt.vehicle as vehicle_models
-
     out = {}
     for model in _models(models):
         def tol_of(t, model=model):
@@ -271,7 +264,7 @@ def calibrate(route, policy, params: VehicleParams = VehicleParams(), lane_width
                   "steps": r.steps} for r in zero]
     passes = all(r.passed for r in zero)
     log(f"b = 0: {sum(r.passed for r in zero)}/{n} laps pass ({time.perf_counter() - t0:.1f} s)")
-    common = dict(route=",".join(r.name for r in routes), offsets=[list(o) for o in off], params=asdict(params),
+    common = dict(route=",".join(r.name for r in routes), offsets=[list(o) for o in off], params=params.as_dict(),
                   lane_width=float(lane_width), budget=budget, tol=tol, b_start=b_start,
                   b_max=b_max, models=list(models), passes_at_zero=passes, zero_laps=zero_laps)
     if not passes:
@@ -366,7 +359,7 @@ def calibrate_study(built, which=None, log=None, condition: str = "clear", tol: 
         "study": built.config.name, "folder": str(built.folder),
         "digest": built.manifest.get("digest"), "route": spec.route, "route_length_m": tour.routes[0].length,
         "directions": list(tour.directions),
-        "offsets": [list(o) for o in offsets], "params": asdict(params), "loop": spec.loop.as_dict(),
+        "offsets": [list(o) for o in offsets], "params": params.as_dict(), "loop": spec.loop.as_dict(),
         "lane_width_m": LANE_WIDTH,
         "budget_m": cte_budget(LANE_WIDTH, params), "tol": tol, "condition": condition,
         "crop": {"rows": list(spec.crop_rows), "size": list(spec.size), "supersample": spec.supersample},

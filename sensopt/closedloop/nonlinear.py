@@ -11,7 +11,8 @@ held; the latency queue is kept tick by tick. The policy is the identified one,
 own frame), and ``d`` the worst case's command deviations. The CTE trace is read through
 the route's projection and compared with the linear model's, ``cte0 + H d``: what the
 linearisation of the vehicle and actuator misses. (The world's own drive of the witness,
-renders and network included, is the other check, in :mod:`.cte`.)
+renders and network included, is the other check, in :mod:`.cte`.) The vehicle's equations
+are :mod:`sensopt.vehicle.bicycle`'s, the ones the world's plant integrates.
 """
 from __future__ import annotations
 
@@ -19,6 +20,9 @@ import math
 from functools import lru_cache
 
 import numpy as np
+
+from ..vehicle.bicycle import kinematic_rates, rear_axle_velocity, single_track_rates
+from ..vehicle.presets import get_vehicle
 
 
 @lru_cache(maxsize=8)
@@ -36,23 +40,16 @@ def _integrator(model: str, dt: float, speed: float, wheelbase: float, delta_max
     else:
         ddelta = 0 * delta
     v = speed
+    d = delta if tau > 0 else target
     if model == "kinematic":
-        d = delta if tau > 0 else target
-        rhs = ca.vertcat(v * ca.cos(yaw), v * ca.sin(yaw), v * ca.tan(d) / wheelbase, 0, 0, ddelta)
+        rhs = ca.vertcat(*kinematic_rates(yaw, d, v, wheelbase, ca), 0, 0, ddelta)
     else:
-        from ..vehicle import get_vehicle
-
-        veh = get_vehicle(vehicle)
+        veh = get_vehicle(vehicle).dynamics()
         a = veh.cg_to_front
         b = veh.wheelbase - a
-        d = delta if tau > 0 else target
-        fyf = veh.cornering_front * (d - (vy + a * r) / v)
-        fyr = veh.cornering_rear * (-(vy - b * r) / v)
-        dvy = (fyf + fyr) / veh.mass - v * r
-        dr = (a * fyf - b * fyr) / veh.yaw_inertia
-        lat = vy - b * r
-        rhs = ca.vertcat(v * ca.cos(yaw) - lat * ca.sin(yaw), v * ca.sin(yaw) + lat * ca.cos(yaw), r,
-                         dvy, dr, ddelta)
+        dvy, dr = single_track_rates(vy, r, d, v, a, b, veh.mass, veh.yaw_inertia, veh.cornering_front,
+                                     veh.cornering_rear)
+        rhs = ca.vertcat(*rear_axle_velocity(yaw, vy, r, v, b, ca), r, dvy, dr, ddelta)
     return ca.integrator("tick", "cvodes", {"x": x, "p": target, "ode": rhs}, 0.0, dt,
                          {"abstol": 1e-10, "reltol": 1e-10})
 

@@ -15,8 +15,8 @@ plant is that chain, ticked at the control rate:
 3. **vehicle**: ``kinematic``, the exact kinematic bicycle of :mod:`.vehicle` on each
    sub-interval (the wheel angle held there), or ``dynamic``, a single-track model with
    linear tyres (mass, yaw inertia, centre of mass and axle cornering stiffnesses of a
-   :mod:`sensopt.vehicle` preset) at constant speed, integrated by classical Runge-Kutta on
-   each sub-interval.
+   :mod:`sensopt.vehicle` preset) at constant speed, the rates of
+   :mod:`sensopt.vehicle.bicycle` integrated by classical Runge-Kutta on each sub-interval.
 
 The pose the camera and the lane see is always the rear-axle centre ``[x, y, yaw]``; the
 dynamic model carries the lateral velocity of the centre of mass and the yaw rate besides.
@@ -32,6 +32,9 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from ..vehicle.bicycle import rear_axle_velocity, single_track_rates
+from ..vehicle.presets import get_vehicle
+from ..vehicle.record import ToleranceError
 from .vehicle import VehicleError, VehicleParams, step as kinematic_step, wrap_angle
 
 VEHICLE_MODELS = ("kinematic", "dynamic")
@@ -89,9 +92,7 @@ class LoopSpec:
         return 1.0 / self.rate_hz
 
     def dynamics(self):
-        from ..vehicle.inputs import ToleranceError
-        from ..vehicle import get_vehicle
-
+        """The :mod:`sensopt.vehicle` preset whose single-track dynamics the loop uses."""
         try:
             return get_vehicle(self.vehicle)
         except ToleranceError as exc:
@@ -213,13 +214,10 @@ class Plant:
 
     def _deriv(self, yaw, vy, r, delta):
         v, veh, a, b = self.params.speed, self.veh, self.a, self.b
-        fyf = veh.cornering_front * (delta - (vy + a * r) / v)
-        fyr = veh.cornering_rear * (-(vy - b * r) / v)
-        dvy = (fyf + fyr) / veh.mass - v * r
-        dr = (a * fyf - b * fyr) / veh.yaw_inertia
-        lat = vy - b * r  # lateral velocity of the rear axle, body frame
-        c, s = np.cos(yaw), np.sin(yaw)
-        return v * c - lat * s, v * s + lat * c, r, dvy, dr
+        dvy, dr = single_track_rates(vy, r, delta, v, a, b, veh.mass, veh.yaw_inertia, veh.cornering_front,
+                                     veh.cornering_rear)
+        dx, dy = rear_axle_velocity(yaw, vy, r, v, b)
+        return dx, dy, r, dvy, dr
 
     def _dynamic(self, pose, vy, r, delta):
         h = self.h

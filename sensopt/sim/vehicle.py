@@ -12,7 +12,8 @@ curvature ``k = tan(delta) / L`` (yaw rate ``v k``), so one tick is exact:
     (x, y) += chord * (cos(yaw + dpsi / 2), sin(yaw + dpsi / 2))
 
 which is a straight line at ``delta = 0`` and has no division by ``tan(delta)`` anywhere.
-Defaults are the seed paper's Tesla Model 3 at 20 mph with a 5 Hz controller.
+Defaults are the seed paper's Tesla Model 3 at 20 mph with a 5 Hz controller. The vehicle
+is the one record of :mod:`sensopt.vehicle` (its errors too: :class:`VehicleError`).
 """
 from __future__ import annotations
 
@@ -23,39 +24,56 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..vehicle import defaults as _d
+from ..vehicle.presets import NOMINAL
+from ..vehicle.record import Vehicle, VehicleError
 from .roads import LANE_WIDTH
-from ..core.errors import SensoptError
-
-
-class VehicleError(SensoptError, ValueError):
-    """Vehicle parameters or inputs that cannot be simulated (one-line message)."""
 
 
 @dataclass(frozen=True)
 class VehicleParams:
-    wheelbase: float = _d.WHEELBASE_M  # m
-    width: float = _d.VEHICLE_WIDTH_M  # m, mirrors included
+    """A :class:`~sensopt.vehicle.Vehicle` driven at a constant ``speed`` (m/s) under a
+    controller of period ``dt`` (s): what the simulator steps. The vehicle's numbers are the
+    record's own (``params.vehicle``); its geometry reads through, by the same names."""
+
+    vehicle: Vehicle = NOMINAL
     speed: float = _d.SPEED_MS  # m/s
     dt: float = 0.2  # s, control period
-    delta_max_deg: float = _d.DELTA_MAX_DEG  # steering limit, degrees
 
     def __post_init__(self):
-        for name in ("wheelbase", "width", "speed", "dt", "delta_max_deg"):
+        if not isinstance(self.vehicle, Vehicle):
+            raise VehicleError(f"vehicle must be a sensopt.vehicle.Vehicle, got {type(self.vehicle).__name__}")
+        for name in ("speed", "dt"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v <= 0:
                 raise VehicleError(f"{name} must be a positive finite number, got {v!r}")
-        if self.delta_max_deg >= 90:
-            raise VehicleError(f"delta_max_deg must be below 90, got {self.delta_max_deg!r}")
+
+    @property
+    def wheelbase(self) -> float:
+        return self.vehicle.wheelbase
+
+    @property
+    def vehicle_width(self) -> float:
+        return self.vehicle.vehicle_width
+
+    @property
+    def delta_max_deg(self) -> float:
+        return self.vehicle.delta_max_deg
 
     @property
     def delta_max(self) -> float:
         """The steering limit in radians."""
-        return math.radians(self.delta_max_deg)
+        return self.vehicle.delta_max
 
     @property
     def step_length(self) -> float:
         """Distance travelled per tick, m."""
         return self.speed * self.dt
+
+    def as_dict(self) -> dict:
+        """The numbers a world record writes (calibration's ``params``), in the form it has
+        always had."""
+        return {"wheelbase": self.wheelbase, "width": self.vehicle_width, "speed": self.speed, "dt": self.dt,
+                "delta_max_deg": self.delta_max_deg}
 
 
 def _sinc(a: np.ndarray) -> np.ndarray:
@@ -108,6 +126,6 @@ def cte_budget(lane_width: float = LANE_WIDTH, params: VehicleParams = VehiclePa
     """The cross-track error that keeps the vehicle inside its lane: (lane - width) / 2, m."""
     if isinstance(lane_width, bool) or not isinstance(lane_width, numbers.Real) or not math.isfinite(lane_width):
         raise VehicleError(f"lane_width must be a finite number, got {lane_width!r}")
-    if lane_width <= params.width:
-        raise VehicleError(f"lane_width {lane_width} m must exceed the vehicle width {params.width} m")
-    return (lane_width - params.width) / 2
+    if lane_width <= params.vehicle_width:
+        raise VehicleError(f"lane_width {lane_width} m must exceed the vehicle width {params.vehicle_width} m")
+    return (lane_width - params.vehicle_width) / 2

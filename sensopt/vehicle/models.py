@@ -44,13 +44,15 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from .bicycle import kinematic_offset, single_track_matrix
 from .defaults import TOLERANCE_MODELS
 from .inputs import RANGES, ToleranceError, ToleranceInputs, check_inputs, linear_tolerance
-from .presets import DYNAMIC_FIELDS, Vehicle, get_vehicle
+from .presets import get_vehicle
+from .record import DYNAMICS, Vehicle
 
 MODELS = TOLERANCE_MODELS
 PARAMETERS = tuple(f.name for f in fields(ToleranceInputs))
-DYNAMIC_PARAMETERS = DYNAMIC_FIELDS
+DYNAMIC_PARAMETERS = DYNAMICS
 DEFAULT_VEHICLE = "tesla_model_3"
 DEFAULT_NQ = 128  # integration steps of the dynamic model
 MIN_HORIZON_S, MAX_HORIZON_S = RANGES["t_cl"][:2]  # the horizons a ToleranceInputs may hold
@@ -113,9 +115,7 @@ def _linear_expr(q):
 def _kinematic_offset(e, q, T=None, v=None):
     T = q["t_cl"] if T is None else T
     v = q["speed"] if v is None else v
-    kappa = ca.tan(e * _delta_max(q)) / q["wheelbase"]
-    theta = v * kappa * T
-    return 2 * ca.sin(theta / 2) ** 2 / kappa  # (1 - cos theta) / kappa without cancellation
+    return kinematic_offset(e * _delta_max(q), v, T, q["wheelbase"], ca)
 
 
 def _expm1(X, squarings=16, order=12):
@@ -139,14 +139,9 @@ def _dynamic_system(q, v=None):
     L = q["wheelbase"]
     a = q["cg_to_front"] * L / q["wheelbase_ref"]
     b = L - a
-    m, Iz, Cf, Cr = q["mass"], q["yaw_inertia"], q["cornering_front"], q["cornering_rear"]
-    A = ca.SX.zeros(6, 6)
-    A[0, 0] = -(Cf + Cr) / (m * v)
-    A[0, 1] = -(a * Cf - b * Cr) / (m * v) - v
-    A[0, 5] = Cf / m
-    A[1, 0] = -(a * Cf - b * Cr) / (Iz * v)
-    A[1, 1] = -(a * a * Cf + b * b * Cr) / (Iz * v)
-    A[1, 5] = a * Cf / Iz
+    A = ca.SX.zeros(6, 6)  # the single-track rates' linear part, then the integrals
+    (A[0, 0], A[0, 1], A[0, 5]), (A[1, 0], A[1, 1], A[1, 5]) = single_track_matrix(
+        v, a, b, q["mass"], q["yaw_inertia"], q["cornering_front"], q["cornering_rear"])
     A[2, 1] = 1
     A[3, 2] = 1
     A[4, 0] = 1
@@ -279,8 +274,10 @@ def _mapped(fn_key, n):
 # ----------------------------------------------------------------------------- checks
 
 
-def _resolve(inputs, vehicle):
+def _resolve(inputs, vehicle, model=None):
     veh = get_vehicle(DEFAULT_VEHICLE if vehicle is None else vehicle)
+    if model == "dynamic":
+        veh.dynamics()  # the dynamic model needs the vehicle's single-track dynamics
     if inputs is None:
         inputs = veh.inputs()
     if not isinstance(inputs, ToleranceInputs):
@@ -295,8 +292,8 @@ def _check_model(model):
 
 def _pvec(inputs: ToleranceInputs, veh: Vehicle) -> np.ndarray:
     d = inputs.as_dict()
-    for k in DYNAMIC_PARAMETERS:
-        d[k] = getattr(veh, k)
+    for k in DYNAMIC_PARAMETERS:  # unknown dynamics: nan (only the dynamic model reads them)
+        d[k] = getattr(veh, k) if veh.has_dynamics else math.nan
     d["wheelbase_ref"] = veh.wheelbase
     return np.array([float(d[k]) for k in _P])
 
@@ -429,7 +426,7 @@ def tolerance(inputs: ToleranceInputs | None = None, model: str = "linear",
     a scaled to the inputs' wheelbase). ``nq``: integration steps of the dynamic model.
     """
     _check_model(model)
-    inputs, veh = _resolve(inputs, vehicle)
+    inputs, veh = _resolve(inputs, vehicle, model)
     p = _pvec(inputs, veh)
     tol, J = _solve(model, p, grad, _check_nq(nq))
     g = {}
@@ -442,8 +439,10 @@ def tolerance(inputs: ToleranceInputs | None = None, model: str = "linear",
 # ----------------------------------------------------------------------------- grids
 
 
-def _validate_grid(cols: dict, n: int):
+def _validate_grid(cols: dict, n: int, model: str):
     check_inputs({k: cols[k] for k in PARAMETERS})  # the one rule of ToleranceInputs, per point
+    if model != "dynamic":  # the other models read no dynamics
+        return
     for k in DYNAMIC_PARAMETERS:
         v = cols[k]
         bad = ~(np.isfinite(v) & (v > 0))
@@ -470,7 +469,7 @@ def tolerance_grid(inputs: ToleranceInputs | None = None, model: str = "linear",
     parameter anywhere is a ToleranceError.
     """
     _check_model(model)
-    inputs, veh = _resolve(inputs, vehicle)
+    inputs, veh = _resolve(inputs, vehicle, model)
     allowed = PARAMETERS + (DYNAMIC_PARAMETERS if model == "dynamic" else ())
     for k in arrays:
         if k not in allowed:
@@ -485,7 +484,7 @@ def tolerance_grid(inputs: ToleranceInputs | None = None, model: str = "linear",
     cols = {k: np.full(n, base[i]) for i, k in enumerate(_P)}
     for k, v in swept.items():
         cols[k] = np.broadcast_to(v, shape).ravel().astype(float)
-    _validate_grid(cols, n)
+    _validate_grid(cols, n, model)
     P = np.vstack([cols[k] for k in _P])
     names = PARAMETERS + (DYNAMIC_PARAMETERS if model == "dynamic" else ())
     tol = np.full(n, np.nan)
@@ -545,7 +544,7 @@ def _check_tol_value(tol_value):
 def _invert(unknown, tol_value, inputs, model, vehicle, nq, lo, hi, closed_form):
     _check_model(model)
     tol_value = _check_tol_value(tol_value)
-    inputs, veh = _resolve(inputs, vehicle)
+    inputs, veh = _resolve(inputs, vehicle, model)
     p = _pvec(inputs, veh)
     x_lin = closed_form(inputs, tol_value)
     if model == "linear":
@@ -607,7 +606,7 @@ def horizon_for(tol_value: float, inputs: ToleranceInputs | None = None, model: 
         return math.sqrt(2 * inp.wheelbase * inp.cte_budget / (inp.speed ** 2 * t * inp.delta_max))
     nq = _check_nq(nq)
     if model == "dynamic":
-        inp, veh = _resolve(inputs, vehicle)
+        inp, veh = _resolve(inputs, vehicle, model)
         _stiffness_ok(_pvec(inp, veh), model, nq, T=MAX_HORIZON_S)
     return _invert("t_cl", tol_value, inputs, model, vehicle, nq, MIN_HORIZON_S, MAX_HORIZON_S, lin)
 

@@ -1,8 +1,9 @@
-"""Vehicle records with presets. Every number says where it comes from.
+"""Vehicle presets. Every number says where it comes from.
 
-A ``Vehicle`` holds the geometry the tolerance needs (wheelbase, width with mirrors,
-road-wheel steering limit) and the single-track dynamics the ``dynamic`` tolerance model
-needs (mass, yaw inertia, centre of mass, axle cornering stiffnesses). Presets:
+Each preset is a :class:`~.record.Vehicle`: the geometry the tolerance needs (wheelbase,
+width with mirrors, road-wheel steering limit) and the single-track dynamics the
+``dynamic`` tolerance model and the simulator's plant need (mass, yaw inertia, centre of
+mass, axle cornering stiffnesses). Presets:
 
 * ``tesla_model_3``: the seed paper's car (CARLA's ``vehicle.tesla.model3``);
 * ``compact_car``: a VW Golf Mk7 5-door;
@@ -29,61 +30,10 @@ rules below and said so in ``source`` (docs/vehicles.md has the table and the re
 """
 from __future__ import annotations
 
-import math
-import numbers
-from dataclasses import asdict, dataclass
-
 from . import defaults as _d
-from .inputs import ToleranceError, ToleranceInputs
+from .record import ToleranceError, Vehicle
 
-DYNAMIC_FIELDS = ("mass", "yaw_inertia", "cg_to_front", "cornering_front", "cornering_rear")
-
-
-@dataclass(frozen=True)
-class Vehicle:
-    name: str
-    wheelbase: float  # m
-    width: float  # m, mirrors included
-    delta_max_deg: float  # road-wheel steering limit, degrees
-    mass: float  # kg
-    yaw_inertia: float  # kg m^2
-    cg_to_front: float  # m, centre of mass to front axle (a); b = wheelbase - a
-    cornering_front: float  # N/rad, front axle (both tyres)
-    cornering_rear: float  # N/rad, rear axle
-    source: str = ""
-
-    def __post_init__(self):
-        for k in ("wheelbase", "width", "delta_max_deg", "mass", "yaw_inertia", "cg_to_front",
-                  "cornering_front", "cornering_rear"):
-            v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v <= 0:
-                raise ToleranceError(f"vehicle {self.name}: {k} must be a positive finite number, got {v!r}")
-        if self.cg_to_front >= self.wheelbase:
-            raise ToleranceError(f"vehicle {self.name}: cg_to_front {self.cg_to_front} m must be "
-                                 f"below the wheelbase {self.wheelbase} m")
-        if self.delta_max_deg >= 90:
-            raise ToleranceError(f"vehicle {self.name}: delta_max_deg must be below 90, "
-                                 f"got {self.delta_max_deg}")
-
-    @property
-    def cg_to_rear(self) -> float:
-        return self.wheelbase - self.cg_to_front
-
-    @property
-    def understeer_gradient_deg_per_g(self) -> float:
-        """K = (m / L) (b / Cf - a / Cr), in degrees of steer per g of lateral acceleration."""
-        k = self.mass / self.wheelbase * (self.cg_to_rear / self.cornering_front
-                                          - self.cg_to_front / self.cornering_rear)
-        return math.degrees(k * 9.81)
-
-    def inputs(self, lane_width: float = _d.LANE_WIDTH_M, speed: float = _d.SPEED_MS,
-               t_cl: float = _d.T_CL_S) -> ToleranceInputs:
-        """The tolerance inputs of this vehicle in a lane at a speed and horizon."""
-        return ToleranceInputs(self.wheelbase, self.width, lane_width, speed, t_cl, self.delta_max_deg)
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
+__all__ = ["NOMINAL", "PRESETS", "get_vehicle"]
 
 _ESTIMATE_IZ = "estimate: Iz = 0.95 m a b (mean dynamic index of four published sets)"
 _ESTIMATE_C_CAR = ("estimate: 0.20/deg (front) and 0.25/deg (rear) of the static axle load "
@@ -91,7 +41,7 @@ _ESTIMATE_C_CAR = ("estimate: 0.20/deg (front) and 0.25/deg (rear) of the static
 
 PRESETS: dict = {
     "tesla_model_3": Vehicle(
-        "tesla_model_3", wheelbase=_d.WHEELBASE_M, width=_d.VEHICLE_WIDTH_M, delta_max_deg=_d.DELTA_MAX_DEG,
+        "tesla_model_3", wheelbase=_d.WHEELBASE_M, vehicle_width=_d.VEHICLE_WIDTH_M, delta_max_deg=_d.DELTA_MAX_DEG,
         mass=1830.0, yaw_inertia=3920.0, cg_to_front=1.563, cornering_front=9.87e4,
         cornering_rear=1.337e5,
         source="wheelbase, width with mirrors, steering limit: the seed paper (CARLA's "
@@ -103,7 +53,7 @@ PRESETS: dict = {
                "figure found), a = 0.52 L; yaw_inertia: " + _ESTIMATE_IZ + "; cornering "
                "stiffness: " + _ESTIMATE_C_CAR),
     "compact_car": Vehicle(
-        "compact_car", wheelbase=2.637, width=2.027, delta_max_deg=34.0,
+        "compact_car", wheelbase=2.637, vehicle_width=2.027, delta_max_deg=34.0,
         mass=1300.0, yaw_inertia=2040.0, cg_to_front=1.028, cornering_front=8.91e4,
         cornering_rear=7.12e4,
         source="VW Golf Mk7 5-door (2013-2019). wheelbase 2,637 mm: VW launch data "
@@ -117,7 +67,7 @@ PRESETS: dict = {
                "hatchback, a = 0.39 L; yaw_inertia: " + _ESTIMATE_IZ + "; cornering "
                "stiffness: " + _ESTIMATE_C_CAR),
     "suv": Vehicle(
-        "suv", wheelbase=2.807, width=2.14, delta_max_deg=33.0,
+        "suv", wheelbase=2.807, vehicle_width=2.14, delta_max_deg=33.0,
         mass=2278.0, yaw_inertia=3210.0, cg_to_front=1.292, cornering_front=1.08e5,
         cornering_rear=1.08e5,
         source="Cadillac SRX, 2nd generation (2010-2016), CMU's automated test vehicle. mass, "
@@ -130,7 +80,7 @@ PRESETS: dict = {
                "estimate, 33 deg from an assumed 12.0 m kerb-to-kerb turning circle typical "
                "of mid-size crossovers (no SRX figure found), track 1.62 m"),
     "delivery_van": Vehicle(
-        "delivery_van", wheelbase=3.300, width=2.474, delta_max_deg=40.0,
+        "delivery_van", wheelbase=3.300, vehicle_width=2.474, delta_max_deg=40.0,
         mass=2800.0, yaw_inertia=7240.0, cg_to_front=1.650, cornering_front=1.18e5,
         cornering_rear=1.416e5,
         source="Ford Transit Mk8 (2014-) 350 L2 medium-wheelbase panel van. wheelbase "
@@ -146,7 +96,13 @@ PRESETS: dict = {
 }
 
 
+#: the seed paper's car: the simulator's vehicle and the tolerance models' default
+NOMINAL = PRESETS["tesla_model_3"]
+
+
 def get_vehicle(name) -> Vehicle:
+    """A preset by name (any letter case, ``-`` or space for ``_``), or ``name`` itself when
+    it is a Vehicle; ToleranceError for an unknown name."""
     if isinstance(name, Vehicle):
         return name
     key = str(name).strip().lower().replace("-", "_").replace(" ", "_")
