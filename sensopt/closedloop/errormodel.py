@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..sim.laps import LAP_OFFSETS, drive, start_states
-from .feedback import Feedback, NominalLap
+from .feedback import Feedback, NominalLap, _response
 from ..sim.plant import Plant, PlantState
 from ..sim.vehicle import cte_budget
 
@@ -177,8 +177,6 @@ def drive_bias(spec, policy, lap: NominalLap, biases) -> list:
     ``biases`` (N, K): row i's entry k is added to the command of tick k (0 after K).
     ``policy``: a float64 Network (clear renders) or a ``respond(poses)`` function.
     Returns the CTE traces (one array per row)."""
-    from .feedback import _response
-
     b = np.atleast_2d(np.asarray(biases, dtype=np.float64))
     respond = _response(spec, policy, lap.route)
     tick = [0]

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..sim.laps import LAP_OFFSETS, drive, start_states
+from ..sim.plant import Plant, PlantState
 from ..sim.conditions import get_condition
 from ..sim.render import render_crop
 from ..sim.vehicle import cte_budget
@@ -72,8 +73,6 @@ class NominalLap:
 
     def state(self, k):
         """The :class:`.plant.PlantState` of ticks ``k`` (an index array)."""
-        from ..sim.plant import PlantState
-
         k = np.asarray(k)
         return PlantState(self.pose[k].copy(), self.vy[k].copy(), self.r[k].copy(),
                           self.delta[k].copy(), self.queue[k].copy())
@@ -100,6 +99,8 @@ def network_response(spec, net, route, chunk: int = 256):
 
 def _response(spec, policy, route):
     """A network (rendered and evaluated) or a ``respond(poses) -> commands`` function."""
+    # imported here: the network is torch's, and the report's tables import this package's
+    # error model (lap_worst_error) without driving anything
     from ..network.model import Network
 
     return network_response(spec, policy, route) if isinstance(policy, Network) else policy
@@ -109,8 +110,6 @@ def nominal_lap(spec, policy, k: int) -> NominalLap:
     """The clear centre-start lap of ``policy`` (a float64 Network seeing clear renders, or a
     ``respond(poses) -> commands`` function of the pose) on direction ``k`` of the world
     study ``spec`` (a :class:`.build.WorldSpec`)."""
-    from ..sim.plant import Plant
-
     tour = spec.tour
     route = tour.routes[k]
     params, loop = spec.params, spec.loop

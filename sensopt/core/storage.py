@@ -36,8 +36,10 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from .. import __version__
 from .errors import SensoptError
 from .params import MAX_NESTING, TEXT_CAP, bracket_depth, read_input_text
+from .provenance import git_commit
 
 INTEGRITY = "integrity"
 
@@ -275,9 +277,6 @@ def _json_default(o):
 @functools.lru_cache(maxsize=1)
 def code_version() -> dict:
     """The sensopt release and git commit of this process (computed once)."""
-    from .. import __version__
-    from .provenance import git_commit
-
     return {"sensopt": __version__, **git_commit()}
 
 

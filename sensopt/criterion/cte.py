@@ -36,6 +36,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..solvers import dp
 from .profile import ProfileClass
 
 TAIL_M = 1e-3  # the horizon of a tick's programme: the ticks before it whose weight is left
@@ -266,8 +267,6 @@ class CteProblem:
 
     def coupled(self, cls: ProfileClass) -> CteOutcome:
         """rate, segments, onset, clearing, monotone: a programme per tick (see the module)."""
-        from ..solvers import dp
-
         t0 = time.perf_counter()
         kinds = ("onset", "clearing") if cls.kind == "monotone" else (cls.kind,)
         param = cls.param / self.ticks_per_pose if cls.kind == "rate" else cls.param

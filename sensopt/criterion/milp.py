@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..solvers import Problem
+
 
 def class_problem(g, cls):
     """The MILP of maximising sum_p g_p(s_p) over ``cls`` (not windowed, not monotone:
     monotone is solved as onset and clearing)."""
-    from ..solvers import Problem
-
     P, N = g.P, g.pose.size
     # variable layout: z (N), w (N), s (P), t (P), y (P - 1, segments only)
     iz, iw, is_, it = 0, N, 2 * N, 2 * N + P

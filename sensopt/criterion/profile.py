@@ -27,7 +27,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .. import solvers as back
 from ..core.timing import timed
+from ..solvers import dp
+from .milp import class_problem, read_profile
 
 SOLVERS = ("dp", "highs", "clarabel")
 #: the largest K of segments:K (exact in a float; any K at or above a case's poses is
@@ -208,8 +211,6 @@ def _dp_kind(cls: ProfileClass):
 
 def _route_max(g, cls: ProfileClass, solver: str, options: dict) -> tuple:
     """(value of the sum, profile, status, info) over the whole chain of g."""
-    from ..solvers import dp
-
     if cls.kind == "monotone":
         a = _route_max(g, replace(cls, kind="onset"), solver, options)
         b = _route_max(g, replace(cls, kind="clearing"), solver, options)
@@ -227,10 +228,6 @@ def _route_max(g, cls: ProfileClass, solver: str, options: dict) -> tuple:
             info = {"dp": f"too large ({exc}); solved as a MILP"}
             v, prof, status, more = _route_max(g, cls, "highs", options)
             return v, prof, status, {**info, **more}
-    from .milp import class_problem, read_profile
-
-    from .. import solvers as back
-
     prob = class_problem(g, cls)
     sol = back.solve(prob, solver, time_limit=options.get("time_limit"),
                      mip_abs_gap=options.get("mip_abs_gap"), relax=(solver == "clarabel"))

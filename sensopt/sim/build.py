@@ -40,6 +40,7 @@ from ..core.params import TEXT_CAP, check_input_file, read_input_text
 from ..core.storage import load_json_text, write_atomic, write_npz, write_text
 from .laps import (LAP_OFFSETS, REPRODUCIBILITY_MARGIN_M, case_verdict, drive, expert_policy, start_states, student_policy, worst_cte_after)
 from .conditions import CONDITIONS, get_condition
+from .expert import PREVIEW_LOOKAHEAD_S, PREVIEW_S
 from .plant import LoopSpec
 from .render import CropSpec, render_crop
 from .roads import Tour, get_route
@@ -115,8 +116,6 @@ class WorldSpec:
         if self.loop == LoopSpec.ideal():
             d.pop("loop")
         else:  # the labels the students learn from change what they become
-            from .expert import PREVIEW_LOOKAHEAD_S, PREVIEW_S
-
             d["teacher"] = {"kind": "preview_pursuit", "lookahead_s": PREVIEW_LOOKAHEAD_S,
                             "preview_s": PREVIEW_S}
         return d

@@ -25,6 +25,7 @@ import numbers
 
 import numpy as np
 
+from .plant import LoopSpec
 from .vehicle import VehicleError, VehicleParams, wrap_angle
 
 # Look-ahead as time of travel: 0.6 s (5.4 m, three ticks at the defaults). Pure pursuit
@@ -92,8 +93,6 @@ def teacher(route, states, params: VehicleParams = VehicleParams(), loop=None) -
     """The labels a student learns from at ``states``: pure pursuit under the ideal loop
     (``loop`` None or ideal, the first studies' labels bit for bit), preview pursuit under
     any other."""
-    from .plant import LoopSpec
-
     if loop is None or loop == LoopSpec.ideal(loop.rate_hz):
         return pure_pursuit(route, states, params)
     return preview_pursuit(route, states, params)

@@ -32,8 +32,10 @@ import numpy as np
 
 from ..core.verdict import (FAIL, PASS, REPRODUCIBILITY_MARGIN_M, UNFINISHED, WITHIN_MARGIN,  # noqa: F401
                             case_verdict, lap_verdict)
+from .conditions import get_condition
 from .expert import pure_pursuit
 from .plant import LoopSpec, Plant, PlantState
+from .render import Camera, render_crop
 from .vehicle import VehicleError, VehicleParams, cte_budget
 
 # Default start offsets, (lateral m left-positive, heading rad) from the centreline at station
@@ -265,9 +267,6 @@ def student_policy(route, network, crop, condition="clear", camera=None, dtype=N
     millimetres (see the module's docstring). ``condition``: a name or a condition object.
     """
     import torch
-
-    from .conditions import get_condition
-    from .render import Camera, render_crop
 
     cond = get_condition(condition) if isinstance(condition, str) else condition
     cam = camera or Camera()

@@ -20,6 +20,7 @@ import torch
 from .. import studies
 
 from ..certification.options import CertifyOptions
+from ..core.compat import read_toml
 from ..core.params import TEXT_CAP, ParameterError, read_input_text
 from ..captures.npz import write_captures
 from ..captures.read import read_captures
@@ -27,6 +28,9 @@ from ..core.names import check_name, safe_text
 from ..network.model import code_of, load_network, refuse_code_from_file
 from ..core.provenance import file_sha256, spec_digest
 from ..core.storage import check_folder, copy_file, load_json_text, same_file, write_atomic, write_text
+from ..sim.build import StudentSpec, WorldSpec, build_world, laps_current, manifest
+from ..sim.plant import LoopSpec
+from ..sim.training import TrainSpec
 from .synthetic import SyntheticSpec, build_captures, train_student
 from ..core.errors import SensoptError
 
@@ -81,8 +85,6 @@ def available_studies() -> list[str]:
 def load_study(name_or_path) -> StudyConfig:
     """A study's definition: a name from ``studies/`` (highway, arterial, synthetic) or a
     ``.toml`` path; every table and key checked (one-line :class:`StudyError`)."""
-    from ..core.compat import read_toml
-
     path = Path(name_or_path)
     if not path.suffix:
         path = STUDIES_DIR / f"{name_or_path}.toml"
@@ -133,10 +135,6 @@ def _certify_table(path, doc) -> CertifyOptions:
 
 
 def _load_world(path: Path, doc: dict) -> StudyConfig:
-    from ..sim.build import StudentSpec, WorldSpec
-    from ..sim.plant import LoopSpec
-    from ..sim.training import TrainSpec
-
     world = dict(doc.get("world", {}))
     known = {f.name for f in fields(WorldSpec)} - {"students"}
     unknown = sorted(set(world) - known)
@@ -316,8 +314,6 @@ def _build_world(config: StudyConfig, cache, log, into) -> BuiltStudy:
     With ``into``, the finished study's files (those its manifest lists) are copied there,
     e.g. ``studies/<name>`` to refresh the copy that ships with the repository.
     """
-    from ..sim.build import build_world, laps_current, manifest
-
     digest = spec_digest(config.spec)
     shipped = _world_built(config, shipped_folder(config), digest)
     if into is None and shipped and laps_current(shipped.closed_loop):
@@ -408,8 +404,6 @@ def load_models_study(path, allow_code=()) -> ModelsStudy:
     study may name as an arch (``certify --study --allow-code``); a torch class from any other
     is refused, since loading it would import and run code the study file names.
     """
-    from ..core.compat import read_toml
-
     path = Path(path)
     doc = read_toml(path, StudyError, what="study file")
     if "study" in doc:

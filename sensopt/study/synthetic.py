@@ -17,7 +17,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..captures.record import captures_from_arrays
 from ..core.params import require_memory
+from ..core.provenance import spec_digest
+from ..network.architecture import parse_arch
+from ..network.model import from_state_dict
 
 CONDITIONS = ("fog", "night", "low_sun")
 
@@ -38,8 +42,6 @@ class SyntheticSpec:
 
     def validate(self) -> None:
         """Raise ValueError naming the first setting that cannot be built."""
-        from ..network.architecture import parse_arch
-
         ints = ("poses", "seed", "supersample", "train_frames", "train_epochs")
         for name in ints:
             v = getattr(self, name)
@@ -70,8 +72,6 @@ class SyntheticSpec:
                              f"{arch.input_shape[2]}x{arch.input_shape[1]} RGB crops")
 
     def digest(self) -> str:
-        from ..core.provenance import spec_digest
-
         return spec_digest(self)
 
 
@@ -155,8 +155,6 @@ def render(scene: Scene, spec: SyntheticSpec, condition: str = "clear") -> np.nd
 
 
 def build_captures(spec: SyntheticSpec):
-    from ..captures.record import captures_from_arrays
-
     rng = np.random.default_rng(spec.seed)
     scene = route_scenes(spec.poses, rng)
     clear = render(scene, spec, "clear")
@@ -168,9 +166,6 @@ def build_captures(spec: SyntheticSpec):
 
 def train_student(spec: SyntheticSpec):
     """A student of the seed family trained on clear synthetic crops (seeded, CPU)."""
-    from ..network.architecture import parse_arch
-    from ..network.model import from_state_dict
-
     arch = parse_arch(spec.arch)
     rng = np.random.default_rng(spec.seed + 1)
     scene = route_scenes(spec.train_frames, rng, spread=2.0)
