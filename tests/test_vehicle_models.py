@@ -65,6 +65,8 @@ def test_one_vehicle_record_with_one_set_of_names():
         assert getattr(world, k) == getattr(TESLA, k) == getattr(DEFAULTS, k)
         assert getattr(inp, k) == getattr(PRESETS["suv"], k)
     assert inp == PRESETS["suv"].inputs(speed=12.0)
+    # what results record (provenance.parameters.tolerance_inputs): the same keys, in order
+    assert list(inp.as_dict()) == ["wheelbase", "vehicle_width", "lane_width", "speed", "t_cl", "delta_max_deg"]
     # dynamics where known: a vehicle without them serves every model but the dynamic one
     bare = Vehicle("bare", 3.005, 2.164, 70.0)
     assert not bare.has_dynamics
