@@ -39,7 +39,7 @@ from sensopt.certification.branch import Budget
 from sensopt.captures.record import read_captures
 from sensopt.certification.run import certify_case
 from sensopt.family import make_family
-from sensopt.network.model import load_network
+from sensopt.network import load_network
 from sensopt.study.synthetic import SyntheticSpec, render, route_scenes
 from sensopt.vehicle.inputs import linear_tolerance
 from sensopt.certification.witness import evaluate
@@ -63,13 +63,13 @@ def certificate16(net, fam, method, prep):
 
 
 def lirpa_rows(net, fam, poses, prep):
-    from sensopt.bounds import auto_lirpa
+    from sensopt.bounds import auto_lirpa, piecewise
 
     if auto_lirpa.version() is None or poses < 1:
         return None
     few = list(range(min(poses, fam.P)))
-    t_ours, ours = auto_lirpa.time_crown(net, fam, 16, few, method="crown", prepared=prep)
-    t_lirpa, theirs = auto_lirpa.time_crown(net, fam, 16, few, prepared=prep)
+    t_ours, ours = piecewise.time_crown(net, fam, 16, few, method="crown", prepared=prep)
+    t_lirpa, theirs = piecewise.time_crown(net, fam, 16, few, prepared=prep)
     looser = float(np.max(np.maximum(ours.hi - theirs.hi, theirs.lo - ours.lo)))
     return t_ours, t_lirpa, looser
 

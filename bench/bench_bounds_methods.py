@@ -30,7 +30,7 @@ import torch
 
 from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.family import make_family
-from sensopt.network.model import load_network
+from sensopt.network import load_network
 from sensopt.study.synthetic import SyntheticSpec, render, route_scenes
 
 NETS = [("S_clear_84x28.pth", "s_clear_84x28"), ("S_mixed_84x28_w3.pth", "s_mixed_84x28")]

@@ -43,7 +43,7 @@ from sensopt.certification.branch import Budget
 from sensopt.certification.run import certify_case
 from sensopt.criterion.profile import maximise, parse_profile
 from sensopt.family import make_family
-from sensopt.network.model import load_network
+from sensopt.network import load_network
 from sensopt.study.synthetic import SyntheticSpec, render, route_scenes
 from sensopt.core.timing import stage_times
 from sensopt.vehicle.inputs import linear_tolerance

@@ -23,7 +23,7 @@ import torch
 
 from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.family import make_family
-from sensopt.network.model import load_network
+from sensopt.network import load_network
 from sensopt.study.synthetic import SyntheticSpec, render, route_scenes
 from sensopt.certification.witness import evaluate
 

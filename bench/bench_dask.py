@@ -35,7 +35,7 @@ from sensopt.results.records import findings
 
 def models(n: int):
     import sensopt
-    from sensopt.network.model import Conv2d, Linear, Network
+    from sensopt.network import Conv2d, Linear, Network
 
     base = sensopt.build_study(sensopt.load_study("highway")).network("clear-trained")
     out = [Network(base.layers, base.input_shape, "seed0")]

@@ -20,7 +20,7 @@ back ends), ``sensopt.sim`` (the built-in lane-keeping world).
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "load_network": "network.model", "Network": "network.model", "read_captures": "captures.record",
+    "load_network": "network.load", "Network": "network.model", "read_captures": "captures.record",
     "Captures": "captures.record", "make_family": "family", "CertifyOptions": "certification.options",
     "ToleranceInputs": "vehicle.inputs", "linear_tolerance": "vehicle.inputs",
     "StudyResult": "results.records", "read_result": "results.records", "ResultError": "results.records",

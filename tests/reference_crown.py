@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from sensopt.network.model import AvgPool2d, Conv2d, Flatten, Linear, Network, ReLU
+from sensopt.network import AvgPool2d, Conv2d, Flatten, Linear, Network, ReLU
 
 
 def _size(shape) -> int:

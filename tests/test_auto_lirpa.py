@@ -48,7 +48,7 @@ import torch
 from sensopt.network.architecture import parse_arch
 from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.family import make_family
-from sensopt.network.model import load_network, load_state_dict_file
+from sensopt.network import load_network, load_state_dict_file
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 CHECKPOINTS = SHARED / "peer-checkpoints"
@@ -356,7 +356,7 @@ def test_methods_are_one_vocabulary():
 
 def test_torch_module_is_the_network():
     from sensopt.bounds.auto_lirpa import torch_module
-    from sensopt.network.model import AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, network_from_layers
+    from sensopt.network import AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, network_from_layers
 
     g = torch.Generator().manual_seed(5)
     r = lambda *shape: torch.randn(*shape, generator=g, dtype=torch.float64)  # noqa: E731

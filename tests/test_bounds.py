@@ -25,7 +25,7 @@ except ImportError:
 from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.bounds.simplify import simplify
 from sensopt.family import make_family
-from sensopt.network.model import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, load_network, network_from_layers)
+from sensopt.network import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, load_network, network_from_layers)
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 CHECKPOINTS = SHARED / "peer-checkpoints"
@@ -617,12 +617,11 @@ def test_alpha_tightens_crown_on_one_piece(kind, seed, spec):
 def test_alpha_transposed_operator_differentiates_as_the_operator(make):
     # alpha differentiates through op.vjp by op.apply_linear (the adjoint); gradcheck
     # compares that with finite differences of vjp itself
-    from sensopt.bounds.affine import bound_affine
     from sensopt.bounds.alpha import _vjp
 
     layer, in_shape = make(np.random.default_rng(0))
     out_shape = layer.out_shape(in_shape)
-    op = bound_affine(layer, in_shape, out_shape, torch.device("cpu"), torch.float64)
+    [[op]] = layer.lower(in_shape, out_shape, False, torch.device("cpu"), torch.float64)
     lam = torch.randn((3,) + tuple(out_shape), dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda x: _vjp(op, x), (lam,))
 

@@ -207,7 +207,7 @@ def test_requested_gap_is_reached_on_a_real_checkpoint(arch):
     if not CKPTS[arch].exists() or not STUDY.exists():
         pytest.skip("peer checkpoints or the shipped highway study are absent")
     from sensopt.captures.record import read_captures
-    from sensopt.network.model import load_network
+    from sensopt.network import load_network
 
     net = load_network(CKPTS[arch], arch)
     caps = read_captures(STUDY).select(stride=8, conditions="night")

@@ -11,7 +11,7 @@ import torch
 from sensopt.bounds import bound_family
 from sensopt.cli import exit_code, main
 from sensopt.family import make_family
-from sensopt.network.model import load_network
+from sensopt.network import load_network
 from sensopt.core.verdict import VERDICTS
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
@@ -51,7 +51,7 @@ def test_real_checkpoint_certifies_from_the_cli(tmp_path, capsys, fname, arch):
 @pytest.mark.parametrize("pooled", [False, True])
 def test_cuda_bounds_equal_cpu_bounds(pooled):
     rng = np.random.default_rng(0)
-    from sensopt.network.model import Conv2d, Flatten, Linear, MaxPool2d, ReLU, network_from_layers
+    from sensopt.network import Conv2d, Flatten, Linear, MaxPool2d, ReLU, network_from_layers
 
     t = lambda *s: torch.as_tensor(rng.normal(size=s))  # noqa: E731
     pool, width = ([MaxPool2d((2, 2), (1, 1))], 4 * 3 * 4) if pooled else ([], 4 * 4 * 5)

@@ -21,7 +21,7 @@ from sensopt.bounds import bound_family
 from sensopt.certification.run import CaseResult, Outcome, certify_case
 from sensopt.criterion import PROFILE_CLASSES, certified
 from sensopt.family import make_family
-from sensopt.network.model import Conv2d, Flatten, Linear, ReLU, network_from_layers
+from sensopt.network import Conv2d, Flatten, Linear, ReLU, network_from_layers
 from sensopt.certification.branch import Budget
 from sensopt.core.verdict import CERTIFIED, INCONCLUSIVE, TIMEOUT, VIOLATED, SoundnessError, decide
 

@@ -25,7 +25,7 @@ def world(tmp_path_factory):
     import torch
 
     from sensopt.network.architecture import parse_arch
-    from sensopt.network.model import load_network
+    from sensopt.network import load_network
     from sensopt.study.studies import load_study
     from sensopt.closedloop.errormodel import error_model
     from sensopt.closedloop.feedback import identify, nominal_lap

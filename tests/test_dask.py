@@ -18,7 +18,7 @@ import torch
 from sensopt import cli
 from sensopt.captures.record import read_captures
 from sensopt.certification.run import certify_models, certify_study
-from sensopt.network.model import load_network
+from sensopt.network import load_network
 from sensopt.certification.options import CertifyOptions
 from sensopt.network.architecture import parse_arch
 from sensopt.results.records import findings
@@ -169,7 +169,7 @@ def test_a_models_study_through_dask_equals_the_in_process_run(tmp_path, cluster
 
 def test_a_models_study_is_one_model_per_certify_study(tmp_path, one_thread):
     """certify_models of several networks: each model's cases as certify_study makes them."""
-    from sensopt.network.model import Network
+    from sensopt.network import Network
 
     f = cli_inputs(tmp_path)
     caps = read_captures(f["captures"])
@@ -187,7 +187,7 @@ def test_a_models_study_is_one_model_per_certify_study(tmp_path, one_thread):
 
 
 def _seeded(seed):
-    from sensopt.network.model import from_state_dict
+    from sensopt.network import from_state_dict
 
     return from_state_dict(state_dict(CLI_ARCH, seed), parse_arch(CLI_ARCH)).layers
 
@@ -326,7 +326,7 @@ def test_certify_needs_its_inputs_or_a_study(tiny, capsys):
 def test_a_models_study_never_writes_over_its_files(tmp_path, capsys, monkeypatch, target):
     """--out naming a model, the captures or the study file itself is refused before the
     models are loaded."""
-    import sensopt.network.model
+    import sensopt.network.load
 
     toml = _models_study(tmp_path, 2)
     before = (tmp_path / target).read_bytes()
@@ -334,7 +334,7 @@ def test_a_models_study_never_writes_over_its_files(tmp_path, capsys, monkeypatc
     def never(*a, **k):
         raise AssertionError("a model was loaded before the outputs were checked")
 
-    monkeypatch.setattr(sensopt.network.model, "load_model", never)
+    monkeypatch.setattr(sensopt.network.load, "load_model", never)
     rc, out, err = run(["certify", "--study", str(toml), "--quiet", "--out", str(tmp_path / target)], capsys)
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "same file" in err, err
     assert (tmp_path / target).read_bytes() == before

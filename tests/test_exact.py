@@ -17,7 +17,7 @@ from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.bounds.compiled import compile_network
 from sensopt.bounds.exact import LineRestriction, line_restriction
 from sensopt.family import make_family
-from sensopt.network.model import AvgPool2d, Conv2d, Flatten, Linear, ReLU, load_network, network_from_layers
+from sensopt.network import AvgPool2d, Conv2d, Flatten, Linear, ReLU, load_network, network_from_layers
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 CHECKPOINT = SHARED / "peer-checkpoints" / "S_clear_84x28.pth"

@@ -18,7 +18,7 @@ ort = pytest.importorskip("onnxruntime")
 from sensopt import cli  # noqa: E402
 from sensopt.export import vnnlib  # noqa: E402
 from sensopt.export.piece import clamp_ends, evaluation_error, export_piece, onnx_model  # noqa: E402
-from sensopt.network.model import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, load_network,  # noqa: E402
+from sensopt.network import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU, load_network,  # noqa: E402
                                    network_from_layers)
 
 POSE, PIECE, PIECES = 1, 1, 3

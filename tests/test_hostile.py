@@ -215,7 +215,7 @@ def test_bad_checkpoint_one_line(corpus, tmp_path, key, command):
 
 
 def test_malicious_pickle_is_refused_by_the_loader_itself(corpus):
-    from sensopt.network.model import NetworkError, load_state_dict_file
+    from sensopt.network import NetworkError, load_state_dict_file
 
     for key in ("ckpt_malicious", "ckpt_malicious_raw"):
         with pytest.raises(NetworkError) as info:

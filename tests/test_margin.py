@@ -86,7 +86,7 @@ def test_float32_bounds_hold_within_their_own_margin(case, method):
 
 def test_rounding_model_is_exact_arithmetic_on_one_linear_layer():
     """One Linear layer: the bound is gamma_n (|W| |x| + |b|) plus the blend's 4u |W| |x|."""
-    from sensopt.network.model import Linear, network_from_layers, Flatten
+    from sensopt.network import Linear, network_from_layers, Flatten
 
     W = torch.tensor([[1.0, -2.0, 3.0]], dtype=torch.float64)
     net = network_from_layers([Flatten(), Linear(W, torch.tensor([0.5], dtype=torch.float64))],

@@ -18,7 +18,7 @@ from sensopt.bounds import bound_family
 from sensopt.bounds.compiled import compile_network
 from sensopt.bounds.exact import line_restriction
 from sensopt.family import make_family
-from sensopt.network.model import MaxPool2d, NetworkError, from_module, network_from_layers
+from sensopt.network import MaxPool2d, NetworkError, from_module, network_from_layers
 
 try:
     from .test_bounds import SMALLER, assert_contains_samples, sample

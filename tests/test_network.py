@@ -20,7 +20,7 @@ from torch import nn
 from sensopt.network.architecture import PRESETS, StudentArch, parse_arch
 import sensopt.captures.record
 import sensopt.core.params
-from sensopt.network.model import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, Network, NetworkError, ReLU, from_module, from_state_dict, load_network, load_state_dict_file, network_from_layers, weights_sha256)
+from sensopt.network import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, Network, NetworkError, ReLU, from_module, from_state_dict, load_network, load_state_dict_file, network_from_layers, weights_sha256)
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "shared" / "peer-checkpoints"
 SMALL = "student:c=2,3;k=3,3;s=2,1;fc=4;in=3x9x11"

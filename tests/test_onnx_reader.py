@@ -17,7 +17,7 @@ from sensopt.network.architecture import parse_arch  # noqa: E402
 from sensopt.bounds import bound_family  # noqa: E402
 from sensopt.captures.record import captures_from_arrays, write_captures  # noqa: E402
 from sensopt.family import make_family  # noqa: E402
-from sensopt.network.model import (AvgPool2d, Conv2d, Linear, MaxPool2d, NetworkError, from_module,  # noqa: E402
+from sensopt.network import (AvgPool2d, Conv2d, Linear, MaxPool2d, NetworkError, from_module,  # noqa: E402
                                    from_state_dict, load_model, load_network)
 from sensopt.network.onnx_reader import read_onnx  # noqa: E402
 from sensopt.core.provenance import file_sha256  # noqa: E402

@@ -18,7 +18,7 @@ from sensopt.network.architecture import parse_arch
 from sensopt.bounds import bound_family
 from sensopt.captures.record import captures_from_arrays, write_captures
 from sensopt.family import make_family
-from sensopt.network.model import (MaxPool2d, NetworkError, from_module, from_state_dict, load_model, load_network)
+from sensopt.network import (MaxPool2d, NetworkError, from_module, from_state_dict, load_model, load_network)
 from sensopt.core.provenance import file_sha256
 from sensopt.network.tracing import from_traced
 

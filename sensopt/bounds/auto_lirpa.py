@@ -43,11 +43,15 @@ import logging
 import time
 import warnings
 from contextlib import contextmanager, redirect_stdout
+from importlib.metadata import PackageNotFoundError, version as dist_version
 
 import numpy as np
 import torch
 
 from ..core.errors import SensoptError
+from ..network.errors import NetworkError
+from ..network.layers import ReLU
+from .margin import rounding_model
 
 #: our method name -> auto_LiRPA's ``compute_bounds`` method
 METHODS = {"auto_lirpa_crown": "CROWN", "auto_lirpa_alpha": "CROWN-Optimized"}
@@ -80,8 +84,6 @@ def require(method: str):
 
 
 def version() -> str | None:
-    from importlib.metadata import PackageNotFoundError, version as dist_version
-
     try:
         return dist_version("auto_LiRPA")
     except PackageNotFoundError:
@@ -94,33 +96,15 @@ def torch_module(network) -> torch.nn.Sequential:
     A ReLU right after a ReLU is dropped (``relu(relu(z)) = relu(z)``), as the engine's
     compiler drops it, so the ReLUs left match its blocks one to one.
     """
-    from ..network import model as N
-
     dev, dt = network.device, network.dtype
     mods: list = []
-    for i, (layer, shape) in enumerate(zip(network.layers, network.shapes[:-1])):
-        if isinstance(layer, N.Conv2d):
-            o, c, kh, kw = layer.weight.shape
-            m = torch.nn.Conv2d(c, o, (kh, kw), layer.stride, layer.padding, device=dev, dtype=dt)
-        elif isinstance(layer, N.Linear):
-            m = torch.nn.Linear(layer.weight.shape[1], layer.weight.shape[0], device=dev, dtype=dt)
-        elif isinstance(layer, N.ReLU):
-            if mods and isinstance(mods[-1], torch.nn.ReLU):
-                continue
-            m = torch.nn.ReLU()
-        elif isinstance(layer, N.Flatten):
-            m = torch.nn.Flatten()
-        elif isinstance(layer, N.AvgPool2d):
-            m = torch.nn.AvgPool2d(layer.kernel, layer.stride, layer.padding, count_include_pad=True)
-        elif isinstance(layer, N.MaxPool2d):
-            m = torch.nn.MaxPool2d(layer.kernel, layer.stride, layer.padding)
-        else:  # Network refuses anything else; say so if that ever changes
-            raise AutoLirpaError(f"no torch module for layer {type(layer).__name__} at {i}")
-        if hasattr(layer, "weight"):
-            with torch.no_grad():
-                m.weight.copy_(layer.weight)
-                m.bias.copy_(layer.bias)
-        mods.append(m)
+    for i, layer in enumerate(network.layers):
+        if isinstance(layer, ReLU) and mods and isinstance(mods[-1], torch.nn.ReLU):
+            continue
+        try:
+            mods.append(layer.torch_module(dev, dt))
+        except NetworkError as exc:
+            raise AutoLirpaError(f"layer {i}: {exc}") from None
     return torch.nn.Sequential(*mods)
 
 
@@ -222,8 +206,6 @@ class AutoLirpaBounder:
         return gamma * float(model.ops[0][0][1] @ m.to(model.ops[0][0][1]))
 
     def _model(self):
-        from .margin import rounding_model
-
         return rounding_model(self.compiled)
 
     def _run(self, lo_s, hi_s, method, reference=None):
@@ -285,20 +267,3 @@ class AutoLirpaBounder:
         for w, c in ((lA, lc), (uA, uc)):  # the change to t: two products and a sum each
             err = err + 4 * u * (w.abs() * s_mag + c.abs())
         return err
-
-
-def time_crown(network, family, pieces: int = 16, poses=None, method: str = "auto_lirpa_crown",
-               prepared=None):
-    """(seconds, bounds) of ``bound_family`` with ``method`` on ``pieces`` equal pieces of
-    the given poses (default all) of ``family``: auto_LiRPA's CROWN by default, and the same
-    call with ``method="crown"`` times ours. The network's preparation (simplification,
-    compilation) is outside the time when ``prepared`` is given."""
-    from ..family import Family
-    from .piecewise import bound_family
-
-    if poses is not None:
-        idx = torch.as_tensor(np.asarray(poses, dtype=np.int64))
-        family = Family(family.condition, family.clear[idx], family.cond[idx])
-    t0 = time.perf_counter()
-    pb = bound_family(network, family, pieces, method, prepared=prepared)
-    return time.perf_counter() - t0, pb

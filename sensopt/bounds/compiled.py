@@ -2,9 +2,11 @@
 
 ``compile_network`` turns a :class:`~sensopt.network.model.Network` into blocks
 ``z_1 = A_1 x``, ``z_k = A_k relu(z_{k-1})``, the output being ``z_K``. Each block is a
-chain of bounded affine operators (``affine.py``); consecutive affine layers belong to one
-block, so the first block is exact on a segment: ``z_1(s) = A_1 clear + s A_1' (cond - clear)``.
-A max pool becomes affine operators and ReLUs computing the same function (``maxpool.py``).
+chain of bounded affine operators (``sensopt/network/ops.py``); every layer says which, by
+its ``lower`` (stages of operators with a ReLU between consecutive ones: a ReLU itself is
+two empty stages, a max pool affine operators and ReLUs computing the same function, see
+``sensopt/network/layers/pool.py``). Consecutive affine layers belong to one block, so the
+first block is exact on a segment: ``z_1(s) = A_1 clear + s A_1' (cond - clear)``.
 
 Each block after the first also knows which of its outputs are nonnegative whatever its
 input (``Block.nonneg``): its input is a ReLU's output, so a unit that combines it with
@@ -16,11 +18,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 
-from ..network.model import AFFINE, MaxPool2d, Network, NetworkError, ReLU
-from .affine import BoundAffine, BoundAvgPool2d, BoundConv2d, BoundFlatten, BoundLinear, bound_affine
-from . import maxpool
+from ..network.layers import ReLU
+from ..network.model import Network
+from ..network.ops import BoundAffine
 
 
 @dataclass
@@ -40,7 +41,7 @@ class Block:
     @property
     def spatial(self) -> bool:
         """Only window operators (Conv2d, AvgPool2d): backward passes can stay windowed."""
-        return bool(self.ops) and all(isinstance(op, (BoundConv2d, BoundAvgPool2d)) for op in self.ops)
+        return bool(self.ops) and all(op.windowed for op in self.ops)
 
     def backward_window(self, lam, window):
         """Windowed ``backward``: lam (R, C, h, w) on an output window -> input window."""
@@ -53,7 +54,7 @@ class Block:
     @property
     def chained(self) -> bool:
         """More than one operator that changes values (Flatten only reshapes)."""
-        return sum(not isinstance(op, BoundFlatten) for op in self.ops) > 1
+        return sum(not op.reshape_only for op in self.ops) > 1
 
     def apply(self, x):
         for op in self.ops:
@@ -109,30 +110,29 @@ def _nonneg_units(ops, in_shape, device, dtype) -> torch.Tensor | None:
     none is (or an operator is of a kind this does not know)."""
     bad = torch.zeros((1,) + tuple(in_shape), device=device, dtype=dtype)  # inputs that can be < 0
     for op in ops:
-        if isinstance(op, (BoundConv2d, BoundLinear)):
-            # an output can be negative if it reaches a possibly negative input, has a
-            # negative weight, or a negative bias; each term is nonnegative, so the sum is
-            # zero exactly when every term is
-            neg = (-op.weight).clamp(min=0)
-            ones = torch.ones_like(bad)
-            if isinstance(op, BoundConv2d):
-                reach = op.apply_abs(bad) + F.conv2d(ones, neg, None, op.stride, op.padding,
-                                                     groups=op.groups)
-                reach = reach + (-op.bias).clamp(min=0).reshape(1, -1, 1, 1)
-            else:
-                reach = op.apply_abs(bad) + F.linear(ones, neg) + (-op.bias).clamp(min=0)
-        elif isinstance(op, (BoundAvgPool2d, BoundFlatten)):
-            reach = op.apply(bad)
-        else:
+        reach = op.nonneg_reach(bad)
+        if reach is None:
             return None
         bad = (reach != 0).to(dtype)
     mask = bad.reshape(-1) == 0
     return mask if bool(mask.any()) else None
 
 
+def relu_first(layers: list) -> list:
+    """``layers`` with every layer that commutes with the ReLU (``commutes_with_relu``: a
+    max pool) and that a ReLU follows, and no ReLU precedes, swapped with that ReLU (the
+    same function); its lowering is then on a nonnegative input."""
+    out = list(layers)
+    for i in range(len(out) - 1):
+        if out[i].commutes_with_relu and isinstance(out[i + 1], ReLU) and not (
+                i > 0 and isinstance(out[i - 1], ReLU)):
+            out[i], out[i + 1] = out[i + 1], out[i]
+    return out
+
+
 def compile_network(network: Network) -> CompiledNetwork:
     device, dtype = network.device, network.dtype
-    layers = maxpool.relu_first(network.layers)
+    layers = relu_first(network.layers)
     if layers != list(network.layers):
         network = Network(tuple(layers), network.input_shape, network.name)
     blocks: list[Block] = []
@@ -145,22 +145,14 @@ def compile_network(network: Network) -> CompiledNetwork:
         blocks.append(Block(ops, block_in, out_shape, mask))
 
     for layer, in_shape, out_shape in zip(network.layers, network.shapes[:-1], network.shapes[1:]):
-        if isinstance(layer, ReLU):
-            nonneg = True
+        stages = layer.lower(in_shape, out_shape, nonneg, device, dtype)
+        ops.extend(stages[0])
+        for stage in stages[1:]:  # a ReLU between consecutive stages
             if not ops and blocks:
                 continue  # relu(relu(z)) = relu(z)
-            close(in_shape)
-            ops, block_in = [], in_shape
-        elif isinstance(layer, MaxPool2d):
-            stages = maxpool.lower(layer, in_shape, out_shape, nonneg, device, dtype)
-            ops.extend(stages[0])
-            for stage in stages[1:]:
-                close(ops[-1].out_shape)
-                ops, block_in = list(stage), ops[-1].out_shape
-        elif isinstance(layer, AFFINE):
-            nonneg = nonneg and not hasattr(layer, "weight")  # pooling and flatten keep signs
-            ops.append(bound_affine(layer, in_shape, out_shape, device, dtype))
-        else:  # Network already refuses these; keep the engine honest anyway
-            raise NetworkError(f"unsupported layer {type(layer).__name__}")
+            shape = ops[-1].out_shape if ops else in_shape
+            close(shape)
+            ops, block_in = list(stage), shape
+        nonneg = layer.nonneg_after(nonneg)
     close(network.shapes[-1])
     return CompiledNetwork(blocks, network.shapes[0], device, dtype)

@@ -54,9 +54,8 @@ from .alpha import optimise_output
 from .compiled import CompiledNetwork
 from .first_relu import FirstRelu, sparse_operator
 from .margin import rounding_model
+from .methods import ENGINE_METHODS
 from .relu import ReluRelaxation, relax_step
-
-from ..certification.options import ENGINE_METHODS, METHODS  # noqa: E402,F401 (the vocabulary lives with the options)
 
 
 @dataclass

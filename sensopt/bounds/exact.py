@@ -23,6 +23,7 @@ import torch
 
 from ..family import Family, require_frames_match
 from ..network.model import Network
+from ..solvers.dp import PiecewiseUpper
 from .compiled import CompiledNetwork, compile_network
 
 DEDUP = 1e-12  # crossings closer than this to a kept breakpoint are merged into it
@@ -221,8 +222,6 @@ def line_restriction(network_or_compiled, family: Family, batch: int = 2048,
 def as_upper(lr: LineRestriction, sign: float = 1.0):
     """sign * D_p(s) as the criterion's piecewise-linear input (pieces between breakpoints,
     no cap), so every profile class can be maximised exactly on the true deviation."""
-    from ..solvers.dp import PiecewiseUpper
-
     pose, a, b, slope, icpt = [], [], [], [], []
     for p in range(lr.P):
         bp, v = lr.breakpoints[p], sign * (lr.values[p] - lr.values[p][0])

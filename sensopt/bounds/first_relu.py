@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import torch
 
-from .affine import BoundConv2d, BoundFlatten, BoundLinear
+from ..network.ops import BoundConv2d, BoundLinear
 
 
 def sparse_operator(block):
     """Block 1's one Conv2d or Linear (Flatten aside), or None when it has another form."""
-    ops = [op for op in block.ops if not isinstance(op, BoundFlatten)]
+    ops = [op for op in block.ops if not op.reshape_only]
     if len(ops) != 1:
         return None
     op = ops[0]

@@ -26,18 +26,7 @@ from __future__ import annotations
 
 import torch
 
-from .affine import BoundConv2d, BoundLinear
 from .compiled import CompiledNetwork
-
-
-def _abs_bias(op, like):
-    b = getattr(op, "bias", None)
-    if b is None:
-        return 0.0
-    b = b.abs()
-    if like.dim() == 4:
-        return b.reshape(1, -1, 1, 1)
-    return b
 
 
 def forward_error_bound(compiled: CompiledNetwork, input_abs: float = 1.0) -> float:
@@ -52,7 +41,7 @@ def forward_error_bound(compiled: CompiledNetwork, input_abs: float = 1.0) -> fl
             gamma = n * u / (1 - n * u)
             err = op.apply_abs(err)
             z = op.apply_abs(h)
-            h = z + _abs_bias(op, z)
+            h = z + op.abs_bias(z)
             err = err + gamma * h
     return float(err.abs().max())
 
@@ -99,11 +88,11 @@ class RoundingModel:
             ops = []
             for op in reversed(block.ops):
                 a_out = a
-                a = _abs_vjp(op, a_out)
+                a = op.abs_vjp(a_out)
                 ops.append((op, a.reshape(-1), a_out.reshape(-1)))
             per_block.append(ops[::-1])
         self.ops = per_block[::-1]  # [block][op] -> (op, a_in, a_out), flattened
-        self.bias_terms = [[self._gamma(op) * float(a_out.double().cpu() @ _bias_vector(op, a_out.numel()).cpu())
+        self.bias_terms = [[self._gamma(op) * float(a_out.double().cpu() @ op.bias_vector(a_out.numel()).cpu())
                             for op, _, a_out in ops] for ops in self.ops]
 
     def _gamma(self, op) -> float:
@@ -132,26 +121,6 @@ class RoundingModel:
         return total
 
 
-def _abs_vjp(op, a):
-    """|W|^T a for one operator, a (1, *out_shape) -> (1, *in_shape)."""
-    if isinstance(op, BoundConv2d):
-        return torch.nn.functional.conv_transpose2d(a, op.abs_weight, None, op.stride,
-                                                    op.padding, op.output_padding, op.groups)
-    if isinstance(op, BoundLinear):
-        return a @ op.abs_weight
-    return op.vjp(a)  # average pooling (positive weights), flatten
-
-
-def _bias_vector(op, size):
-    b = getattr(op, "bias", None)
-    if b is None:
-        return torch.zeros(size, dtype=torch.float64)
-    b = b.abs()
-    if b.numel() != size:  # a convolution's bias, one per channel
-        b = b.repeat_interleave(size // b.numel())
-    return b.to(torch.float64)
-
-
 def _abs_apply(op, Y, a_in):
     """|W| Y + |b| for an operator inside a block (a float Y stands for a constant map)."""
     if isinstance(Y, (int, float)):
@@ -159,7 +128,7 @@ def _abs_apply(op, Y, a_in):
     else:
         Y = Y.reshape((Y.shape[0],) + tuple(op.in_shape))
     z = op.apply_abs(Y)
-    return z + _abs_bias(op, z)
+    return z + op.abs_bias(z)
 
 
 def rounding_model(compiled: CompiledNetwork) -> RoundingModel:

@@ -12,13 +12,17 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..core import params
+from ..core.timing import count, timed
 from ..family import Family, require_frames_match
 from ..network.model import Network
+from ..solvers.dp import PiecewiseUpper
+from .auto_lirpa import AutoLirpaBounder, require, version
 from .compiled import compile_network
-from .crown import ENGINE_METHODS, METHODS, propagate
+from .crown import propagate
 from .margin import point_error, safety_factor, safety_margin
+from .methods import ENGINE_METHODS, METHODS
 from .simplify import simplify
-from ..core.timing import count, timed
 
 
 @dataclass(frozen=True)
@@ -140,11 +144,7 @@ class SegmentBounder:
         if method not in METHODS:
             raise ValueError(f"unknown bound method {method!r}; choose one of {', '.join(METHODS)}")
         if method not in ENGINE_METHODS:  # before any work: it may not be installed
-            from .auto_lirpa import require
-
             require(method)
-        from ..core import params
-
         max_elems = params.whole("max_elems", max_elems, 1)
         require_frames_match(tuple(family.clear.shape[1:]), network)
         self.prep = prepared or PreparedNetwork.of(network)
@@ -168,8 +168,6 @@ class SegmentBounder:
         self.stats = {"unstable": None, "backward_rows": None}
         self.backend = None  # auto_LiRPA's, when the method is one of its
         if method not in ENGINE_METHODS:
-            from .auto_lirpa import AutoLirpaBounder
-
             self.backend = AutoLirpaBounder(method, self.prep, family.clear.to(dev),
                                             family.delta.to(dev))
 
@@ -178,8 +176,6 @@ class SegmentBounder:
         """Which code computed the bounds: ``sensopt`` or ``auto_LiRPA <version>``."""
         if self.backend is None:
             return "sensopt"
-        from .auto_lirpa import version
-
         return f"auto_LiRPA {version() or '(version unknown)'}"
 
     @property
@@ -319,8 +315,6 @@ def bound_family(network, family: Family, pieces=16, method: str = "crown",
     ``blocks``: the pairs already bounded elsewhere, in order (``SegmentBounder.block`` of
     each of :func:`pair_blocks`' ranges, e.g. on a cluster's workers): assembled, not bounded.
     """
-    from ..core import params
-
     if np.isscalar(pieces):  # sized against memory before anything is allocated
         params.pieces(pieces, family.P)
     P = family.P
@@ -392,8 +386,6 @@ class PieceSet:
     def upper(self, sign: float):
         """sign * D_p(s) <= g_p(s), as :class:`solvers.dp.PiecewiseUpper` (the criterion's
         input): sign +1 bounds the deviation from above, -1 from below."""
-        from ..solvers.dp import PiecewiseUpper
-
         f0 = self.f0[self.pose]
         if sign > 0:
             slope, icpt, cap = self.lin_hi[:, 0], self.lin_hi[:, 1] - f0, self.hi - f0
@@ -438,3 +430,17 @@ class PieceSet:
             self.condition, self.P, pose[order], a[order], cat(self.b, cb)[order],
             cat(self.lo, lo)[order], cat(self.hi, hi)[order], cat(self.lin_lo, lin_lo)[order],
             cat(self.lin_hi, lin_hi)[order], self.f0, self.f1, self.margin, self.method)
+
+
+def time_crown(network, family, pieces: int = 16, poses=None, method: str = "auto_lirpa_crown",
+               prepared=None):
+    """(seconds, bounds) of ``bound_family`` with ``method`` on ``pieces`` equal pieces of
+    the given poses (default all) of ``family``: auto_LiRPA's CROWN by default, and the same
+    call with ``method="crown"`` times ours. The network's preparation (simplification,
+    compilation) is outside the time when ``prepared`` is given."""
+    if poses is not None:
+        idx = torch.as_tensor(np.asarray(poses, dtype=np.int64))
+        family = Family(family.condition, family.clear[idx], family.cond[idx])
+    t0 = time.perf_counter()
+    pb = bound_family(network, family, pieces, method, prepared=prepared)
+    return time.perf_counter() - t0, pb

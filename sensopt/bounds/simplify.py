@@ -8,7 +8,9 @@ per-unit error through ``|W|`` (ReLU is 1-Lipschitz); the bound engine widens ev
 it, so bounds stay sound for the original network.
 
 Patterns handled: Conv2d-ReLU-Conv2d (the second without padding), Conv2d-ReLU-Flatten-
-Linear, Linear-ReLU-Linear. Anything else is left as it is.
+Linear, Linear-ReLU-Linear. Anything else is left as it is. The layers say what they can do
+(``prunable``, ``dead_outputs``, ``dead_reach``, ``keep_outputs``, ``absorb_inputs``,
+``expand_units``, ``magnitude``, ``abs_apply``: ``sensopt/network/layers/base.py``).
 """
 from __future__ import annotations
 
@@ -16,7 +18,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ..network.model import Conv2d, Flatten, Linear, Network, ReLU
+from ..network.layers import ReLU
+from ..network.model import Network
 
 
 @dataclass(frozen=True)
@@ -35,31 +38,23 @@ def _magnitudes(network: Network) -> list:
     h = torch.ones((1,) + network.input_shape, dtype=network.dtype, device=network.device)
     out = [h]
     for layer in network.layers:
-        if isinstance(layer, Conv2d):
-            h = torch.nn.functional.conv2d(h, layer.weight.abs(), layer.bias.abs(),
-                                           layer.stride, layer.padding)
-        elif isinstance(layer, Linear):
-            h = torch.nn.functional.linear(h, layer.weight.abs(), layer.bias.abs())
-        else:
-            h = layer.forward(h)
+        h = layer.magnitude(h)
         out.append(h)
     return out
 
 
 def _next_affine(layers, i):
-    """Index of the affine layer fed by layer i's ReLU output, if a supported pattern."""
-    if i + 2 >= len(layers) or not isinstance(layers[i + 1], ReLU):
+    """(index of the layer fed by layer i's ReLU output, the reshape between them or None),
+    when the pattern is one the simplification handles: a prunable layer, a ReLU, at most
+    one reshape that maps units through (Flatten of a (C, H, W) map), a prunable layer."""
+    if not layers[i].prunable or i + 2 >= len(layers) or not isinstance(layers[i + 1], ReLU):
         return None
-    nxt = layers[i + 2]
-    if isinstance(layers[i], Conv2d):
-        if isinstance(nxt, Conv2d) and nxt.padding == (0, 0):
-            return i + 2
-        if isinstance(nxt, Flatten) and i + 3 < len(layers) and isinstance(layers[i + 3], Linear):
-            return i + 3
-        return None
-    if isinstance(layers[i], Linear) and isinstance(nxt, Linear):
-        return i + 2
-    return None
+    j, through = i + 2, None
+    if layers[j].reshape_only:
+        through, j = layers[j], j + 1
+        if j >= len(layers):
+            return None
+    return (j, through) if layers[j].prunable else None
 
 
 def simplify(network: Network, threshold: float = 1e-30) -> Simplification:
@@ -69,63 +64,40 @@ def simplify(network: Network, threshold: float = 1e-30) -> Simplification:
     removed: dict[int, int] = {}
     in_keep: dict[int, torch.Tensor] = {}  # layer index -> inputs it kept (channels or columns)
     for i, layer in enumerate(layers):
-        if not isinstance(layer, (Conv2d, Linear)):
+        found = _next_affine(layers, i)
+        if found is None:
             continue
-        j = _next_affine(layers, i)
-        if j is None:
-            continue
-        w = layer.weight
-        dead = w.flatten(1).abs().amax(dim=1) <= threshold
+        j, through = found
+        dead = layer.dead_outputs(threshold)
         if not dead.any() or dead.all():
             continue
         keep = ~dead
         # |pre-activation - bias| of each dead unit, worst over positions
         mag = mags[i] if i not in in_keep else mags[i][:, in_keep[i]]
-        if isinstance(layer, Conv2d):
-            e = torch.nn.functional.conv2d(mag, w[dead].abs(), None, layer.stride,
-                                           layer.padding).amax(dim=(0, 2, 3))
-        else:
-            e = torch.nn.functional.linear(mag, w[dead].abs()).amax(dim=0)
+        e = layer.dead_reach(mag, dead)
         const = torch.relu(layer.bias[dead])
-        nxt = layers[j]
-        if isinstance(nxt, Conv2d):
-            wd = nxt.weight[:, dead]
-            bias = nxt.bias + (wd.sum(dim=(2, 3)) @ const)
-            inj = (wd.abs().sum(dim=(2, 3)) @ e).reshape(-1, 1, 1)
-            layers[j] = Conv2d(nxt.weight[:, keep].contiguous(), bias, nxt.stride, nxt.padding)
-            in_keep[j] = keep
-        else:
-            if isinstance(layer, Conv2d):  # through Flatten: channel o owns a block of columns
-                hw = network.shapes[i + 1][1] * network.shapes[i + 1][2]
-                col_dead = dead.repeat_interleave(hw)
-                const_cols = const.repeat_interleave(hw)
-                e_cols = e.repeat_interleave(hw)
-            else:
-                col_dead, const_cols, e_cols = dead, const, e
-            wd = nxt.weight[:, col_dead]
-            bias = nxt.bias + wd @ const_cols
-            inj = wd.abs() @ e_cols
-            layers[j] = Linear(nxt.weight[:, ~col_dead].contiguous(), bias)
-            in_keep[j] = ~col_dead
+        unit_dead, unit_const, unit_e = dead, const, e
+        if through is not None:  # a reshape between: per channel -> per column
+            shape = network.shapes[i + 1]
+            unit_dead = through.expand_units(dead, shape)
+            if unit_dead is None:
+                continue
+            unit_const = through.expand_units(const, shape)
+            unit_e = through.expand_units(e, shape)
+        absorbed = layers[j].absorb_inputs(unit_dead, unit_const, unit_e)
+        if absorbed is None:
+            continue
+        layers[j], inj, in_keep[j] = absorbed
         injected[j] = injected.get(j, 0) + inj
         if i in injected:  # errors injected into units now removed are covered by their own e
             injected[i] = injected[i][keep]
-        if isinstance(layer, Conv2d):
-            layers[i] = Conv2d(w[keep].contiguous(), layer.bias[keep].contiguous(),
-                               layer.stride, layer.padding)
-        else:
-            layers[i] = Linear(w[keep].contiguous(), layer.bias[keep].contiguous())
+        layers[i] = layer.keep_outputs(keep)
         removed[i] = int(dead.sum())
     simplified = Network(tuple(layers), network.input_shape, network.name)
     # propagate the injected errors to the output through |W|
     err = torch.zeros((1,) + simplified.input_shape, dtype=network.dtype, device=network.device)
     for k, layer in enumerate(simplified.layers):
-        if isinstance(layer, Conv2d):
-            err = torch.nn.functional.conv2d(err, layer.weight.abs(), None, layer.stride, layer.padding)
-        elif isinstance(layer, Linear):
-            err = torch.nn.functional.linear(err, layer.weight.abs())
-        else:
-            err = layer.forward(err)
+        err = layer.abs_apply(err)
         if k in injected:
             err = err + injected[k]
     return Simplification(simplified, float(err.abs().max()), removed)

@@ -23,14 +23,11 @@ from dataclasses import dataclass, field, fields, replace
 from numbers import Real
 from pathlib import Path
 
+from ..bounds.methods import METHODS
 from ..criterion.profile import DEFAULT_PROFILES, SOLVERS, parse_profiles
 from ..core.params import ParameterError, positive, whole
 from ..vehicle.inputs import ToleranceError, ToleranceInputs
 
-#: bound methods of the engine (sensopt.bounds): crown, forward, alpha, fast
-ENGINE_METHODS = ("crown", "forward", "alpha", "fast")
-#: and of auto_LiRPA, an optional back end (sensopt/bounds/auto_lirpa.py)
-METHODS = ENGINE_METHODS + ("auto_lirpa_crown", "auto_lirpa_alpha")
 WINDOW_WORDS = ("auto", "off")
 
 

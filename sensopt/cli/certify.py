@@ -201,7 +201,8 @@ def _certify_models_study(args) -> int:
     from ..captures.record import Preprocess, read_captures
     from ..certification.run import certify_models
     from ..family import require_frames_match
-    from ..network.model import Network, load_model
+    from ..network.load import load_model
+    from ..network.model import Network
     from ..core.provenance import file_sha256, model_record
     from ..study.studies import load_models_study
 

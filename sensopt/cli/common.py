@@ -145,7 +145,7 @@ def _device(name: str) -> str:
 def _load_inputs(args):
     from ..captures.record import Preprocess, read_captures
     from ..family import require_frames_match
-    from ..network.model import load_model
+    from ..network.load import load_model
     from ..core.provenance import file_sha256, model_record
 
     network, source = load_model(args.model, args.arch)

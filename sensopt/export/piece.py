@@ -55,14 +55,28 @@ Conv kernel.
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from .. import __version__
+from ..bounds.piecewise import PreparedNetwork, SegmentBounder, uniform_edges
+from ..captures.record import Preprocess, read_captures
 from ..core.errors import SensoptError
+from ..core.names import is_safe_name, one_line, safe_text
 from ..core.params import ParameterError, whole
 from ..core.params import pieces as pieces_rule
+from ..core.provenance import file_sha256, git_commit, model_record
+from ..core.storage import check_folder, check_run_files, write_bytes, write_json, write_text
+from ..core.verdict import vnncomp_status
+from ..family import make_family
+from ..network.errors import NetworkError
+from ..network.load import load_model, refuse_code_from_file, torch_class_of
+from ..results.records import read_result
+from . import vnnlib
 
 EXTRA = "sensopt[onnx]"
 OPSET = 13  # Clip with input bounds (11+), Gemm, Conv, pools: what converters to torch read
@@ -117,20 +131,57 @@ def clamp_ends(a: float, b: float, dtype: str = "float32") -> tuple:
     return float(lo), float(hi)
 
 
+class _ErrorState:
+    """What :func:`evaluation_error` carries through the layers: intervals [lo, hi] holding
+    the exact values and ``err``, a bound on the graph's error, batched over sub-intervals.
+    Each layer kind's ``float_error`` applies one of the rules in this module's docstring."""
+
+    def __init__(self, lo, hi, err, u: float, tiny: float):
+        self.lo, self.hi, self.err, self.u, self.tiny = lo, hi, err, u, tiny
+
+    def affine(self, op, W, centre_bias, bias, n: int) -> None:
+        """An affine operator of ``n`` terms: ``op(y, w)`` its linear map with the weights
+        ``w`` (``W``, its absolute value, or None for fixed positive weights such as average
+        pooling's), ``centre_bias`` the bias as it adds to an output batch (or None) and
+        ``bias`` its absolute value (or 0.0)."""
+        absW = None if W is None else W.abs()
+        wmax = 1.0 if W is None else float(absW.max())
+        lo, hi, err = self.lo, self.hi, self.err
+        mid, rad = (lo + hi) / 2, (hi - lo) / 2
+        rad = rad + 4 * _U64 * (mid.abs() + rad)  # [mid - rad, mid + rad] holds [lo, hi]
+        M = mid.abs() + rad  # |y| of the exact values
+        centre = op(mid, W)
+        if centre_bias is not None:
+            centre = centre + centre_bias
+        spread = op(M, absW) + bias  # |W| |y| + |b| >= every term's magnitude
+        radius = op(rad, absW) + 2 * _gamma(n + 2, _U64) * spread  # the float64 rounding here
+        radius = radius + 4 * _U64 * (centre.abs() + radius)
+        self.lo, self.hi = centre - radius, centre + radius
+        under = (2 * n + 2) * self.tiny * (1 + wmax) * (1 + float((M + err).max()))
+        err = op(err, absW) + _gamma(n + 2, self.u) * (op(M + err, absW) + bias) + under
+        self.err = err * (1 + 4 * _gamma(n + 4, _U64))  # this float64 computation's own rounding
+
+    def relu(self) -> None:
+        """ReLU: 1-Lipschitz and exact; 0 exactly where the input is negative even with its error."""
+        self.err = torch.where(self.hi + self.err > 0, self.err, torch.zeros_like(self.err))
+        self.lo, self.hi = torch.relu(self.lo), torch.relu(self.hi)
+
+    def each(self, fn) -> None:
+        """A monotone 1-Lipschitz map computed exactly (max pooling, a reshape): applied to
+        the interval's ends and to the error."""
+        self.lo, self.hi, self.err = fn(self.lo), fn(self.hi), fn(self.err)
+
+
 def evaluation_error(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "float32",
                      splits: int = 256) -> float:
     """A rigorous bound on |Y - f(x(s))| for s in [s_lo, s_hi], Y the exported graph
     evaluated in ``dtype`` (constants rounded to it), f the float64 network in exact
-    arithmetic, x(s) = clear + s delta; the argument is in this module's docstring.
+    arithmetic, x(s) = clear + s delta; the argument is in this module's docstring, and
+    each layer kind applies its rule (``Layer.float_error``).
 
     The magnitudes come from interval bounds, which are loose on a wide piece; the bound is
     the largest of the bounds on ``splits`` equal sub-intervals, computed side by side (on
     the 168x56-class highway students 256 of them give a bound 30x smaller than one)."""
-    import torch
-    import torch.nn.functional as F
-
-    from ..network.model import AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU
-
     _, u, tiny = _FLOAT[dtype]
     c = torch.tensor(np.array(clear, dtype=np.float64))[None]
     d = torch.tensor(np.array(delta, dtype=np.float64))[None]
@@ -140,52 +191,30 @@ def evaluation_error(network, clear, delta, s_lo: float, s_hi: float, dtype: str
     smax = torch.maximum(sl.abs(), sh.abs())
     ends = (c + sl * d, c + sh * d)
     mag = c.abs() + smax * d.abs()
-    lo = torch.minimum(*ends) - 4 * _U64 * mag
-    hi = torch.maximum(*ends) + 4 * _U64 * mag
-    err = _gamma(6, u) * mag + 3 * tiny
+    state = _ErrorState(torch.minimum(*ends) - 4 * _U64 * mag, torch.maximum(*ends) + 4 * _U64 * mag,
+                        _gamma(6, u) * mag + 3 * tiny, u, tiny)
     for i, layer in enumerate(network.layers):
-        if isinstance(layer, (Conv2d, Linear, AvgPool2d)):
-            if isinstance(layer, Conv2d):
-                W, b = layer.weight.double(), layer.bias.double()
-                n = int(W[0].numel())
-                op = lambda y, w: F.conv2d(y, w, None, layer.stride, layer.padding)  # noqa: E731
-                bias = b.abs().reshape(1, -1, 1, 1)
-            elif isinstance(layer, Linear):
-                W, b = layer.weight.double(), layer.bias.double()
-                n = int(W.shape[1])
-                op = lambda y, w: F.linear(y, w)  # noqa: E731
-                bias = b.abs()[None]
-            else:
-                n = layer.kernel[0] * layer.kernel[1]
-                W, b, bias = None, None, 0.0
-                op = lambda y, w: F.avg_pool2d(y, layer.kernel, layer.stride, layer.padding,  # noqa: E731
-                                               count_include_pad=True)
-            absW = None if W is None else W.abs()
-            wmax = 1.0 if W is None else float(absW.max())
-            mid, rad = (lo + hi) / 2, (hi - lo) / 2
-            rad = rad + 4 * _U64 * (mid.abs() + rad)  # [mid - rad, mid + rad] holds [lo, hi]
-            M = mid.abs() + rad  # |y| of the exact values
-            centre = op(mid, W)
-            if b is not None:
-                centre = centre + (b.reshape(1, -1, 1, 1) if isinstance(layer, Conv2d) else b[None])
-            spread = op(M, absW) + bias  # |W| |y| + |b| >= every term's magnitude
-            radius = op(rad, absW) + 2 * _gamma(n + 2, _U64) * spread  # the float64 rounding here
-            radius = radius + 4 * _U64 * (centre.abs() + radius)
-            lo, hi = centre - radius, centre + radius
-            under = (2 * n + 2) * tiny * (1 + wmax) * (1 + float((M + err).max()))
-            err = op(err, absW) + _gamma(n + 2, u) * (op(M + err, absW) + bias) + under
-            err = err * (1 + 4 * _gamma(n + 4, _U64))  # this float64 computation's own rounding
-        elif isinstance(layer, ReLU):
-            err = torch.where(hi + err > 0, err, torch.zeros_like(err))
-            lo, hi = torch.relu(lo), torch.relu(hi)
-        elif isinstance(layer, MaxPool2d):
-            pool = lambda y: F.max_pool2d(y, layer.kernel, layer.stride, layer.padding)  # noqa: E731
-            lo, hi, err = pool(lo), pool(hi), pool(err)
-        elif isinstance(layer, Flatten):
-            lo, hi, err = lo.flatten(1), hi.flatten(1), err.flatten(1)
-        else:  # Network admits no other record; a new one must say its error here first
-            raise ExportError(f"layer {i} ({type(layer).__name__}) has no float error rule for export")
-    return float(err.max()) * (1 + 1e-9)
+        try:
+            layer.float_error(state)
+        except NetworkError as exc:  # a kind without a rule: say so, never guess
+            raise ExportError(f"layer {i} ({type(layer).__name__}): {exc} for export") from None
+    return float(state.err.max()) * (1 + 1e-9)
+
+
+class _Writer:
+    """What a layer kind's ``onnx_nodes`` writes with: nodes, and constants in the graph's
+    float type (or ``kind``)."""
+
+    def __init__(self, helper, numpy_helper, t):
+        self.helper, self.numpy_helper, self.t = helper, numpy_helper, t
+        self.inits, self.nodes = [], []
+
+    def const(self, name, value, kind=None):
+        self.inits.append(self.numpy_helper.from_array(np.asarray(value, dtype=kind or self.t), name))
+        return name
+
+    def node(self, op, inputs, outputs, name, **attrs):
+        self.nodes.append(self.helper.make_node(op, inputs, outputs, name=name, **attrs))
 
 
 # ----- the ONNX graph --------------------------------------------------------------------------
@@ -193,17 +222,11 @@ def onnx_model(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "fl
                doc: str = "", metadata: dict | None = None):
     """The ONNX ModelProto of s -> f(clear + clip(s, s_lo, s_hi) delta), input X [1, 1],
     output Y [1, 1]; checked with ``onnx.checker`` (full check) before it is returned."""
-    from ..network.model import AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU
-    from .. import __version__
-
     onnx, helper, numpy_helper = _onnx()
     t = _FLOAT[dtype][0]
     elem = onnx.TensorProto.FLOAT if dtype == "float32" else onnx.TensorProto.DOUBLE
-    inits, nodes = [], []
-
-    def const(name, value, kind=None):
-        inits.append(numpy_helper.from_array(np.asarray(value, dtype=kind or t), name))
-        return name
+    w = _Writer(helper, numpy_helper, t)
+    inits, nodes, const = w.inits, w.nodes, w.const
 
     C, H, W = network.input_shape
     flat = C * H * W
@@ -216,33 +239,10 @@ def onnx_model(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "fl
                                   ["x"], name="frame"))
     cur = "x"
     for i, layer in enumerate(network.layers):
-        out = f"h{i}"
-        if isinstance(layer, Conv2d):
-            o, _, kh, kw = layer.weight.shape
-            p = list(layer.padding)
-            nodes.append(helper.make_node(
-                "Conv", [cur, const(f"conv{i}.weight", layer.weight.double().numpy()),
-                         const(f"conv{i}.bias", layer.bias.double().numpy())], [out], name=f"conv{i}",
-                kernel_shape=[int(kh), int(kw)], strides=list(layer.stride), pads=p + p))
-        elif isinstance(layer, Linear):
-            nodes.append(helper.make_node(
-                "Gemm", [cur, const(f"fc{i}.weight", layer.weight.double().numpy()),
-                         const(f"fc{i}.bias", layer.bias.double().numpy())], [out], name=f"fc{i}", transB=1))
-        elif isinstance(layer, ReLU):
-            nodes.append(helper.make_node("Relu", [cur], [out], name=f"relu{i}"))
-        elif isinstance(layer, Flatten):
-            nodes.append(helper.make_node("Flatten", [cur], [out], name=f"flatten{i}", axis=1))
-        elif isinstance(layer, (AvgPool2d, MaxPool2d)):
-            p = list(layer.padding)
-            kw = dict(kernel_shape=list(layer.kernel), strides=list(layer.stride), pads=p + p)
-            if isinstance(layer, AvgPool2d):
-                nodes.append(helper.make_node("AveragePool", [cur], [out], name=f"avgpool{i}",
-                                              count_include_pad=1, **kw))
-            else:
-                nodes.append(helper.make_node("MaxPool", [cur], [out], name=f"maxpool{i}", **kw))
-        else:
-            raise ExportError(f"layer {i} ({type(layer).__name__}) has no ONNX form in sensopt export")
-        cur = out
+        try:
+            cur = layer.onnx_nodes(w, cur, i)
+        except NetworkError as exc:  # a kind without an ONNX form
+            raise ExportError(f"layer {i} ({type(layer).__name__}): {exc} in sensopt export") from None
     nodes.append(helper.make_node("Reshape", [cur, const("out_shape", [1, 1], np.int64)], ["Y"],
                                   name="output"))
     graph = helper.make_graph(nodes, "sensopt_piece", [helper.make_tensor_value_info("X", elem, [1, 1])],
@@ -297,11 +297,6 @@ class Piece:
 def bound_piece(network, clear, cond, a: float, b: float, method: str = "crown") -> dict:
     """sensopt's bound on f(x(s)) over s in [a, b] for one pose's frames (C, H, W):
     ``{"lo", "hi", "margin", "f0"}`` from the engine certification uses."""
-    import torch
-
-    from ..bounds.piecewise import PreparedNetwork, SegmentBounder
-    from ..family import make_family
-
     net = network.to(device="cpu", dtype=torch.float64)
     family = make_family(np.asarray(clear)[None], np.asarray(cond)[None], "export")
     bounder = SegmentBounder(net, family, method, None, PreparedNetwork.of(net))
@@ -333,8 +328,6 @@ def export_piece(network, clear, cond, a: float, b: float, method: str = "crown"
 
 # ----- from a result file ----------------------------------------------------------------------
 def _case(result, name: str, where: str):
-    from ..core.names import safe_text
-
     for c in result.cases:
         if name in (c.name, safe_text(c.name)):  # as the result spells it, or as show prints it
             return c
@@ -367,11 +360,6 @@ def _check_hash(what: str, path, got: str, want: str) -> None:
 def load_inputs(result, case, model=None, arch=None, captures=None):
     """(network, captures, record) of ``case``: the recorded files, or the overrides for
     moved ones, each checked against the result's hashes."""
-    from ..captures.record import Preprocess, read_captures
-    from ..core.names import safe_text
-    from ..network.model import load_model, refuse_code_from_file, torch_class_of
-    from ..core.provenance import file_sha256, model_record
-
     inputs = result.provenance.get("inputs") or {}
     m = _model_entry(inputs, case)
     path = model or m.get("path")
@@ -421,8 +409,6 @@ def load_inputs(result, case, model=None, arch=None, captures=None):
 
 def _segment(caps, case, stride: int, where: str):
     """(clear, cond) arrays (P, C, H, W) of the case's poses, as certification selected them."""
-    from ..core.names import safe_text
-
     if case.condition != "clear" and case.condition not in caps.condition_names:
         raise ExportError(f"{where}: the captures have no condition {safe_text(case.condition)!r}")
     sel = caps.select(stride=stride, conditions=None if case.condition == "clear" else [case.condition])
@@ -435,8 +421,6 @@ def _segment(caps, case, stride: int, where: str):
 def _reproduces(network, clear, cond, case) -> None:
     """The reload gives the case's recorded circle value (s = 1 at every pose): a check, on
     top of the hashes, that these are the network and frames the result certified."""
-    import torch
-
     k = case.classes.get("circle")
     if k is None:
         return
@@ -450,10 +434,6 @@ def _reproduces(network, clear, cond, case) -> None:
 
 
 def _stem(case, pose: int, piece: int) -> str:
-    import hashlib
-
-    from ..core.names import is_safe_name
-
     tail = f"pose{pose}-piece{piece}"
     if is_safe_name(case.model) and is_safe_name(case.condition):
         return f"{case.model}-{case.condition}-{tail}"
@@ -464,14 +444,6 @@ def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arc
            dtype: str = "float32", trust_edited: bool = False) -> dict:
     """Export piece ``piece`` of pose ``pose`` of ``case`` of the result in
     ``result_path`` to the folder ``to``; returns the manifest (its ``files`` say where)."""
-    from .. import __version__
-    from ..bounds.piecewise import uniform_edges
-    from ..core.names import one_line, safe_text
-    from ..core.provenance import file_sha256, git_commit
-    from ..results.records import read_result
-    from ..core.storage import check_folder, check_run_files, write_bytes, write_json, write_text
-    from ..core.verdict import vnncomp_status
-
     _onnx()  # the missing extra is said before any work
     where = str(result_path)
     result = read_result(result_path, trust_edited=trust_edited)
@@ -562,16 +534,12 @@ def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arc
 
 def vnnlib_query(p: Piece, comments=()) -> str:
     """The VNN-COMP query of piece ``p`` (unsat = its bound holds)."""
-    from . import vnnlib
-
     return vnnlib.query(p.a, p.b, p.query_lo, p.query_hi,
                         ["VNN-COMP query: unsat re-proves the bound below, sat refutes it"] + list(comments))
 
 
 def vnnlib_claim(p: Piece, comments=()) -> str:
     """Piece ``p``'s widened bound as a claim over the box."""
-    from . import vnnlib
-
     return vnnlib.claim(p.a, p.b, p.property_lo, p.property_hi,
                         ["the bound itself, to prove for every X_0 in the box (not a VNN-COMP query)"]
                         + list(comments))

@@ -22,11 +22,14 @@ from typing import Mapping, Union
 
 import torch
 
-from .model import Conv2d, Flatten, Linear, Network, NetworkError, ReLU
-
 from ..core.compat import read_toml
+from .checkpoint import key_list
+from .errors import NetworkError
+from .layers import Conv2d, Flatten, Linear, ReLU
+from .model import Network
+from .tensors import checked_float64, checked_kind, shape_str
 
-__all__ = ["StudentArch", "PRESETS", "parse_arch", "parse_arch_string", "load_arch_toml"]
+__all__ = ["StudentArch", "PRESETS", "from_state_dict", "parse_arch", "parse_arch_string", "load_arch_toml"]
 
 
 def _int_tuple(what: str, value, *, allow_empty: bool = False) -> tuple[int, ...]:
@@ -143,12 +146,10 @@ class StudentArch:
 
     def build(self, state_dict: Mapping[str, torch.Tensor], name: str = "") -> Network:
         """Check ``state_dict`` against :meth:`state_dict_layout` and build the Network."""
-        from .model import from_state_dict
-
         return from_state_dict(state_dict, self, name=name)
 
     def _assemble(self, tensors: Mapping[str, torch.Tensor], name: str = "") -> Network:
-        # ``tensors`` has already been checked and converted by network.from_state_dict.
+        # ``tensors`` has already been checked and converted by from_state_dict.
         layers: list = []
         for i, s in enumerate(self.strides):
             key = f"conv.{2 * i}"
@@ -290,3 +291,44 @@ def parse_arch(spec: Union[str, os.PathLike, StudentArch]) -> StudentArch:
             f"or 'student:c=...;fc=...', or a .toml file)"
         )
     return preset
+
+
+def from_state_dict(state_dict: Mapping[str, torch.Tensor], arch, name: str = "") -> Network:
+    """Check ``state_dict`` against ``arch`` (StudentArch, preset, string or .toml path).
+
+    Every expected key must be present, no other key may be, every shape must match and
+    every value must be finite; tensors are copied to float64 on the CPU.
+    """
+    arch = parse_arch(arch)
+    layout = arch.state_dict_layout()
+    if not isinstance(state_dict, Mapping):
+        raise NetworkError(f"a state dict is a mapping of tensors, got {type(state_dict).__name__}")
+    missing = [k for k in layout if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in layout]
+    if missing or unexpected:
+        parts = []
+        if missing:
+            parts.append("missing " + key_list(missing))
+        if unexpected:
+            parts.append("unexpected " + key_list(unexpected))
+        raise NetworkError(f"state dict does not match {arch.spec()}: " + "; ".join(parts))
+    wrong = []
+    for key, expected in layout.items():
+        value = checked_kind(f"tensor {key}", state_dict[key])
+        if value.requires_grad:
+            raise NetworkError(
+                f"tensor {key} requires grad (an nn.Parameter or part of an autograd graph); "
+                "save or pass detached tensors, e.g. model.state_dict()"
+            )
+        if tuple(value.shape) != tuple(expected):
+            wrong.append((key, expected, tuple(value.shape)))
+    if wrong:
+        key, expected, found = wrong[0]
+        more = f" (and {len(wrong) - 1} more mismatched tensors)" if len(wrong) > 1 else ""
+        raise NetworkError(
+            f"tensor {key}: expected shape {shape_str(expected)}, found {shape_str(found)}"
+            f" for {arch.spec()}{more}"
+        )
+    tensors = {key: checked_float64(f"tensor {key}", state_dict[key]) for key in layout}
+    return arch._assemble(tensors, name)
+

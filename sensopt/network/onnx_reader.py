@@ -2,8 +2,9 @@
 
 ``read_onnx(path)`` parses the file's bytes with ``onnx`` (no external data, no custom
 ops) and reads its graph node by node into the layer records of
-:mod:`sensopt.network.model`, through the same :class:`~sensopt.network.model.LayerChain` as the
-torch.fx reader. Supported (default domain):
+:mod:`sensopt.network.layers`, through the same :class:`~sensopt.network.chain.LayerChain` as the
+torch.fx reader. Each op a layer kind reads is read by that kind (its ``onnx_ops`` and
+``read_onnx``); the reshapes, constants and arithmetic are read here. Supported (default domain):
 
 - Conv (2-D, group 1, dilation 1, symmetric pads or auto_pad NOTSET/VALID), Gemm
   (transA 0, transB 0 or 1, alpha and beta folded), MatMul by a constant (plus an Add of
@@ -15,7 +16,7 @@ torch.fx reader. Supported (default domain):
   sensopt's AvgPool2d computes), MaxPool (ceil_mode 0, dilation 1, only the first
   output used);
 - BatchNormalization (inference), folded into the Conv/Gemm before it, or an input
-  normalisation when no Conv/Gemm comes before it;
+  normalisation when no Conv/Gemm comes before it (``layers/batchnorm.py``);
 - Add, Sub, Mul, Div of a constant (scalar, per channel or per element): the input
   normalisation before the first Conv/Gemm, or an offset or scale right after one, both
   folded exactly (a shift is never folded into a padded Conv: refused);
@@ -41,30 +42,26 @@ import numpy as np
 import torch
 
 from ..core import params
-from .model import (BATCH, Conv2d, LayerChain, Linear, MaxPool2d, AvgPool2d, Network, NetworkError, ReLU, _one_line)
-
-SUPPORTED = ("Conv, Gemm, MatMul, Relu, Flatten, Reshape, AveragePool, MaxPool, "
-             "BatchNormalization, Identity, Dropout, Constant and Add/Sub/Mul/Div by constants")
+from . import layers
+from .chain import LayerChain
+from .errors import NetworkError
+from .layers import BATCH
+from .model import Network
+from .tensors import one_line
 
 #: ops that compute a reshape target from a tensor's shape
 _SHAPE_OPS = ("Shape", "Gather", "Unsqueeze", "Squeeze", "Concat", "Cast")
 
-#: the attributes each supported op may carry (anything else is refused, not ignored)
-_ATTRS = {
-    "Conv": {"auto_pad", "dilations", "group", "kernel_shape", "pads", "strides"},
-    "Gemm": {"alpha", "beta", "transA", "transB"},
-    "MatMul": set(), "Relu": set(), "Identity": set(), "Add": set(), "Sub": set(),
-    "Mul": set(), "Div": set(),
-    "Flatten": {"axis"},
-    "Squeeze": {"axes"},
-    "Reshape": {"allowzero"},
-    "AveragePool": {"auto_pad", "ceil_mode", "count_include_pad", "dilations", "kernel_shape",
-                    "pads", "strides"},
-    "MaxPool": {"auto_pad", "ceil_mode", "dilations", "kernel_shape", "pads", "storage_order",
-                "strides"},
-    "BatchNormalization": {"epsilon", "momentum", "training_mode", "spatial"},
-    "Dropout": {"ratio", "seed", "is_test"},
+#: the ops read here (the layer kinds read theirs) and the attributes each may carry
+_STRUCTURAL = {
+    "Reshape": {"allowzero"}, "Squeeze": {"axes"}, "Identity": set(), "Dropout": {"ratio", "seed", "is_test"},
+    "Add": set(), "Sub": set(), "Mul": set(), "Div": set(),
 }
+#: the attributes each supported op may carry (anything else is refused, not ignored)
+_ATTRS = {**layers.onnx_attributes(), **_STRUCTURAL}
+
+SUPPORTED = (", ".join(op for op in _ATTRS if op not in ("Add", "Sub", "Mul", "Div"))
+             + ", Constant and Add/Sub/Mul/Div by constants")
 
 
 def _onnx():
@@ -110,7 +107,7 @@ def read_onnx(path: Union[str, os.PathLike], name: str | None = None) -> Network
         raise NetworkError(f"cannot read ONNX file {path}: not enough memory") from None
     except Exception as exc:  # protobuf and onnx raise several types for a bad file
         raise NetworkError(
-            f"cannot read ONNX file {path}: not an ONNX model ({type(exc).__name__}: {_one_line(exc)})"
+            f"cannot read ONNX file {path}: not an ONNX model ({type(exc).__name__}: {one_line(exc)})"
         ) from None
     try:
         reader = _Reader(onnx, model)
@@ -132,10 +129,7 @@ def _check_float32_weights(network: Network) -> None:
     become inf) or so small that they become 0. The file's graph computes in float32 (or
     narrower), so sensopt's float64 network would not be what the file computes."""
     for i, layer in enumerate(network.layers):
-        for part in ("weight", "bias"):
-            t = getattr(layer, part, None)
-            if t is None:
-                continue
+        for part, t in zip(layer.tensor_fields, layer.tensors()):
             big = float(t.abs().max()) if t.numel() else 0.0
             if big > float(_F32.max):
                 raise NetworkError(
@@ -219,16 +213,7 @@ def check_float32(path, frames: dict) -> None:
     except NetworkError as exc:
         raise NetworkError(f"{path.name}: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - read_onnx read it once already
-        raise NetworkError(f"cannot read ONNX file {path}: {type(exc).__name__}: {_one_line(exc)}") from None
-
-
-def _record(kind, where: str, *args):
-    """A layer record; its constructor's checks (a stride or kernel >= 1, a padding >= 0)
-    name the node."""
-    try:
-        return kind(*args)
-    except NetworkError as exc:
-        raise NetworkError(f"{where}: {exc}") from None
+        raise NetworkError(f"cannot read ONNX file {path}: {type(exc).__name__}: {one_line(exc)}") from None
 
 
 def _where(node, i: int) -> str:
@@ -267,7 +252,7 @@ class _Reader:
         try:
             arr = self.onnx.numpy_helper.to_array(tensor)
         except Exception as exc:
-            raise NetworkError(f"{what} cannot be read: {type(exc).__name__}: {_one_line(exc)}") from None
+            raise NetworkError(f"{what} cannot be read: {type(exc).__name__}: {one_line(exc)}") from None
         if arr.dtype.kind == "f":
             bad = int((~np.isfinite(arr)).sum())
             if bad:
@@ -312,7 +297,7 @@ class _Reader:
                                "(an initializer or a Constant node)")
         return self.consts[name]
 
-    def _float(self, name: str, what: str, where: str) -> torch.Tensor:
+    def float_const(self, name: str, what: str, where: str) -> torch.Tensor:
         arr = self._const(name, what, where)
         if arr.dtype.kind != "f":
             raise NetworkError(f"{where}: its {what} has dtype {arr.dtype}, not floating point")
@@ -384,7 +369,11 @@ class _Reader:
             if op not in _ATTRS:
                 raise NetworkError(f"unsupported {where}; sensopt reads a chain of {SUPPORTED}")
             attrs = self._attributes(node, where)
-            getattr(self, "_op_" + op)(node, ins, attrs, where)
+            kind = layers.onnx_kind(op)
+            if kind is not None:
+                kind.read_onnx(self, node, ins, attrs, where)
+            else:
+                getattr(self, "_op_" + op)(node, ins, attrs, where)
             for k, out in enumerate(node.output[1:], start=1):
                 if out and out in self.used:
                     raise NetworkError(f"{where}: its output {k} ({ascii(out)}) is used; only the "
@@ -469,7 +458,7 @@ class _Reader:
 
     # -- ops on the live tensor --------------------------------------------------------------
 
-    def _pads(self, attrs, where: str, rank: int = 2):
+    def pads(self, attrs, where: str, rank: int = 2):
         auto = attrs.get("auto_pad", "NOTSET")
         if auto not in ("NOTSET", "VALID"):
             raise NetworkError(f"{where}: auto_pad={auto} is not supported (only NOTSET or VALID)")
@@ -483,69 +472,30 @@ class _Reader:
         return tuple(int(p) for p in pads[:rank])
 
     @staticmethod
-    def _ints(attrs, key: str, default, where: str):
+    def record(kind, where: str, *args):
+        """A layer record; its constructor's checks (a stride or kernel >= 1, a padding >= 0)
+        name the node."""
+        try:
+            return kind(*args)
+        except NetworkError as exc:
+            raise NetworkError(f"{where}: {exc}") from None
+
+    @staticmethod
+    def ints(attrs, key: str, default, where: str):
         value = tuple(int(v) for v in attrs.get(key, default))
         if len(value) != 2:
             raise NetworkError(f"{where}: {key} {list(value)} is not for a 2-D op")
         return value
 
-    def _op_Conv(self, node, ins, attrs, where):
-        if len(ins) < 2:
-            raise NetworkError(f"{where}: needs a tensor and a weight")
-        weight = self._float(ins[1], "weight", where)
-        if weight.dim() != 4:
-            raise NetworkError(f"{where}: a weight of shape {tuple(weight.shape)}; only 2-D convolutions")
-        if attrs.get("group", 1) != 1:
-            raise NetworkError(f"{where}: group={attrs['group']} is not supported (only 1)")
-        if any(d != 1 for d in attrs.get("dilations", [1, 1])):
-            raise NetworkError(f"{where}: dilations={list(attrs['dilations'])} is not supported (only 1)")
-        kernel = self._ints(attrs, "kernel_shape", weight.shape[2:], where)
-        if kernel != tuple(weight.shape[2:]):
-            raise NetworkError(f"{where}: kernel_shape {list(kernel)} differs from the weight's {list(weight.shape[2:])}")
-        bias = self._float(ins[2], "bias", where) if len(ins) > 2 and ins[2] else \
-            torch.zeros(weight.shape[0], dtype=torch.float64)
-        if tuple(bias.shape) != (weight.shape[0],):
-            raise NetworkError(f"{where}: a bias of shape {tuple(bias.shape)} for {weight.shape[0]} channels")
-        stride = self._ints(attrs, "strides", (1, 1), where)
-        self.chain.layer(_record(Conv2d, where, weight, bias, stride, self._pads(attrs, where)), where)
-
-    def _needs_vector(self, where: str) -> None:
+    def needs_vector(self, where: str) -> None:
         if len(self.chain.shape) != 1:
             raise NetworkError(f"{where}: needs a flattened input (batch, features), gets one sample "
                                f"of shape {self.chain.shape}; flatten first")
 
-    def _op_Gemm(self, node, ins, attrs, where):
-        if attrs.get("transA", 0) != 0:
-            raise NetworkError(f"{where}: transA={attrs['transA']} is not supported (only 0)")
-        if len(ins) < 2:
-            raise NetworkError(f"{where}: needs a tensor and a weight")
-        if ins[0] in self.consts:
-            raise NetworkError(f"{where}: multiplies a constant by the tensor (the tensor must be A)")
-        self._needs_vector(where)
-        b = self._float(ins[1], "weight B", where)
-        if b.dim() != 2:
-            raise NetworkError(f"{where}: B of shape {tuple(b.shape)} is not a matrix")
-        weight = (b if attrs.get("transB", 0) else b.T) * float(attrs.get("alpha", 1.0))
-        self.chain.layer(Linear(weight.contiguous(), torch.zeros(weight.shape[0], dtype=torch.float64)), where)
-        if len(ins) > 2 and ins[2]:
-            c = self._float(ins[2], "bias C", where) * float(attrs.get("beta", 1.0))
-            self.chain.arithmetic("add", c, where)
-
-    def _op_MatMul(self, node, ins, attrs, where):
-        if len(ins) != 2:
-            raise NetworkError(f"{where}: needs a tensor and a weight")
-        if ins[0] in self.consts:
-            raise NetworkError(f"{where}: multiplies a constant by the tensor (the tensor must come first)")
-        self._needs_vector(where)
-        b = self._float(ins[1], "weight", where)
-        if b.dim() != 2:
-            raise NetworkError(f"{where}: a weight of shape {tuple(b.shape)} is not a matrix")
-        self.chain.layer(Linear(b.T.contiguous(), torch.zeros(b.shape[1], dtype=torch.float64)), where)
-
     def _elementwise(self, op: str, ins, where):
         first = ins[0] not in self.consts
         other = ins[1] if first else ins[0]
-        self.chain.arithmetic(op, self._float(other, "constant operand", where), where,
+        self.chain.arithmetic(op, self.float_const(other, "constant operand", where), where,
                               constant_first=not first)
 
     def _op_Add(self, node, ins, attrs, where):
@@ -560,9 +510,6 @@ class _Reader:
     def _op_Div(self, node, ins, attrs, where):
         self._elementwise("div", ins, where)
 
-    def _op_Relu(self, node, ins, attrs, where):
-        self.chain.layer(ReLU(), where)
-
     def _op_Identity(self, node, ins, attrs, where):
         pass
 
@@ -573,13 +520,6 @@ class _Reader:
             mode = self._const(ins[2], "training_mode", where)
             if bool(np.any(mode)):
                 raise NetworkError(f"{where}: training_mode is true; sensopt reads inference graphs")
-
-    def _op_Flatten(self, node, ins, attrs, where):
-        rank = len(self.chain.shape) + 1
-        axis = int(attrs.get("axis", 1))
-        if not -rank <= axis < rank or axis % rank != 1:
-            raise NetworkError(f"{where}: axis={axis} is not supported (only 1: per sample)")
-        self.chain.reshape([BATCH, -1], where)
 
     def _op_Squeeze(self, node, ins, attrs, where):
         axes = attrs.get("axes")
@@ -606,46 +546,6 @@ class _Reader:
             dims.append(d)
         self.chain.reshape(dims, where)
 
-    def _pool(self, attrs, where):
-        if attrs.get("ceil_mode", 0) != 0:
-            raise NetworkError(f"{where}: ceil_mode=1 is not supported")
-        if any(d != 1 for d in attrs.get("dilations", [1, 1])):
-            raise NetworkError(f"{where}: dilations={list(attrs['dilations'])} is not supported (only 1)")
-        if "kernel_shape" not in attrs:
-            raise NetworkError(f"{where}: has no kernel_shape")
-        kernel = self._ints(attrs, "kernel_shape", (), where)
-        stride = self._ints(attrs, "strides", (1, 1), where)
-        return kernel, stride, self._pads(attrs, where)
-
-    def _op_AveragePool(self, node, ins, attrs, where):
-        kernel, stride, pads = self._pool(attrs, where)
-        if any(pads) and attrs.get("count_include_pad", 0) != 1:
-            raise NetworkError(
-                f"{where}: count_include_pad=0 with pads {list(pads)} averages fewer values at "
-                "the borders; sensopt's AvgPool2d counts the padding (count_include_pad=1)"
-            )
-        if 2 * pads[0] > kernel[0] or 2 * pads[1] > kernel[1]:
-            raise NetworkError(f"{where}: pads {list(pads)} are more than half the kernel {list(kernel)}")
-        self.chain.layer(_record(AvgPool2d, where, kernel, stride, pads), where)
-
-    def _op_MaxPool(self, node, ins, attrs, where):
-        kernel, stride, pads = self._pool(attrs, where)
-        self.chain.layer(_record(MaxPool2d, where, kernel, stride, pads), where)
-
-    def _op_BatchNormalization(self, node, ins, attrs, where):
-        if attrs.get("training_mode", 0) != 0:
-            raise NetworkError(f"{where}: training_mode=1 is not supported (inference only)")
-        if attrs.get("spatial", 1) != 1:
-            raise NetworkError(f"{where}: spatial=0 is not supported")
-        if len(ins) != 5:
-            raise NetworkError(f"{where}: needs scale, bias, mean and variance")
-        names = ("scale", "bias", "mean", "variance")
-        gamma, beta, mean, var = (self._float(n, w, where) for n, w in zip(ins[1:], names))
-        if not (gamma.dim() == 1 and gamma.shape == beta.shape == mean.shape == var.shape):
-            raise NetworkError(f"{where}: scale, bias, mean and variance must be vectors of one length")
-        if len(self.chain.shape) not in (1, 3):
-            raise NetworkError(f"{where}: gets one sample of shape {self.chain.shape}")
-        self.chain.batchnorm((mean, var, gamma, beta, float(attrs.get("epsilon", 1e-5))), where)
 
 
 __all__ = ["SUPPORTED", "check_float32", "read_onnx"]

@@ -2,12 +2,14 @@
 
 ``from_traced(module, input_shape)`` traces ``module`` symbolically (in eval mode; its
 training flags are put back) and reads the graph node by node into the layer records of
-:mod:`sensopt.network.model`, through the same :class:`~sensopt.network.model.LayerChain` as the ONNX
-reader (so the input normalisation, bias and BatchNorm folds are written once). Supported:
+:mod:`sensopt.network.layers`, through the same :class:`~sensopt.network.chain.LayerChain` as the
+ONNX reader (so the input normalisation, bias and BatchNorm folds are written once). Each
+module and function a layer kind reads is read by that kind (its ``torch_types``,
+``torch_calls``, ``trace_module`` and ``from_call``). Supported:
 
 - ``call_module`` of Conv2d, Linear, ReLU, Flatten, AvgPool2d, MaxPool2d (under the
-  conditions of :func:`sensopt.network.model.from_module`), BatchNorm1d/2d (folded), Dropout and
-  Identity (dropped), whenever their class does not override ``forward``;
+  conditions of :func:`sensopt.network.modules.from_module`), BatchNorm1d/2d (folded), Dropout
+  and Identity (dropped), whenever their class does not override ``forward``;
 - ``call_function`` / ``call_method`` of relu (torch.relu, F.relu, ``x.relu()``),
   flatten from dim 1, view / reshape to (batch, -1), F.max_pool2d, F.avg_pool2d and
   F.dropout with ``training=False``; a squeeze (or view(-1)) of the one output per sample
@@ -31,34 +33,29 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .model import (BATCH, _DROPPED_PLAIN, Flatten, LayerChain, Network, NetworkError, ReLU, _batchnorm_stats, _checked_float64, _conv_record, _linear_record, _maxpool_record, _one_line, _plain, _pool_record)
+from . import layers
+from .chain import LayerChain
+from .errors import NetworkError
+from .layers import BATCH, Flatten
+from .model import Network
+from .tensors import checked_float64, one_line
 
-#: modules kept as one node (when their class does not override forward)
-_LEAVES = (nn.Conv2d, nn.Linear, nn.ReLU, nn.Flatten, nn.AvgPool2d, nn.MaxPool2d,
-           nn.BatchNorm1d, nn.BatchNorm2d) + _DROPPED_PLAIN
 
-SUPPORTED = ("Conv2d, Linear, ReLU, Flatten, AvgPool2d, MaxPool2d, BatchNorm1d/2d, Dropout and "
-             "Identity modules; relu, flatten(x, 1), view/reshape(batch, -1), max_pool2d, "
-             "avg_pool2d, dropout (training=False), squeeze of the output and + - * / by constants")
+def _supported() -> str:
+    """What the reader reads, from the layer kinds (their torch modules and functions)."""
+    modules = dict.fromkeys(t.__name__ for kind in layers.READ for t in kind.torch_types)
+    calls = dict.fromkeys(fn.__name__.rstrip("_") for kind in layers.READ for fn in kind.torch_calls)
+    return (f"{', '.join(modules)}, Dropout and Identity modules; {', '.join(calls)}, flatten(x, 1), "
+            "view/reshape(batch, -1), dropout (training=False), squeeze of the output and + - * / by "
+            "constants")
+
+
+SUPPORTED = _supported()
 
 
 # ---- signatures the call nodes are bound to ----------------------------------------------
 
-def _sig_relu(input, inplace=False):
-    pass
-
-
 def _sig_flatten(input, start_dim=0, end_dim=-1):
-    pass
-
-
-def _sig_max_pool2d(input, kernel_size, stride=None, padding=0, dilation=1, ceil_mode=False,
-                    return_indices=False):
-    pass
-
-
-def _sig_avg_pool2d(input, kernel_size, stride=None, padding=0, ceil_mode=False,
-                    count_include_pad=True, divisor_override=None):
     pass
 
 
@@ -74,11 +71,9 @@ def _sig_binary(input, other, *, alpha=1, rounding_mode=None):
     pass
 
 
+#: the structural functions and methods (a layer kind's own are its ``torch_calls``)
 _FUNCTIONS = {
-    torch.relu: "relu", F.relu: "relu", torch.relu_: "relu", F.relu_: "relu",
     torch.flatten: "flatten", torch.reshape: "reshape", torch.squeeze: "squeeze",
-    F.max_pool2d: "max_pool2d", torch.max_pool2d: "max_pool2d",
-    F.avg_pool2d: "avg_pool2d",
     F.dropout: "dropout", F.dropout1d: "dropout", F.dropout2d: "dropout",
     F.dropout3d: "dropout", F.alpha_dropout: "alpha_dropout",
     F.feature_alpha_dropout: "alpha_dropout",
@@ -88,7 +83,7 @@ _FUNCTIONS = {
     operator.getitem: "getitem", getattr: "getattr",
 }
 _METHODS = {
-    "relu": "relu", "relu_": "relu", "flatten": "flatten", "view": "reshape",
+    "flatten": "flatten", "view": "reshape",
     "reshape": "reshape", "size": "size", "squeeze": "squeeze",
     "add": "add", "add_": "add", "sub": "sub", "sub_": "sub", "mul": "mul", "mul_": "mul",
     "div": "div", "div_": "div", "true_divide": "div",
@@ -119,27 +114,6 @@ def _qualified(target) -> str:
         return getattr(target, "__name__", None) or type(target).__name__
 
 
-def _functional_pool(op: str, args, kwargs, where: str):
-    """The layer record of an ``F.max_pool2d`` or ``F.avg_pool2d`` call, through the module
-    it stands for (so both readers check a pool's options in one place)."""
-    if op == "max_pool2d":
-        a = _bind(_sig_max_pool2d, args, kwargs, where)
-        make = lambda stride: nn.MaxPool2d(a["kernel_size"], stride, a["padding"], a["dilation"],  # noqa: E731
-                                           a["return_indices"], a["ceil_mode"])
-        record = _maxpool_record
-    else:
-        a = _bind(_sig_avg_pool2d, args, kwargs, where)
-        make = lambda stride: nn.AvgPool2d(a["kernel_size"], stride, a["padding"], a["ceil_mode"],  # noqa: E731
-                                           a["count_include_pad"], a["divisor_override"])
-        record = _pool_record
-    stride = a["stride"] if a["stride"] not in (None, (), []) else None
-    try:
-        m = make(stride)
-    except Exception as exc:
-        raise NetworkError(f"{where}: {_one_line(exc)}") from None
-    return record(m, where)
-
-
 def _bind(sig, args, kwargs, where: str):
     try:
         bound = inspect.signature(sig).bind(*args, **kwargs)
@@ -149,6 +123,11 @@ def _bind(sig, args, kwargs, where: str):
     return bound.arguments
 
 
+def _leaf(m: nn.Module) -> bool:
+    """Kept as one node of the trace: a module a layer kind reads, or one dropped."""
+    return layers.module_kind(m) is not None or layers.dropped(m)
+
+
 def _trace(module: nn.Module):
     """(root, graph): the module traced in eval mode. The root is a shallow copy, because
     torch.fx stores the graph's tensor constants as attributes of the root."""
@@ -156,7 +135,7 @@ def _trace(module: nn.Module):
 
     class Tracer(fx.Tracer):
         def is_leaf_module(self, m, qualname):
-            return any(_plain(m, base) for base in _LEAVES) or super().is_leaf_module(m, qualname)
+            return _leaf(m) or super().is_leaf_module(m, qualname)
 
     root = copy.copy(module)
     modes = [(m, m.training) for m in module.modules()]
@@ -168,7 +147,7 @@ def _trace(module: nn.Module):
     except NetworkError:
         raise
     except Exception as exc:  # whatever the module's forward raised on proxies
-        raise NetworkError(f"torch.fx cannot trace it: {type(exc).__name__}: {_one_line(exc)}") from None
+        raise NetworkError(f"torch.fx cannot trace it: {type(exc).__name__}: {one_line(exc)}") from None
     finally:
         for m, mode in modes:
             m.training = mode
@@ -293,12 +272,17 @@ class _Reader:
             sub = self.root.get_submodule(node.target)
             op = ("module", sub)
         elif node.op == "call_function":
-            try:
-                op = _FUNCTIONS.get(node.target)
-            except TypeError:
-                op = None
+            kind = layers.call_kind(node.target)
+            if kind is not None:
+                op = ("call", kind)
+            else:
+                try:
+                    op = _FUNCTIONS.get(node.target)
+                except TypeError:
+                    op = None
         else:
-            op = _METHODS.get(node.target)
+            kind = layers.method_kind(node.target)
+            op = ("call", kind) if kind is not None else _METHODS.get(node.target)
         data = self._data_inputs(node)
         if op in ("size", "getattr", "getitem"):
             self._size(node, op, where)
@@ -306,7 +290,7 @@ class _Reader:
         if not data:
             self._fold_constant(node, where)
             return
-        if op is None or (isinstance(op, tuple) and not self._module_supported(op[1])):
+        if op is None or (isinstance(op, tuple) and op[0] == "module" and not _leaf(op[1])):
             raise NetworkError(f"unsupported {where}; supported: {SUPPORTED}")
         if len(data) > 1:
             if op == "add":
@@ -319,8 +303,10 @@ class _Reader:
         if data[0] is not self.live:
             raise _NotChain(data[0])
         args, kwargs = self._resolve(node.args), self._resolve(node.kwargs)
-        if isinstance(op, tuple):
+        if isinstance(op, tuple) and op[0] == "module":
             self._module(op[1], node, args, kwargs, i, where)
+        elif isinstance(op, tuple):  # a function or method of a layer kind
+            op[1].from_call(self, node.target, args, kwargs, where)
         else:
             self._function(op, node, args, kwargs, where)
         self._set_data(node)
@@ -386,44 +372,29 @@ class _Reader:
             else:
                 value = getattr(args[0], node.target)(*args[1:], **kwargs)
         except Exception as exc:
-            raise NetworkError(f"{where}: {type(exc).__name__}: {_one_line(exc)}") from None
+            raise NetworkError(f"{where}: {type(exc).__name__}: {one_line(exc)}") from None
         if not isinstance(value, (torch.Tensor, int, float)) or isinstance(value, bool):
             raise NetworkError(f"{where}: gives a {type(value).__name__}, not a tensor or number")
         self._constant(node, value)
 
     # -- ops on the live tensor --------------------------------------------------------------
 
+    #: what a layer kind's ``from_call`` and ``trace_module`` are given
+    LIVE = _LIVE
+
     @staticmethod
-    def _module_supported(sub) -> bool:
-        return any(_plain(sub, base) for base in _LEAVES)
+    def bind(sig, args, kwargs, where: str):
+        return _bind(sig, args, kwargs, where)
 
     def _module(self, sub, node, args, kwargs, i: int, where: str) -> None:
         if tuple(args) != (_LIVE,) or kwargs:
             raise NetworkError(f"{where}: called with more than the tensor")
-        at = f"{node.target!r} (node {i})"
-        chain = self.chain
-        if _plain(sub, nn.Conv2d):
-            chain.layer(_conv_record(sub, at), where)
-        elif _plain(sub, nn.Linear):
-            chain.layer(_linear_record(sub, at), where)
-        elif _plain(sub, nn.ReLU):
-            chain.layer(ReLU(), where)
-        elif _plain(sub, nn.Flatten):
-            self._flatten(sub.start_dim, sub.end_dim, where)
-        elif _plain(sub, nn.AvgPool2d):
-            chain.layer(_pool_record(sub, at), where)
-        elif _plain(sub, nn.MaxPool2d):
-            chain.layer(_maxpool_record(sub, at), where)
-        elif _plain(sub, nn.BatchNorm2d) or _plain(sub, nn.BatchNorm1d):
-            kind = "BatchNorm2d" if isinstance(sub, nn.BatchNorm2d) else "BatchNorm1d"
-            rank = 3 if kind == "BatchNorm2d" else 1
-            if len(chain.shape) != rank:
-                raise NetworkError(f"{where}: gets a per-sample shape {chain.shape}")
-            label = f"{kind} at {at}"
-            chain.batchnorm(_batchnorm_stats(sub, label), label)
+        kind = layers.module_kind(sub)
+        if kind is not None:
+            kind.trace_module(self, sub, f"{node.target!r} (node {i})", where)
         # Identity and Dropout: dropped
 
-    def _flatten(self, start_dim, end_dim, where: str) -> None:
+    def flatten(self, start_dim, end_dim, where: str) -> None:
         rank = len(self.chain.shape) + 1
         ok = isinstance(start_dim, int) and isinstance(end_dim, int) and \
             -rank <= start_dim < rank and -rank <= end_dim < rank
@@ -439,13 +410,9 @@ class _Reader:
 
     def _function(self, op: str, node, args, kwargs, where: str) -> None:
         chain = self.chain
-        if op == "relu":
-            if _bind(_sig_relu, args, kwargs, where)["input"] is not _LIVE:
-                raise NetworkError(f"unsupported {where}")
-            chain.layer(ReLU(), where)
-        elif op == "flatten":
+        if op == "flatten":
             a = _bind(_sig_flatten, args, kwargs, where)
-            self._flatten(a["start_dim"], a["end_dim"], where)
+            self.flatten(a["start_dim"], a["end_dim"], where)
         elif op == "reshape":
             if node.op == "call_function":
                 a = _bind(lambda input, shape: None, args, kwargs, where)
@@ -466,8 +433,6 @@ class _Reader:
                                             or d % rank == 0 for d in dims):
                 raise NetworkError(f"{where}: dim={a['dim']!r} squeezes the batch dimension")
             chain.squeeze(where)
-        elif op in ("max_pool2d", "avg_pool2d"):
-            chain.layer(_functional_pool(op, args, kwargs, where), where)
         elif op in ("dropout", "alpha_dropout"):
             sig = _sig_dropout if op == "dropout" else _sig_alpha_dropout
             if _bind(sig, args, kwargs, where)["training"] is not False:
@@ -493,7 +458,7 @@ class _Reader:
         if isinstance(other, str):  # the batch size
             raise NetworkError(f"{where}: arithmetic with the batch size is not supported")
         if isinstance(other, torch.Tensor):
-            other = _checked_float64(f"{where}: constant", other) if other.is_floating_point() else other
+            other = checked_float64(f"{where}: constant", other) if other.is_floating_point() else other
         self.chain.arithmetic(op, other, where, constant_first=not first)
 
 

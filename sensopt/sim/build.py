@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from ..captures.record import captures_from_arrays, write_captures
-from ..network.model import load_network
+from ..network.load import load_network
 from ..core.provenance import file_sha256
 from ..core.params import TEXT_CAP, check_input_file, read_input_text
 from ..core.storage import load_json_text, write_atomic, write_npz, write_text

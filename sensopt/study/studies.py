@@ -23,7 +23,7 @@ from ..certification.options import CertifyOptions
 from ..core.params import TEXT_CAP, ParameterError, read_input_text
 from ..captures.record import read_captures, write_captures
 from ..core.names import check_name, safe_text
-from ..network.model import code_of, load_network, refuse_code_from_file
+from ..network.load import code_of, load_network, refuse_code_from_file
 from ..core.provenance import file_sha256, spec_digest
 from ..core.storage import check_folder, copy_file, load_json_text, same_file, write_atomic, write_text
 from .synthetic import SyntheticSpec, build_captures, train_student

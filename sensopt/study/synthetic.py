@@ -168,8 +168,7 @@ def build_captures(spec: SyntheticSpec):
 
 def train_student(spec: SyntheticSpec):
     """A student of the seed family trained on clear synthetic crops (seeded, CPU)."""
-    from ..network.architecture import parse_arch
-    from ..network.model import from_state_dict
+    from ..network.architecture import from_state_dict, parse_arch
 
     arch = parse_arch(spec.arch)
     rng = np.random.default_rng(spec.seed + 1)

@@ -1,6 +1,12 @@
-"""Bounded affine operators: Conv2d, Linear, AvgPool2d, Flatten.
+"""The affine operators layer kinds lower to, for the bound engine (``sensopt.bounds``).
 
-Each operator knows four things about itself, all batched over a leading dimension:
+A layer kind (``sensopt.network.layers``) says how it is bounded by lowering itself into
+these operators, with ReLUs between them (``Layer.lower``): Conv2d, Linear, AvgPool2d and
+Flatten each to one, MaxPool2d to grouped convolutions and ReLUs computing the same
+function, a kind of its own to one it defines itself (a subclass of :class:`BoundAffine`).
+They live below the bound engine so that a kind's module holds its lowering.
+
+Each operator knows these things about itself, all batched over a leading dimension:
 
 * ``apply(x)``: the operator with its bias (used on centres and on the exact first block);
 * ``apply_linear(x)``: without the bias (used on slopes);
@@ -8,8 +14,15 @@ Each operator knows four things about itself, all batched over a leading dimensi
   magnitude bounds for the floating-point margin);
 * ``vjp(lam)`` and ``bias_dot(lam)``: the transposed operator and ``lam . bias`` for the
   backward (CROWN) pass;
+* ``abs_vjp(a)``, ``abs_bias(like)`` and ``bias_vector(size)``: ``|W|^T a`` and ``|b|``, which
+  the rounding model (``bounds/margin.py``) carries;
+* ``nonneg_reach(bad)``: which outputs can be negative when the inputs ``bad`` can be
+  (``bounds/compiled.py`` raises the lower bounds of the others to zero); None when the
+  operator cannot say;
+* ``windowed`` (``vjp_window`` exists: a backward pass stays inside a receptive field) and
+  ``reshape_only`` (values are moved, never changed);
 * Conv2d and Linear also ``scatter`` (the operator on inputs nonzero at a few entries) and
-  ``gather`` (chosen entries of the transposed operator), which ``first_relu.py`` uses.
+  ``gather`` (chosen entries of the transposed operator), which ``bounds/first_relu.py`` uses.
 
 Shapes are per-sample (without the batch dimension).
 """
@@ -20,7 +33,6 @@ from abc import ABC, abstractmethod
 import torch
 import torch.nn.functional as F
 
-from ..network.model import AvgPool2d, Conv2d, Flatten, Linear
 
 
 def _output_padding(in_shape, out_shape, kernel, stride, padding) -> tuple[int, int]:
@@ -50,6 +62,10 @@ def _window_transpose(lam, window, weight, stride, padding, in_shape, groups):
 class BoundAffine(ABC):
     in_shape: tuple
     out_shape: tuple
+    #: ``vjp_window`` exists: backward passes through it can stay inside a receptive field
+    windowed = False
+    #: it only moves values (a reshape): it does not count as an operator that changes them
+    reshape_only = False
 
     @abstractmethod
     def apply(self, x):
@@ -75,18 +91,50 @@ class BoundAffine(ABC):
         """Largest number of terms summed into one output (for the rounding-error bound)."""
         return 1
 
+    @abstractmethod
+    def abs_vjp(self, a):
+        """|W|^T a: a (1, *out_shape) -> (1, *in_shape)."""
+
+    def abs_bias(self, like):
+        """|b| shaped to broadcast over ``like`` (a batch of outputs), or 0.0 without a bias."""
+        b = getattr(self, "bias", None)
+        if b is None:
+            return 0.0
+        b = b.abs()
+        if like.dim() == 4:
+            return b.reshape(1, -1, 1, 1)
+        return b
+
+    def bias_vector(self, size):
+        """|b| per output entry, flattened (``size`` entries), float64; zeros without a bias."""
+        b = getattr(self, "bias", None)
+        if b is None:
+            return torch.zeros(size, dtype=torch.float64)
+        b = b.abs()
+        if b.numel() != size:  # a convolution's bias, one per channel
+            b = b.repeat_interleave(size // b.numel())
+        return b.to(torch.float64)
+
+    def nonneg_reach(self, bad):
+        """(1, *out_shape), nonzero exactly where an output can be negative when the inputs
+        nonzero in ``bad`` (1, *in_shape) can be and the others are >= 0; None when this
+        operator cannot say (every output is then taken as possibly negative)."""
+        return None
+
 
 class BoundConv2d(BoundAffine):
     """A convolution; ``groups`` > 1 only for the max pool's lowering (``maxpool.py``),
     whose operators never reach ``taps``, ``scatter`` or ``gather``."""
 
-    def __init__(self, layer: Conv2d, in_shape, out_shape, groups: int = 1):
+    windowed = True
+
+    def __init__(self, weight, bias, stride, padding, in_shape, out_shape, groups: int = 1):
         self.groups = int(groups)
-        self.weight = layer.weight
-        self.bias = layer.bias
-        self.abs_weight = layer.weight.abs()
-        self.stride = layer.stride
-        self.padding = layer.padding
+        self.weight = weight
+        self.bias = bias
+        self.abs_weight = weight.abs()
+        self.stride = tuple(stride)
+        self.padding = tuple(padding)
         self.in_shape = tuple(in_shape)
         self.out_shape = tuple(out_shape)
         self.output_padding = _output_padding(self.in_shape, self.out_shape,
@@ -115,6 +163,19 @@ class BoundConv2d(BoundAffine):
 
     def fan_in(self):
         return int(self.weight[0].numel()) + 1
+
+    def abs_vjp(self, a):
+        return F.conv_transpose2d(a, self.abs_weight, None, self.stride, self.padding,
+                                  self.output_padding, self.groups)
+
+    def nonneg_reach(self, bad):
+        # an output can be negative if it reaches a possibly negative input, has a negative
+        # weight, or a negative bias; each term is nonnegative, so the sum is zero exactly
+        # when every term is
+        neg = (-self.weight).clamp(min=0)
+        reach = self.apply_abs(bad) + F.conv2d(torch.ones_like(bad), neg, None, self.stride, self.padding,
+                                               groups=self.groups)
+        return reach + (-self.bias).clamp(min=0).reshape(1, -1, 1, 1)
 
     def taps(self, index):
         """Every (entry, kernel tap) that reaches an output, for flat input indices
@@ -148,10 +209,10 @@ class BoundConv2d(BoundAffine):
 
 
 class BoundLinear(BoundAffine):
-    def __init__(self, layer: Linear, in_shape, out_shape):
-        self.weight = layer.weight
-        self.bias = layer.bias
-        self.abs_weight = layer.weight.abs()
+    def __init__(self, weight, bias, in_shape, out_shape):
+        self.weight = weight
+        self.bias = bias
+        self.abs_weight = weight.abs()
         self.in_shape = tuple(in_shape)
         self.out_shape = tuple(out_shape)
 
@@ -172,6 +233,13 @@ class BoundLinear(BoundAffine):
 
     def fan_in(self):
         return int(self.weight.shape[1]) + 1
+
+    def abs_vjp(self, a):
+        return a @ self.abs_weight
+
+    def nonneg_reach(self, bad):
+        neg = (-self.weight).clamp(min=0)  # as BoundConv2d.nonneg_reach
+        return self.apply_abs(bad) + F.linear(torch.ones_like(bad), neg) + (-self.bias).clamp(min=0)
 
     def taps(self, index):
         """As :meth:`BoundConv2d.taps`: one tap per entry, its column of W."""
@@ -244,10 +312,12 @@ def _gather(op, lam, rows, index, max_elems, taps):
 
 
 class BoundAvgPool2d(BoundAffine):
-    def __init__(self, layer: AvgPool2d, in_shape, out_shape, device, dtype):
-        self.kernel = layer.kernel
-        self.stride = layer.stride
-        self.padding = layer.padding
+    windowed = True
+
+    def __init__(self, kernel, stride, padding, in_shape, out_shape, device, dtype):
+        self.kernel = tuple(kernel)
+        self.stride = tuple(stride)
+        self.padding = tuple(padding)
         self.in_shape = tuple(in_shape)
         self.out_shape = tuple(out_shape)
         c = self.in_shape[0]
@@ -276,8 +346,15 @@ class BoundAvgPool2d(BoundAffine):
     def fan_in(self):
         return self.kernel[0] * self.kernel[1]
 
+    abs_vjp = vjp  # positive weights
+
+    def nonneg_reach(self, bad):
+        return self.apply(bad)
+
 
 class BoundFlatten(BoundAffine):
+    reshape_only = True
+
     def __init__(self, in_shape, out_shape):
         self.in_shape = tuple(in_shape)
         self.out_shape = tuple(out_shape)
@@ -290,15 +367,10 @@ class BoundFlatten(BoundAffine):
 
     def vjp(self, lam):
         return lam.reshape((lam.shape[0],) + self.in_shape)
+    abs_vjp = vjp
+
+    def nonneg_reach(self, bad):
+        return self.apply(bad)
 
 
-def bound_affine(layer, in_shape, out_shape, device, dtype) -> BoundAffine:
-    if isinstance(layer, Conv2d):
-        return BoundConv2d(layer, in_shape, out_shape)
-    if isinstance(layer, Linear):
-        return BoundLinear(layer, in_shape, out_shape)
-    if isinstance(layer, AvgPool2d):
-        return BoundAvgPool2d(layer, in_shape, out_shape, device, dtype)
-    if isinstance(layer, Flatten):
-        return BoundFlatten(in_shape, out_shape)
-    raise TypeError(f"no bounded operator for {type(layer).__name__}")
+__all__ = ["BoundAffine", "BoundAvgPool2d", "BoundConv2d", "BoundFlatten", "BoundLinear"]
