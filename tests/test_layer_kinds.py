@@ -17,12 +17,18 @@ import numpy as np
 import pytest
 import torch
 
+try:
+    import onnx  # noqa: F401 (imported once, with the tests: it takes a second)
+    import onnxruntime as ort
+except ImportError:
+    ort = None
+
 from sensopt.bounds import bound_family
 from sensopt.bounds.compiled import compile_network
 from sensopt.family import make_family
 from sensopt.network import layers
-from sensopt.network import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, NetworkError, ReLU,
-                             network_from_layers)
+from sensopt.network import (AvgPool2d, BatchNorm, Conv2d, Flatten, Linear, MaxPool2d, NetworkError, ReLU,
+                             from_module, from_traced, network_from_layers, read_onnx)
 
 ROOT = Path(__file__).resolve().parents[1]
 IN = (2, 6, 7)
@@ -32,28 +38,36 @@ def _t(rng, *shape, scale=1.0):
     return torch.tensor(rng.normal(size=shape) * scale)
 
 
-#: kind -> a function of a numpy Generator giving an instance for an input of shape IN
+def _bn(rng, n, rank):
+    return BatchNorm(_t(rng, n), torch.tensor(rng.uniform(0.2, 2.0, size=n)), _t(rng, n), _t(rng, n), 1e-3, rank)
+
+
+#: name -> (a function of a numpy Generator giving an instance, whether it takes the flat
+#: input (84,) rather than IN)
 EXAMPLES = {
-    Conv2d: lambda rng: Conv2d(_t(rng, 3, 2, 3, 3, scale=0.5), _t(rng, 3), (2, 1), (1, 0)),
-    Linear: lambda rng: Linear(_t(rng, 5, 84, scale=0.2), _t(rng, 5)),
-    ReLU: lambda rng: ReLU(),
-    Flatten: lambda rng: Flatten(),
-    AvgPool2d: lambda rng: AvgPool2d((2, 3), (1, 2), (1, 1)),
-    MaxPool2d: lambda rng: MaxPool2d((2, 2), (2, 1), (0, 0)),
+    "Conv2d": (lambda rng: Conv2d(_t(rng, 3, 2, 3, 3, scale=0.5), _t(rng, 3), (2, 1), (1, 0)), False),
+    "Linear": (lambda rng: Linear(_t(rng, 5, 84, scale=0.2), _t(rng, 5)), True),
+    "ReLU": (lambda rng: ReLU(), False),
+    "Flatten": (lambda rng: Flatten(), False),
+    "AvgPool2d": (lambda rng: AvgPool2d((2, 3), (1, 2), (1, 1)), False),
+    "MaxPool2d": (lambda rng: MaxPool2d((2, 2), (2, 1), (0, 0)), False),
+    "BatchNorm2d": (lambda rng: _bn(rng, 2, 3), False),
+    "BatchNorm1d": (lambda rng: _bn(rng, 84, 1), True),
 }
 
 
-def _network(kind, seed=0):
+def _network(name, seed=0):
     """A signed input (a Conv in front), the example, and a Linear to one output."""
     rng = np.random.default_rng(seed)
-    layer = EXAMPLES[kind](rng)
+    make, flat = EXAMPLES[name]
+    layer = make(rng)
     front = Conv2d(_t(rng, 2, 2, 1, 1), _t(rng, 2, scale=0.3), (1, 1), (0, 0))
-    shape = layer.out_shape(IN) if not isinstance(layer, Linear) else layer.out_shape((84,))
-    body = [front, Flatten(), layer] if isinstance(layer, Linear) else [front, layer]
+    shape = layer.out_shape((84,) if flat else IN)
+    body = [front, Flatten(), layer] if flat else [front, layer]
     n = int(np.prod(shape))
     tail = ([] if len(shape) == 1 else [Flatten()]) + [Linear(_t(rng, 4, n, scale=0.3), _t(rng, 4)), ReLU(),
                                                        Linear(_t(rng, 1, 4), _t(rng, 1))]
-    return network_from_layers(body + tail, IN, kind.kind()), layer
+    return network_from_layers(body + tail, IN, name), layer
 
 
 def _inputs(seed, n=5):
@@ -61,7 +75,8 @@ def _inputs(seed, n=5):
 
 
 def test_every_kind_has_an_example():
-    assert set(EXAMPLES) == set(layers.KINDS)
+    rng = np.random.default_rng(0)
+    assert {type(make(rng)) for make, _ in EXAMPLES.values()} == set(layers.KINDS)
 
 
 def test_the_registry_finds_every_kind_by_its_readers():
@@ -76,7 +91,7 @@ def test_the_registry_finds_every_kind_by_its_readers():
     assert layers.dropped(torch.nn.Dropout()) and not layers.dropped(torch.nn.ReLU())
 
 
-@pytest.mark.parametrize("kind", list(EXAMPLES), ids=lambda k: k.kind())
+@pytest.mark.parametrize("kind", list(EXAMPLES))
 def test_torch_module_lowering_and_forward_agree(kind):
     net, layer = _network(kind)
     x = _inputs(1)
@@ -87,7 +102,7 @@ def test_torch_module_lowering_and_forward_agree(kind):
         assert torch.allclose(compile_network(net).forward(x), y, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("kind", list(EXAMPLES), ids=lambda k: k.kind())
+@pytest.mark.parametrize("kind", list(EXAMPLES))
 def test_bounds_hold_on_dense_samples(kind):
     net, _ = _network(kind)
     clear, cond = _inputs(2, 3).numpy(), _inputs(3, 3).numpy()
@@ -101,10 +116,11 @@ def test_bounds_hold_on_dense_samples(kind):
         assert np.all(pb.lo[:, piece] <= f) and np.all(f <= pb.hi[:, piece]), (kind, method)
 
 
-@pytest.mark.parametrize("kind", list(EXAMPLES), ids=lambda k: k.kind())
+@pytest.mark.parametrize("kind", list(EXAMPLES))
 def test_simplification_rules_bound_the_layer(kind):
-    layer = EXAMPLES[kind](np.random.default_rng(4))
-    shape = (84,) if isinstance(layer, Linear) else IN
+    make, flat = EXAMPLES[kind]
+    layer = make(np.random.default_rng(4))
+    shape = (84,) if flat else IN
     x = torch.tensor(np.random.default_rng(5).uniform(-1, 1, size=(6,) + shape))
     h = x.abs().amax(dim=0, keepdim=True)
     assert torch.all(layer.forward(x).abs() <= layer.magnitude(h) + 1e-12)
@@ -114,14 +130,14 @@ def test_simplification_rules_bound_the_layer(kind):
     assert torch.all((layer.forward(x + d) - layer.forward(x)).abs() <= layer.abs_apply(e) + 1e-12)
 
 
-@pytest.mark.parametrize("kind", list(EXAMPLES), ids=lambda k: k.kind())
+@pytest.mark.parametrize("kind", list(EXAMPLES))
 def test_fingerprint_follows_the_tensors(kind):
     net, layer = _network(kind)
     again, _ = _network(kind)
     assert net.fingerprint() == again.fingerprint()
     assert net.to(dtype=torch.float32).to(dtype=torch.float64).layers[2].signature() == net.layers[2].signature()
     if layer.tensor_fields:
-        i = list(net.layers).index(next(lay for lay in net.layers if type(lay) is kind and lay.tensors()))
+        i = list(net.layers).index(next(lay for lay in net.layers if type(lay) is type(layer) and lay.tensors()))
         moved = net.layers[i].tensors()[0].clone()
         moved.view(-1)[0] += 1.0
         other = list(net.layers)
@@ -130,10 +146,11 @@ def test_fingerprint_follows_the_tensors(kind):
         assert network_from_layers(other, IN).fingerprint() != net.fingerprint()
 
 
-@pytest.mark.parametrize("kind", list(EXAMPLES), ids=lambda k: k.kind())
+@pytest.mark.parametrize("kind", list(EXAMPLES))
 def test_exported_graph_is_within_its_error_bound(kind):
     pytest.importorskip("onnx")
-    ort = pytest.importorskip("onnxruntime")
+    if ort is None:
+        pytest.skip("onnxruntime is not installed")
     from sensopt.export.piece import evaluation_error, onnx_model
 
     net, _ = _network(kind)
@@ -173,3 +190,129 @@ def test_no_module_outside_the_layers_package_tests_for_a_kind():
                 if names & kinds:
                     found.append(f"{path.relative_to(ROOT)}:{node.lineno}")
     assert not found, found
+
+
+# ------------------------------------------------------------------ BatchNorm, unfolded
+
+
+def _stats(*bns):
+    gen = torch.Generator().manual_seed(3)
+    for bn in bns:
+        n = bn.num_features
+        bn.running_mean.copy_(torch.randn(n, generator=gen))
+        bn.running_var.copy_(torch.rand(n, generator=gen) * 2 + 0.1)
+        bn.weight.data.copy_(torch.randn(n, generator=gen))
+        bn.bias.data.copy_(torch.randn(n, generator=gen))
+
+
+def _pool_net():
+    """A BatchNorm first (nothing to fold into), one after a pool, one after a ReLU, one
+    after a Conv (folded) and a BatchNorm1d after a ReLU."""
+    torch.manual_seed(0)
+    m = torch.nn.Sequential(torch.nn.BatchNorm2d(2), torch.nn.Conv2d(2, 3, 3, padding=1),
+                            torch.nn.BatchNorm2d(3), torch.nn.ReLU(), torch.nn.MaxPool2d(2),
+                            torch.nn.BatchNorm2d(3), torch.nn.Conv2d(3, 4, 2), torch.nn.ReLU(),
+                            torch.nn.BatchNorm2d(4), torch.nn.Flatten(), torch.nn.Linear(4 * 2 * 2, 5),
+                            torch.nn.ReLU(), torch.nn.BatchNorm1d(5), torch.nn.Linear(5, 1))
+    _stats(*[b for b in m if isinstance(b, torch.nn.modules.batchnorm._BatchNorm)])
+    return m.eval().double()
+
+
+def test_the_module_walker_keeps_a_batchnorm_it_cannot_fold():
+    m = _pool_net()
+    net = from_module(m, IN)
+    kinds = [type(layer).__name__ for layer in net.layers]
+    assert kinds == ["BatchNorm", "Conv2d", "ReLU", "MaxPool2d", "BatchNorm", "Conv2d", "ReLU", "BatchNorm",
+                     "Flatten", "Linear", "ReLU", "BatchNorm", "Linear"]  # the one after the first Conv folded
+    assert [layer.label for layer in net.layers if isinstance(layer, BatchNorm)] == [
+        "BatchNorm2d at 0", "BatchNorm2d at 5", "BatchNorm2d at 8", "BatchNorm1d at 12"]
+    x = _inputs(10, 7)
+    with torch.no_grad():
+        assert torch.allclose(net.forward(x), m(x).reshape(-1), rtol=1e-12, atol=1e-12)
+    assert "BatchNorm2d BatchNorm2d" not in net.describe() and net.describe().startswith("BatchNorm2d Conv2d")
+    # a cluster's work unit carries it as plain data, bit for bit
+    from sensopt.certification.cluster import network_from_plain, plain_network
+
+    assert network_from_plain(plain_network(net)).fingerprint() == net.fingerprint()
+
+
+def test_a_traced_and_an_onnx_batchnorm_after_a_pool_stays_a_layer(tmp_path):
+    pytest.importorskip("onnx")
+
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = torch.nn.Conv2d(2, 3, 3)
+            self.bn = torch.nn.BatchNorm2d(3)
+            self.fc = torch.nn.Linear(3 * 2 * 2, 1)
+
+        def forward(self, x):
+            x = torch.nn.functional.max_pool2d(torch.relu(self.conv(x)), 2)
+            return self.fc(self.bn(x).flatten(1)).squeeze(1)
+
+    torch.manual_seed(1)
+    m = Net()
+    _stats(m.bn)
+    m.eval()
+    traced = from_traced(m, IN)
+    assert [type(layer).__name__ for layer in traced.layers] == ["Conv2d", "ReLU", "MaxPool2d", "BatchNorm",
+                                                                 "Flatten", "Linear"]
+    path = tmp_path / "bn.onnx"
+    torch.onnx.export(m, torch.zeros(1, *IN), str(path), dynamo=False)
+    read = read_onnx(path)
+    assert [type(layer).__name__ for layer in read.layers] == [type(layer).__name__ for layer in traced.layers]
+    x = _inputs(11, 7)
+    with torch.no_grad():
+        want = m.double()(x)
+    assert torch.allclose(traced.forward(x), want, rtol=1e-10, atol=1e-10)
+    assert torch.allclose(read.forward(x), want, rtol=1e-5, atol=1e-5)  # the file holds float32 constants
+
+
+def test_a_network_with_unfolded_batchnorms_is_bounded_soundly():
+    net = from_module(_pool_net(), IN)
+    clear, cond = _inputs(12, 3).numpy(), _inputs(13, 3).numpy()
+    fam = make_family(clear, cond, "c")
+    s = np.linspace(0.0, 1.0, 61)
+    with torch.no_grad():
+        f = net.forward(fam.images(np.tile(s, (3, 1)))).numpy().reshape(3, -1)
+    piece = np.minimum((s * 4).astype(int), 3)
+    for method in ("forward", "fast", "crown", "alpha"):
+        pb = bound_family(net, fam, 4, method)
+        assert np.all(pb.lo[:, piece] <= f) and np.all(f <= pb.hi[:, piece]), method
+
+
+def test_batchnorm_refusals_name_it():
+    # a BatchNorm1d on a (C, H, W) map: nothing to fold into, and not its shape
+    with pytest.raises(NetworkError, match=r"module does not fit input \(1, 4, 4\): BatchNorm1d at 1 gets a "
+                                           r"per-sample shape \(2, 4, 4\)"):
+        from_module(torch.nn.Sequential(torch.nn.Conv2d(1, 2, 1), torch.nn.BatchNorm1d(2)), (1, 4, 4))
+    with pytest.raises(NetworkError, match="BatchNorm2d at 2 has 3 features, its input has 2"):
+        from_module(torch.nn.Sequential(torch.nn.Conv2d(1, 2, 1), torch.nn.ReLU(), torch.nn.BatchNorm2d(3)),
+                    (1, 4, 4))
+    bad = torch.nn.BatchNorm2d(2).eval()
+    bad.running_var.fill_(-1.0)
+    with pytest.raises(NetworkError, match="BatchNorm2d at 0: running_var \\+ eps is not positive"):
+        from_module(torch.nn.Sequential(bad, torch.nn.Conv2d(2, 1, 1)), (2, 4, 4))
+
+
+def test_auto_lirpa_bounds_a_network_with_unfolded_batchnorms():
+    """The back end takes the kind's torch module (a grouped 1x1 Conv, a diagonal Linear)."""
+    from sensopt.bounds.auto_lirpa import version
+
+    if version() is None:
+        pytest.skip("auto_LiRPA (optional) is not installed")
+    torch.manual_seed(2)
+    m = torch.nn.Sequential(torch.nn.BatchNorm2d(2), torch.nn.Conv2d(2, 3, 3), torch.nn.ReLU(),
+                            torch.nn.BatchNorm2d(3), torch.nn.Flatten(), torch.nn.Linear(3 * 4 * 5, 4),
+                            torch.nn.ReLU(), torch.nn.BatchNorm1d(4), torch.nn.Linear(4, 1))
+    _stats(m[0], m[3], m[7])
+    net = from_module(m.eval(), IN)
+    assert sum(isinstance(layer, BatchNorm) for layer in net.layers) == 3
+    fam = make_family(_inputs(14, 2).numpy(), _inputs(15, 2).numpy(), "c")
+    s = np.linspace(0.0, 1.0, 21)
+    with torch.no_grad():
+        f = net.forward(fam.images(np.tile(s, (2, 1)))).numpy().reshape(2, -1)
+    theirs = bound_family(net, fam, 1, "auto_lirpa_crown")
+    ours = bound_family(net, fam, 1, "crown")
+    for pb in (theirs, ours):
+        assert np.all(pb.lo <= f.min(axis=1, keepdims=True)) and np.all(f.max(axis=1, keepdims=True) <= pb.hi)

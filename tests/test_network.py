@@ -468,17 +468,11 @@ class SneakyConv(nn.Conv2d):
         (nn.Sequential(nn.AvgPool2d(2, count_include_pad=False)), "count_include_pad=False"),
         (nn.Sequential(nn.AvgPool2d(2, divisor_override=3)), "divisor_override=3"),
         (nn.Sequential(nn.Flatten(0)), "Flatten at 0: start_dim=0"),
-        (
-            nn.Sequential(nn.BatchNorm2d(1)),
-            "BatchNorm2d at 0 has no preceding Conv2d to fold into (it follows nothing)",
-        ),
-        (
-            nn.Sequential(nn.Conv2d(1, 2, 1), nn.ReLU(), nn.BatchNorm2d(2)),
-            "BatchNorm2d at 2 has no preceding Conv2d to fold into (it follows ReLU)",
-        ),
+        # a BatchNorm with nothing to fold into is a layer of its own (tests/test_layer_kinds.py)
+        (nn.Sequential(nn.BatchNorm2d(1)), "the network must end in one output, it ends in shape (1, 4, 4)"),
         (
             nn.Sequential(nn.Conv2d(1, 2, 1), nn.BatchNorm1d(2)),
-            "BatchNorm1d at 1 has no preceding Linear to fold into (it follows Conv2d)",
+            "BatchNorm1d at 1 gets a per-sample shape (2, 4, 4)",
         ),
         (nn.Sequential(nn.Conv2d(1, 2, 1), nn.BatchNorm2d(3)), "BatchNorm2d at 1 has 3 features"),
         (

@@ -8,9 +8,7 @@ form and float error for export, and its simplification rules (``base.py`` lists
 Nothing outside a kind's module tests for that kind: every stage asks the record.
 
 This module is the registry: :data:`KINDS` lists the kinds a Network holds, in the order
-the readers try them, and :data:`FOLDED` the records the readers make that always fold
-into the layer before them (never a layer of a Network). Adding a kind is a module here
-and one entry in :data:`KINDS`; the readers, the Network, the bound engine, the auto_LiRPA
+the readers try them. Adding a kind is a module here and one entry in :data:`KINDS`; the readers, the Network, the bound engine, the auto_LiRPA
 back end and export find it through the lookups below and the record's own methods.
 """
 from __future__ import annotations
@@ -26,16 +24,14 @@ from .pool import AvgPool2d, MaxPool2d
 from .relu import ReLU
 
 #: the layer kinds a Network holds
-KINDS = (Conv2d, Linear, ReLU, Flatten, AvgPool2d, MaxPool2d)
-#: records the readers make that fold into the layer before them
-FOLDED = (BatchNorm,)
+KINDS = (Conv2d, Linear, ReLU, Flatten, AvgPool2d, MaxPool2d, BatchNorm)
 #: torch modules that are the identity at eval time: every reader drops them
 DROPPED = (nn.Identity, nn.Dropout, nn.Dropout1d, nn.Dropout2d, nn.Dropout3d, nn.AlphaDropout,
            nn.FeatureAlphaDropout)
 
 LAYER_TYPES = KINDS  # what isinstance checks of a Network's layers take
 #: every record the readers make, in the order they try them
-READ = KINDS + FOLDED
+READ = KINDS
 
 
 def kind_named(name: str):
@@ -100,6 +96,6 @@ def names() -> str:
     return ", ".join(shown[:-1]) + " and " + shown[-1]
 
 
-__all__ = ["BATCH", "DROPPED", "FOLDED", "KINDS", "LAYER_TYPES", "READ", "AvgPool2d", "BatchNorm", "Conv2d",
+__all__ = ["BATCH", "DROPPED", "KINDS", "LAYER_TYPES", "READ", "AvgPool2d", "BatchNorm", "Conv2d",
            "Flatten", "Layer", "Linear", "MaxPool2d", "ReLU", "call_kind", "dropped", "kind_named",
            "method_kind", "module_kind", "names", "onnx_attributes", "onnx_kind", "torch_leaves"]

@@ -1,10 +1,14 @@
-"""BatchNorm in eval semantics, as the readers meet it: folded into the Conv2d or Linear
-right before it, or, before the first one, taken as the input normalisation.
+"""The BatchNorm kind: BatchNorm in eval semantics, folded where it can be and a layer
+of its own where it cannot.
 
-The record holds the statistics (running mean and variance, scale, shift, eps) and the
-map they make, y = scale * x + shift per channel (a (C, H, W) sample, ``rank`` 3) or per
-feature (a (C,) sample, ``rank`` 1), with scale = gamma / sqrt(var + eps) and
-shift = beta - mean * scale computed once, in float64.
+The readers fold it into the Conv2d or Linear right before it, or, before the first one,
+take it as the input normalisation (the chain's rule). Anywhere else (first in an
+``nn.Sequential``, after a ReLU or a pool) it stays a layer: y = scale * x + shift per
+channel (a (C, H, W) sample, ``rank`` 3) or per feature (a (C,) sample, ``rank`` 1), with
+scale = gamma / sqrt(var + eps) and shift = beta - mean * scale computed once, in float64,
+from the statistics the record holds (running mean and variance, gamma, beta, eps). That
+map is the layer's function: its forward, its lowering (:class:`BoundScale`), its torch
+module and its ONNX form all compute it with the same two constants per channel.
 """
 from __future__ import annotations
 
@@ -15,6 +19,7 @@ import torch
 from torch import nn
 
 from ..errors import NetworkError
+from ..ops import BoundAffine
 from ..tensors import module_tensor
 from .base import Layer
 from .conv import Conv2d
@@ -66,6 +71,24 @@ class BatchNorm(Layer):
     def describe(self) -> str:
         return "BatchNorm2d" if self.rank == 3 else "BatchNorm1d"
 
+    def _view(self, t):
+        """A per-channel tensor shaped to broadcast over one sample (or a batch of them)."""
+        return t.reshape((-1,) + (1,) * (self.rank - 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self._view(self.scale) + self._view(self.shift)
+
+    def out_shape(self, shape) -> tuple:
+        shape = tuple(shape)
+        if len(shape) != self.rank:
+            raise NetworkError(f"{self.name()} gets a per-sample shape {shape}")
+        if shape[0] != self.features:
+            raise NetworkError(f"{self.name()} has {self.features} features, its input has {shape[0]}")
+        return shape
+
+    def signature(self) -> str:
+        return f"BatchNorm(rank={self.rank},features={self.features},eps={float(self.eps)!r})"
+
     # -- readers -----------------------------------------------------------------------------
 
     @classmethod
@@ -113,14 +136,11 @@ class BatchNorm(Layer):
     # -- the chain's folds -------------------------------------------------------------------
 
     def fold_into(self, prev, where):
-        """Into the Conv2d (``rank`` 3) or Linear (``rank`` 1) right before it."""
+        """Into the Conv2d (``rank`` 3) or Linear (``rank`` 1) right before it, if there is one."""
         label = self.name(where)
         target = Conv2d if self.rank == 3 else Linear
         if not isinstance(prev, target):
-            after = "nothing" if prev is None else type(prev).__name__
-            raise NetworkError(
-                f"{label} has no preceding {target.__name__} to fold into (it follows {after})"
-            )
+            return None  # a layer of its own
         n = prev.weight.shape[0]
         if self.features != n:
             raise NetworkError(f"{label} has {self.features} features, the layer before has {n}")
@@ -140,5 +160,91 @@ class BatchNorm(Layer):
         return (self.scale.reshape(view).expand(shape).clone(),
                 self.shift.reshape(view).expand(shape).clone())
 
+    # -- bounds, torch, export ---------------------------------------------------------------
 
-__all__ = ["BatchNorm"]
+    def lower(self, in_shape, out_shape, nonneg, device, dtype):
+        return [[BoundScale(self.scale, self.shift, in_shape)]]
+
+    def nonneg_after(self, nonneg):
+        return bool(nonneg and (self.scale >= 0).all() and (self.shift >= 0).all())
+
+    def torch_module(self, device=None, dtype=None):
+        """A 1 x 1 convolution with one group per channel (rank 3) or a diagonal Linear
+        (rank 1): the same two constants per channel as :meth:`forward`."""
+        n = self.features
+        if self.rank == 3:
+            m = nn.Conv2d(n, n, 1, groups=n, device=device, dtype=dtype)
+            weight = self.scale.reshape(n, 1, 1, 1)
+        else:
+            m = nn.Linear(n, n, device=device, dtype=dtype)
+            weight = torch.diag(self.scale)
+        with torch.no_grad():
+            m.weight.copy_(weight)
+            m.bias.copy_(self.shift)
+        return m
+
+    def onnx_nodes(self, w, cur, i):
+        """Mul then Add by per-channel constants (shaped to broadcast over (N, C, H, W))."""
+        view = (-1,) + (1,) * (self.rank - 1)
+        w.node("Mul", [cur, w.const(f"bn{i}.scale", self.scale.double().numpy().reshape(view))], [f"h{i}.scaled"],
+               name=f"bn{i}_scale")
+        w.node("Add", [f"h{i}.scaled", w.const(f"bn{i}.shift", self.shift.double().numpy().reshape(view))],
+               [f"h{i}"], name=f"bn{i}")
+        return f"h{i}"
+
+    def float_error(self, st):
+        """An affine operator of one term per output (one product, one sum)."""
+        scale, shift = self._view(self.scale.double())[None], self._view(self.shift.double())[None]
+        st.affine(lambda y, w: y * w, scale, shift, shift.abs(), 1)
+
+    # -- simplification ----------------------------------------------------------------------
+
+    def magnitude(self, h):
+        return h * self._view(self.scale).abs() + self._view(self.shift).abs()
+
+    def abs_apply(self, err):
+        return err * self._view(self.scale).abs()
+
+
+class BoundScale(BoundAffine):
+    """x -> scale * x + shift per channel of (C, H, W) or per entry of (C,): BatchNorm's
+    operator for the bound engine (diagonal, so its transpose is itself)."""
+
+    def __init__(self, scale, shift, in_shape):
+        self.in_shape = self.out_shape = tuple(in_shape)
+        view = (-1,) + (1,) * (len(self.in_shape) - 1)
+        self.scale, self.shift = scale.reshape(view), shift.reshape(view)
+        self.abs_scale = self.scale.abs()
+        self.bias = shift  # one per channel, as a convolution's (abs_bias, bias_vector)
+        self.windowed = len(self.in_shape) == 3  # an output window reads the same input window
+
+    def apply(self, x):
+        return x * self.scale + self.shift
+
+    def apply_linear(self, x):
+        return x * self.scale
+
+    def apply_abs(self, x):
+        return x * self.abs_scale
+
+    def vjp(self, lam):
+        return lam * self.scale
+
+    def vjp_window(self, lam, window):
+        return lam * self.scale, window
+
+    def bias_dot(self, lam):
+        return (lam * self.shift).reshape(lam.shape[0], -1).sum(dim=1)
+
+    def fan_in(self):
+        return 2  # one product and the shift
+
+    def abs_vjp(self, a):
+        return a * self.abs_scale
+
+    def nonneg_reach(self, bad):
+        # negative where the input can be (and the scale is not 0), the scale or the shift is
+        return self.apply_abs(bad) + (-self.scale).clamp(min=0) * torch.ones_like(bad) + (-self.shift).clamp(min=0)
+
+
+__all__ = ["BatchNorm", "BoundScale"]
