@@ -24,6 +24,8 @@ from __future__ import annotations
 import math
 import re
 
+import numpy as np
+
 from ..core.errors import SensoptError
 
 
@@ -33,8 +35,6 @@ class VnnlibError(SensoptError, ValueError):
 
 def number(x: float) -> str:
     """``x`` in plain decimal, exact on reading back as float64 (shortest such digits)."""
-    import numpy as np
-
     x = float(x)
     if not math.isfinite(x):
         raise ValueError(f"VNN-LIB has no spelling for {x!r}")

@@ -30,6 +30,7 @@ import inspect
 import operator
 
 import torch
+import torch.fx as fx
 import torch.nn.functional as F
 from torch import nn
 
@@ -131,7 +132,6 @@ def _leaf(m: nn.Module) -> bool:
 def _trace(module: nn.Module):
     """(root, graph): the module traced in eval mode. The root is a shallow copy, because
     torch.fx stores the graph's tensor constants as attributes of the root."""
-    import torch.fx as fx
 
     class Tracer(fx.Tracer):
         def is_leaf_module(self, m, qualname):
@@ -185,8 +185,6 @@ class _Reader:
     # -- values ------------------------------------------------------------------------------
 
     def _resolve(self, arg):
-        import torch.fx as fx
-
         def one(n):
             kind = self.kind.get(n)
             if kind == "data":
@@ -210,8 +208,6 @@ class _Reader:
     # -- the walk ----------------------------------------------------------------------------
 
     def read(self, name: str) -> Network:
-        import torch.fx as fx
-
         for i, node in enumerate(self.graph.nodes):
             where = self._where(node, i)
             if node.op == "placeholder":
@@ -261,8 +257,6 @@ class _Reader:
         return obj.detach()
 
     def _data_inputs(self, node) -> list:
-        import torch.fx as fx
-
         found = []
         fx.node.map_arg((node.args, node.kwargs), lambda n: found.append(n) or n)
         return [n for n in found if self.kind.get(n) == "data"]  # x * x reads x twice
