@@ -316,3 +316,11 @@ def test_auto_lirpa_bounds_a_network_with_unfolded_batchnorms():
     ours = bound_family(net, fam, 1, "crown")
     for pb in (theirs, ours):
         assert np.all(pb.lo <= f.min(axis=1, keepdims=True)) and np.all(f.max(axis=1, keepdims=True) <= pb.hi)
+
+
+def test_a_batchnorm_whose_shift_overflows_is_refused():
+    bn = torch.nn.BatchNorm2d(1).eval().double()
+    bn.running_mean.fill_(1e300)
+    bn.weight.data.fill_(1e10)
+    with pytest.raises(NetworkError, match=r"BatchNorm2d at 0: its shift \(bias - running_mean \* scale\) overflows"):
+        from_module(torch.nn.Sequential(bn, torch.nn.Conv2d(1, 1, 1)), (1, 4, 4))

@@ -1,6 +1,6 @@
 """Max pooling: the layer record, its lowering for the bound engine, and the refusals.
 
-The lowering (sensopt/bounds/maxpool.py) must compute the same function as the layer, so the
+The lowering (MaxPool2d.lower in sensopt/network/layers/pool.py) must compute the same function as the layer, so the
 compiled network agrees with ``Network.forward`` (which calls torch's max_pool2d) at random
 points; the exact line restriction then matches dense samples; and the bounds contain them
 (the property tests in test_bounds.py also draw max pools).

@@ -1,1 +1,33 @@
-"""Certificates out: one certified piece as ONNX (with its float32 error bound) and VNN-LIB."""
+"""Certificates out, and back in: one certified piece as ONNX (with its float32 error bound)
+and VNN-LIB for other verifiers (``piece.py``, ``vnnlib.py``), and a saved result re-derived
+from its inputs (``rederive.py``, ``sensopt verify``).
+
+This layer sits above certification and the bound engine, beside sensitivity. Its public
+names are re-exported here and imported on first use (``sensopt.export.export_piece``): the
+ONNX writer needs the optional onnx package only when it writes.
+"""
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "export": "piece", "export_piece": "piece", "bound_piece": "piece", "evaluation_error": "piece",
+    "onnx_model": "piece", "clamp_ends": "piece", "load_inputs": "piece", "Piece": "piece",
+    "ExportError": "piece", "VnnlibError": "vnnlib",
+    "verify": "rederive", "Verification": "rederive", "VerifyError": "rederive",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'sensopt.export' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

@@ -57,6 +57,8 @@ class BatchNorm(Layer):
             if not torch.isfinite(scale).all():
                 raise NetworkError(f"{self.name()}: running_var + eps is not positive")
             shift = self.beta - self.mean * scale
+            if not torch.isfinite(shift).all():
+                raise NetworkError(f"{self.name()}: its shift (bias - running_mean * scale) overflows")
         object.__setattr__(self, "scale", scale)
         object.__setattr__(self, "shift", shift)
 
