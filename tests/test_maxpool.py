@@ -1,6 +1,6 @@
 """Max pooling: the layer record, its lowering for the bound engine, and the refusals.
 
-The lowering (sensopt/bounds/maxpool.py) must compute the same function as the layer, so the
+The lowering (MaxPool2d.lower in sensopt/network/layers/pool.py) must compute the same function as the layer, so the
 compiled network agrees with ``Network.forward`` (which calls torch's max_pool2d) at random
 points; the exact line restriction then matches dense samples; and the bounds contain them
 (the property tests in test_bounds.py also draw max pools).
@@ -18,7 +18,7 @@ from sensopt.bounds import bound_family
 from sensopt.bounds.compiled import compile_network
 from sensopt.bounds.exact import line_restriction
 from sensopt.family import make_family
-from sensopt.network.model import MaxPool2d, NetworkError, from_module, network_from_layers
+from sensopt.network import MaxPool2d, NetworkError, from_module, network_from_layers
 
 try:
     from .test_bounds import SMALLER, assert_contains_samples, sample

@@ -20,7 +20,7 @@ from torch import nn
 from sensopt.network.architecture import PRESETS, StudentArch, parse_arch
 import sensopt.captures.record
 import sensopt.core.params
-from sensopt.network.model import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, Network, NetworkError, ReLU, from_module, from_state_dict, load_network, load_state_dict_file, network_from_layers, weights_sha256)
+from sensopt.network import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, Network, NetworkError, ReLU, from_module, from_state_dict, load_network, load_state_dict_file, network_from_layers, weights_sha256)
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "shared" / "peer-checkpoints"
 SMALL = "student:c=2,3;k=3,3;s=2,1;fc=4;in=3x9x11"
@@ -468,17 +468,11 @@ class SneakyConv(nn.Conv2d):
         (nn.Sequential(nn.AvgPool2d(2, count_include_pad=False)), "count_include_pad=False"),
         (nn.Sequential(nn.AvgPool2d(2, divisor_override=3)), "divisor_override=3"),
         (nn.Sequential(nn.Flatten(0)), "Flatten at 0: start_dim=0"),
-        (
-            nn.Sequential(nn.BatchNorm2d(1)),
-            "BatchNorm2d at 0 has no preceding Conv2d to fold into (it follows nothing)",
-        ),
-        (
-            nn.Sequential(nn.Conv2d(1, 2, 1), nn.ReLU(), nn.BatchNorm2d(2)),
-            "BatchNorm2d at 2 has no preceding Conv2d to fold into (it follows ReLU)",
-        ),
+        # a BatchNorm with nothing to fold into is a layer of its own (tests/test_layer_kinds.py)
+        (nn.Sequential(nn.BatchNorm2d(1)), "the network must end in one output, it ends in shape (1, 4, 4)"),
         (
             nn.Sequential(nn.Conv2d(1, 2, 1), nn.BatchNorm1d(2)),
-            "BatchNorm1d at 1 has no preceding Linear to fold into (it follows Conv2d)",
+            "BatchNorm1d at 1 gets a per-sample shape (2, 4, 4)",
         ),
         (nn.Sequential(nn.Conv2d(1, 2, 1), nn.BatchNorm2d(3)), "BatchNorm2d at 1 has 3 features"),
         (

@@ -34,7 +34,7 @@ import torch
 
 from ..captures.npz import write_captures
 from ..captures.record import captures_from_arrays
-from ..network.model import load_network
+from ..network.load import load_network
 from ..core.provenance import file_sha256
 from ..core.params import TEXT_CAP, check_input_file, read_input_text
 from ..core.storage import load_json_text, write_atomic, write_npz, write_text

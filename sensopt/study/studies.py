@@ -25,7 +25,7 @@ from ..core.params import TEXT_CAP, ParameterError, read_input_text
 from ..captures.npz import write_captures
 from ..captures.read import read_captures
 from ..core.names import check_name, safe_text
-from ..network.model import code_of, load_network, refuse_code_from_file
+from ..network.load import code_of, load_network, refuse_code_from_file
 from ..core.provenance import file_sha256, spec_digest
 from ..core.storage import check_folder, copy_file, load_json_text, same_file, write_atomic, write_text
 from ..sim.build import StudentSpec, WorldSpec, build_world, laps_current, manifest

@@ -20,8 +20,7 @@ import torch
 from ..captures.record import captures_from_arrays
 from ..core.params import require_memory
 from ..core.provenance import spec_digest
-from ..network.architecture import parse_arch
-from ..network.model import from_state_dict
+from ..network.architecture import from_state_dict, parse_arch
 
 CONDITIONS = ("fog", "night", "low_sun")
 
