@@ -37,7 +37,9 @@ from sensopt.network.architecture import parse_arch
 from sensopt.bounds import PreparedNetwork, bound_family
 from sensopt.certification.branch import Budget
 from sensopt.captures.record import read_captures
+from sensopt.certification.options import CertifyOptions
 from sensopt.certification.run import certify_case
+from sensopt.certification.spec import CaseSpec
 from sensopt.family import make_family
 from sensopt.network.model import load_network
 from sensopt.study.synthetic import SyntheticSpec, render, route_scenes
@@ -119,9 +121,9 @@ def main():
             row = {"student": name, "relus": net.relu_count(), "cond": cname, "infer32": t_inf,
                    "t16": t16, "worst16": {k: v / tol for k, v in worst.items()}}
             if not args.no_exact:
-                t_ex, case = _seconds(lambda: certify_case(
-                    net, fam, tol, pieces=16, method=args.method, prepared=prep,
-                    budget=Budget(gap=1e-3 * tol, time_limit=600)))
+                spec = CaseSpec.of(CertifyOptions(pieces=16, method=args.method, profiles="circle,square,triangle"),
+                                   fam.P, tol=tol, window=None, budget=Budget(gap=1e-3 * tol, time_limit=600))
+                t_ex, case = _seconds(lambda: certify_case(net, fam, spec, prepared=prep))
                 row.update(texact=t_ex, pieces=case.pieces.N,
                            gaps={k: o.gap / tol for k, o in case.outcomes.items()},
                            verdict=case.verdict)

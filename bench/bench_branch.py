@@ -40,7 +40,9 @@ import torch
 
 from sensopt.bounds import PieceSet, SegmentBounder, bound_family
 from sensopt.certification.branch import Budget
+from sensopt.certification.options import CertifyOptions
 from sensopt.certification.run import certify_case
+from sensopt.certification.spec import CaseSpec
 from sensopt.criterion.profile import maximise, parse_profile
 from sensopt.family import make_family
 from sensopt.network.model import load_network
@@ -158,8 +160,9 @@ def main():
             t0 = time.perf_counter()
             try:
                 with stage_times() as st:
-                    case = certify_case(net, fam, tol, pieces=16, profiles=profiles,
-                                        budget=Budget(gap=gap, time_limit=600))
+                    spec = CaseSpec.of(CertifyOptions(pieces=16, profiles=[c.name for c in profiles]), fam.P,
+                                       tol=tol, window=None, budget=Budget(gap=gap, time_limit=600))
+                    case = certify_case(net, fam, spec)
                 err = None
             except Exception:
                 import traceback

@@ -9,12 +9,16 @@ The public surface (imported on first use, so ``import sensopt`` stays light)::
     sensopt.window(result).format()                                # the T_cl window
     sensopt.write_report(result, "report/")                         # Markdown, HTML, figures
     sensopt.verify("result.json").stands                           # re-derived from its inputs
+    sensopt.drive("highway", "mixed-trained", "fog", 0.6).verdict   # a world study's closed loop
+    sensopt.certify_cte(sensopt.confirm(result, "highway"), "highway")   # witnesses driven, CTE
 
 ``CertifyOptions`` holds every setting (defaults stated once); results are
 ``StudyResult`` records (``read_result`` reads a file, ``StudyResult.write`` writes one);
 every error sensopt explains is a ``SensoptError``. Lower levels: ``sensopt.bounds``
 (the bound engine), ``sensopt.criterion`` (profile classes), ``sensopt.solvers`` (LP/MILP/DP
-back ends), ``sensopt.sim`` (the built-in lane-keeping world).
+back ends), ``sensopt.sim`` (the built-in lane-keeping world), ``sensopt.certification``
+(the case spec, a case, a study), ``sensopt.results`` (the records), ``sensopt.closedloop``
+(driving, the CTE criterion), ``sensopt.report`` (tables, figures, the report folder).
 """
 
 __version__ = "0.1.0"
@@ -24,7 +28,9 @@ _EXPORTS = {
     "Captures": "captures.record", "make_family": "family", "CertifyOptions": "certification.options",
     "ToleranceInputs": "vehicle.inputs", "linear_tolerance": "vehicle.inputs",
     "StudyResult": "results.records", "read_result": "results.records", "ResultError": "results.records",
-    "SensoptError": "core.errors", "certify": "api", "window": "api", "write_report": "api", "verify": "api",
+    "CaseRecord": "results.records", "SensoptError": "core.errors", "certify": "api", "window": "api",
+    "write_report": "api", "verify": "api", "drive": "api", "confirm": "api", "certify_cte": "api",
+    "CteOptions": "closedloop.cte",
     "Verification": "export.rederive", "load_study": "study.studies", "build_study": "study.studies",
     "stage_times": "core.timing",
 }
@@ -32,7 +38,8 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS) + ["__version__"]
 
 
-_SUBPACKAGES = ("bounds", "criterion", "solvers", "vehicle", "sim", "closedloop")
+_SUBPACKAGES = ("bounds", "criterion", "solvers", "vehicle", "sim", "closedloop", "certification", "results",
+                "report")
 
 
 def __getattr__(name):

@@ -53,13 +53,13 @@ def test_stage_times_count_the_stages_of_a_case():
     from sensopt.certification.branch import Budget
     from sensopt.certification.run import certify_case
     from sensopt.family import make_family
-    from test_criterion import random_network
+    from test_criterion import case_spec, random_network
 
     rng = np.random.default_rng(0)
     net = random_network(rng, 0)
     fam = make_family(rng.uniform(size=(3,) + net.input_shape), rng.uniform(size=(3,) + net.input_shape), "c")
     with sensopt.stage_times() as st:
-        case = certify_case(net, fam, 1e-2, pieces=2, budget=Budget(gap=1e-6, max_pieces=24))
+        case = certify_case(net, fam, case_spec(fam, 1e-2, pieces=2, budget=Budget(gap=1e-6, max_pieces=24)))
     assert st.calls["bounds"] == 1 and st.calls["criterion"] > 0 and st.calls["replay"] > 0
     # every split replaces its pieces by two children each: N grows by what it cut
     assert case.pieces.N == 3 * 2 + st.counts["split_pieces"] // 2
@@ -86,7 +86,7 @@ def test_window_of_a_result(tmp_path):
 
 
 def test_branch_and_bound_shows_a_progress_bar_per_class_and_side(capsys):
-    from test_criterion import random_network
+    from test_criterion import case_spec, random_network
 
     from sensopt.certification.branch import Budget
     from sensopt.certification.run import certify_case
@@ -95,6 +95,6 @@ def test_branch_and_bound_shows_a_progress_bar_per_class_and_side(capsys):
     rng = np.random.default_rng(1)
     net = random_network(rng, 0)
     fam = make_family(rng.uniform(size=(3,) + net.input_shape), rng.uniform(size=(3,) + net.input_shape), "c")
-    certify_case(net, fam, 1e-2, pieces=1, progress=True, budget=Budget(gap=1e-9, max_pieces=12))
+    certify_case(net, fam, case_spec(fam, 1e-2, pieces=1, budget=Budget(gap=1e-9, max_pieces=12)), progress=True)
     err = capsys.readouterr().err
     assert "triangle hi" in err and "triangle lo" in err and "rounds" in err

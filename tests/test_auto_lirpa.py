@@ -304,12 +304,15 @@ def test_back_end_on_random_networks(label, case):
 
 def test_branch_and_bound_runs_on_the_back_end():
     _lirpa()
+    from sensopt.certification.options import CertifyOptions
     from sensopt.certification.run import certify_case
+    from sensopt.certification.spec import CaseSpec
 
     net, clear, cond = RANDOM[0][1]
     fam = make_family(clear, cond, "cond")
-    res = certify_case(net, fam, tol=0.05, pieces=2, method="auto_lirpa_crown")
-    ours_ = certify_case(net, fam, tol=0.05, pieces=2, method="crown")
+    spec = CaseSpec.of(CertifyOptions(pieces=2, profiles="circle,square,triangle"), fam.P, tol=0.05, window=None)
+    res = certify_case(net, fam, spec.replace(method="auto_lirpa_crown"))
+    ours_ = certify_case(net, fam, spec)
     assert res.outcomes.keys() == ours_.outcomes.keys()
     for name, a in res.outcomes.items():
         b = ours_.outcomes[name]

@@ -14,8 +14,10 @@ from hypothesis import strategies as st
 from sensopt.bounds import PieceSet, SegmentBounder, bound_family
 from sensopt.bounds.exact import as_upper, line_restriction
 from sensopt.certification.branch import Budget
-from sensopt.certification.run import certify_case
-from sensopt.criterion.profile import maximise, parse_profile, parse_profiles
+from sensopt.certification.case import certify_case
+from sensopt.certification.options import CertifyOptions
+from sensopt.certification.spec import CaseSpec
+from sensopt.criterion.profile import maximise, parse_profile
 from sensopt.family import make_family
 from sensopt.core.verdict import CERTIFIED, INCONCLUSIVE, TIMEOUT, VIOLATED
 
@@ -27,6 +29,13 @@ except ImportError:  # run as rootdir-relative modules
 PROFILES = "circle,square,triangle,rate:0.2,segments:2,monotone"
 
 
+def case_spec(fam, tol, *, budget=None, window=None, **options):
+    """A hand-made case's spec: ``options`` (CertifyOptions fields) over the paper's three
+    classes, for ``fam``'s poses at ``tol``, the window and the budget as given."""
+    options.setdefault("profiles", "circle,square,triangle")
+    return CaseSpec.of(CertifyOptions(**options), fam.P, tol=tol, window=window, budget=budget)
+
+
 @lru_cache(maxsize=None)
 def refined(seed: int, window: int | None = 2):
     rng = np.random.default_rng(500 + seed)
@@ -36,8 +45,8 @@ def refined(seed: int, window: int | None = 2):
     cond = rng.uniform(size=clear.shape)
     fam = make_family(clear, cond, "cond")
     tol = 0.05
-    case = certify_case(net, fam, tol, pieces=2, profiles=parse_profiles(PROFILES),
-                        budget=Budget(gap=1e-4, time_limit=60), window=window)
+    case = certify_case(net, fam, case_spec(fam, tol, pieces=2, profiles=PROFILES,
+                                            budget=Budget(gap=1e-4, time_limit=60), window=window))
     return net, fam, case
 
 
@@ -157,8 +166,8 @@ def test_property_refined_bounds_contain_samples(seed, name):
     clear = rng.uniform(size=(P,) + net.input_shape)
     fam = make_family(clear, rng.uniform(size=clear.shape), "c")
     cls = parse_profile(name)
-    case = certify_case(net, fam, 0.1, pieces=int(rng.integers(1, 4)), profiles=[cls],
-                        budget=Budget(gap=1e-3, time_limit=30))
+    case = certify_case(net, fam, case_spec(fam, 0.1, pieces=int(rng.integers(1, 4)), profiles=[cls.name],
+                                            budget=Budget(gap=1e-3, time_limit=30)))
     o = case.outcomes[cls.name if cls.window is None or cls.window < P else cls.base.name]
     lo, hi = road(net, fam, members(cls, P, rng, 100), cls.window if cls.window and cls.window < P else None)
     assert np.all(lo >= o.cert_lo) and np.all(hi <= o.cert_hi)
@@ -170,16 +179,16 @@ def test_budget_ends_the_search_with_a_timeout_verdict_and_its_gap():
     net = random_network(rng, 2)
     clear = rng.uniform(size=(4,) + net.input_shape)
     fam = make_family(clear, rng.uniform(size=clear.shape), "c")
-    free = certify_case(net, fam, 1.0, pieces=1, budget=Budget(gap=1e-9))
+    free = certify_case(net, fam, case_spec(fam, 1.0, pieces=1, budget=Budget(gap=1e-9)))
     o = free.outcomes["triangle"]
     assert o.verdict == CERTIFIED or o.gap <= 1e-9
     # a tolerance inside the gap of a starved budget: not decided, and it says so
-    starved = certify_case(net, fam, 1.0, pieces=1, budget=Budget(gap=1e-9, max_pieces=4))
+    starved = certify_case(net, fam, case_spec(fam, 1.0, pieces=1, budget=Budget(gap=1e-9, max_pieces=4)))
     t = starved.outcomes["triangle"]
     assert "budget" in t.status
     tol = (t.exh_hi + t.cert_hi) / 2 if t.cert_hi - t.exh_hi > 1e-6 else None
     if tol and tol > max(abs(t.cert_lo), abs(t.exh_lo)):
-        again = certify_case(net, fam, tol, pieces=1, budget=Budget(gap=1e-9, max_pieces=4))
+        again = certify_case(net, fam, case_spec(fam, tol, pieces=1, budget=Budget(gap=1e-9, max_pieces=4)))
         assert again.outcomes["triangle"].verdict == TIMEOUT
 
 
@@ -213,8 +222,8 @@ def test_requested_gap_is_reached_on_a_real_checkpoint(arch):
     caps = read_captures(STUDY).select(stride=8, conditions="night")
     fam = make_family(*caps.segment("night"), "night")
     tol = 0.012011
-    case = certify_case(net, fam, tol, profiles=parse_profiles("square,triangle,rate:0.1,monotone"),
-                        budget=Budget(gap=1e-3 * tol, time_limit=120), window=2)
+    case = certify_case(net, fam, case_spec(fam, tol, profiles="square,triangle,rate:0.1,monotone",
+                                            budget=Budget(gap=1e-3 * tol, time_limit=120), window=2))
     for name, o in case.outcomes.items():
         assert o.gap <= 1e-3 * tol + 1e-12, (name, o.gap / tol, o.status)
         assert o.verdict in (CERTIFIED, VIOLATED), name  # a closed gap decides these cases

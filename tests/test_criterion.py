@@ -23,6 +23,8 @@ from sensopt.criterion import PROFILE_CLASSES, certified
 from sensopt.family import make_family
 from sensopt.network.model import Conv2d, Flatten, Linear, ReLU, network_from_layers
 from sensopt.certification.branch import Budget
+from sensopt.certification.options import CertifyOptions
+from sensopt.certification.spec import CaseSpec
 from sensopt.core.verdict import CERTIFIED, INCONCLUSIVE, TIMEOUT, VIOLATED, SoundnessError, decide
 
 SEEDS = list(range(8))
@@ -93,11 +95,19 @@ def tiny(seed: int) -> Tiny:
     fam = make_family(clear, cond, f"cond{seed}")
     tol = float(rng.uniform(0.01, 0.3))
     pieces = _pieces(rng, seed)
-    return Tiny(net, fam, certify_case(net, fam, tol, pieces=pieces, budget=unrefined(tol)), tol, pieces)
+    return Tiny(net, fam, certify_case(net, fam, case_spec(fam, tol, budget=unrefined(tol)).replace(pieces=pieces)),
+                tol, pieces)
 
 
 def unrefined(tol):
     return Budget(gap=1e-3 * tol, refine=False)
+
+
+def case_spec(fam, tol, *, budget=None, window=None, **options):
+    """A hand-made case's spec: ``options`` (CertifyOptions fields) over the paper's three
+    classes, for ``fam``'s poses at ``tol``, the window and the budget as given."""
+    options.setdefault("profiles", "circle,square,triangle")
+    return CaseSpec.of(CertifyOptions(**options), fam.P, tol=tol, window=window, budget=budget)
 
 
 def road(network, family, S) -> np.ndarray:
@@ -278,7 +288,7 @@ def test_brute_force_two_poses():
     cond = rng.uniform(size=clear.shape)
     fam = make_family(clear, cond, "fog")
     pieces = 4
-    case = certify_case(net, fam, 0.05, pieces=pieces)
+    case = certify_case(net, fam, case_spec(fam, 0.05, pieces=pieces))
     tri, sq = case.outcomes["triangle"], case.outcomes["square"]
 
     def per_pose(grid):
@@ -376,8 +386,8 @@ def test_certify_case_verdicts_move_with_the_tolerance(seed):
     t = tiny(seed)
     o = t.case.outcomes["triangle"]
     big = 1.01 * max(abs(o.cert_lo), abs(o.cert_hi))
-    run = lambda tol: certify_case(t.network, t.family, tol, pieces=t.pieces,  # noqa: E731
-                                   budget=unrefined(tol))
+    run = lambda tol: certify_case(t.network, t.family,  # noqa: E731
+                                   case_spec(t.family, tol, budget=unrefined(tol)).replace(pieces=t.pieces))
     assert run(big).verdict == CERTIFIED
     small = 0.5 * max(abs(o.exh_lo), abs(o.exh_hi))
     assert run(small).verdict == VIOLATED
@@ -398,7 +408,7 @@ def test_clear_against_clear_is_vacuous_and_certified(kind):
     clear = rng.uniform(size=(3,) + net.input_shape)
     fam = make_family(clear, clear.copy(), "clear")
     assert fam.vacuous
-    case = certify_case(net, fam, 1e-3, pieces=3)
+    case = certify_case(net, fam, case_spec(fam, 1e-3, pieces=3))
     assert case.vacuous
     assert case.verdict == CERTIFIED
     assert case.evaluations <= 2 * fam.P  # nothing searched: the clear frames, replayed

@@ -67,10 +67,11 @@ def test_pose_blocks_assemble_the_very_bounds_of_one_call(tiny, one_thread):
     """Initial bounds block by block (as the workers make them) equal one call's, bit for bit."""
     from sensopt.bounds import bound_family
     from sensopt.certification.cluster import blocks_of, plain_network, run_block
+    from sensopt.certification.spec import CaseSpec
     from sensopt.family import make_family
 
     clear, cond = tiny["caps"].segment("fog")
-    kw = {"method": "crown", "batch": 2, "pieces": 6}
+    kw = CaseSpec.of(BLOCKED, clear.shape[0], window=None)  # crown, 6 pieces, batches of 2
     ranges = blocks_of(clear, cond, kw)
     assert ranges == [(0, 16), (16, 18)]
     assert blocks_of(clear, clear, kw) == []  # the clear row is a point: nothing to split

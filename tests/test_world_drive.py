@@ -457,6 +457,7 @@ def tight_result(study):
 
 def test_confirm_drives_every_witness_of_a_case_that_is_not_certified(study, tight_result, tmp_path, monkeypatch):
     from sensopt.closedloop import confirm as wc
+    from sensopt.report.tables import driven_column
 
     built, _ = study
     payload = tight_result
@@ -481,8 +482,9 @@ def test_confirm_drives_every_witness_of_a_case_that_is_not_certified(study, tig
             assert wd.witness_profile(built, w, "w").s_at(station).tolist() == w
     assert conf.condition_passed == built.closed_loop["cases"][f"{STUDENT}/fog"]["passed"]
     assert conf.between_test_cases == (bool(conf.failures) and conf.condition_passed)
-    assert fog["driven"] == conf.as_dict()
-    cell = wc.driven_column(fog)
+    assert conf.record().to_dict() == conf.as_dict()  # the case's driven section
+    fog["driven"] = conf.as_dict()  # (confirm_cases changes no case: drive_witnesses attaches it)
+    cell = driven_column(fog)
     assert cell.startswith("confirmed by driving" if conf.failures else "drives clean")
     # resumed: every drive is read back from the parts folder, none is driven again
     monkeypatch.setattr(wc, "drive_profile", lambda *a, **k: pytest.fail("drove again"))

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from ..bounds import PieceSet, SegmentBounder
+from ..core import params
 from ..core.timing import timed
 from ..criterion.profile import Maximum, ProfileClass, maximise
 from ..core.verdict import SoundnessError
@@ -45,8 +46,6 @@ class Budget:
     refine: bool = True  # False: solve once on the initial pieces (the seed paper's method)
 
     def __post_init__(self):
-        from ..core import params
-
         params.positive("gap", self.gap)
         if self.max_pieces is not None:
             params.whole("max_pieces", self.max_pieces, 1)

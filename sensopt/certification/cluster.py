@@ -4,9 +4,11 @@ data a worker receives.
 A work unit is one case, (model, condition): its network as plain data (layer kinds, their
 settings and numpy arrays: :func:`plain_network`), the clear and condition frames of the
 selected poses (numpy arrays, scattered once and shared by every task that needs them),
-tol and the case's settings. No open file, path or torch module crosses to a worker; the
-worker rebuilds the float64 network (bit for bit) and returns the same JSON-ready case
-record the in-process run makes. Why the records are bit-identical: docs/scale.md.
+and the case's :class:`~sensopt.certification.spec.CaseSpec` (the one the in-process run
+uses). No open file, path or torch module crosses to a worker; the worker rebuilds the
+float64 network (bit for bit) and returns the same case record
+(:class:`~sensopt.results.records.CaseRecord`) the in-process run makes. Why the records
+are bit-identical: docs/scale.md.
 
 dask is optional (the ``dask`` extra); without it ``--scheduler`` fails in one line.
 """
@@ -17,10 +19,20 @@ import logging
 import threading
 import uuid
 from contextlib import contextmanager
+from dataclasses import fields
 
 import numpy as np
+import torch
 
+from ..bounds import PreparedNetwork, SegmentBounder
+from ..bounds.piecewise import pair_blocks, uniform_pairs
 from ..core.errors import SensoptError
+from ..core.workers import one_thread_env
+from ..family import make_family
+from ..network import model as nw
+from ..results.records import CaseRecord
+from .case import certify_case
+from .spec import CaseSpec
 
 #: seconds to wait for a scheduler to answer (connect and handshake) before a one-line error
 CONNECT_TIMEOUT_S = 10.0
@@ -60,8 +72,6 @@ def dask_client(scheduler: str, workers: int = 1):
     glibc's own allocator settings: :data:`NANNY_TRIM`), closed afterwards; otherwise
     connected to the scheduler at that address."""
     distributed = _distributed()
-    from ..core.workers import one_thread_env
-
     cluster = None
     try:
         if scheduler == LOCAL:
@@ -145,8 +155,6 @@ def describe(client) -> str:
 def plain_network(network) -> dict:
     """The network as plain data: ``{"name", "input_shape", "layers": [(kind, fields)]}``,
     tensors as float64 numpy arrays (exact copies)."""
-    from dataclasses import fields
-
     layers = []
     for layer in network.layers:
         d = {}
@@ -159,10 +167,6 @@ def plain_network(network) -> dict:
 
 def network_from_plain(d: dict):
     """The float64 Network of :func:`plain_network`'s record (bit for bit the same)."""
-    import torch
-
-    from ..network import model as nw
-
     kinds = {t.__name__: t for t in nw.LAYER_TYPES}
     layers = []
     for kind, fields_ in d["layers"]:
@@ -173,53 +177,39 @@ def network_from_plain(d: dict):
     return nw.network_from_layers(layers, d["input_shape"], d["name"])
 
 
-def run_case(network: dict, name: str, clear: np.ndarray, cond: np.ndarray, tol: float,
-             options: dict, blocks=None) -> dict:
-    """One case on a worker: the JSON-ready record, as ``certify_study`` makes it in process;
-    ``blocks``: its initial bounds, bounded by :func:`run_block` tasks."""
-    import torch
-
-    from .run import certify_case
-    from ..family import make_family
-    from ..report.tables import case_to_dict
-
+def run_case(network: dict, name: str, clear: np.ndarray, cond: np.ndarray, spec: CaseSpec,
+             blocks=None) -> CaseRecord:
+    """One case on a worker: its record, as the in-process run makes it; ``blocks``: its
+    initial bounds, bounded by :func:`run_block` tasks."""
     torch.set_num_threads(1)
     net = network_from_plain(network)
-    return case_to_dict(certify_case(net, make_family(clear, cond, name), tol, blocks=blocks, **options))
+    return certify_case(net, make_family(clear, cond, name), spec, blocks=blocks).record()
 
 
-def run_block(network: dict, name: str, clear: np.ndarray, cond: np.ndarray, options: dict,
+def run_block(network: dict, name: str, clear: np.ndarray, cond: np.ndarray, spec: CaseSpec,
               start: int, stop: int) -> dict:
     """Pairs [start, stop) of a case's initial bounds on a worker, on the bounder the case
     itself builds (``SegmentBounder.block``)."""
-    import torch
-
-    from ..bounds import PreparedNetwork, SegmentBounder
-    from ..bounds.piecewise import uniform_pairs
-    from ..family import make_family
-
     torch.set_num_threads(1)
     net = network_from_plain(network)
     family = make_family(clear, cond, name)
-    sb = SegmentBounder(net, family, options["method"], options["batch"], PreparedNetwork.of(net))
-    pose, a, b, _, _ = uniform_pairs(family.P, options["pieces"])
+    sb = SegmentBounder(net, family, spec.method, spec.batch, PreparedNetwork.of(net))
+    pose, a, b, _, _ = uniform_pairs(family.P, spec.pieces)
     return sb.block(pose[start:stop], a[start:stop], b[start:stop])
 
 
-def blocks_of(clear: np.ndarray, cond: np.ndarray, options: dict) -> list:
-    """The pose blocks of a case's initial bounds, from its settings alone (never from the
+def blocks_of(clear: np.ndarray, cond: np.ndarray, spec: CaseSpec) -> list:
+    """The pose blocks of a case's initial bounds, from its spec alone (never from the
     workers): :data:`BLOCK_BATCHES` whole batches each; none for the vacuous clear row."""
-    from ..bounds.piecewise import pair_blocks
-
     if clear is cond or np.array_equal(clear, cond):
         return []
-    n = options["pieces"]
+    n = spec.pieces
     total = clear.shape[0] * (n if np.isscalar(n) else len(n) - 1)
-    return pair_blocks(total, options["batch"], BLOCK_BATCHES)
+    return pair_blocks(total, spec.batch, BLOCK_BATCHES)
 
 
 def on_dask(client, jobs):
-    """(tag, record) for every job ``(tag, key, network, name, clear, cond, tol, options)``,
+    """(tag, record) for every job ``(tag, key, network, name, clear, cond, spec)``,
     as the cluster finishes them. A case of more than one pose block is a task per block
     (its initial bounds) and a case task that takes them. Networks and frames are scattered
     once each (by identity) and shared by the tasks; ``key`` (the case's content key) and
@@ -236,14 +226,14 @@ def on_dask(client, jobs):
 
     run = uuid.uuid4().hex[:8]  # this run's own tasks, even on a cluster other runs share
     futures, blocks = {}, []
-    for tag, key, network, name, clear, cond, tol, options in jobs:
+    for tag, key, network, name, clear, cond, spec in jobs:
         key = f"{key}-{run}"
         args = shared(network), name, shared(clear), shared(cond)
-        ranges = blocks_of(clear, cond, options)
-        parts = [client.submit(run_block, *args, options, st, en, key=f"sensopt-block-{key}-{st}",
+        ranges = blocks_of(clear, cond, spec)
+        parts = [client.submit(run_block, *args, spec, st, en, key=f"sensopt-block-{key}-{st}",
                                retries=1) for st, en in ranges] if len(ranges) > 1 else None
         blocks += parts or []
-        fut = client.submit(run_case, *args, tol, options, parts, key=f"sensopt-case-{key}", retries=1)
+        fut = client.submit(run_case, *args, spec, parts, key=f"sensopt-case-{key}", retries=1)
         futures[fut] = tag
     try:
         for fut in distributed.as_completed(futures):

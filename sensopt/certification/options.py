@@ -19,13 +19,15 @@ Unknown keys are an error (a misspelt option would otherwise be silently ignored
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field, fields, replace
 from numbers import Real
 from pathlib import Path
 
-from ..criterion.profile import DEFAULT_PROFILES, SOLVERS, parse_profiles
+from ..core.compat import read_toml
 from ..core.params import ParameterError, positive, whole
-from ..vehicle.inputs import ToleranceError, ToleranceInputs
+from ..criterion.profile import DEFAULT_PROFILES, SOLVERS, parse_profiles
+from ..vehicle.inputs import ToleranceError, ToleranceInputs, linear_tolerance
 
 #: bound methods of the engine (sensopt.bounds): crown, forward, alpha, fast
 ENGINE_METHODS = ("crown", "forward", "alpha", "fast")
@@ -62,6 +64,9 @@ class CertifyOptions:
     cluster (None: not; "local": a LocalCluster of ``workers`` one-thread workers; else a
     scheduler address, e.g. tcp://host:8786; docs/scale.md). tolerance: the vehicle, lane,
     speed and T_cl. workers and scheduler say how a run goes, never what it finds.
+
+    A case is certified with the :class:`~sensopt.certification.spec.CaseSpec` these options
+    resolve to (``CaseSpec.of``): no setting has a default below this record.
     """
 
     pieces: int = 16
@@ -120,8 +125,6 @@ class CertifyOptions:
         for flag in ("refine", "exact"):
             if not isinstance(getattr(self, flag), bool):
                 raise ParameterError(f"{flag} must be true or false, got {getattr(self, flag)!r}")
-        import re
-
         if not isinstance(self.device, str) or not re.match(r"^(cpu|auto|cuda(:\d+)?)$", self.device):
             raise ParameterError(f"device must be cpu, cuda, cuda:N or auto, got {self.device!r}")
         if self.batch is not None:
@@ -191,8 +194,6 @@ class CertifyOptions:
     @classmethod
     def from_toml(cls, path, base: "CertifyOptions | None" = None) -> "CertifyOptions":
         """Options from a run file's ``[certify]`` table (nothing else may be in the file)."""
-        from ..core.compat import read_toml
-
         path = Path(path)
         doc = read_toml(path, ParameterError, what="run file")
         extra = sorted(set(doc) - {"certify"})
@@ -208,16 +209,8 @@ class CertifyOptions:
     # ----- reading ----------------------------------------------------------------------------
     @property
     def tol(self) -> float:
-        from ..vehicle.inputs import linear_tolerance
-
+        """The band the tolerance inputs give (the linear kinematic bicycle's)."""
         return linear_tolerance(self.tolerance)
-
-    def budget(self, tol: float):
-        """Branch and bound's budget per case for tolerance ``tol``."""
-        from .branch import Budget
-
-        return Budget(gap=self.gap * tol, max_pieces=self.max_pieces, time_limit=self.time_limit,
-                      refine=self.refine)
 
     def as_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}

@@ -62,6 +62,13 @@ def add_parsers(sub) -> None:
     _bound_args(b)
     b.add_argument("--out", required=True, help="the .npz to write")
 
+    add_demo(sub)
+    c.set_defaults(func=cmd_certify)
+    b.set_defaults(func=cmd_bounds)
+
+
+def add_demo(sub) -> None:
+    """demo (also what ``report STUDY`` runs first)."""
     d = sub.add_parser("demo", help="build (or reuse) the default study and print its table")
     d.add_argument("--study", default="highway", help="a study name from studies/ or a .toml path "
                    "(default highway, which ships pre-built; synthetic is the analytic stand-in)")
@@ -82,68 +89,35 @@ def add_parsers(sub) -> None:
     d.add_argument("--config", metavar="RUN.toml",
                    help="a run file with a [certify] table, over the study's own [certify] table")
     _result_args(d)
-    c.set_defaults(func=cmd_certify)
-    b.set_defaults(func=cmd_bounds)
     d.set_defaults(func=cmd_demo)
 
 
 def _certify(network, captures, inputs, conditions, options, args, parts: Path | None):
-    from ..certification.run import certify_study
+    """The study's StudyResult (finished cases kept in ``parts``, so a rerun resumes)."""
+    from ..certification.run import run_study
 
-    return certify_study(network, captures, options, conditions=conditions, inputs=inputs,
-                         checkpoint=parts, log=_log(args),
-                         progress=not args.quiet and sys.stderr.isatty())
-
-
-def _join_closed_loop(loop: dict | None, cases: list) -> None:
-    """Add each case's closed-loop record (keyed model/condition), without its traces."""
-    if not loop:
-        return
-    for c in cases:
-        k = loop["cases"].get(f"{c['model']}/{c['condition']}")
-        c["closed_loop"] = k and {f: v for f, v in k.items() if f != "traces"}
+    return run_study(network, captures, options, conditions=conditions, inputs=inputs,
+                     checkpoint=parts, log=_log(args), progress=not args.quiet and sys.stderr.isatty())
 
 
-def _drive_study(name, network, captures, stride, flag="--drive"):
-    """The built world study ``name`` whose student ``network`` is and whose captures are
-    ``captures`` (for ``certify --drive`` and ``--cte``); a one-line error otherwise."""
-    from ..study.studies import build_study, load_study
-
-    if stride != 1:
-        raise ValueError(f"{flag} needs every captured pose (--stride 1): a witness is placed "
-                         "at the study's captured poses")
-    config = load_study(name)
-    if config.kind != "world":
-        raise ValueError(f"{flag} {name}: not a world study ({config.kind}); no closed loop")
-    built = build_study(config)
-    if captures.sha256 != built.captures().sha256:
-        raise ValueError(f"{flag} {name}: --captures are not the study's captures "
-                         f"({built.captures_path})")
-    mine = network.fingerprint()
-    for student, _, _ in built.students:
-        if built.network(student).fingerprint() == mine:
-            return built, student
-    raise ValueError(f"{flag} {name}: --model is none of the study's students "
-                     f"({', '.join(s for s, _, _ in built.students)})")
-
-
-def _confirm(built, cases, out, args, student=None) -> None:
-    """Drive the witnesses of the cases that are not certified (``case['driven']``)."""
+def _confirm(result, built, out, args, student=None):
+    """The result with the witnesses of its cases driven (each case's ``driven``)."""
     import tempfile
 
-    from ..closedloop.confirm import confirm_cases
+    from ..closedloop.cases import drive_witnesses
 
     parts = _parts(out, ".drive") or Path(tempfile.gettempdir()) / f"sensopt-drive-{built.config.name}"
-    confirm_cases(built, cases, parts, _log(args), student)
+    return drive_witnesses(result, built, parts, _log(args), student)
 
 
-def _cte(built, cases, out, args, student=None) -> None:
-    """Certify the CTE of every non-vacuous case (``case['cte']``)."""
-    from ..study.studies import cache_root
-    from ..closedloop.cte import CteOptions, cte_cases
+def _cte(result, built, args, student=None):
+    """The result with the CTE criterion of every non-vacuous case (``cte``, ``lap_mean_calibrated``)."""
+    from ..closedloop.cases import certify_cte_cases, cte_cache
+    from ..closedloop.cte import CteOptions
 
-    parts = cache_root() / "cte"  # the identified models are a cache, kept between runs
-    cte_cases(built, cases, CteOptions(model_error=args.cte_model_error), parts, _log(args), student)
+    # the identified models are a cache, kept between runs
+    return certify_cte_cases(result, built, CteOptions(model_error=args.cte_model_error), cte_cache(),
+                             _log(args), student)
 
 
 def cmd_certify(args) -> int:
@@ -175,31 +149,36 @@ def cmd_certify(args) -> int:
         except (KeyError, TypeError, IndexError):
             raise ValueError(f"--closed-loop {args.closed_loop}: not a closed-loop record "
                              f"(closedloop.json of a world study)") from None
-    built, student = _drive_study(args.drive, network, captures, options.stride) if args.drive else (None, None)
-    cte_built, cte_student = (_drive_study(args.cte, network, captures, options.stride, "--cte") if args.cte
+    from ..closedloop.cases import join_closed_loop, world_study_of
+
+    built, student = world_study_of(args.drive, network, captures, options.stride) if args.drive else (None, None)
+    cte_built, cte_student = (world_study_of(args.cte, network, captures, options.stride, "--cte") if args.cte
                               else (None, None))
     if built is not None and loop is None:
         loop = built.closed_loop
     if cte_built is not None and loop is None:
         loop = cte_built.closed_loop
-    payload = _certify(network, captures, inputs, conditions, options, args, _parts(out))
+    result = _certify(network, captures, inputs, conditions, options, args, _parts(out))
     study = built or cte_built
     if study is not None:  # the world study the network and captures belong to (report reads it)
-        payload["study"] = study.config.name
-    _join_closed_loop(loop, payload["cases"])
+        result = result.with_study(study.config.name)
+    result = join_closed_loop(result, loop)
     if built is not None:
-        _confirm(built, payload["cases"], out, args, student)
+        result = _confirm(result, built, out, args, student)
     if cte_built is not None:
-        _cte(cte_built, payload["cases"], out, args, cte_student)
+        result = _cte(result, cte_built, args, cte_student)
     with _tables_to(args):
-        _print_tables(payload["cases"], classes=True)
-    return _finish(args, out, payload, [_parts(out), _parts(out, ".drive")])
+        _print_tables(result.cases, classes=True)
+    return _finish(args, out, result, [_parts(out), _parts(out, ".drive")])
 
 
 def _certify_models_study(args) -> int:
     """certify --study: every model of a models study, the cases side by side."""
+    from dataclasses import replace
+
+    from ..results.checks import FrozenMap
     from ..captures.record import Preprocess, read_captures
-    from ..certification.run import certify_models
+    from ..certification.run import run_models
     from ..family import require_frames_match
     from ..network.model import Network, load_model
     from ..core.provenance import file_sha256, model_record
@@ -236,16 +215,17 @@ def _certify_models_study(args) -> int:
             check_float32(path, ends(captures))
         models.append((net, {"model": model_record(path, net, source, name=name), **shared}))
     out = _out_path(args)
-    payload = certify_models(models, captures, options,
-                             conditions=list(study.conditions) if study.conditions else None,
-                             checkpoint=_parts(out), log=_log(args),
-                             progress=not args.quiet and sys.stderr.isatty())
+    result = run_models(models, captures, options,
+                        conditions=list(study.conditions) if study.conditions else None,
+                        checkpoint=_parts(out), log=_log(args),
+                        progress=not args.quiet and sys.stderr.isatty())
     # the study file is recorded, not keyed: adding a model to it keeps the finished cases
-    payload["provenance"]["inputs"]["study"] = {"config": str(study.path),
-                                                "config_sha256": file_sha256(study.path)}
+    prov = dict(result.provenance)
+    prov["inputs"] = {**prov["inputs"], "study": {"config": str(study.path), "config_sha256": file_sha256(study.path)}}
+    result = replace(result, provenance=FrozenMap(prov))
     with _tables_to(args):
-        _print_tables(payload["cases"], classes=False)
-    return _finish(args, out, payload, [_parts(out)])
+        _print_tables(result.cases, classes=False)
+    return _finish(args, out, result, [_parts(out)])
 
 
 def _arch_file(arch) -> Path | None:
@@ -262,11 +242,10 @@ def cmd_bounds(args) -> int:
     from ..bounds import bound_family
     from ..bounds.margin import MARGIN_RULE
     from ..bounds.piecewise import PreparedNetwork
+    from ..certification.spec import study_spec
     from ..family import make_family
     from ..core.names import safe_text
     from ..core.provenance import provenance
-
-    from ..core import params
     from ..core.storage import OutputError, save_fallback, write_npz
 
     out = Path(args.out)
@@ -276,18 +255,17 @@ def cmd_bounds(args) -> int:
     dev = _device(o.device)
     net = network.to(device=dev)
     prep = PreparedNetwork.of(net)
-    params.pieces(o.pieces, caps.P)
-    params.batch(o.batch, max(b.size for b in prep.compiled.blocks))
+    spec = study_spec(o, caps, prep, o.tol, None)  # pieces and batch checked as a study's
     arrays = {}
     for name in caps.condition_names:
         family = make_family(*caps.segment(name), name, device=dev)
         t0 = time.perf_counter()
-        pb = bound_family(net, family, o.pieces, o.method, batch=o.batch,
+        pb = bound_family(net, family, spec.pieces, spec.method, batch=spec.batch,
                           progress=not args.quiet and sys.stderr.isatty(), prepared=prep)
         for k, v in pb.to_arrays().items():
             arrays[f"{name}/{k}"] = v
         if not args.quiet:
-            print(f"{safe_text(name)}: {caps.P} poses x {o.pieces} pieces in "
+            print(f"{safe_text(name)}: {caps.P} poses x {spec.pieces} pieces in "
                   f"{time.perf_counter() - t0:.2f} s", file=sys.stderr)
     parameters = {"pieces": o.pieces, "stride": o.stride, "method": o.method,
                   "margin": MARGIN_RULE, "margin_a_priori": prep.margin, "dtype": "float64", "conditions": list(caps.condition_names),
@@ -307,12 +285,19 @@ def cmd_bounds(args) -> int:
     return 0
 
 
+#: the top-level fields of a demo's result, in the order it writes them
+DEMO_KEYS = ("schema_version", "kind", "what", "notes", "tol", "study", "cases", "provenance")
+
+
 def cmd_demo(args) -> int:
     """Build or reuse a study, certify every student on its captures, print Table 1."""
-    from ..core.provenance import file_sha256
-    from ..study.studies import build_study, load_study
+    import copy
 
-    from ..study.studies import results_root
+    from ..closedloop.cases import join_closed_loop
+    from ..core.provenance import file_sha256
+    from ..results.checks import FrozenMap
+    from ..results.records import StudyResult
+    from ..study.studies import build_study, load_study, results_root
 
     config = load_study(args.study)
     out = _out_path(args) if args.out else results_root() / f"demo-{config.name}.json"
@@ -333,7 +318,7 @@ def cmd_demo(args) -> int:
     kind = ("synthetic stand-in for the built-in world; see README" if config.kind == "synthetic"
             else f"built-in world, route {config.spec.route}")
     print(f"study {config.name}: {captures.P} poses ({kind})")
-    cases, parts, runs = [], [], []
+    parts, runs = [], []
     for name, path, arch in built.students or (("", built.model_path, built.arch),):
         network = built.network(name or None)
         inputs = {
@@ -344,28 +329,24 @@ def cmd_demo(args) -> int:
             "captures": {"path": str(built.captures_path), "sha256": captures.sha256},
         }
         part = _parts(out, f".{name}" if name else "")
-        payload = _certify(network, captures, inputs, None, options, args, part)
-        cases += payload["cases"]
-        runs.append(payload)
+        runs.append(_certify(network, captures, inputs, None, options, args, part))
         parts.append(part)
-    _join_closed_loop(built.closed_loop, cases)
+    prov = copy.deepcopy(dict(runs[0].provenance))  # the parameters are the same for every student
+    if len(runs) > 1:
+        prov["inputs"]["models"] = [r.provenance["inputs"]["model"] for r in runs]
+        prov["inputs"].pop("model")
+        prov["inputs"].pop("network", None)
+    result = StudyResult(cases=tuple(c for r in runs for c in r.cases), tol=runs[0].tol, provenance=FrozenMap(prov),
+                         what=runs[0].what, study=config.name, notes=runs[0].notes, keys=DEMO_KEYS)
+    result = join_closed_loop(result, built.closed_loop)
     if args.drive:
         if config.kind != "world":
             raise ValueError(f"--drive needs a world study; {config.name} is {config.kind}")
-        _confirm(built, cases, out, args)
+        result = _confirm(result, built, out, args)
     if args.cte:
         if config.kind != "world":
             raise ValueError(f"--cte needs a world study; {config.name} is {config.kind}")
-        _cte(built, cases, out, args)
+        result = _cte(result, built, args)
     with _tables_to(args):
-        _print_tables(cases, classes=False)
-    prov = runs[0]["provenance"]  # the parameters are the same for every student
-    if len(runs) > 1:
-        prov["inputs"]["models"] = [r["provenance"]["inputs"]["model"] for r in runs]
-        prov["inputs"].pop("model")
-        prov["inputs"].pop("network", None)
-    from ..results.records import stamp
-
-    payload = stamp({"what": runs[0]["what"], "notes": runs[0]["notes"], "tol": runs[0]["tol"],
-                     "study": config.name, "cases": cases, "provenance": prov})
-    return _finish(args, out, payload, parts + [_parts(out, ".drive")])
+        _print_tables(result.cases, classes=False)
+    return _finish(args, out, result, parts + [_parts(out, ".drive")])

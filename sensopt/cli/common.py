@@ -213,8 +213,9 @@ def _parts(out: Path | None, tag: str = "") -> Path | None:
 
 
 #: the files sensopt writes in a resume folder: a case ``KEY.json`` (16 hex digits,
-#: certification._case_key), a drive ``drive-KEY.json`` (20, world.confirm._drive_key), and
-#: the temporary file of either that a killed write leaves (storage.write_atomic)
+#: certification.run._case_key), a drive ``drive-KEY.json`` (20, closedloop.confirm's drive
+#: identity; core.cache names both), and the temporary file of either that a killed write
+#: leaves (storage.write_atomic)
 _KEY = r"(?:[0-9a-f]{16}|drive-[0-9a-f]{20})\.json"
 _PART = re.compile(rf"{_KEY}|\.{_KEY}\.[a-z0-9_]+\.tmp")
 
@@ -292,19 +293,9 @@ def _guard(args, inputs=(), outputs=()) -> None:
 
 def _print_tables(cases: list, classes: bool) -> None:
     """Table 1 with the columns the cases support, then the summary or the class table."""
-    from ..report.tables import BETWEEN_NOTE, columns, format_classes, format_cte, format_table, summary
+    from ..report.tables import print_tables
 
-    print(format_table(cases, columns(cases)))
-    if any((c.get("driven") or {}).get("between_test_cases") for c in cases):
-        print(BETWEEN_NOTE)
-    print()
-    if classes:
-        print(format_classes(cases))
-    else:
-        print(summary(cases))
-    if any(c.get("cte") for c in cases):
-        print()
-        print(format_cte(cases))
+    print_tables(cases, classes)
 
 
 def _out_path(args) -> Path | None:
@@ -319,14 +310,14 @@ def _tables_to(args):
     return _stdout_to_stderr() if getattr(args, "out", None) == "-" else nullcontext()
 
 
-def _finish(args, out: Path | None, payload: dict, parts: list) -> int:
-    """Write the result (a file, or stdout for ``--out -``) and ``--csv``; the exit code.
-    A result that cannot be written where asked is kept in a fallback file (exit 2)."""
+def _finish(args, out: Path | None, result, parts: list) -> int:
+    """Write the result (a StudyResult: a file, or stdout for ``--out -``) and ``--csv``; the
+    exit code. A result that cannot be written where asked is kept in a fallback file (exit 2)."""
     import hashlib
 
     from ..core.storage import OutputError, json_text, save_fallback, write_text
 
-    text = json_text(payload)
+    text = json_text(result.to_dict())
     tag = hashlib.sha256(text.encode("utf-8")).hexdigest()[:12]
     if args.out == "-":
         _to_stdout(text, tag)
@@ -340,8 +331,8 @@ def _finish(args, out: Path | None, payload: dict, parts: list) -> int:
             _drop_parts(p)
         print(f"wrote {out}")
     if getattr(args, "csv", None):
-        _write_csv(args.csv, payload)
-    return exit_code(payload["cases"], getattr(args, "fail_on", "inconclusive"))
+        _write_csv(args.csv, result)
+    return exit_code(result.cases, getattr(args, "fail_on", "inconclusive"))
 
 
 def _to_stdout(text: str, tag: str) -> None:
@@ -375,30 +366,36 @@ def _silence_stdout() -> None:
     os.close(devnull)
 
 
-def _write_csv(path, payload: dict) -> None:
-    from ..results.records import StudyResult
+def _write_csv(path, result) -> None:
     from ..core.storage import write_text
 
-    write_text(path, StudyResult.from_dict(payload, "result").to_csv())
+    write_text(path, result.to_csv())
     print(f"wrote {path}", file=sys.stderr)
 
 
 def exit_code(cases: list, fail_on: str = "inconclusive") -> int:
     """0 certified, 1 a case violated, 3 a case inconclusive or timed out (see EXIT_CODES);
-    a case's CTE verdict counts as well as its lap-mean one. ``fail_on``: ``inconclusive``
-    (1 and 3), ``violated`` (only 1), ``never`` (always 0)."""
+    a case's CTE verdict counts as well as its lap-mean one. ``cases``: CaseRecords (or
+    records of their verdicts: ``vacuous``, ``verdict``, ``cte.verdict``). ``fail_on``:
+    ``inconclusive`` (1 and 3), ``violated`` (only 1), ``never`` (always 0)."""
+    from ..core.verdict import INCONCLUSIVE, TIMEOUT, VIOLATED
+
     if fail_on == "never":
         return 0
     verdicts = set()
     for c in cases:
-        if c.get("vacuous"):
+        if isinstance(c, dict):  # a case's JSON, or the part of it that decides
+            vacuous, verdict, cte = c.get("vacuous"), c["verdict"], (c.get("cte") or {}).get("verdict")
+        else:
+            vacuous, verdict, cte = c.vacuous, c.verdict, c.cte.verdict if c.cte is not None else None
+        if vacuous:
             continue
-        verdicts.add(c["verdict"])
-        if c.get("cte"):
-            verdicts.add(c["cte"]["verdict"])
-    if "violated" in verdicts:
+        verdicts.add(verdict)
+        if cte is not None:
+            verdicts.add(cte)
+    if VIOLATED in verdicts:
         return 1
-    if fail_on == "inconclusive" and verdicts & {"inconclusive", "timeout"}:
+    if fail_on == INCONCLUSIVE and verdicts & {INCONCLUSIVE, TIMEOUT}:
         return 3
     return 0
 
@@ -421,7 +418,7 @@ class _stdout_to_stderr:
 
 def _write_record(args, what: str, record: dict, inputs: dict, parameters: dict) -> None:
     from ..core.provenance import provenance
-    from ..report.tables import write_json
+    from ..core.storage import write_json
 
     if args.out:
         write_json(args.out, {"what": what, **record, "provenance": provenance(inputs, parameters)})

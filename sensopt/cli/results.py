@@ -3,11 +3,12 @@ report folder with its figures; a study name stands for its certificate) and ``v
 (the certificate re-derived from its hash-checked inputs)."""
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
 from .common import FAIL_ON, _guard, _log, _print_tables, _stdout_to_stderr, _write_csv, exit_code
-from .certify import cmd_demo
+from .certify import add_demo, cmd_demo
 
 
 def add_parsers(sub) -> None:
@@ -62,20 +63,19 @@ def cmd_show(args) -> int:
     from ..results.records import read_result
 
     result = read_result(args.result, trust_edited=args.trust_edited)
-    payload = result.to_dict()
     if args.json:
         import json
 
-        print(json.dumps(payload, indent=1))
+        print(json.dumps(result.to_dict(), indent=1))
     else:
         p = result.parameters
         print(f"{args.result}: {len(result.cases)} cases, tol {result.tol:.6g}"  # the file's text escaped
               + (f", study {safe_text(result.study)}" if result.study else "")
               + (f", {safe_text(p.get('pieces'))} pieces, method {safe_text(p.get('method'))}" if p else ""))
-        _print_tables(payload["cases"], classes=True)
+        _print_tables(result.cases, classes=True)
     if args.csv:
-        _write_csv(args.csv, payload)
-    return exit_code(payload["cases"], args.fail_on)
+        _write_csv(args.csv, result)
+    return exit_code(result.cases, args.fail_on)
 
 
 def cmd_report(args) -> int:
@@ -88,7 +88,7 @@ def cmd_report(args) -> int:
     _guard(args, [("the source", src)], [] if args.to else [("the report folder", folder, True)])
     result = read_result(src, trust_edited=args.trust_edited)
     built = _built_of(result)
-    write_report(result.to_dict(), folder, built=built)
+    write_report(result, folder, built=built)
     print(f"wrote {folder / 'report.md'} and {folder / 'report.html'}"
           + ("" if built else " (no study to read frames and networks from: figures that need them are skipped)"))
     return 0
@@ -114,13 +114,19 @@ def _source_file(source: str, quiet: bool, cte: bool = False) -> Path:
     else:
         if not quiet:
             print(f"certifying study {source} first (as `sensopt demo` does) -> {src}", file=sys.stderr)
-        from . import build_parser
-
-        demo = build_parser().parse_args(["demo", "--study", source, "--out", str(src), "--fail-on", "never"]
+        demo = _demo_parser().parse_args(["demo", "--study", source, "--out", str(src), "--fail-on", "never"]
                                          + (["--quiet"] if quiet else []) + (["--cte"] if cte else []))
         with _stdout_to_stderr(discard=quiet):
             cmd_demo(demo)
     return src
+
+
+def _demo_parser():
+    """A parser of ``demo``'s arguments alone (the command line's, without the others)."""
+    parser = argparse.ArgumentParser(prog="sensopt")
+    parser.set_defaults(verbose=0, log_quiet=False)
+    add_demo(parser.add_subparsers(dest="command", required=True))
+    return parser
 
 
 def _built_of(result):

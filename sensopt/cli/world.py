@@ -74,20 +74,20 @@ def cmd_world(args) -> int:
                         into=Path(args.into) if args.into else None)
     print(f"study {config.name} built in {built.folder} ({time.perf_counter() - t0:.0f} s this run)")
     from ..core.names import safe_text
-    from ..sim.build import FEET
+    from ..report.tables import FEET, LAP_WORDS
+    from ..results.sections import ClosedLoopRecord
 
     for key, c in built.closed_loop["cases"].items():
-        word = {"pass": "PASS", "fail": "FAIL", "unfinished": "unfinished",
-                "within reproducibility margin": "within reproducibility margin"}.get(
-            c.get("verdict")) or ("PASS" if c["passed"] else "FAIL")
-        worst = f"{c['worst_cte_m'] / FEET:.2f} ft" if c["passed"] else "exceeds"
+        lap = ClosedLoopRecord.from_dict(c, f"{built.folder}: closedloop.json: {key}")
+        word = LAP_WORDS.get(lap.verdict) or ("PASS" if lap.passed else "FAIL")
+        worst = f"{lap.worst_cte_m / FEET:.2f} ft" if lap.passed else "exceeds"
         print(f"  {safe_text(key):32s} {word}  worst |CTE| {worst}")
     return 0
 
 
 def _calibrate(config, args) -> int:
     from ..core.provenance import provenance
-    from ..report.tables import write_json
+    from ..core.storage import write_json
     from ..study.studies import build_study
     from ..closedloop.calibrate import calibrate_study, check_precision
 
@@ -119,10 +119,9 @@ def _calibrate(config, args) -> int:
 
 
 def _strengths(config, args) -> int:
-    from ..core.provenance import provenance
-    from ..report.tables import write_json
+    from ..core.storage import write_json
     from ..study.studies import build_study, cache_root
-    from ..closedloop.strengths import SWEEP, run_sweep
+    from ..closedloop.strengths import SWEEP, run_sweep, sweep_record
 
     log = _log(args)
     built = build_study(config, log=log or (lambda m: None))
@@ -148,20 +147,16 @@ def _strengths(config, args) -> int:
     print(f"  certified worst CTE below the driven worst CTE at {sm['certified_below_driven']} points"
           + (f": {', '.join(sm['certified_below_driven_points'])}" if sm["certified_below_driven"] else ""))
     if args.out:
-        inputs = {"study": {"name": config.name, "digest": built.manifest.get("digest")},
-                  "students": {s: built.manifest.get("files", {}).get(f"{s}.pt") for s in students or names}}
-        write_json(args.out, {"what": "sensopt strength sweep: lap-mean and CTE verdicts against driven laps",
-                              **res, "provenance": provenance(inputs, {**opts, "sweep": {k: list(v[1]) for k, v in SWEEP.items()},
-                                                                       "loop": config.spec.loop.as_dict()})})
+        write_json(args.out, sweep_record(built, res, students, **opts))
         print(f"wrote {args.out}")
     return 0
 
 
 def _drive(config, args) -> int:
-    from ..core.provenance import provenance
     from ..core.storage import write_json
     from ..study.studies import build_study
-    from ..closedloop.drive import (check_condition, check_student, drive_profile, format_drive, parse_profile_spec)
+    from ..closedloop.drive import (check_condition, check_student, drive_profile, drive_record, format_drive,
+                                    parse_profile_spec)
 
     check_student(config, args.model)  # before any build
     check_condition(args.condition)
@@ -171,21 +166,6 @@ def _drive(config, args) -> int:
     result = drive_profile(built, args.model, args.condition, profile, physical=args.physical, log=log)
     print(format_drive(result))
     if args.out:
-        files = built.manifest.get("files", {})
-        inputs = {"study": {"name": config.name, "digest": built.manifest.get("digest")},
-                  "student": {"name": args.model, "file": f"{args.model}.pt",
-                              "sha256": files.get(f"{args.model}.pt")},
-                  "captures": {"sha256": files.get("captures.npz")}}
-        if profile.kind == "witness":
-            inputs["result"] = {k: profile.source.get(k) for k in ("path", "sha256", "case", "class", "side")}
-        elif profile.kind == "csv":
-            inputs["profile_csv"] = {k: profile.source.get(k) for k in ("path", "sha256")}
-        spec = config.spec
-        params = {"profile": args.profile, "condition": args.condition, "physical": bool(args.physical),
-                  "trust_edited": bool(args.trust_edited), "route": spec.route, "loop": spec.loop.as_dict(),
-                  "laps": spec.laps, "budget_m": result.budget_m, "crop": {
-                      "rows": list(spec.crop_rows), "size": list(spec.size), "supersample": spec.supersample}}
-        write_json(args.out, {"what": "sensopt world drive: a student's laps through a disturbance profile",
-                              "drive": result.as_dict(), "provenance": provenance(inputs, params)})
+        write_json(args.out, drive_record(built, result, args.profile, args.trust_edited))
         print(f"wrote {args.out}")
     return 0

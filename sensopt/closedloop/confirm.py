@@ -26,19 +26,22 @@ in class order) and ``drives clean`` when every one keeps it; for a certified ca
 between the test cases** when a driven witness fails while the rendered condition (s = 1)
 passes: a failure that testing the rendered conditions would not have found.
 
-Every drive is kept as a sealed JSON under the ``parts`` folder (named by a digest of the
-study, the student's weights, the condition, the profile and the loop), so an interrupted
-run drives only what it had not finished.
+Every drive is kept under the ``parts`` folder (named by a digest of the study, the
+student's weights, the condition, the profile and the loop) by :mod:`sensopt.core.cache`'s
+rule, so an interrupted run drives only what it had not finished. :func:`confirm_cases`
+changes no case: a case's ``driven`` section is :meth:`Confirmation.record`, attached by
+:func:`sensopt.closedloop.cases.drive_witnesses`.
 """
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass, field
-from pathlib import Path
 
-from ..sim.laps import FAIL, PASS, WITHIN_MARGIN
-from .drive import DriveError, drive_profile, witness_profile
+from ..core import cache
+from ..core.provenance import file_sha256
+from ..core.verdict import CERTIFIED, FAIL, PASS, WITHIN_MARGIN
+from ..results.records import CaseRecord
+from ..results.sections import ClosedLoopRecord, DrivenRecord
+from .drive import DriveError, Profile, drive_profile, witness_profile
 
 NOT_DRIVEN = ("circle",)  # s = 1 everywhere: the rendered condition, the closed-loop record's lap
 CERTIFIED_DRIVEN = ("square", "triangle")  # what is driven of a certified case
@@ -101,8 +104,6 @@ class Confirmation:
 
     @property
     def summary(self) -> str:
-        from ..core.verdict import CERTIFIED
-
         if not self.driven:
             return "nothing to drive"
         if self.failures:
@@ -118,26 +119,24 @@ class Confirmation:
                 "between_test_cases": self.between_test_cases,
                 "driven": [d.as_dict() for d in self.driven]}
 
+    def record(self) -> DrivenRecord:
+        """The case's ``driven`` section (:class:`~sensopt.results.sections.DrivenRecord`)."""
+        return DrivenRecord.from_dict(self.as_dict(), f"{self.model}/{self.condition}: driven")
 
-def _worse_side(k: dict) -> str:
-    lo, hi = (float(x) for x in k["exhibited"])
-    return "hi" if abs(hi) >= abs(lo) else "lo"
 
-
-def _drive_key(built, student_sha: str, condition: str, profile) -> str:
+def _drive_identity(built, student_sha: str, condition: str, profile) -> dict:
+    """What a drive is computed from: the study (its build's digest), the student's weights,
+    the condition, the profile's shape and the loop."""
     flat = profile.kind != "constant" and len(set(profile.values)) == 1  # drives as a constant
     shape = ({"constant": profile.value if profile.kind == "constant" else profile.values[0]}
              if profile.kind == "constant" or flat
              else {"stations": list(profile.stations), "values": list(profile.values)})
-    payload = {"study": built.config.name, "digest": (built.manifest or {}).get("digest"),
-               "student": student_sha, "condition": condition, "profile": shape,
-               "loop": built.config.spec.loop.as_dict(), "laps": built.config.spec.laps}
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:20]
+    return {"study": built.config.name, "digest": (built.manifest or {}).get("digest"),
+            "student": student_sha, "condition": condition, "profile": shape,
+            "loop": built.config.spec.loop.as_dict(), "laps": built.config.spec.laps}
 
 
 def _student_sha(built, student: str) -> str:
-    from ..core.provenance import file_sha256
-
     for name, path, _ in built.students:
         if name == student:
             return file_sha256(path)
@@ -150,56 +149,52 @@ def _condition_passed(built, student: str, condition: str, parts, log) -> bool:
     rec = (built.closed_loop or {}).get("cases", {}).get(f"{student}/{condition}")
     if rec is None:
         rec = _drive(built, student, condition, None, 1.0, parts, log)
-    return bool(rec["passed"]) and rec.get("verdict", PASS) == PASS
+    return ClosedLoopRecord.from_dict(rec, f"the closed loop of {student}/{condition}").passed_beyond_margin
 
 
 def _drive(built, student, condition, witness, constant, parts, log, about=None, caps=None,
            student_sha=None) -> dict:
-    """The drive record of one profile (a witness list, or a constant), resumed from ``parts``.
-    ``caps`` and ``student_sha``: the study's captures and the student's file digest, when the
-    caller has them (read once per case, not once per drive)."""
-    from ..core.storage import read_json, write_json
-    from .drive import Profile
-
+    """The drive record of one profile (a witness list, or a constant), kept in ``parts``
+    (:func:`sensopt.core.cache.cached`). ``caps`` and ``student_sha``: the study's captures
+    and the student's file digest, when the caller has them (read once per case, not once
+    per drive)."""
     profile = (Profile(f"{constant:g}", "constant", value=float(constant)) if witness is None
                else witness_profile(built, witness, f"{student}/{condition} witness",
                                     source={"path": "this run", **(about or {})}, captures=caps))
-    key = _drive_key(built, student_sha or _student_sha(built, student), condition, profile)
-    path = Path(parts) / f"drive-{key}.json" if parts else None
-    if path is not None and path.exists():
-        try:
-            return read_json(path, what="drive part")
-        except ValueError as exc:
-            if log:
-                log(f"drive part {path.name} not reused ({exc}); driving again")
-    result = drive_profile(built, student, condition, profile, log=log)
-    rec = {"passed": result.passed, "verdict": result.verdict,
-           "lap_margins_m": [float(lap.margin_m) for lap in result.laps], "worst_cte_m": result.worst_cte_m,
-           "worst_cte_after_1s_m": result.worst_cte_after_1s_m, "seconds": result.seconds}
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_json(path, rec)
-    return rec
+    e = cache.entry(parts, _drive_identity(built, student_sha or _student_sha(built, student), condition, profile),
+                    prefix="drive-", digits=20)
+
+    def compute() -> dict:
+        result = drive_profile(built, student, condition, profile, log=log)
+        return {"passed": result.passed, "verdict": result.verdict,
+                "lap_margins_m": [float(lap.margin_m) for lap in result.laps], "worst_cte_m": result.worst_cte_m,
+                "worst_cte_after_1s_m": result.worst_cte_after_1s_m, "seconds": result.seconds}
+
+    return cache.cached(e, compute, "drive part", log)
 
 
-def confirm_case(built, case: dict, parts=None, log=None, student=None) -> Confirmation | None:
-    """Drive the witnesses of one certify case of ``built``'s student ``student`` (default
-    ``case['model']``); None for a vacuous case (clear against clear: nothing to drive)."""
-    from ..core.verdict import CERTIFIED
+def _record(case) -> CaseRecord:
+    return case if isinstance(case, CaseRecord) else CaseRecord.from_dict(case, "case")
 
-    if case.get("vacuous"):
+
+def confirm_case(built, case, parts=None, log=None, student=None) -> Confirmation | None:
+    """Drive the witnesses of one certify case (a :class:`~sensopt.results.records.CaseRecord`,
+    or its JSON) of ``built``'s student ``student`` (default the case's model); None for a
+    vacuous case (clear against clear: nothing to drive)."""
+    case = _record(case)
+    if case.vacuous:
         return None
-    student, condition = student or case["model"], case["condition"]
+    student, condition = student or case.model, case.condition
     passed_at_one = _condition_passed(built, student, condition, parts, log)
     caps, sha = built.captures(), _student_sha(built, student)
     driven = []
-    for cls, k in case["classes"].items():
+    for cls, k in case.classes.items():
         if cls in NOT_DRIVEN or "@" in cls:  # the condition itself, and windowed classes
             continue
-        if case["verdict"] == CERTIFIED and cls not in CERTIFIED_DRIVEN:
+        if case.verdict == CERTIFIED and cls not in CERTIFIED_DRIVEN:
             continue
-        side = _worse_side(k)
-        w = [float(v) for v in k[f"witness_{side}"]]
+        side = k.worse_side
+        w = [float(v) for v in getattr(k, f"witness_{side}")]
         single = cls == "square"
         rec = _drive(built, student, condition, None if single else w, w[0] if single else None,
                      parts, log, {"case": f"{student}/{condition}", "class": cls, "side": side},
@@ -207,22 +202,18 @@ def confirm_case(built, case: dict, parts=None, log=None, student=None) -> Confi
         driven.append(DrivenWitness(cls, side, min(w), max(w), w[0] if single else None,
                                     bool(rec["passed"]), float(rec["worst_cte_m"]),
                                     rec["worst_cte_after_1s_m"], str(rec.get("verdict", ""))))
-    return Confirmation(student, condition, case["verdict"], passed_at_one, tuple(driven))
+    return Confirmation(student, condition, case.verdict, passed_at_one, tuple(driven))
 
 
-def confirm_cases(built, cases: list, parts=None, log=None, student=None) -> dict:
-    """:func:`confirm_case` for every case; each case dict gains ``driven`` (its record, or
-    None when vacuous). Returns ``{model/condition: Confirmation}``."""
+def confirm_cases(built, cases, parts=None, log=None, student=None) -> dict:
+    """:func:`confirm_case` for every case (records or their JSON; none is changed):
+    ``{model/condition: Confirmation}`` of the cases that are not vacuous."""
     out = {}
-    for c in cases:
+    for c in map(_record, cases):
         conf = confirm_case(built, c, parts, log, student)
-        c["driven"] = None if conf is None else conf.as_dict()
         if conf is not None:
-            out[f"{c['model']}/{c['condition']}"] = conf
+            out[c.name] = conf
     return out
 
 
-from ..report.tables import BETWEEN_NOTE, driven_column  # noqa: E402 (the table's cells live in the report)
-
-__all__ = ["BETWEEN_NOTE", "Confirmation", "DrivenWitness", "confirm_case", "confirm_cases",
-           "driven_column"]
+__all__ = ["CERTIFIED_DRIVEN", "Confirmation", "DrivenWitness", "NOT_DRIVEN", "confirm_case", "confirm_cases"]

@@ -24,23 +24,41 @@ pose) is a model, and its allowance is measured on driven laps, not proved. The 
 therefore reads *certified on the validated model*; ``violated`` needs a driven lap that
 leaves the lane.
 
-Verdict words: ``certified`` when the certified worst |CTE| (the clear lap's own CTE
-included, tick by tick) is within the budget; ``violated`` when a driven witness leaves
-the lane; ``inconclusive`` otherwise.
+The verdict is :func:`sensopt.core.verdict.cte_verdict` of the certified worst |CTE| (the
+clear lap's own CTE included, tick by tick), the budget and whether a driven witness leaves
+the lane. The identified models and every case's record are kept in a cache folder under
+:mod:`sensopt.core.cache`'s rule (inputs' digest and code version); :func:`cte_cases`
+gives each certify case its typed ``cte`` and ``lap_mean_calibrated`` sections.
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from ..bounds import PieceSet, bound_family
+from ..bounds.piecewise import SegmentBounder
+from ..certification.witness import evaluate
+from ..core import cache
 from ..core.verdict import cte_verdict, decide, driven_leaves_lane
-from .confirm import _student_sha  # the student's file digest, as the drive parts key it
+from ..criterion.cte import MAX_SOLVES, TAIL_M, CteProblem
+from ..criterion.profile import parse_profiles
+from ..family import make_family
+from ..results.records import CaseRecord
+from ..results.sections import CteRecord, LapMeanCalibrated
+from ..sim.conditions import get_condition
+from ..sim.laps import LAP_OFFSETS, _where, drive, start_states
+from ..sim.render import Camera, render_crop
 from ..sim.vehicle import cte_budget
+from .calibrate import linear_t_cl
+from .confirm import _student_sha  # the student's file digest, as the drive parts key it
+from .drive import CACHE, _frames
+from .errormodel import error_model, lap_worst_error, validate
+from .feedback import STENCIL, Feedback, identify, nominal_lap
+from .nonlinear import replay_linear_policy
 
 CTE_CLASSES = "circle,square,triangle,rate:0.1,segments:3,monotone"
 DRIVEN_CLASSES = ("square", "triangle")  # whose witnesses are driven in the world
@@ -77,8 +95,6 @@ MODEL_ERRORS = ("validated", "envelope", "none")
 def validated_margin(models) -> float:
     """The model's largest error on a lap's worst |CTE| over the validation laps of every
     direction (m): the allowance the ``validated`` rule adds."""
-    from .errormodel import lap_worst_error
-
     vals = [m.validation for m in models]
     if any(v is None for v in vals):
         raise ValueError("the validated model-error rule needs the driven validation laps")
@@ -86,26 +102,6 @@ def validated_margin(models) -> float:
 
 
 # ------------------------------------------------------------------------------ models
-
-
-def _key(*parts) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:20]
-
-
-def _cached(path: Path | None, what: str, compute):
-    """The sealed record at ``path`` when it reads back, else ``compute()`` written there."""
-    from ..core.storage import read_json, write_json
-
-    if path is not None and path.exists():
-        try:
-            return read_json(path, what=what)
-        except ValueError:
-            pass
-    rec = compute()
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_json(path, rec)
-    return rec
 
 
 @dataclass(frozen=True)
@@ -118,13 +114,13 @@ class LapModel:
     validation: dict | None
 
 
+def _study_identity(built, student_sha: str) -> dict:
+    return {"study": built.config.name, "digest": (built.manifest or {}).get("digest"), "student": student_sha}
+
+
 def lap_models(built, student: str, parts: Path | None = None, validate_laps: bool = True,
                log=None) -> list:
-    """The :class:`LapModel` of every direction of the tour, resumed from ``parts``."""
-    from ..core.storage import read_json, write_json
-    from .errormodel import error_model, validate
-    from .feedback import STENCIL, identify, nominal_lap
-
+    """The :class:`LapModel` of every direction of the tour, kept in ``parts``."""
     spec = built.config.spec
     net = built.network(student)
     sha = _student_sha(built, student)
@@ -132,32 +128,28 @@ def lap_models(built, student: str, parts: Path | None = None, validate_laps: bo
     for k, direction in enumerate(spec.tour.directions):
         t0 = time.perf_counter()
         lap = nominal_lap(spec, net, k)
-        key = _key("feedback", built.config.name, (built.manifest or {}).get("digest"), sha, direction,
-                   spec.loop.as_dict(), STENCIL)
-        path = Path(parts) / f"feedback-{key}.json" if parts else None
-        fb = None
-        if path is not None and path.exists():
-            try:
-                rec = read_json(path, what="feedback part")
-                from .feedback import Feedback
+        ident = {"what": "feedback", **_study_identity(built, sha), "direction": direction,
+                 "loop": spec.loop.as_dict(), "stencil": STENCIL}
 
-                fb = Feedback(*(np.asarray(rec[f]) for f in ("k_e", "k_psi", "k_l", "f0", "residual")),
-                              tuple(tuple(o) for o in rec["stencil"]), rec["seconds"])
-                if fb.k_e.shape != (lap.K,) or not np.allclose(fb.f0, lap.u, rtol=0, atol=1e-12):
-                    fb = None
-            except (ValueError, KeyError):
-                fb = None
-        if fb is None:
+        def fit(lap=lap) -> dict:
             fb = identify(spec, net, lap)
-            if path is not None:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                write_json(path, {f: getattr(fb, f).tolist() for f in ("k_e", "k_psi", "k_l", "f0", "residual")}
-                           | {"stencil": [list(o) for o in fb.stencil], "seconds": fb.seconds})
+            return {f: getattr(fb, f).tolist() for f in ("k_e", "k_psi", "k_l", "f0", "residual")} | {
+                "stencil": [list(o) for o in fb.stencil], "seconds": fb.seconds}
+
+        def fits(rec, lap=lap) -> str | None:  # the fit of this very lap (its ticks and commands)
+            k_e, f0 = np.asarray(rec.get("k_e", [])), np.asarray(rec.get("f0", []))
+            if k_e.shape != (lap.K,) or f0.shape != lap.u.shape or not np.allclose(f0, lap.u, rtol=0, atol=1e-12):
+                return "is not the fit of this lap"
+            return None
+
+        rec = cache.cached(cache.entry(parts, ident, prefix="feedback-"), fit, "feedback part", log, fits)
+        fb = Feedback(*(np.asarray(rec[f]) for f in ("k_e", "k_psi", "k_l", "f0", "residual")),
+                      tuple(tuple(o) for o in rec["stencil"]), rec["seconds"])
         model = error_model(spec, lap, fb)
         val = None
         if validate_laps:
-            val = _cached(Path(parts) / f"validation-{_key('validation', key)}.json" if parts else None,
-                          "validation part", lambda: validate(spec, net, lap, model))
+            val = cache.cached(cache.entry(parts, {**ident, "what": "validation"}, prefix="validation-"),
+                               lambda lap=lap, model=model: validate(spec, net, lap, model), "validation part", log)
         if log:
             log(f"{student} {direction}: nominal lap {lap.K} ticks, worst |CTE| {np.abs(lap.cte).max():.3f} m; "
                 f"feedback k_e median {np.median(fb.k_e):.4f}/m, residual median {np.median(fb.residual):.2e}"
@@ -171,8 +163,6 @@ def lap_models(built, student: str, parts: Path | None = None, validate_laps: bo
 
 
 def _condition(condition):
-    from ..sim.conditions import get_condition
-
     return get_condition(condition) if isinstance(condition, str) else condition
 
 
@@ -183,9 +173,6 @@ def _condition_name(condition) -> str:
 def tick_family(spec, lap, condition, clear=None):
     """The family of every command tick of ``lap``: clear and condition crops at its poses
     (``condition`` a name or a condition object; ``clear`` the clear crops if at hand)."""
-    from ..family import make_family
-    from ..sim.render import render_crop
-
     poses = lap.pose[: lap.K]
     if clear is None:
         clear = render_crop(lap.route, poses, _condition("clear"), spec.crop)
@@ -196,13 +183,6 @@ def tick_family(spec, lap, condition, clear=None):
 def drive_witness(spec, net, lap, condition, witness) -> dict:
     """The centre-start lap of ``lap``'s direction with the student seeing the pixel blend at
     the witness's strength, read at the car's station (linear between tick stations)."""
-    import torch
-
-    from ..sim.laps import LAP_OFFSETS, _where, drive, start_states
-    from ..sim.conditions import get_condition
-    from .drive import CACHE, _frames
-    from ..sim.render import Camera
-
     K = lap.K
     st_knots = lap.station[:K].copy()
     keep = np.concatenate([[True], np.diff(st_knots) > 0])  # a lap's end may wrap past 0
@@ -230,11 +210,6 @@ def cte_problem(spec, net, lm, condition, options: CteOptions = CteOptions(), ma
     """(CteProblem, its SegmentBounder, the uniform PiecewiseBounds, bound seconds) of one
     direction's lap model ``lm`` under ``condition``; (None, ...) when the family is vacuous.
     ``margin``: the validated model error (m), used when ``options.model_error`` says so."""
-    from ..bounds import PieceSet, bound_family
-    from ..bounds.piecewise import SegmentBounder
-    from ..criterion.cte import CteProblem
-    from ..certification.witness import evaluate
-
     t0 = time.perf_counter()
     fam = tick_family(spec, lm.lap, condition, clear)
     if fam.vacuous:
@@ -260,10 +235,8 @@ def cte_problem(spec, net, lm, condition, options: CteOptions = CteOptions(), ma
 
 def certify_cte(built, student: str, condition: str, options: CteOptions = CteOptions(),
                 models: list | None = None, parts: Path | None = None, log=None) -> dict:
-    """The CTE criterion of one case (see the module note); a JSON-ready record."""
-    from ..criterion.cte import MAX_SOLVES, TAIL_M
-    from ..criterion.profile import parse_profiles
-
+    """The CTE criterion of one case (see the module note); a JSON-ready record (its typed
+    form: :class:`~sensopt.results.sections.CteRecord`, as :func:`cte_cases` gives it)."""
     t_start = time.perf_counter()
     spec = built.config.spec
     net = built.network(student)
@@ -320,8 +293,6 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
     best, o, cname = worst_case
     nonlinear = None
     if options.nonlinear:
-        from .nonlinear import replay_linear_policy
-
         ex_side = o.worse_side("exhibited")
         w = (o.hi if ex_side == "hi" else o.lo).witness
         d = best["problem"].evaluate(w)
@@ -386,8 +357,6 @@ def certify_cte(built, student: str, condition: str, options: CteOptions = CteOp
 def calibrated_t_cl(built, models) -> dict:
     """The constant bias the error model says leaves the lane first (any direction, either
     sign), and the T_cl at which the seed paper's linear tol equals it."""
-    from .calibrate import linear_t_cl
-
     spec = built.config.spec
     budget = cte_budget(params=spec.params)
     crit = [b for m in models for b in m.model.critical_bias(budget).values() if b]
@@ -397,36 +366,41 @@ def calibrated_t_cl(built, models) -> dict:
     return {"b_crit": b, "t_cl_s": linear_t_cl(b, spec.params), "from": "the error model's constant-bias response"}
 
 
-def _lap_mean_at(case: dict, tol: float) -> str:
+def _lap_mean_at(case: CaseRecord, tol: float) -> str:
     """The lap-mean (triangle) verdict of a certify case at another tol."""
-    k = case["classes"]["triangle"]
-    return decide(*k["certified"], *k["exhibited"], tol)
+    k = case.classes["triangle"]
+    return decide(*k.certified, *k.exhibited, tol)
 
 
-def cte_cases(built, cases: list, options: CteOptions = CteOptions(), parts: Path | None = None,
-              log=None, student: str | None = None) -> None:
-    """:func:`certify_cte` for every non-vacuous certify case (``model/condition``); each case
-    gains ``cte`` (its record) and ``lap_mean_calibrated`` (the lap-mean verdict at the
-    model-calibrated T_cl). Each case's record is kept in ``parts`` (resumed)."""
-
-    models = {}
+def cte_cases(built, cases, options: CteOptions = CteOptions(), parts: Path | None = None,
+              log=None, student: str | None = None) -> dict:
+    """:func:`certify_cte` for every non-vacuous certify case (records or their JSON; none is
+    changed): ``{model/condition: sections}``, the sections of each case, ``cte`` (a
+    :class:`~sensopt.results.sections.CteRecord`; None for a vacuous case) and, but for a
+    vacuous case, ``lap_mean_calibrated`` (the lap-mean verdict at the model-calibrated
+    T_cl; None where no constant bias leaves the lane). Each case's record is kept in
+    ``parts`` (:mod:`sensopt.core.cache`)."""
+    models, out = {}, {}
     for c in cases:
-        if c.get("vacuous"):
-            c["cte"] = None
+        c = c if isinstance(c, CaseRecord) else CaseRecord.from_dict(c, "case")
+        if c.vacuous:
+            out[c.name] = {"cte": None}
             continue
-        name = student or c["model"]
+        name = student or c.model
         if name not in models:
             models[name] = lap_models(built, name, parts, log=log)
-        key = _key("cte", built.config.name, (built.manifest or {}).get("digest"), _student_sha(built, name),
-                   c["condition"], options.as_dict())
-        rec = _cached(Path(parts) / f"cte-{key}.json" if parts else None, "CTE part",
-                      lambda: certify_cte(built, name, c["condition"], options, models[name], parts, log))
+        ident = {"what": "cte", **_study_identity(built, _student_sha(built, name)), "condition": c.condition,
+                 "options": options.as_dict()}
+        rec = cache.cached(cache.entry(parts, ident, prefix="cte-"),
+                           lambda: certify_cte(built, name, c.condition, options, models[name], parts, log),
+                           "CTE part", log)
         cal = calibrated_t_cl(built, models[name])
-        rec["calibrated_t_cl"] = cal
-        c["cte"] = rec
-        c["lap_mean_calibrated"] = (None if cal["b_crit"] is None else
-                                    {"t_cl_s": cal["t_cl_s"], "tol": cal["b_crit"],
-                                     "verdict": _lap_mean_at(c, cal["b_crit"])})
+        where = f"the CTE of {c.name}"
+        out[c.name] = {"cte": CteRecord.from_dict(cache.json_value({**rec, "calibrated_t_cl": cal}), where),
+                       "lap_mean_calibrated": None if cal["b_crit"] is None else LapMeanCalibrated.from_dict(
+                           {"t_cl_s": cal["t_cl_s"], "tol": cal["b_crit"], "verdict": _lap_mean_at(c, cal["b_crit"])},
+                           f"{where}: lap_mean_calibrated")}
+    return out
 
 
 __all__ = ["CTE_CLASSES", "CteOptions", "LapModel", "calibrated_t_cl", "certify_cte", "cte_cases", "cte_problem", "validated_margin",

@@ -19,17 +19,34 @@ The summary counts, over the points, how often each verdict agrees with the driv
 (``certified`` with a pass, not certified with a failure): the CTE verdict, and the lap
 mean at its best single T_cl (the horizon that makes it agree most often, searched over
 every threshold the data allows). It also checks that the certified worst CTE is never
-below the driven worst CTE. Points are written to ``parts`` as they finish, so a killed
-sweep resumes.
+below the driven worst CTE. Points are kept in ``parts`` as they finish
+(:mod:`sensopt.core.cache`'s rule), so a killed sweep resumes.
 """
 from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import as_completed
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from ..bounds import bound_family
+from ..core import cache
+from ..core.provenance import provenance
+from ..core.verdict import CERTIFIED, cte_verdict
+from ..core.workers import one_thread_pool
+from ..criterion import certified
+from ..family import make_family
+from ..sim.conditions import get_condition
+from ..sim.render import render_crop
+from ..sim.vehicle import cte_budget
+from ..study.studies import build_study, load_study
+from ..vehicle.inputs import linear_tolerance
+from .calibrate import linear_t_cl, tolerance_inputs
+from .cte import CteOptions, cte_problem, drive_witness, lap_models, validated_margin
 
 SWEEP = {
     "fog": ("density", (0.004, 0.008, 0.015, 0.03, 0.05, 0.08)),
@@ -47,8 +64,6 @@ def points(conditions=None) -> list:
 
 
 def _cond(kind, param, value):
-    from ..sim.conditions import get_condition
-
     return replace(get_condition(kind), **{param: value})
 
 
@@ -56,8 +71,6 @@ _MODELS, _CLEAR, _CAPTURES = {}, {}, {}  # per process: what every point of a st
 
 
 def _models(built, student, parts):
-    from .cte import lap_models
-
     key = (built.config.name, student)
     if key not in _MODELS:
         _MODELS[key] = lap_models(built, student, parts)
@@ -66,9 +79,6 @@ def _models(built, student, parts):
 
 def _clear_frames(built, student, models) -> list:
     """The clear crops at every tick of each direction's nominal lap (rendered once)."""
-    from ..sim.conditions import get_condition
-    from ..sim.render import render_crop
-
     key = (built.config.name, student)
     if key not in _CLEAR:
         _CLEAR[key] = [render_crop(lm.lap.route, lm.lap.pose[: lm.lap.K], get_condition("clear"),
@@ -83,11 +93,6 @@ def _captures(built):
 
 
 def _lap_mean(built, net, cond, pieces, method):
-    from ..bounds import bound_family
-    from ..criterion import certified
-    from ..family import make_family
-    from ..sim.render import render_crop
-
     spec = built.config.spec
     caps = _captures(built)
     tour = spec.tour
@@ -109,8 +114,6 @@ def cte_part(spec, net, models, cond, pieces, method, budget, refine_rounds, mar
     """Per direction (lap model, triangle CteOutcome) with the validated model-error
     allowance ``margin``, refined until the verdict against ``budget`` is decided (or
     ``refine_rounds`` are spent); ``clear``: each direction's clear tick crops, if at hand."""
-    from .cte import CteOptions, cte_problem
-
     out = []
     for lm, cl in zip(models, clear or [None] * len(models)):
         prob, bounder, _, _ = cte_problem(spec, net, lm, cond, CteOptions(pieces=pieces, method=method,
@@ -124,9 +127,6 @@ def cte_part(spec, net, models, cond, pieces, method, budget, refine_rounds, mar
 def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, method="fast",
                 refine_rounds=12, parts=None) -> dict:
     """One point of the sweep (see the module note); a JSON-ready record."""
-    from .cte import drive_witness, validated_margin
-    from ..sim.vehicle import cte_budget
-
     t0 = time.perf_counter()
     spec = built.config.spec
     net = built.network(student)
@@ -156,7 +156,7 @@ def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, 
         "cte": {"certified_worst_cte_m": cert, "exhibited_worst_cte_m": max(t.worst("exhibited") for _, t in per),
                 "certified_without_model_error_m": max(t.worst("model") for _, t in per),
                 "model_error_m": margin,
-                "certified": bool(cert <= budget), "budget_m": budget},
+                "certified": cte_verdict(cert, budget, False) == CERTIFIED, "budget_m": budget},
         "driven": driven, "passed": all(d["passed"] for d in driven),
         "driven_worst_cte_m": max(d["worst_cte_m"] for d in driven),
         "options": {"cte_pieces": cte_pieces, "lap_pieces": lap_pieces, "method": method,
@@ -167,9 +167,6 @@ def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, 
 
 def summarise(records: list, params) -> dict:
     """Agreement counts of both criteria with the driven laps, and the CTE soundness check."""
-    from ..vehicle.inputs import linear_tolerance
-    from .calibrate import tolerance_inputs
-
     n = len(records)
     passed = np.array([r["passed"] for r in records])
     cte_ok = np.array([r["cte"]["certified"] for r in records])
@@ -185,9 +182,7 @@ def summarise(records: list, params) -> dict:
             best = (agree, thr)
     agree_lm, thr = best
     t_cl = None
-    if thr and thr > 0:
-        from .calibrate import linear_t_cl  # tol = 2 L B / (v^2 T^2 delta_max) inverted
-
+    if thr and thr > 0:  # tol = 2 L B / (v^2 T^2 delta_max) inverted
         t_cl = linear_t_cl(thr, params)
     tol_185 = linear_tolerance(tolerance_inputs(params, t_cl=1.85))
     agree_185 = int(np.sum((lm <= tol_185) == passed))
@@ -202,21 +197,13 @@ def summarise(records: list, params) -> dict:
 
 def _prebuild(args):
     name, student, parts = args
-    import torch
-
     torch.set_num_threads(1)
-    from ..study.studies import build_study, load_study
-
     _models(build_study(load_study(name)), student, parts)
 
 
 def _job(args):
     name, student, kind, param, value, opts, parts = args
-    import torch
-
     torch.set_num_threads(1)
-    from ..study.studies import build_study, load_study
-
     built = build_study(load_study(name))
     return sweep_point(built, student, kind, param, value, parts=parts, **opts)
 
@@ -224,41 +211,31 @@ def _job(args):
 def run_sweep(built, students=None, conditions=None, parts=None, workers: int = 1, log=None,
               **opts) -> dict:
     """Every point of every student (resumed from ``parts``); ``{"points", "summary"}``."""
-    import hashlib
-    import json
-
-    from ..core.storage import read_json, write_json
-
     students = list(students or [s for s, _, _ in built.students])
     parts = Path(parts) if parts else None
-    from ..core.workers import one_thread_pool
-
     if workers > 1 and parts is not None and len(students) > 1:
         with one_thread_pool(min(workers, len(students))) as ex:
             list(ex.map(_prebuild, [(built.config.name, s, str(parts)) for s in students]))
-    jobs, records, keys = [], {}, []
+    jobs, records, entries = [], {}, []
     if workers <= 1:
         for student in students:
             _models(built, student, parts)  # identified (and cached) once
     for (kind, param, value), student in ((p, s) for p in points(conditions) for s in students):
-        key = hashlib.sha256(json.dumps([built.config.name, (built.manifest or {}).get("digest"),
-                                         student, kind, param, value, opts], sort_keys=True)
-                             .encode()).hexdigest()[:20]
-        keys.append(key)
-        path = parts / f"strength-{key}.json" if parts else None
-        if path is not None and path.exists():
-            try:
-                records[key] = read_json(path, what="sweep part")
-                continue
-            except ValueError:
-                pass
-        jobs.append((key, (built.config.name, student, kind, param, value, opts,
-                           str(parts) if parts else None)))
+        e = cache.entry(parts, {"what": "strength", "study": built.config.name,
+                                "digest": (built.manifest or {}).get("digest"), "student": student, "kind": kind,
+                                "parameter": param, "value": value, "options": opts}, prefix="strength-")
+        entries.append(e)
+        rec, why = cache.load(e, "sweep part")
+        if rec is not None:
+            records[e.key] = rec
+            continue
+        if why and log:
+            log(f"sweep part {e.name} not reused: it {why}; computing it again")
+        jobs.append((e, (built.config.name, student, kind, param, value, opts, str(parts) if parts else None)))
 
-    def done(key, rec):
-        records[key] = rec
-        if parts is not None:
-            write_json(parts / f"strength-{key}.json", rec)
+    def done(e, rec):
+        records[e.key] = rec
+        cache.store(e, rec)
         if log:
             log(f"{rec['student']} {rec['kind']} {rec['parameter']}={rec['value']}: driven "
                 f"{'pass' if rec['passed'] else 'FAIL'} (worst {rec['driven_worst_cte_m']:.3f} m), "
@@ -266,17 +243,27 @@ def run_sweep(built, students=None, conditions=None, parts=None, workers: int = 
                 f"{rec['lap_mean']['certified_worst']:.5f} [{rec['seconds']:.0f} s]")
 
     if workers > 1 and len(jobs) > 1:
-        from concurrent.futures import as_completed
-
         with one_thread_pool(workers) as ex:
-            futs = {ex.submit(_job, j): k for k, j in jobs}
+            futs = {ex.submit(_job, j): e for e, j in jobs}
             for f in as_completed(futs):
                 done(futs[f], f.result())
     else:
-        for key, j in jobs:
-            done(key, sweep_point(built, *j[1:5], parts=parts, **opts))
-    recs = [records[k] for k in keys]
+        for e, j in jobs:
+            done(e, sweep_point(built, *j[1:5], parts=parts, **opts))
+    recs = [records[e.key] for e in entries]
     return {"points": recs, "summary": summarise(recs, built.config.spec.params)}
 
 
-__all__ = ["SWEEP", "points", "run_sweep", "summarise", "sweep_point"]
+def sweep_record(built, sweep: dict, students, **opts) -> dict:
+    """The JSON record of a sweep (``world strengths --out``): its points and summary, with
+    their provenance (the study's build, the students' files, the options, the sweep, the loop)."""
+    names = students or [s for s, _, _ in built.students]
+    manifest = built.manifest or {}
+    inputs = {"study": {"name": built.config.name, "digest": manifest.get("digest")},
+              "students": {s: manifest.get("files", {}).get(f"{s}.pt") for s in names}}
+    return {"what": "sensopt strength sweep: lap-mean and CTE verdicts against driven laps", **sweep,
+            "provenance": provenance(inputs, {**opts, "sweep": {k: list(v[1]) for k, v in SWEEP.items()},
+                                              "loop": built.config.spec.loop.as_dict()})}
+
+
+__all__ = ["SWEEP", "points", "run_sweep", "summarise", "sweep_point", "sweep_record"]

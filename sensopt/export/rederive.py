@@ -9,7 +9,7 @@ A result's digest proves nothing (anyone can recompute it) and its self-check
    ``export`` uses; ``model``, ``arch`` and ``captures`` point at moved files);
 3. the run's options are rebuilt from ``provenance.parameters.options``
    (:class:`~sensopt.certification.options.CertifyOptions`) and every case is certified again by the
-   certification entry point (:func:`sensopt.certification.run.certify_study`): every piece
+   certification entry point (:func:`sensopt.certification.run.run_study`): every piece
    bound with the recorded method, branch and bound with the recorded budget, the criterion
    with the recorded solver. The run is deterministic: cases recorded from worker processes
    or a cluster are recomputed in one-thread processes, as they were computed;
@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from ..certification.branch import window_mean
-from ..certification.run import certify_study
+from ..certification.run import run_study
 from ..criterion.profile import parse_profile
 from ..core.errors import SensoptError
 from .piece import _segment, load_inputs
@@ -165,19 +165,19 @@ def verify(path, *, model=None, arch=None, captures=None, trust_edited: bool = F
         try:
             if one_thread:
                 torch.set_num_threads(1)
-            again = certify_study(network, caps, options, conditions=[c.condition for _, c in cases],
-                                  inputs={k: v for k, v in record.items()}, include_clear=False)
+            again = run_study(network, caps, options, conditions=[c.condition for _, c in cases],
+                              inputs={k: v for k, v in record.items()}, include_clear=False)
         except SoundnessError as exc:
             found.append(f"model {name}: re-deriving its cases found an unsound bound ({exc})")
             continue
         finally:
             torch.set_num_threads(threads)
         if len(groups) == 1:
-            found += _parameters(result.parameters, again["provenance"]["parameters"])
+            found += _parameters(result.parameters, again.parameters)
         stride = options.stride
-        for (i, case), redone in zip(cases, again["cases"]):
+        for (i, case), redone in zip(cases, again.cases):
             at = f"case {i + 1} ({case.name})"
-            fresh = CaseRecord.from_dict(redone, f"the re-derived {at}", result.tol)
+            fresh = CaseRecord.from_dict(redone.to_dict(), f"the re-derived {at}", result.tol)
             found += _compare(at, case, fresh)
             n_classes += len(case.classes)
             clear, cond = _segment(caps, case, stride, where)
@@ -195,7 +195,7 @@ def verify(path, *, model=None, arch=None, captures=None, trust_edited: bool = F
 def _parameters(recorded, redone) -> list:
     """The recorded parameters that the recorded options do not give."""
     out = []
-    rec, new = _plain(dict(recorded)), _plain(redone)
+    rec, new = _plain(dict(recorded)), _plain(dict(redone))
     for k in sorted(set(rec) | set(new)):
         if k in _HOW or k == "conditions":
             continue
@@ -304,9 +304,9 @@ def _sections(result) -> tuple:
     """(checked, not checked, discrepancies) of the sections beside the lap-mean
     certificate: closed-loop laps, driven witnesses, CTE criterion."""
     checked, not_checked, out = [], [], []
-    loops = [(i, c) for i, c in enumerate(result.cases) if c.other.get("closed_loop")]
-    driven = sum(1 for c in result.cases if c.other.get("driven"))
-    cte = sum(1 for c in result.cases if isinstance(c.other.get("cte"), dict) and not c.other["cte"].get("vacuous"))
+    loops = [(i, c) for i, c in enumerate(result.cases) if c.closed_loop is not None and c.closed_loop.keys]
+    driven = sum(1 for c in result.cases if c.driven is not None and c.driven.keys)
+    cte = sum(1 for c in result.cases if c.cte is not None and not c.cte.vacuous)
     if loops:
         built = _study_record(result)
         if built is None:
@@ -316,7 +316,7 @@ def _sections(result) -> tuple:
             for i, c in loops:
                 want = record.get(c.name)
                 want = None if want is None else {f: v for f, v in want.items() if f != "traces"}
-                if _plain(dict(c.other["closed_loop"])) != _plain(want):
+                if _plain(c.closed_loop.to_dict()) != _plain(want):
                     out.append(f"case {i + 1} ({c.name}): closed_loop is not study {built.config.name}'s record "
                                "of its laps")
             checked.append(f"closed-loop laps of {len(loops)} cases are study {built.config.name}'s")

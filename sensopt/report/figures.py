@@ -27,10 +27,13 @@ import numpy as np
 
 from ..core.errors import SensoptError
 from ..core.names import printable
+from ..core.storage import write_atomic
+from ..core.verdict import CERTIFIED, INCONCLUSIVE, TIMEOUT, VIOLATED
+from ..sim.roads import Tour
 
 DPI = 120
-VERDICT_COLOURS = {"certified": "#2e9e4f", "inconclusive": "#d9a400", "violated": "#d1453b",
-                   "timeout": "#7f7f7f", "not certified": "#d1453b"}
+VERDICT_COLOURS = {CERTIFIED: "#2e9e4f", INCONCLUSIVE: "#d9a400", VIOLATED: "#d1453b",
+                   TIMEOUT: "#7f7f7f", "not certified": "#d1453b"}
 BASE_MARKERS = {"circle": "o", "square": "s", "triangle": "^"}
 OTHER_MARKERS = ("D", "P", "X", "*", "h", "v", "<", ">", "p", "8", "H", "d")
 DRIVEN_COLOURS = {"square": "#8b2fb0", "triangle": "#0f8f8f"}  # the driven witnesses' CTE
@@ -54,8 +57,6 @@ def _plt():
 
 def _save(fig, path) -> Path:
     """Write ``fig`` as a PNG at ``path`` (atomically), close it, return the path."""
-    from ..core.storage import write_atomic
-
     plt = _plt()
     path = Path(path)
     try:
@@ -269,8 +270,6 @@ def family_strip(clear, conds: dict, path, pose_index: int, condition: str, step
 def route_xy(stations, route_name: str, directions=("forward",)) -> np.ndarray:
     """(P, 2) plan positions of tour stations on the centre line of ``route_name`` driven in
     ``directions`` (``sensopt.sim.roads.Tour``: forward in [0, L), reverse in [L, 2L))."""
-    from ..sim.roads import Tour
-
     tour = Tour.of(route_name, directions)
     k, s = tour.split(stations)
     out = np.empty((len(s), 2))

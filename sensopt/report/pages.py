@@ -2,9 +2,11 @@
 figures of :mod:`sensopt.report.figures` under ``figures/``.
 
     from sensopt.report.pages import write_report
-    write_report(json.load(open("result.json")), "report/", built=build_study(load_study("highway")))
+    write_report(read_result("result.json"), "report/", built=build_study(load_study("highway")))
 
-Everything is drawn from the result's records. Two figures need more than the result: the
+Everything is drawn from the result's records (a :class:`~sensopt.results.records.StudyResult`,
+or its JSON, whose cases are read and self-checked first; the T_cl window needs the whole
+result to check, the tolerance inputs it was judged with included). Two figures need more than the result: the
 family strip needs the captured frames (``captures``), and the route's per-pose deviation
 needs the students (``built``: a :class:`sensopt.study.studies.BuiltStudy`, whose captures are used
 when ``captures`` is not given); without a network the route is coloured by the witness
@@ -21,6 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from ..core.names import printable
+from ..core.storage import check_folder, write_atomic
+from ..results.records import CaseRecord, ClassOutcome, StudyResult
+from ..sensitivity.core import SensitivityError, case_bounds, tcl_window
+from . import figures as F
+from .tables import as_records, columns, format_classes, format_cte, format_table, summary
 
 TITLE = "sensopt report"
 
@@ -42,33 +49,34 @@ def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", str(text)).strip("_") or "x"
 
 
-def _live(result: dict) -> list:
-    return [c for c in result.get("cases", []) if not c.get("vacuous")]
+def _cases(result) -> list:
+    """The cases (CaseRecords) of a StudyResult, of its JSON, or given as a list."""
+    if isinstance(result, StudyResult):
+        return list(result.cases)
+    return as_records(result if isinstance(result, (list, tuple)) else result.get("cases", []))
 
 
-def _worst_case(cases: list) -> dict:
-    return max(cases, key=lambda c: max(abs(v) for v in c["classes"]["triangle"]["certified_rel"]))
+def _worst_case(cases: list) -> CaseRecord:
+    return max(cases, key=lambda c: max(abs(v) for v in c.classes["triangle"].relative("certified", c.tol)))
 
 
-def _exhibited_witness(k: dict) -> tuple:
+def _exhibited_witness(k: ClassOutcome, tol: float) -> tuple:
     """(side, profile) of a class's exhibited extreme of larger magnitude."""
-    el, eh = k["exhibited_rel"]
+    el, eh = k.relative("exhibited", tol)
     side = "hi" if abs(eh) >= abs(el) else "lo"
-    return side, np.asarray(k[f"witness_{side}"], dtype=np.float64)
+    return side, np.asarray(getattr(k, f"witness_{side}"), dtype=np.float64)
 
 
 # ------------------------------------------------------------------ tables
 
 
-def tables(result: dict) -> dict:
-    """The report's text tables: ``table1`` (with the columns the cases support), ``summary``,
+def tables(result) -> dict:
+    """The report's text tables (of a StudyResult, its JSON or its cases): ``table1`` (with the columns the cases support), ``summary``,
     ``classes`` and (when cases have CTE records) ``cte``, as :mod:`sensopt.report.tables` formats them."""
-    from .tables import columns, format_classes, format_cte, format_table, summary
-
-    cases = result.get("cases", [])
+    cases = _cases(result)
     out = {"table1": format_table(cases, columns(cases)), "summary": summary(cases),
            "classes": format_classes(cases)}
-    if any(c.get("cte") for c in cases):
+    if any(c.cte is not None and c.cte.keys for c in cases):
         out["cte"] = format_cte(cases)
     return out
 
@@ -76,31 +84,32 @@ def tables(result: dict) -> dict:
 # ------------------------------------------------------------------ figure inputs
 
 
-def window_record(result: dict, profile_class: str = "triangle", model: str = "linear") -> dict:
+def window_record(result, profile_class: str = "triangle", model: str = "linear") -> dict:
     """The T_cl window (``WindowResult.as_dict()``) of a result, at the tolerance inputs it
-    was certified with; ValueError with the reason when it cannot be computed."""
-    from ..api import window
-    from ..results.records import StudyResult
-    from ..sensitivity.core import SensitivityError
-
+    was certified with (as :func:`sensopt.window` computes it); ValueError with the reason
+    when it cannot be computed."""
     try:
-        return window(StudyResult.from_dict(result), profile_class, model).as_dict()
+        if not isinstance(result, StudyResult):
+            result = StudyResult.from_dict(result)
+        inputs = result.tolerance_inputs()
+        return tcl_window(case_bounds(result, profile_class), nominal_tcl=inputs.t_cl, inputs=inputs,
+                          model=model).as_dict()
     except (SensitivityError, ValueError) as e:
         raise ValueError(f"cannot compute the T_cl window: {e}") from None
 
 
-def per_pose_deviation(network, captures, case: dict, profile_class: str = "triangle") -> np.ndarray:
+def per_pose_deviation(network, captures, case: CaseRecord, profile_class: str = "triangle") -> np.ndarray:
     """(P,) D_p(s_p) = f(x_p(s_p)) - f(x_p(0)) / tol at the class's exhibited witness s_p
     (worse side), replayed on ``network`` in float64: the per-pose terms whose road average
     is the class's exhibited value."""
-    from ..family import make_family
+    # the network's side (torch) is imported here: the report's pages import no torch
     from ..certification.witness import evaluate
+    from ..family import make_family
 
-    k = case["classes"][profile_class]
-    _, s = _exhibited_witness(k)
-    fam = make_family(captures.clear, captures.conditions[case["condition"]], case["condition"])
+    _, s = _exhibited_witness(case.classes[profile_class], case.tol)
+    fam = make_family(captures.clear, captures.conditions[case.condition], case.condition)
     f = evaluate(network.forward, fam, np.stack([np.zeros_like(s), s], axis=1))
-    return (f[:, 1] - f[:, 0]) / case["tol"]
+    return (f[:, 1] - f[:, 0]) / case.tol
 
 
 def _plan(built, captures) -> tuple:
@@ -139,18 +148,17 @@ def _data_uri(path: Path) -> str:
     return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
 
 
-def write_report(result: dict, folder, *, captures=None, built=None) -> Path:
+def write_report(result, folder, *, captures=None, built=None) -> Path:
     """Write ``folder/report.md``, ``folder/report.html`` (self-contained: figures embedded as
     base64 PNG data URIs, tables as ``<pre>``, no external CSS or JS) and the PNGs under
-    ``folder/figures/``; returns ``folder``. See the module note for what each figure needs."""
-    from . import figures as F
-    from ..core.storage import check_folder, write_atomic
-
+    ``folder/figures/``; returns ``folder``. ``result``: a StudyResult (or its JSON). See the
+    module note for what each figure needs."""
     folder = check_folder(folder)  # a link, or a figures/ that is one, would write outside it
     figdir = check_folder(folder / "figures")
     figdir.mkdir(parents=True, exist_ok=True)
-    cases = result.get("cases", [])
-    live = _live(result)
+    cases = _cases(result)
+    plain = [c.to_dict() for c in cases]  # what the figures draw
+    live = [c for c in cases if not c.vacuous]
     if captures is None and built is not None:
         captures = built.captures()
     drawn, skipped = [], []  # (file, caption), (figure, reason)
@@ -164,15 +172,15 @@ def write_report(result: dict, folder, *, captures=None, built=None) -> Path:
 
     # 1. certificates
     if live:
-        tol = live[0]["tol"]
+        tol = live[0].tol
         draw("certificates.png", f"Per case and profile class: the certified interval of the road-averaged bias "
              f"(bar, in units of tol = {tol:.6f}) against the corridor [-1, 1], the replayed witnesses "
              f"(markers at the exhibited values of both sides; s* of the square in its label) and the verdicts.",
-             lambda p: F.certificates(cases, p))
-        if any(F.is_windowed(n) for c in live for n in c["classes"]):
+             lambda p: F.certificates(plain, p))
+        if any(F.is_windowed(n) for c in live for n in c.classes):
             draw("certificates_windowed.png", "The same for the windowed classes (CLASS@windowW): the worst mean "
                  "over W consecutive poses instead of the lap mean, in units of tol.",
-                 lambda p: F.certificates(cases, p, windowed=True, title="Windowed classes: certified worst mean "
+                 lambda p: F.certificates(plain, p, windowed=True, title="Windowed classes: certified worst mean "
                                           "over W consecutive poses (bars) and replayed witnesses, in units of tol"))
     else:
         skipped.append(("certificates.png", "every case is vacuous (clear against clear)"))
@@ -199,32 +207,32 @@ def write_report(result: dict, folder, *, captures=None, built=None) -> Path:
         skipped += [("family_strip.png", "every case is vacuous"), ("route.png", "every case is vacuous")]
     else:
         P = captures.P
-        match = all(c["poses"] == P for c in live)
+        match = all(c.poses == P for c in live)
         worst = _worst_case(live)
         dev, dev_note = {}, ""
         if match and built is not None:
             try:
                 nets = {}
                 for c in live:
-                    if c["model"] not in nets:
-                        nets[c["model"]] = built.network(c["model"])
-                    v = per_pose_deviation(nets[c["model"]], captures, c)
-                    dev[f"{c['model']} / {c['condition']}: road mean {v.mean():+.3f}"] = v
+                    if c.model not in nets:
+                        nets[c.model] = built.network(c.model)
+                    v = per_pose_deviation(nets[c.model], captures, c)
+                    dev[f"{c.model} / {c.condition}: road mean {v.mean():+.3f}"] = v
             except (ValueError, KeyError) as e:  # a student or a condition the study does not have
                 dev, dev_note = {}, f" (no per-pose deviation: {e})"
-        cond = worst["condition"] if worst["condition"] in captures.conditions else next(iter(captures.conditions))
+        cond = worst.condition if worst.condition in captures.conditions else next(iter(captures.conditions))
         if dev:
-            pose = int(np.argmax(np.abs(dev[next(k for k in dev if k.startswith(f"{worst['model']} / "
-                                                                         f"{worst['condition']}:"))])))
+            pose = int(np.argmax(np.abs(dev[next(k for k in dev if k.startswith(f"{worst.model} / "
+                                                                         f"{worst.condition}:"))])))
         else:  # no per-pose deviation to pick the pose by
             pose = P // 3
         station = None if captures.station is None else float(captures.station[pose])
         draw("family_strip.png", f"Top: the clear frame and every condition at pose {pose} as the network sees them; "
              f"bottom: the family x(s) = clear + s ({cond} - clear) at six strengths (the case with the largest "
-             f"certified triangle bound, {worst['model']} / {cond}).",
+             f"certified triangle bound, {worst.model} / {cond}).",
              lambda p: F.family_strip(captures.clear, dict(captures.conditions), p, pose, cond, 6, station))
         if not match:
-            skipped.append(("route.png", f"the cases have {sorted({c['poses'] for c in live})} poses, the captures "
+            skipped.append(("route.png", f"the cases have {sorted({c.poses for c in live})} poses, the captures "
                                          f"{P} (a strided run): the poses cannot be placed"))
         elif captures.pose is None:
             skipped.append(("route.png", "the captures have no poses (x, y, heading)"))
@@ -239,7 +247,7 @@ def write_report(result: dict, folder, *, captures=None, built=None) -> Path:
                                                              label="D_p(s_p) / tol", title="Per-pose deviation of "
                                                              "the triangle's exhibited witness, in units of tol"))
             else:
-                prof = {f"{c['model']} / {c['condition']}": _exhibited_witness(c["classes"]["triangle"])[1]
+                prof = {f"{c.model} / {c.condition}": _exhibited_witness(c.classes["triangle"], c.tol)[1]
                         for c in live}
                 caption = ("The captured poses of the route in plan, per case coloured by the strength s_p of the "
                            "triangle's exhibited witness (worse side); no network was given, so not by the "
@@ -250,25 +258,29 @@ def write_report(result: dict, folder, *, captures=None, built=None) -> Path:
                                                              title="Triangle witness strength per pose"))
 
     # 5. the CTE traces
-    with_cte = [c for c in cases if c.get("cte") and not c["cte"].get("vacuous")]
+    def has_cte(c: CaseRecord) -> bool:
+        return c.cte is not None and bool(c.cte.keys) and not c.cte.vacuous
+
+    with_cte = [c for c in cases if has_cte(c)]
     if not with_cte:
         skipped.append(("cte_*.png", "no case has a CTE record (certify with --cte)"))
     elif len(with_cte) < len(live):
-        skipped.append(("cte_*.png", "no CTE record for " + ", ".join(
-            f"{c['model']}/{c['condition']}" for c in live if not (c.get("cte") and not c["cte"].get("vacuous")))))
+        skipped.append(("cte_*.png", "no CTE record for " + ", ".join(c.name for c in live if not has_cte(c))))
     for c in with_cte:
-        name = f"cte_{_slug(c['model'])}_{_slug(c['condition'])}.png"
-        if not F.has_traces(c["cte"]):
-            skipped.append((name, f"{c['model']}/{c['condition']}: the CTE record has no per-tick traces "
+        name = f"cte_{_slug(c.model)}_{_slug(c.condition)}.png"
+        cte = c.cte.to_dict()
+        if not F.has_traces(cte):
+            skipped.append((name, f"{c.name}: the CTE record has no per-tick traces "
                                   f"(laps[].trace; written by certify_cte since the figures were added)"))
             continue
-        draw(name, f"{c['model']} / {c['condition']}: the CTE along the lap per direction (m) against the budget "
-             f"+-{c['cte']['budget_m']:.3f} m: the clear lap, the certified envelope (triangle, model-error "
+        draw(name, f"{c.model} / {c.condition}: the CTE along the lap per direction (m) against the budget "
+             f"+-{c.cte.budget_m:.3f} m: the clear lap, the certified envelope (triangle, model-error "
              f"allowance included), the exhibited worst through the model and the driven witnesses.",
-             lambda p, c=c: F.cte_trace(c["cte"], p))
+             lambda p, cte=cte: F.cte_trace(cte, p))
 
-    tabs = tables(result) if cases else {}
-    md, body = _markdown(result, tabs, drawn, skipped, win), _html(result, tabs, drawn, skipped, win, figdir)
+    tabs = tables(cases) if cases else {}
+    doc = result.to_dict() if isinstance(result, StudyResult) else result
+    md, body = _markdown(doc, tabs, drawn, skipped, win), _html(doc, tabs, drawn, skipped, win, figdir)
     write_atomic(folder / "report.md", lambda f: f.write(md.encode("utf-8")))
     write_atomic(folder / "report.html", lambda f: f.write(body.encode("utf-8")))
     return folder
@@ -277,13 +289,12 @@ def write_report(result: dict, folder, *, captures=None, built=None) -> Path:
 def _head(result: dict) -> list:
     prov = result.get("provenance") or {}
     study = result.get("study")
-    name = study.get("name") if isinstance(study, dict) else study
     lines = []
     if result.get("what"):
         lines.append(printable(result["what"]))
     facts = []
-    if name:
-        facts.append(f"study {printable(name)}")
+    if study:
+        facts.append(f"study {printable(study)}")
     if prov.get("created"):
         facts.append(f"created {printable(prov['created'])}")
     if result.get("tol") is not None:

@@ -1,108 +1,30 @@
-"""Reports: case records as plain dicts (JSON), and the Table-1-style text table.
+"""The text tables of a certificate: Table 1 and its columns, every class, the CTE criterion,
+and the summary paragraph, each a view of the result's typed records
+(:mod:`sensopt.results.records`, :mod:`sensopt.results.sections`).
 
-Every number in a case record is in steering units (fraction of the steering limit)
-unless its key ends in ``_rel`` (divided by the tolerance).
+Every function takes the cases as :class:`~sensopt.results.records.CaseRecord` records (a
+case's JSON is read, and self-checked, first). Numbers are in steering units (fraction of
+the steering limit) unless shown over tol.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
-import numpy as np
-
-from typing import TYPE_CHECKING
+import sys
 
 from ..core.names import printable, safe_text
-from ..core.verdict import vnncomp_status
-
-if TYPE_CHECKING:  # the report reads records; it needs no network (nor torch) to print them
-    from ..certification.run import CaseResult
+from ..core.storage import write_json  # noqa: F401 (storage's writer, kept here for callers)
+from ..core.verdict import CERTIFIED, FAIL, INCONCLUSIVE, PASS, TIMEOUT, UNFINISHED, VIOLATED, WITHIN_MARGIN
+from ..results.records import NOTES, CaseRecord
+from ..results.sections import BETWEEN_NOTE
 
 FEET = 0.3048
-BETWEEN_NOTE = ("\u2021 a failure between the test cases: a driven witness leaves the lane while "
-                "the rendered condition (s = 1) keeps it")
-
-NOTES = {
-    "certified": "every strength profile of the class keeps the road-averaged bias within tol (sound bound)",
-    "exhibited": "the road-averaged bias of a saved witness profile, replayed on the network in float64",
-    "gap": "certified minus exhibited, worse side: how far the proof is from what is shown",
-    "initial_certified": "the certified bound on the initial uniform pieces, before branch and bound",
-    "status": "per side (lo, hi): converged (gap reached), budget (pieces or time spent), "
-              "stalled (pieces at the minimum width), not refined (branch and bound off)",
-    "windowed": "classes named CLASS@windowW bound the worst mean over any W consecutive poses",
-    "verdicts": "certified: bound within tol; violated: a replayed witness leaves tol; "
-                "inconclusive: tol lies inside the closed gap; timeout: budget spent first",
-    "vacuous": "clear against clear: the deviation is zero by construction; the certificate is true and uninformative",
-}
+#: a lap verdict in Table 1's closed-loop column
+LAP_WORDS = {PASS: "PASS", FAIL: "FAIL", UNFINISHED: "unfinished", WITHIN_MARGIN: WITHIN_MARGIN}
 
 
-def _f(x) -> float:
-    return float(x)
-
-
-def case_to_dict(case: "CaseResult") -> dict:
-    tol = case.tol
-    pb = case.bounds
-    classes = {}
-    for cls, o in case.outcomes.items():
-        d = {
-            "certified": [_f(o.cert_lo), _f(o.cert_hi)],
-            "exhibited": [_f(o.exh_lo), _f(o.exh_hi)],
-            "certified_rel": [_f(o.cert_lo / tol), _f(o.cert_hi / tol)],
-            "exhibited_rel": [_f(o.exh_lo / tol), _f(o.exh_hi / tol)],
-            "gap": _f(o.gap),
-            "gap_rel": _f(o.gap / tol),
-            "verdict": o.verdict,
-            "vnncomp_status": vnncomp_status(o.verdict),
-            "exact": bool(o.exact),
-            "description": o.description,
-            "status": list(o.status),
-            "initial_certified": [_f(o.initial[0]), _f(o.initial[1])],
-            "initial_certified_rel": [_f(o.initial[0] / tol), _f(o.initial[1] / tol)],
-            "window": [None if w is None else list(w) for w in o.window],
-            "solver": o.solver,
-            "solver_status": list(o.solver_status),
-            "iterations": list(o.iterations),
-            "pieces": int(o.pieces),
-            "seconds": _f(o.seconds),
-            "witness_lo": [round(float(v), 12) for v in o.witness_lo],
-            "witness_hi": [round(float(v), 12) for v in o.witness_hi],
-        }
-        if o.checks:
-            d["cross_checks"] = o.checks
-        if cls == "square":
-            d["s_star"] = o.s_star()
-            d["s_star_lo"], d["s_star_hi"] = float(o.witness_lo[0]), float(o.witness_hi[0])
-        classes[cls] = d
-    width = pb.hi - pb.lo
-    return {
-        "model": case.model,
-        "condition": case.condition,
-        "poses": int(pb.P),
-        "vacuous": bool(case.vacuous),
-        "verdict": case.verdict,
-        "vnncomp_status": vnncomp_status(case.verdict),
-        "tol": _f(tol),
-        "classes": classes,
-        "bounds": {
-            "method": pb.method,
-            "pieces": int(pb.pieces),
-            "margin": _f(pb.margin),
-            "piece_width_median": _f(np.median(width)),
-            "piece_width_max": _f(width.max()),
-            "unstable_per_layer": pb.stats.get("unstable", []),
-            "backward_rows_per_layer": pb.stats.get("backward_rows", []),
-            "removed_units": pb.stats.get("removed_units", 0),
-            "simplify_error": _f(pb.stats.get("simplify_error", 0.0)),
-            "refined_pieces": int(case.pieces.N) if case.pieces is not None else int(pb.P * pb.pieces),
-            "refined_pieces_per_pose_max": int(case.pieces.counts().max()) if case.pieces is not None else int(pb.pieces),
-            "refined_width_min": _f((case.pieces.b - case.pieces.a).min()) if case.pieces is not None else _f((pb.b - pb.a).min()),
-        },
-        "exact_restriction": case.exact,
-        "gap_target": _f(case.budget.gap) if case.budget is not None else None,
-        "gap_target_rel": _f(case.budget.gap / tol) if case.budget is not None else None,
-        "timings": {k: _f(v) for k, v in case.timings.items()},
-        "network_evaluations": int(case.evaluations),
-    }
+def as_records(cases) -> list:
+    """The cases as records: a CaseRecord as it is, a case's JSON read (and self-checked)."""
+    return [c if isinstance(c, CaseRecord) else CaseRecord.from_dict(c, f"case {i + 1}")
+            for i, c in enumerate(cases)]
 
 
 def _rel(x: float) -> str:
@@ -112,6 +34,10 @@ def _rel(x: float) -> str:
 def _worst(pair) -> float:
     lo, hi = pair
     return hi if abs(hi) >= abs(lo) else lo
+
+
+def _has(section) -> bool:
+    return section is not None and bool(section.keys)
 
 
 def _grid(head: list, rows: list) -> list:
@@ -128,30 +54,30 @@ def format_table(cases: list, extra_columns: dict | None = None) -> str:
     """The seed paper's Table 1, extended: each class certified and exhibited, in units of tol.
 
     For each class the signed extreme of larger magnitude is shown; ``extra_columns`` maps a
-    heading to a function of the case dict (e.g. closed-loop results).
+    heading to a function of the case record (e.g. closed-loop results: :func:`columns`).
     """
+    cases = as_records(cases)
     extra_columns = extra_columns or {}
     head = ["model", "condition", "circle", "square exh (s*)", "square cert",
             "triangle exh", "triangle cert", "verdict"] + list(extra_columns)
     rows = []
     for c in cases:
-        k = c["classes"]
+        k, t = c.classes, c.tol
         sq = k["square"]
-        s_star = sq.get("s_star")
-        verdict = c["verdict"] + ("\u2020" if c["vacuous"] else "")
+        verdict = c.verdict + ("\u2020" if c.vacuous else "")
         rows.append([
-            safe_text(c["model"]), safe_text(c["condition"]),
-            _rel(_worst(k["circle"]["exhibited_rel"])),
-            f"{_rel(_worst(sq['exhibited_rel']))} ({s_star:.3f})" if s_star is not None else "",
-            _rel(_worst(sq["certified_rel"])),
-            _rel(_worst(k["triangle"]["exhibited_rel"])),
-            _rel(_worst(k["triangle"]["certified_rel"])),
+            safe_text(c.model), safe_text(c.condition),
+            _rel(_worst(k["circle"].relative("exhibited", t))),
+            f"{_rel(_worst(sq.relative('exhibited', t)))} ({sq.s_star:.3f})" if sq.s_star is not None else "",
+            _rel(_worst(sq.relative("certified", t))),
+            _rel(_worst(k["triangle"].relative("exhibited", t))),
+            _rel(_worst(k["triangle"].relative("certified", t))),
             verdict,
         ] + [str(f(c)) for f in extra_columns.values()])
     out = _grid(head, rows)
-    if any(c["vacuous"] for c in cases):
+    if any(c.vacuous for c in cases):
         out.append("\u2020 vacuous: " + NOTES["vacuous"])
-    tol = cases[0]["tol"] if cases else float("nan")
+    tol = cases[0].tol if cases else float("nan")
     out.append(
         f"values: road-averaged bias / tol (tol = {tol:.6f}); the worse side of [min, max] is shown; "
         "cert = sound bound, exh = replayed witness; verdict = triangle (any strength per pose)."
@@ -161,22 +87,23 @@ def format_table(cases: list, extra_columns: dict | None = None) -> str:
 
 def format_classes(cases: list) -> str:
     """Every profile class of every case: certified U, exhibited L and the gap, in units of tol."""
+    cases = as_records(cases)
     head = ["model", "condition", "class", "certified [lo, hi]", "exhibited [lo, hi]", "gap",
             "initial cert", "pieces", "verdict", "vnn-comp"]
     rows = []
     for c in cases:
-        for name, k in c["classes"].items():
-            cl, ch = k["certified_rel"]
-            el, eh = k["exhibited_rel"]
-            il, ih = k.get("initial_certified_rel", [float("nan")] * 2)
-            status = "" if set(k.get("status", [])) <= {"converged"} else " (" + "/".join(map(str, k["status"])) + ")"
-            rows.append([safe_text(c["model"]), safe_text(c["condition"]), safe_text(name), f"[{cl:+.4f}, {ch:+.4f}]",
-                         f"[{el:+.4f}, {eh:+.4f}]", f"{k['gap_rel']:.1e}",
-                         _rel(_worst((il, ih))), str(k.get("pieces", "")), k["verdict"] + status,
-                         vnncomp_status(k["verdict"])])
+        for name, k in c.classes.items():
+            cl, ch = k.relative("certified", c.tol)
+            el, eh = k.relative("exhibited", c.tol)
+            il, ih = k.other.get("initial_certified_rel", [float("nan")] * 2)
+            status = "" if set(k.status) <= {"converged"} else " (" + "/".join(map(str, k.status)) + ")"
+            rows.append([safe_text(c.model), safe_text(c.condition), safe_text(name), f"[{cl:+.4f}, {ch:+.4f}]",
+                         f"[{el:+.4f}, {eh:+.4f}]", f"{k.relative('gap', c.tol):.1e}",
+                         _rel(_worst((il, ih))), str(k.other.get("pieces", "")), k.verdict + status,
+                         k.vnncomp_status])
     out = _grid(head, rows)
-    tol = cases[0]["tol"] if cases else float("nan")
-    gap = cases[0].get("gap_target_rel") if cases else None
+    tol = cases[0].tol if cases else float("nan")
+    gap = cases[0].other.get("gap_target_rel") if cases else None
     out.append(f"values / tol (tol = {tol:.6f}); gap = certified minus exhibited, worse side"
                + (f" (target {gap:.1e})" if gap else "") + "; initial cert = the worse side "
                "on the uniform pieces, before branch and bound; pieces = all poses' pieces when the class was solved; "
@@ -185,29 +112,26 @@ def format_classes(cases: list) -> str:
 
 
 def format_cte(cases: list) -> str:
-    """The CTE criterion of every case (after ``world.cte.cte_cases``): per profile class the
-    certified and exhibited worst |CTE| in metres, and what driving the witness gave."""
+    """The CTE criterion of every case (its ``cte`` section): per profile class the certified
+    and exhibited worst |CTE| in metres, and what driving the witness gave."""
+    cases = as_records(cases)
     head = ["model", "condition", "class", "certified |CTE|", "exhibited", "gap", "direction",
             "driven witness"]
     rows, notes = [], []
     for c in cases:
-        k = c.get("cte")
-        if not k:
+        k = c.cte
+        if not _has(k) or not k.decided:
             continue
-        for name, r in k["classes"].items():
-            d = r.get("driven")
-            drv = "" if not d else f"{'keeps' if d['passed'] else 'LEAVES'} the lane ({d['worst_cte_m']:.3f} m)"
-            rows.append([safe_text(c["model"]), safe_text(c["condition"]), safe_text(name),
-                         f"{r['certified_worst_cte_m']:.3f} m", f"{r['exhibited_worst_cte_m']:.3f} m",
-                         f"{r['gap_m']:.3f} m", r["direction"], drv])
-        from ..closedloop.errormodel import lap_worst_error
-
-        val = [lap["validation"] for lap in k["laps"] if lap.get("validation")]
-        tick = max((v["worst_error_m"] for v in val), default=float("nan"))
-        lapw = max((lap_worst_error(v["laps"]) for v in val), default=float("nan"))
-        nl = k.get("nonlinear") or {}
-        notes.append(f"{safe_text(c['model'])}/{safe_text(c['condition'])}: {k['verdict']}, margin "
-                     f"{k['margin_m']:+.3f} m of the {k['budget_m']:.3f} m budget; model vs driven bias laps: "
+        for name, r in k.classes.items():
+            d = r.driven
+            drv = "" if not _has(d) else f"{'keeps' if d.passed else 'LEAVES'} the lane ({d.worst_cte_m:.3f} m)"
+            rows.append([safe_text(c.model), safe_text(c.condition), safe_text(name),
+                         f"{r.certified_worst_cte_m:.3f} m", f"{r.exhibited_worst_cte_m:.3f} m",
+                         f"{r.gap_m:.3f} m", r.direction, drv])
+        tick, lapw = k.validation_errors()
+        nl = k.nonlinear or {}
+        notes.append(f"{safe_text(c.model)}/{safe_text(c.condition)}: {k.verdict}, margin "
+                     f"{k.margin_m:+.3f} m of the {k.budget_m:.3f} m budget; model vs driven bias laps: "
                      f"worst {tick:.3f} m tick by tick, {lapw:.3f} m on the lap's worst |CTE|; CasADi "
                      f"nonlinear replay of the worst case differs from the linear model by "
                      f"{nl.get('worst_difference_m', float('nan')):.3f} m")
@@ -222,73 +146,61 @@ def format_cte(cases: list) -> str:
     return "\n".join(out)
 
 
-def write_json(path, payload: dict) -> Path:
-    """Write a record atomically, sealed with its digest (:mod:`sensopt.core.storage`)."""
-    from ..core.storage import write_json as _write
-
-    return _write(path, payload)
-
-
-__all__ = ["NOTES", "case_to_dict", "format_classes", "format_table", "safe_text", "write_json"]
-
-
 # ----- the columns a case record supports beyond Table 1 ------------------------------------
-def driven_column(c: dict) -> str:
-    """The driven-witness cell of a case (after :func:`sensopt.closedloop.confirm.confirm_cases`)."""
-    d = c.get("driven")
-    if d is None:
-        return ""
-    return d["summary"] + (" \u2021" if d["between_test_cases"] else "")
+def driven_column(c) -> str:
+    """The driven-witness cell of a case (its ``driven`` section, :func:`sensopt.closedloop.cases.drive_witnesses`)."""
+    (c,) = as_records([c])
+    d = c.driven
+    return "" if d is None else d.cell()
 
 
-def _closed_loop(c):
+def _closed_loop(c: CaseRecord) -> str:
     # a record's verdict (a lap within the reproducibility margin is neither PASS nor FAIL);
     # a record from before verdicts were recorded: its pass/fail
-    k = c.get("closed_loop")
+    k = c.closed_loop
     if k is None:
         return ""
-    words = {"pass": "PASS", "fail": "FAIL", "unfinished": "unfinished",
-             "within reproducibility margin": "within reproducibility margin"}
-    return words.get(k.get("verdict")) or ("PASS" if k["passed"] else "FAIL")
+    return LAP_WORDS.get(k.verdict) or ("PASS" if k.passed else "FAIL")
 
 
-def _closed_loop_worst(c):
+def _closed_loop_worst(c: CaseRecord) -> str:
     # after the first second: before it, the laps' 0.15 m start offsets dominate
-    k = c.get("closed_loop")
+    k = c.closed_loop
     if k is None:
         return ""
-    if not k["passed"]:
+    if not k.passed:
         return "exceeds"
-    w = k.get("worst_cte_after_1s_m")
+    w = k.worst_cte_after_1s_m
     return "" if w is None else f"{w / FEET:.2f}"
 
 
-def _lap_mean_calibrated(c):
-    k = c.get("lap_mean_calibrated")
-    return "" if not k else f"{k['verdict']} ({k['t_cl_s']:.2f} s)"
+def _lap_mean_calibrated(c: CaseRecord) -> str:
+    k = c.lap_mean_calibrated
+    return "" if not _has(k) else f"{k.verdict} ({k.t_cl_s:.2f} s)"
 
 
-def _cte_cert(c):
-    k = c.get("cte")
-    return "" if not k else f"{k['certified_worst_cte_m']:.3f} / {k['exhibited_worst_cte_m']:.3f}"
+def _cte_cert(c: CaseRecord) -> str:
+    k = c.cte
+    return "" if not _has(k) else f"{k.certified_worst_cte_m:.3f} / {k.exhibited_worst_cte_m:.3f}"
 
 
-def _cte_verdict(c):
-    k = c.get("cte")
-    return "" if not k else k["verdict"]
+def _cte_verdict(c: CaseRecord) -> str:
+    k = c.cte
+    return "" if not _has(k) else k.verdict
 
 
-def _cte_driven(c):
-    k = c.get("cte")
-    if not k or k.get("driven_worst_cte_m") is None:
+def _cte_driven(c: CaseRecord) -> str:
+    k = c.cte
+    if not _has(k) or k.driven_worst_cte_m is None:
         return ""
-    return f"{'leaves' if k['driven_leaves_lane'] else 'keeps'} ({k['driven_worst_cte_m']:.3f})"
+    return f"{'leaves' if k.driven_leaves_lane else 'keeps'} ({k.driven_worst_cte_m:.3f})"
 
 
 def columns(cases: list) -> dict:
     """Table 1's extra columns that these case records support: the closed-loop laps, the
-    driven witnesses, the CTE criterion (heading -> function of a case dict)."""
-    has = lambda key: any(c.get(key) for c in cases)  # noqa: E731
+    driven witnesses, the CTE criterion (heading -> function of a case record)."""
+    cases = as_records(cases)
+    has = lambda key: any(_has(c.section(key)) for c in cases)  # noqa: E731
     out = {}
     if has("closed_loop"):
         out.update({"closed loop": _closed_loop, "worst CTE after 1 s (ft)": _closed_loop_worst})
@@ -303,23 +215,42 @@ def columns(cases: list) -> dict:
 def summary(cases: list) -> str:
     """One paragraph: how many cases, how many of each verdict, the worst certified and
     exhibited values, and what the other criteria add."""
-    live = [c for c in cases if not c.get("vacuous")]
+    live = [c for c in as_records(cases) if not c.vacuous]
     if not live:
         return "Every case is vacuous (clear against clear): nothing to certify."
-    count = {v: sum(c["verdict"] == v for c in live) for v in ("certified", "violated", "inconclusive", "timeout")}
+    count = {v: sum(c.verdict == v for c in live) for v in (CERTIFIED, VIOLATED, INCONCLUSIVE, TIMEOUT)}
     words = ", ".join(f"{n} {v}" for v, n in count.items() if n)
-    worst = max(live, key=lambda c: abs(_worst(c["classes"]["triangle"]["certified_rel"])))
-    w = worst["classes"]["triangle"]
+    worst = max(live, key=lambda c: abs(_worst(c.classes["triangle"].relative("certified", c.tol))))
+    w = worst.classes["triangle"]
     text = (f"{len(live)} cases (free strength per pose, the seed paper's criterion): {words}. "
-            f"The largest certified road-averaged deviation is {_worst(w['certified_rel']):+.2f} tol "
-            f"({safe_text(worst['model'])}/{safe_text(worst['condition'])}), against "
-            f"{_worst(w['exhibited_rel']):+.2f} tol exhibited by a witness the network evaluates.")
-    gaps = [c["classes"]["triangle"]["gap_rel"] for c in live]
+            f"The largest certified road-averaged deviation is {_worst(w.relative('certified', worst.tol)):+.2f} tol "
+            f"({safe_text(worst.model)}/{safe_text(worst.condition)}), against "
+            f"{_worst(w.relative('exhibited', worst.tol)):+.2f} tol exhibited by a witness the network evaluates.")
+    gaps = [c.classes["triangle"].relative("gap", c.tol) for c in live]
     text += f" The gap between proved and shown is at most {max(gaps):.2g} tol."
-    if any(c.get("cte") for c in live):
-        k = [c["cte"] for c in live if c.get("cte")]
-        n = {v: sum(x["verdict"] == v for x in k) for v in ("certified", "violated", "inconclusive")}
+    if any(_has(c.cte) for c in live):
+        k = [c.cte for c in live if _has(c.cte)]
+        n = {v: sum(x.verdict == v for x in k) for v in (CERTIFIED, VIOLATED, INCONCLUSIVE)}
         text += (" The CTE criterion (no T_cl): " + ", ".join(f"{m} {v}" for v, m in n.items() if m) + ".")
-    if any(c.get("driven") for c in live):
+    if any(_has(c.driven) for c in live):
         text += " Witnesses of the cases not certified were driven round the study's laps (see 'driven witnesses')."
     return printable(text)
+
+
+def print_tables(cases: list, classes: bool, out=None) -> None:
+    """Table 1 with the columns the cases support (and the note of a failure between the
+    test cases), then the class table (``classes``) or the summary, then the CTE table."""
+    out = out or sys.stdout
+    cases = as_records(cases)
+    print(format_table(cases, columns(cases)), file=out)
+    if any(_has(c.driven) and c.driven.between_test_cases for c in cases):
+        print(BETWEEN_NOTE, file=out)
+    print(file=out)
+    print(format_classes(cases) if classes else summary(cases), file=out)
+    if any(_has(c.cte) for c in cases):
+        print(file=out)
+        print(format_cte(cases), file=out)
+
+
+__all__ = ["BETWEEN_NOTE", "FEET", "NOTES", "as_records", "columns", "driven_column", "format_classes", "format_cte",
+           "format_table", "print_tables", "safe_text", "summary", "write_json"]

@@ -1,2 +1,36 @@
-"""Results as typed records (StudyResult, CaseRecord, ClassOutcome), the one versioned reader
-that checks a certificate against itself, the writer and the JSON Schema."""
+"""Results: the typed records of a certificate and the one reader and writer.
+
+A result file is the JSON of a :class:`StudyResult` (its cases, :class:`CaseRecord`; their
+profile classes, :class:`ClassOutcome`; the closed loop's sections, :mod:`.sections`), read
+by :func:`read_result` (digest, schema version, every declared field, the self-check of
+:mod:`.checks`) and written sealed (:meth:`StudyResult.write`); ``python -m
+sensopt.results.records`` prints its JSON Schema. This layer imports only the foundation
+(``sensopt.core``, ``sensopt.vehicle``); no torch.
+"""
+
+_EXPORTS = {
+    "StudyResult": "records", "CaseRecord": "records", "ClassOutcome": "records", "read_result": "records",
+    "stamp": "records", "findings": "records", "json_schema": "records", "NOTES": "records",
+    "SCHEMA_VERSION": "records", "KIND": "records", "HOW_FIELDS": "records",
+    "ResultError": "checks", "InconsistentResult": "checks", "FrozenMap": "checks",
+    "ClosedLoopRecord": "sections", "DrivenRecord": "sections", "DrivenWitnessRecord": "sections",
+    "CteRecord": "sections", "CteClassRecord": "sections", "LapRecord": "sections",
+    "LapMeanCalibrated": "sections", "BETWEEN_NOTE": "sections",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    import importlib
+
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'sensopt.results' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__
