@@ -98,3 +98,26 @@ def test_branch_and_bound_shows_a_progress_bar_per_class_and_side(capsys):
     certify_case(net, fam, case_spec(fam, 1e-2, pieces=1, budget=Budget(gap=1e-9, max_pieces=12)), progress=True)
     err = capsys.readouterr().err
     assert "triangle hi" in err and "triangle lo" in err and "rounds" in err
+
+
+def test_the_closed_loop_has_verbs_typed_and_documented(tmp_path):
+    """The drive and the CTE workflows existed only inside the command line; the API has
+    verbs for them, refusing in one line what they cannot drive."""
+    from types import SimpleNamespace
+
+    from helpers import CLI_ARCH, cli_inputs
+
+    for verb in (sensopt.drive, sensopt.confirm, sensopt.certify_cte):
+        assert verb.__doc__ and verb.__name__ in sensopt.__all__
+    assert sensopt.CteOptions().model_error == "validated"
+    synthetic = SimpleNamespace(config=SimpleNamespace(kind="synthetic", name="syn"), captures=lambda: None)
+    with pytest.raises(sensopt.SensoptError, match="'syn' is not a world study"):
+        sensopt.drive(synthetic, "m", "fog", 0.5)
+    files = cli_inputs(tmp_path)
+    result = sensopt.certify(sensopt.load_network(files["model"], CLI_ARCH), sensopt.read_captures(files["captures"]),
+                             sensopt.CertifyOptions(pieces=1, profiles="square,triangle", window="off", refine=False),
+                             conditions=["fog"])
+    world = SimpleNamespace(config=SimpleNamespace(kind="world", name="w"), captures=lambda: SimpleNamespace(sha256="0" * 64))
+    for verb in (sensopt.confirm, sensopt.certify_cte):
+        with pytest.raises(sensopt.SensoptError, match="not certified on study 'w''s captures"):
+            verb(result, world)

@@ -121,3 +121,38 @@ def test_a_profile_list_naming_nothing_is_refused_not_the_defaults(profiles):
     """--profiles ,,, used to certify the default classes in silence."""
     with pytest.raises(ParameterError, match="profiles .* names no profile class"):
         CertifyOptions(profiles=profiles)
+
+
+# ----- one case spec, resolved once from the options --------------------------------------
+def test_a_case_is_certified_with_one_spec_resolved_once_from_the_options():
+    """certify_case took 16 parameters, its own defaults beside the options' (pieces 16,
+    the paper's classes, a budget of 1e-3 tol); now one CaseSpec, every value resolved from
+    the options record, the one workers and the cluster receive."""
+    import inspect
+    import pickle
+    from dataclasses import MISSING, fields
+
+    from sensopt.certification.branch import Budget
+    from sensopt.certification.case import certify_case
+    from sensopt.certification.spec import CaseSpec
+    from sensopt.core.params import ParameterError
+
+    o = CertifyOptions(pieces=3, profiles="square", window=4, gap=1e-2, time_limit=30)
+    spec = CaseSpec.of(o, 10, tol=0.5, window=4)
+    assert spec.pieces == 3 and spec.tol == 0.5 and spec.window == 4
+    assert [c.name for c in spec.classes] == ["square", "circle", "triangle", "square@window4", "circle@window4",
+                                              "triangle@window4"]
+    assert spec.budget == Budget(gap=5e-3, max_pieces=None, time_limit=30.0, refine=True)
+    assert pickle.loads(pickle.dumps(spec)) == spec  # plain data: a worker gets the very spec
+    assert CaseSpec.of(o, 3, tol=0.5, window=4).classes[3:] == ()  # a window of every pose is the route
+    assert CaseSpec.of(o.replace(tolerance={"t_cl": 2.0}), 10, window=None).tol == o.replace(
+        tolerance={"t_cl": 2.0}).tol
+    assert all(f.default is MISSING and f.default_factory is MISSING for f in fields(CaseSpec))
+    assert list(inspect.signature(certify_case).parameters) == ["network", "family", "spec", "prepared",
+                                                                "progress", "blocks"]
+    with pytest.raises(ParameterError, match="pieces 1000000000 on 1000000 poses"):  # checked here, once
+        CaseSpec.of(CertifyOptions(pieces=10**9), 10**6, tol=1.0, window=None)
+    with pytest.raises(ParameterError, match="window auto"):  # worked out from the captures' stations
+        CaseSpec.of(CertifyOptions(), 10)
+    with pytest.raises(ParameterError, match="CaseSpec"):
+        certify_case(None, None, o)

@@ -197,3 +197,67 @@ def test_the_self_check_reads_every_consistent_writer_output(certified):
     r = read_result(certified["path"])
     again = StudyResult.from_dict(json.loads(json.dumps(r.to_dict())))
     assert again.to_dict() == r.to_dict()
+
+
+# ----- the closed loop's sections, typed ----------------------------------------------------
+LOOP = {"student": "student", "condition": "fog", "passed": False, "verdict": "fail", "laps": [{"steps": 8}],
+        "worst_cte_m": 0.9, "worst_cte_after_1s_m": None, "seconds": 2}
+DRIVEN = {"summary": "confirmed by driving square at s* = 0.60", "condition_passed": True, "between_test_cases": True,
+          "driven": [{"class": "square", "side": "hi", "s_range": [0.6, 0.6], "s_star": 0.6, "passed": False,
+                      "verdict": "fail", "worst_cte_m": 0.9, "worst_cte_after_1s_m": 0.8}]}
+CTE = {"student": "student", "condition": "fog", "vacuous": False, "verdict": "violated", "budget_m": 0.5,
+       "certified_worst_cte_m": 0.7, "exhibited_worst_cte_m": 0.6, "driven_worst_cte_m": 0.65,
+       "driven_leaves_lane": True, "margin_m": -0.2, "classes": {"triangle": {
+           "certified_worst_cte_m": 0.7, "exhibited_worst_cte_m": 0.6, "gap_m": 0.1, "direction": "forward",
+           "driven": {"passed": False, "verdict": "fail", "margin_m": -0.15, "worst_cte_m": 0.65, "fail_step": 7,
+                      "steps": 8}, "tick": 3}},
+       "nonlinear": None, "laps": [], "an_extra": [1, 2]}
+
+
+def test_the_closed_loops_sections_are_typed_records_of_the_very_json(certified):
+    """closed_loop, driven and cte were dicts the CLI edited in place; now typed records
+    (sensopt.results.sections) that read and write exactly the JSON, nulls and ints kept."""
+    from sensopt.results.records import CaseRecord
+
+    r = read_result(certified["path"])
+    fog = r.case("student/fog")
+    case = fog.with_sections(closed_loop=LOOP, driven=DRIVEN, cte=CTE)
+    assert fog.closed_loop is None and "cte" not in fog.other  # a new record: the old one is as it was
+    assert case.closed_loop.passed is False and case.closed_loop.worst_cte_after_1s_m is None
+    assert case.closed_loop.outcome == "fail" and not case.closed_loop.passed_beyond_margin
+    w = case.driven.driven[0]
+    assert (w.profile_class, w.s_range, w.outcome) == ("square", (0.6, 0.6), "fail")
+    assert case.driven.cell() == "confirmed by driving square at s* = 0.60 \u2021"
+    tri = case.cte.classes["triangle"]
+    assert case.cte.verdict == "violated" and tri.driven.leaves_lane and tri.other["tick"] == 3
+    again = CaseRecord.from_dict(json.loads(json.dumps(case.to_dict())), "case", r.tol)
+    assert json.dumps(again.to_dict()) == json.dumps(case.to_dict())  # the same keys, in the same order
+    assert again.to_dict()["closed_loop"] == LOOP and again.to_dict()["cte"] == CTE
+    assert json.dumps(again.to_dict()["cte"]) == json.dumps(CTE)
+    with pytest.raises(ResultError, match="closed_loop: passed must be true or false"):
+        fog.with_sections(closed_loop={"passed": "yes"})
+    with pytest.raises(ResultError, match=r"cte: verdict 'certified', but its certified worst"):
+        fog.with_sections(cte={**CTE, "verdict": "certified"})
+    with pytest.raises(ResultError, match=r"driven: driven\[0\]: s_range must be \[lo, hi\]"):
+        fog.with_sections(driven={**DRIVEN, "driven": [{"s_range": [0.6]}]})
+
+
+def test_show_json_prints_the_result_as_it_was_written(certified, capsys):
+    """show --json rewrote a result's cases in the reader's own key order; now as written."""
+    doc = json.loads(certified["path"].read_text())
+    doc.pop("integrity")
+    cli.main(["show", "--json", str(certified["path"]), "--fail-on", "never"])
+    assert capsys.readouterr().out == json.dumps(doc, indent=1) + "\n"
+
+
+def test_joining_the_closed_loop_makes_a_new_result_and_changes_none(certified):
+    from sensopt.closedloop.cases import join_closed_loop
+
+    r = read_result(certified["path"])
+    before = json.dumps(r.to_dict())
+    loop = {"cases": {"student/fog": {**LOOP, "traces": [[0.0, 0.1]]}}}
+    new = join_closed_loop(r, loop)
+    assert json.dumps(r.to_dict()) == before
+    assert new.case("student/fog").closed_loop.to_dict() == LOOP  # without its traces
+    assert new.case("student/night").closed_loop is None and new.to_dict()["cases"][2]["closed_loop"] is None
+    assert list(new.to_dict()["cases"][1])[-1] == "closed_loop"

@@ -578,3 +578,21 @@ def test_a_profile_on_a_tour_wraps_each_loop_on_its_own_knots():
         wd.Profile("t", "witness", stations=(10.0,), values=(0.5,), length=L1 + L2, loops=(L1, L2))
     with pytest.raises(wd.DriveError, match="do not sum"):
         wd.Profile("t", "witness", stations=(10.0, 120.0), values=(0.5, 0.5), length=L1 + L2, loops=(L1, 50.0))
+
+
+def test_the_api_drives_a_profile_and_confirms_a_certificate(study, tight_result, tmp_path):
+    """sensopt.drive and sensopt.confirm: the closed loop's workflows as verbs, typed results."""
+    import sensopt
+
+    built, _ = study
+    lap = sensopt.drive(built, STUDENT, "fog", "0.5")
+    assert lap.as_dict() | {"seconds": 0, "renders": {}} == \
+        wd.drive_profile(built, STUDENT, "fog", "0.5").as_dict() | {"seconds": 0, "renders": {}}
+    result = sensopt.read_result(write_json(tmp_path / "r.json", tight_result))
+    confirmed = sensopt.confirm(result, built, parts=tmp_path / "parts")
+    fog = confirmed.case(f"{STUDENT}/fog")
+    assert result.case(f"{STUDENT}/fog").driven is None  # the certificate read is not changed
+    assert fog.closed_loop.to_dict() == {k: v for k, v in built.closed_loop["cases"][f"{STUDENT}/fog"].items()
+                                         if k != "traces"}
+    assert [d.profile_class for d in fog.driven.driven] == ["square", "triangle"] and confirmed.study == built.config.name
+    assert sorted(p.name[:6] for p in (tmp_path / "parts").iterdir()) == ["drive-", "drive-"]

@@ -1,2 +1,34 @@
-"""Reports: Table 1 and the other text tables, the figures (matplotlib) and the report folder
-(Markdown, HTML, figures)."""
+"""Reports of a certificate, each a view of its typed records (:mod:`sensopt.results`): the
+text tables (Table 1 and its columns, every class, the CTE criterion, the summary), the seed
+paper's figures (matplotlib, imported when drawn) and the report folder (Markdown, a
+self-contained HTML page, the figures). The top of the layers below the API and the CLI.
+
+    tables.py    format_table, format_classes, format_cte, columns, summary, print_tables
+    figures.py   certificates, family strip, route, CTE traces, T_cl window
+    pages.py     write_report: report.md, report.html and figures/
+
+The names below are imported on first use.
+"""
+
+_EXPORTS = {
+    "format_table": "tables", "format_classes": "tables", "format_cte": "tables", "columns": "tables",
+    "summary": "tables", "print_tables": "tables", "driven_column": "tables",
+    "write_report": "pages", "window_record": "pages", "FigureError": "figures",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    import importlib
+
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'sensopt.report' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__
