@@ -53,13 +53,13 @@ def test_stage_times_count_the_stages_of_a_case():
     from sensopt.certification.branch import Budget
     from sensopt.certification.run import certify_case
     from sensopt.family import make_family
-    from test_criterion import random_network
+    from test_criterion import case_spec, random_network
 
     rng = np.random.default_rng(0)
     net = random_network(rng, 0)
     fam = make_family(rng.uniform(size=(3,) + net.input_shape), rng.uniform(size=(3,) + net.input_shape), "c")
     with sensopt.stage_times() as st:
-        case = certify_case(net, fam, 1e-2, pieces=2, budget=Budget(gap=1e-6, max_pieces=24))
+        case = certify_case(net, fam, case_spec(fam, 1e-2, pieces=2, budget=Budget(gap=1e-6, max_pieces=24)))
     assert st.calls["bounds"] == 1 and st.calls["criterion"] > 0 and st.calls["replay"] > 0
     # every split replaces its pieces by two children each: N grows by what it cut
     assert case.pieces.N == 3 * 2 + st.counts["split_pieces"] // 2
@@ -86,7 +86,7 @@ def test_window_of_a_result(tmp_path):
 
 
 def test_branch_and_bound_shows_a_progress_bar_per_class_and_side(capsys):
-    from test_criterion import random_network
+    from test_criterion import case_spec, random_network
 
     from sensopt.certification.branch import Budget
     from sensopt.certification.run import certify_case
@@ -95,6 +95,29 @@ def test_branch_and_bound_shows_a_progress_bar_per_class_and_side(capsys):
     rng = np.random.default_rng(1)
     net = random_network(rng, 0)
     fam = make_family(rng.uniform(size=(3,) + net.input_shape), rng.uniform(size=(3,) + net.input_shape), "c")
-    certify_case(net, fam, 1e-2, pieces=1, progress=True, budget=Budget(gap=1e-9, max_pieces=12))
+    certify_case(net, fam, case_spec(fam, 1e-2, pieces=1, budget=Budget(gap=1e-9, max_pieces=12)), progress=True)
     err = capsys.readouterr().err
     assert "triangle hi" in err and "triangle lo" in err and "rounds" in err
+
+
+def test_the_closed_loop_has_verbs_typed_and_documented(tmp_path):
+    """The drive and the CTE workflows existed only inside the command line; the API has
+    verbs for them, refusing in one line what they cannot drive."""
+    from types import SimpleNamespace
+
+    from helpers import CLI_ARCH, cli_inputs
+
+    for verb in (sensopt.drive, sensopt.confirm, sensopt.certify_cte):
+        assert verb.__doc__ and verb.__name__ in sensopt.__all__
+    assert sensopt.CteOptions().model_error == "validated"
+    synthetic = SimpleNamespace(config=SimpleNamespace(kind="synthetic", name="syn"), captures=lambda: None)
+    with pytest.raises(sensopt.SensoptError, match="'syn' is not a world study"):
+        sensopt.drive(synthetic, "m", "fog", 0.5)
+    files = cli_inputs(tmp_path)
+    result = sensopt.certify(sensopt.load_network(files["model"], CLI_ARCH), sensopt.read_captures(files["captures"]),
+                             sensopt.CertifyOptions(pieces=1, profiles="square,triangle", window="off", refine=False),
+                             conditions=["fog"])
+    world = SimpleNamespace(config=SimpleNamespace(kind="world", name="w"), captures=lambda: SimpleNamespace(sha256="0" * 64))
+    for verb in (sensopt.confirm, sensopt.certify_cte):
+        with pytest.raises(sensopt.SensoptError, match="not certified on study 'w''s captures"):
+            verb(result, world)

@@ -457,6 +457,7 @@ def tight_result(study):
 
 def test_confirm_drives_every_witness_of_a_case_that_is_not_certified(study, tight_result, tmp_path, monkeypatch):
     from sensopt.closedloop import confirm as wc
+    from sensopt.report.tables import driven_column
 
     built, _ = study
     payload = tight_result
@@ -481,8 +482,9 @@ def test_confirm_drives_every_witness_of_a_case_that_is_not_certified(study, tig
             assert wd.witness_profile(built, w, "w").s_at(station).tolist() == w
     assert conf.condition_passed == built.closed_loop["cases"][f"{STUDENT}/fog"]["passed"]
     assert conf.between_test_cases == (bool(conf.failures) and conf.condition_passed)
-    assert fog["driven"] == conf.as_dict()
-    cell = wc.driven_column(fog)
+    assert conf.record().to_dict() == conf.as_dict()  # the case's driven section
+    fog["driven"] = conf.as_dict()  # (confirm_cases changes no case: drive_witnesses attaches it)
+    cell = driven_column(fog)
     assert cell.startswith("confirmed by driving" if conf.failures else "drives clean")
     # resumed: every drive is read back from the parts folder, none is driven again
     monkeypatch.setattr(wc, "drive_profile", lambda *a, **k: pytest.fail("drove again"))
@@ -576,3 +578,21 @@ def test_a_profile_on_a_tour_wraps_each_loop_on_its_own_knots():
         wd.Profile("t", "witness", stations=(10.0,), values=(0.5,), length=L1 + L2, loops=(L1, L2))
     with pytest.raises(wd.DriveError, match="do not sum"):
         wd.Profile("t", "witness", stations=(10.0, 120.0), values=(0.5, 0.5), length=L1 + L2, loops=(L1, 50.0))
+
+
+def test_the_api_drives_a_profile_and_confirms_a_certificate(study, tight_result, tmp_path):
+    """sensopt.drive and sensopt.confirm: the closed loop's workflows as verbs, typed results."""
+    import sensopt
+
+    built, _ = study
+    lap = sensopt.drive(built, STUDENT, "fog", "0.5")
+    assert lap.as_dict() | {"seconds": 0, "renders": {}} == \
+        wd.drive_profile(built, STUDENT, "fog", "0.5").as_dict() | {"seconds": 0, "renders": {}}
+    result = sensopt.read_result(write_json(tmp_path / "r.json", tight_result))
+    confirmed = sensopt.confirm(result, built, parts=tmp_path / "parts")
+    fog = confirmed.case(f"{STUDENT}/fog")
+    assert result.case(f"{STUDENT}/fog").driven is None  # the certificate read is not changed
+    assert fog.closed_loop.to_dict() == {k: v for k, v in built.closed_loop["cases"][f"{STUDENT}/fog"].items()
+                                         if k != "traces"}
+    assert [d.profile_class for d in fog.driven.driven] == ["square", "triangle"] and confirmed.study == built.config.name
+    assert sorted(p.name[:6] for p in (tmp_path / "parts").iterdir()) == ["drive-", "drive-"]
