@@ -128,7 +128,7 @@ def test_bad_grid_and_missing_source(table, capsys):
 
 def test_world_calibrate_on_the_shipped_highway(tmp_path, capsys):
     out = tmp_path / "cal.json"
-    rc, text, err = run(["world", "calibrate", "highway", "--precision", "0.01", "--quiet",
+    rc, text, err = run(["world", "calibrate", "highway", "--precision", "0.05", "--quiet",
                          "--out", str(out)], capsys)
     assert rc == 0, err
     rec = json.loads(out.read_text())

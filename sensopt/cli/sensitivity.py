@@ -123,20 +123,17 @@ def _cte_margins(path, args) -> list:
         result = read_result(path, trust_edited=args.trust_edited)
     except ResultError:  # a CSV of bounds, say: it has no CTE records
         return []
-    rows = [{"model": c.model, "condition": c.condition, "cte": c.other["cte"]}
-            for c in result.cases if c.other.get("cte")]
+    rows = [(c, c.cte) for c in result.cases if c.cte is not None]
     if not rows:
         return []
     print("CTE criterion (no T_cl): margin = budget - certified worst |CTE|, per case")
     out = []
-    for c in rows:
-        k = c["cte"]
-        print(f"  {safe_text(c['model'])}/{safe_text(c['condition'])}: {safe_text(k['verdict'])}, margin "
-              f"{k['margin_m']:+.3f} m (certified worst {k['certified_worst_cte_m']:.3f} m, "
-              f"budget {k['budget_m']:.3f} m)")
-        out.append({"case": f"{c['model']}/{c['condition']}", "verdict": k["verdict"],
-                    "margin_m": k["margin_m"], "certified_worst_cte_m": k["certified_worst_cte_m"],
-                    "budget_m": k["budget_m"]})
+    for c, k in rows:
+        print(f"  {safe_text(c.model)}/{safe_text(c.condition)}: {safe_text(k.verdict)}, margin "
+              f"{k.margin_m:+.3f} m (certified worst {k.certified_worst_cte_m:.3f} m, "
+              f"budget {k.budget_m:.3f} m)")
+        out.append({"case": c.name, "verdict": k.verdict, "margin_m": k.margin_m,
+                    "certified_worst_cte_m": k.certified_worst_cte_m, "budget_m": k.budget_m})
     print()
     return out
 

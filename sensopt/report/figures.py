@@ -182,7 +182,7 @@ def certificates_figure(cases: list, classes=None, *, windowed: bool = False, ti
     axes[-1, 0].set_xlabel(f"{what} / tol   (corridor [-1, 1] shaded)")
     handles = [Line2D([], [], ls="none", marker=markers[n], color="k", label=f"{n} witness") for n in names]
     handles += [Patch(color=VERDICT_COLOURS[v], alpha=0.45, label=f"certified [lo, hi]: {v}")
-                for v in ("certified", "inconclusive", "violated")]
+                for v in (CERTIFIED, INCONCLUSIVE, VIOLATED)]
     tol = cases[0].get("tol")
     fig.suptitle(title or ("Certified interval (bars) and replayed witnesses (markers) per profile class"
                            + (f", in units of tol = {tol:.6f}" if tol else "")), fontsize=11)
@@ -440,11 +440,11 @@ def _verdict_segments(h: dict, t_min: float, t_max: float) -> list:
     v_start = max(v_start, c_end)
     out = []
     if c_end > t_min:
-        out.append((t_min, c_end, "certified"))
+        out.append((t_min, c_end, CERTIFIED))
     if v_start > c_end:
-        out.append((c_end, v_start, "inconclusive"))
+        out.append((c_end, v_start, INCONCLUSIVE))
     if t_max > v_start:
-        out.append((v_start, t_max, "violated"))
+        out.append((v_start, t_max, VIOLATED))
     return out
 
 
@@ -491,7 +491,7 @@ def tcl_window_figure(window: dict, title: str | None = None):
     ax.set_yticks(ys, [h["name"] for h in hs], fontsize=8.5)
     ax.set_xlabel("T_cl (s, log scale); tol falls as T_cl grows", fontsize=9)
     ax.tick_params(axis="x", labelsize=8)
-    handles = [Patch(color=VERDICT_COLOURS[v], label=v) for v in ("certified", "inconclusive", "violated")]
+    handles = [Patch(color=VERDICT_COLOURS[v], label=v) for v in (CERTIFIED, INCONCLUSIVE, VIOLATED)]
     handles.append(Patch(facecolor="none", edgecolor="k", hatch="//", label="every verdict agrees"))
     ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.22 if len(hs) > 3 else -0.4),
               ncol=4, fontsize=8, frameon=False)
