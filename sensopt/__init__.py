@@ -21,6 +21,8 @@ back ends), ``sensopt.sim`` (the built-in lane-keeping world), ``sensopt.certifi
 (driving, the CTE criterion), ``sensopt.report`` (tables, figures, the report folder).
 """
 
+from .core.lazy import lazy_exports
+
 __version__ = "0.1.0"
 
 _EXPORTS = {
@@ -42,17 +44,7 @@ _SUBPACKAGES = ("bounds", "criterion", "solvers", "vehicle", "sim", "closedloop"
                 "report")
 
 
-def __getattr__(name):
-    import importlib
-
-    if name in _SUBPACKAGES:
-        return importlib.import_module(f".{name}", __name__)
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sensopt' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
+__getattr__, _names = lazy_exports(__name__, _EXPORTS, _SUBPACKAGES)
 
 
 def __dir__():

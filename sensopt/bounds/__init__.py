@@ -20,7 +20,8 @@ the method names (``methods.py``) costs no torch import.
 """
 from __future__ import annotations
 
-import importlib
+from ..core.lazy import lazy_exports
+
 
 _EXPORTS = {
     "METHODS": "methods", "ENGINE_METHODS": "methods", "propagate": "crown",
@@ -32,14 +33,6 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sensopt.bounds' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 
-def __dir__():
-    return __all__

@@ -12,6 +12,8 @@ process, in a pool or on a dask cluster, and resume.
 The names below are imported on first use (the engine imports torch).
 """
 
+from ..core.lazy import lazy_exports
+
 _EXPORTS = {
     "CertifyOptions": "options", "DEFAULTS": "options", "METHODS": "options",
     "CaseSpec": "spec", "study_spec": "spec", "study_window": "spec",
@@ -23,16 +25,6 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    import importlib
-
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sensopt.certification' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 
-def __dir__():
-    return __all__

@@ -13,6 +13,8 @@ the study builder, and is imported by sensitivity, export, report and above.
 The names below are imported on first use (the closed loop imports torch).
 """
 
+from ..core.lazy import lazy_exports
+
 _EXPORTS = {
     "join_closed_loop": "cases", "drive_witnesses": "cases", "certify_cte_cases": "cases",
     "world_study_of": "cases", "cte_cache": "cases",
@@ -26,16 +28,6 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    import importlib
-
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sensopt.closedloop' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 
-def __dir__():
-    return __all__

@@ -8,7 +8,8 @@ ONNX writer needs the optional onnx package only when it writes.
 """
 from __future__ import annotations
 
-import importlib
+from ..core.lazy import lazy_exports
+
 
 _EXPORTS = {
     "export": "piece", "export_piece": "piece", "bound_piece": "piece", "evaluation_error": "piece",
@@ -20,14 +21,6 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sensopt.export' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 
-def __dir__():
-    return __all__

@@ -11,7 +11,8 @@ names are re-exported here and imported on first use (``sensopt.network.Network`
 """
 from __future__ import annotations
 
-import importlib
+from ..core.lazy import lazy_exports
+
 
 _EXPORTS = {
     "Network": "model", "network_from_layers": "model", "weights_sha256": "model",
@@ -31,14 +32,6 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sensopt.network' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 
-def __dir__():
-    return __all__

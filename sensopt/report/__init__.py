@@ -10,6 +10,8 @@ self-contained HTML page, the figures). The top of the layers below the API and 
 The names below are imported on first use.
 """
 
+from ..core.lazy import lazy_exports
+
 _EXPORTS = {
     "format_table": "tables", "format_classes": "tables", "format_cte": "tables", "columns": "tables",
     "summary": "tables", "print_tables": "tables", "driven_column": "tables",
@@ -19,16 +21,6 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    import importlib
-
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sensopt.report' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 
-def __dir__():
-    return __all__

@@ -8,6 +8,8 @@ sensopt.results.records`` prints its JSON Schema. This layer imports only the fo
 (``sensopt.core``, ``sensopt.vehicle``); no torch.
 """
 
+from ..core.lazy import lazy_exports
+
 _EXPORTS = {
     "StudyResult": "records", "CaseRecord": "records", "ClassOutcome": "records", "read_result": "records",
     "stamp": "records", "findings": "records", "json_schema": "records", "NOTES": "records",
@@ -21,16 +23,6 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    import importlib
-
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sensopt.results' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 
-def __dir__():
-    return __all__

@@ -7,7 +7,8 @@ or finds its built copy (:func:`build_study`, :func:`built_copy`) and reads a mo
 scenes and a student trained on them). The names below are imported on first use: the
 studies module imports torch and the simulator.
 """
-from importlib import import_module
+
+from ..core.lazy import lazy_exports
 
 _EXPORTS = {
     "BuiltStudy": "studies", "ModelsStudy": "studies", "StudyConfig": "studies", "StudyError": "studies",
@@ -17,11 +18,7 @@ _EXPORTS = {
 }
 
 
-def __getattr__(name):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sensopt.study' has no attribute {name!r}")
-    return getattr(import_module(f".{module}", __name__), name)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 
 __all__ = sorted(_EXPORTS)
