@@ -19,6 +19,12 @@ import os
 
 from hypothesis import settings
 
+from sensopt.core.workers import passive_openmp
+
+# the suite runs as the command line does: OpenMP threads sleep between torch's parallel
+# regions (set before any test module imports torch; see sensopt.core.workers)
+passive_openmp()
+
 # Explicit parents: Hypothesis itself loads its built-in "ci" profile whenever CI is in the
 # environment, and a profile registered without a parent would inherit from that.
 _default = settings.get_profile("default")

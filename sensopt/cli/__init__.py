@@ -21,6 +21,7 @@ import argparse
 import sys
 
 from .. import __version__
+from ..core.workers import passive_openmp
 from . import certify, export, results, sensitivity, world
 from .common import EXIT_CODES, FAIL_ON, _configure_logging, _guard, _load_inputs, _options, exit_code
 
@@ -44,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """The command line; returns the exit code (see :data:`EXIT_CODES`)."""
+    passive_openmp()  # before any command imports torch
     from ..core.errors import SensoptError
     from ..core.names import safe_text
     from ..core.storage import protecting
