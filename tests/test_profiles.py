@@ -6,7 +6,7 @@ import itertools
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import sensopt.solvers as solvers
@@ -65,19 +65,32 @@ settings_small = settings(max_examples=60, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
 
 
+# found by a random run: the rate candidates hold 0.12499999999999989 (the kink at
+# 0.8749999999999999 less 6 r) beside the edge 0.125, and the maximiser steps through it
+KINK_BESIDE_EDGE = PiecewiseUpper(
+    3, np.array([0, 1, 1, 1, 1, 2]), np.array([0.0, 0.0, 0.125, 0.25, 0.375, 0.0]),
+    np.array([1.0, 0.125, 0.25, 0.375, 1.0, 1.0]), np.array([0.0, 0.0, 0.0, 0.0, 1e-11, 0.0]),
+    np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0]), np.array([1e6, 1e6, 1e6, 1e6, 8.749999999999999e-12, 1e6]))
+
+
 @settings_small
 @given(uppers(), st.sampled_from(CLASSES))
+@example(KINK_BESIDE_EDGE, "rate:0.125")
 def test_dp_equals_brute_force(g, name):
     cls = parse_profile(name)
     m = maximise(g, cls, "dp")
     want = brute(g, cls)
     assert m.value == pytest.approx(want, abs=1e-9)
     assert m.value >= want  # padded upwards, never below
-    # the maximiser belongs to the class and attains the value
+    # the maximiser attains the value and belongs to the class up to the programme's 1e-12
+    # relaxation (DPResult.profile): projecting it moves it by no more than rounding. g is
+    # evaluated at the maximiser itself, since g may jump at a piece edge, and a move of
+    # 1e-16 across one (a kink at 0.8749999999999999 less 6 r) changes g's value there.
+    got = g.value_at(m.profile).mean()
+    assert got == pytest.approx(m.value, abs=1e-9)
     prof = cls.project(m.profile)
     assert cls.contains(prof)
-    got = g.value_at(prof).mean()
-    assert got == pytest.approx(m.value, abs=1e-9)
+    assert np.max(np.abs(prof - m.profile)) <= 1e-12
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -22,13 +22,25 @@ Why this stays sound and exact about rounding:
 
 Every batch element's objective depends on its own slopes only, and Adam's update is
 elementwise, so optimising a batch is optimising each element alone: results do not
-depend on batching (up to the rounding of batched kernels).
+depend on batching (up to the rounding of batched kernels). The optimiser's two choices,
+a step's slopes over the best seen and the optimised bound over ``crown``'s, take the new one
+only when it is smaller by more than :data:`TIE` (relative): on a flat optimum two slope
+sets give the same bound to rounding, and without the margin the rounding of one batch
+composition or another picked a different one (the same bound, other linear functions).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
+
+#: an improvement smaller than TIE x (1 + |bound|) is rounding, not an improvement
+TIE = 1e-12
+
+
+def _smaller(new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+    """Where ``new`` is below ``old`` by more than rounding (:data:`TIE`)."""
+    return new < old - TIE * (1.0 + old.abs())
 
 
 class _Transposed(torch.autograd.Function):
@@ -95,7 +107,7 @@ def optimise_output(engine, k: int, sign: torch.Tensor, bw: torch.Tensor, bk: to
         sel = todo[start:start + chunk]
         w, kk = _optimise_chunk(engine, k, rows[sel], sign[sel], end[sel],
                                 bk[sel] + bw[sel].abs(), opts)
-        better = kk + w.abs() < out_k[sel] + out_w[sel].abs()
+        better = _smaller(kk + w.abs(), out_k[sel] + out_w[sel].abs())
         out_w[sel] = torch.where(better, w, out_w[sel])
         out_k[sel] = torch.where(better, kk, out_k[sel])
     return out_w, out_k
@@ -121,7 +133,7 @@ def _optimise_chunk(engine, k, r, sg, end, start_value, opts: AlphaOptions):
         for _ in range(opts.steps):
             w, kk = engine.dense_chunk(k, r, units, sg, slopes(params), vjp=_vjp)
             value = kk + w.abs()
-            improved = value.detach() < best_value
+            improved = _smaller(value.detach(), best_value)
             best_value = torch.where(improved, value.detach(), best_value)
             for b, p in zip(best, params):
                 if p is not None:
