@@ -45,30 +45,47 @@ from ..tensors import one_line
 from .base import Layer, pair, whole_pair
 
 
-def _check_pool(pool) -> None:
-    """A kernel >= 1, a stride >= 1 and a padding >= 0 of at most half the kernel (what
-    torch's pooling accepts)."""
-    kind = type(pool).__name__
-    object.__setattr__(pool, "kernel", whole_pair(kind, "kernel", pool.kernel, 1))
-    object.__setattr__(pool, "stride", whole_pair(kind, "stride", pool.stride, 1))
-    object.__setattr__(pool, "padding", whole_pair(kind, "padding", pool.padding, 0))
-    if 2 * pool.padding[0] > pool.kernel[0] or 2 * pool.padding[1] > pool.kernel[1]:
-        raise NetworkError(f"{kind} padding {pool.padding} is more than half its kernel {pool.kernel}")
+@dataclass(frozen=True)
+class _Pool2d(Layer):
+    """What both pooling kinds share: kernel, stride and padding (floor mode), checked as
+    torch's pooling checks them, the output shape and the signature. Not a kind itself."""
 
+    kernel: tuple[int, int]
+    stride: tuple[int, int]
+    padding: tuple[int, int] = (0, 0)
 
-def _pooled_shape(pool, shape) -> tuple[int, int, int]:
-    """The output shape of a pooling record (kernel, stride, padding; floor mode)."""
-    c, h, w = shape
-    ho = (h + 2 * pool.padding[0] - pool.kernel[0]) // pool.stride[0] + 1
-    wo = (w + 2 * pool.padding[1] - pool.kernel[1]) // pool.stride[1] + 1
-    if ho < 1 or wo < 1:
-        raise NetworkError(f"{type(pool).__name__} kernel {pool.kernel} does not fit a {h}x{w} input")
-    return (c, ho, wo)
+    def __post_init__(self):
+        # a kernel >= 1, a stride >= 1 and a padding >= 0 of at most half the kernel
+        kind = type(self).__name__
+        object.__setattr__(self, "kernel", whole_pair(kind, "kernel", self.kernel, 1))
+        object.__setattr__(self, "stride", whole_pair(kind, "stride", self.stride, 1))
+        object.__setattr__(self, "padding", whole_pair(kind, "padding", self.padding, 0))
+        if 2 * self.padding[0] > self.kernel[0] or 2 * self.padding[1] > self.kernel[1]:
+            raise NetworkError(f"{kind} padding {self.padding} is more than half its kernel {self.kernel}")
 
+    def out_shape(self, shape):
+        c, h, w = shape
+        ho = (h + 2 * self.padding[0] - self.kernel[0]) // self.stride[0] + 1
+        wo = (w + 2 * self.padding[1] - self.kernel[1]) // self.stride[1] + 1
+        if ho < 1 or wo < 1:
+            raise NetworkError(f"{type(self).__name__} kernel {self.kernel} does not fit a {h}x{w} input")
+        return (c, ho, wo)
 
-def _pool_signature(pool) -> str:
-    return (f"{type(pool).__name__}(k={tuple(pool.kernel)},"
-            f"stride={tuple(pool.stride)},padding={tuple(pool.padding)})")
+    def signature(self) -> str:
+        return (f"{type(self).__name__}(k={tuple(self.kernel)},"
+                f"stride={tuple(self.stride)},padding={tuple(self.padding)})")
+
+    def nonneg_after(self, nonneg):
+        return nonneg  # averages and maxima of non-negative values
+
+    def magnitude(self, h):
+        return self.forward(h)
+
+    @staticmethod
+    def _torch_windows(m):
+        """(kernel, stride, padding) of a torch pooling module (stride None: the kernel)."""
+        kernel = pair(m.kernel_size)
+        return kernel, (pair(m.stride) if m.stride is not None else kernel), pair(m.padding)
 
 
 def _sig_max_pool2d(input, kernel_size, stride=None, padding=0, dilation=1, ceil_mode=False,
@@ -116,27 +133,14 @@ def _onnx_pool_nodes(pool, w, cur, i, op, name, **extra):
 
 
 @dataclass(frozen=True)
-class AvgPool2d(Layer):
-    kernel: tuple[int, int]
-    stride: tuple[int, int]
-    padding: tuple[int, int] = (0, 0)
-
+class AvgPool2d(_Pool2d):
     torch_types = (nn.AvgPool2d,)
     torch_calls = (F.avg_pool2d,)
     onnx_ops = {"AveragePool": _ONNX_POOL | {"count_include_pad"}}
 
-    def __post_init__(self):
-        _check_pool(self)
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # count_include_pad=True keeps the layer one fixed linear map.
         return F.avg_pool2d(x, self.kernel, self.stride, self.padding, count_include_pad=True)
-
-    def out_shape(self, shape):
-        return _pooled_shape(self, shape)
-
-    def signature(self) -> str:
-        return _pool_signature(self)
 
     @classmethod
     def from_torch(cls, m: nn.AvgPool2d, where):
@@ -147,9 +151,7 @@ class AvgPool2d(Layer):
             raise NetworkError(f"{label}: count_include_pad=False is not supported")
         if m.divisor_override is not None:
             raise NetworkError(f"{label}: divisor_override={m.divisor_override} is not supported")
-        kernel = pair(m.kernel_size)
-        stride = pair(m.stride) if m.stride is not None else kernel
-        return cls(kernel, stride, pair(m.padding))
+        return cls(*cls._torch_windows(m))
 
     @classmethod
     def from_call(cls, reader, name, args, kwargs, where):
@@ -172,9 +174,6 @@ class AvgPool2d(Layer):
     def lower(self, in_shape, out_shape, nonneg, device, dtype):
         return [[BoundAvgPool2d(self.kernel, self.stride, self.padding, in_shape, out_shape, device, dtype)]]
 
-    def nonneg_after(self, nonneg):
-        return nonneg  # positive weights, no bias
-
     def torch_module(self, device=None, dtype=None):
         return nn.AvgPool2d(self.kernel, self.stride, self.padding, count_include_pad=True)
 
@@ -185,37 +184,21 @@ class AvgPool2d(Layer):
         st.affine(lambda y, w: F.avg_pool2d(y, self.kernel, self.stride, self.padding, count_include_pad=True),
                   None, None, 0.0, self.kernel[0] * self.kernel[1])
 
-    def magnitude(self, h):
-        return self.forward(h)
-
     def abs_apply(self, err):
         return self.forward(err)  # positive weights
 
 
 @dataclass(frozen=True)
-class MaxPool2d(Layer):
+class MaxPool2d(_Pool2d):
     """Max over windows (no dilation, floor mode); padding counts as -inf, as in torch."""
-
-    kernel: tuple[int, int]
-    stride: tuple[int, int]
-    padding: tuple[int, int] = (0, 0)
 
     torch_types = (nn.MaxPool2d,)
     torch_calls = (F.max_pool2d, torch.max_pool2d)
     onnx_ops = {"MaxPool": _ONNX_POOL | {"storage_order"}}
     commutes_with_relu = True  # relu(max(x)) = max(relu(x))
 
-    def __post_init__(self):
-        _check_pool(self)
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.max_pool2d(x, self.kernel, self.stride, self.padding)
-
-    def out_shape(self, shape):
-        return _pooled_shape(self, shape)
-
-    def signature(self) -> str:
-        return _pool_signature(self)
 
     @classmethod
     def from_torch(cls, m: nn.MaxPool2d, where):
@@ -226,10 +209,8 @@ class MaxPool2d(Layer):
             raise NetworkError(f"{label}: dilation={m.dilation} is not supported (only 1)")
         if m.return_indices:
             raise NetworkError(f"{label}: return_indices=True is not supported")
-        kernel = pair(m.kernel_size)
-        stride = pair(m.stride) if m.stride is not None else kernel
         try:
-            return cls(kernel, stride, pair(m.padding))
+            return cls(*cls._torch_windows(m))
         except NetworkError as exc:
             raise NetworkError(f"{label}: {exc}") from None
 
@@ -244,9 +225,6 @@ class MaxPool2d(Layer):
         kernel, stride, pads = _onnx_pool(r, attrs, where)
         r.chain.layer(r.record(cls, where, kernel, stride, pads), where)
 
-    def nonneg_after(self, nonneg):
-        return nonneg
-
     def torch_module(self, device=None, dtype=None):
         return nn.MaxPool2d(self.kernel, self.stride, self.padding)
 
@@ -255,9 +233,6 @@ class MaxPool2d(Layer):
 
     def float_error(self, st):
         st.each(lambda y: F.max_pool2d(y, self.kernel, self.stride, self.padding))  # 1-Lipschitz, exact
-
-    def magnitude(self, h):
-        return self.forward(h)
 
     def abs_apply(self, err):
         return self.forward(err)
