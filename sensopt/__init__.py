@@ -44,7 +44,7 @@ _SUBPACKAGES = ("bounds", "criterion", "solvers", "vehicle", "sim", "closedloop"
                 "report")
 
 
-__getattr__, _names = lazy_exports(__name__, _EXPORTS, _SUBPACKAGES)
+__getattr__ = lazy_exports(__name__, _EXPORTS, _SUBPACKAGES)[0]  # __dir__ below also lists __version__
 
 
 def __dir__():
