@@ -1,0 +1,236 @@
+"""A falsifier that drives: beam search in the real closed loop over a profile class.
+
+The CTE certificate covers every strength profile of its class; a lap driven at one fixed
+strength is one member of the class, not its worst. Here the class is searched in the world
+itself (renderer, student, latency, actuator, tyres), from the lap's start state:
+
+* a *decision* is taken every ``every`` ticks (default: the study's ticks per captured pose):
+  each partial lap of the beam branches over the class's allowed strengths (the piece ends
+  ``levels``; for ``square`` one strength for the whole lap, for ``circle`` s = 1) and holds
+  that strength until the next decision;
+* every child is driven to the next decision, and the ``beam`` children with the largest
+  worst |CTE| so far (ties: the larger |CTE| now) are kept; the constant profiles at the
+  lowest and the highest level are always kept beside them, so the search's answer is never
+  below the laps driven at one strength;
+* a lap ends as ``sim.laps.drive`` ends it: when its travelled station reaches the loop's
+  length, or its |CTE| exceeds ``stop_at``.
+
+The result per class is the worst |CTE| found and the per-tick strengths that drove it: a
+profile the world replays (``replay``) tick for tick. This is a search, so its value is a
+lower bound on the class's worst driven |CTE| (what a certificate must be above), never a
+bound on it.
+
+Renders: the student sees ``(1 - s) clear + s cond``; at the piece ends s = 0 and s = 1 only
+one of the two frames is rendered, and the process-wide render cache (``drive.CACHE``,
+keyed by exact pose) shares the frames of children that are still in the same state.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..criterion.profile import ProfileClass, parse_profile
+from ..sim.conditions import get_condition
+from ..sim.laps import STOP_AT, _where, default_max_steps
+from ..sim.plant import Plant
+from ..sim.render import Camera
+from ..sim.vehicle import cte_budget
+from .drive import CACHE, _frames
+
+#: the classes the falsifier searches (the others are the next step: rate, segments, monotone)
+SEARCHED = ("circle", "single", "free")
+
+
+@dataclass(frozen=True)
+class FalsifyOptions:
+    """beam: partial laps kept per decision (besides the two constant ones). levels: the
+    strengths a decision branches over. every: ticks between decisions (None: the study's
+    ticks per captured pose)."""
+
+    beam: int = 8
+    levels: tuple = (0.0, 1.0)
+    every: int | None = None
+
+    def __post_init__(self):
+        if isinstance(self.beam, bool) or not isinstance(self.beam, int) or self.beam < 1:
+            raise ValueError(f"beam must be a whole number >= 1, got {self.beam!r}")
+        lv = tuple(float(v) for v in self.levels)
+        if not lv or any(not 0.0 <= v <= 1.0 for v in lv) or len(set(lv)) != len(lv):
+            raise ValueError(f"levels must be distinct strengths in [0, 1], got {self.levels!r}")
+        object.__setattr__(self, "levels", tuple(sorted(lv)))
+        if self.every is not None and (isinstance(self.every, bool) or not isinstance(self.every, int)
+                                       or self.every < 1):
+            raise ValueError(f"every must be a whole number of ticks >= 1, got {self.every!r}")
+
+
+@dataclass(frozen=True)
+class Falsified:
+    """The worst lap the search found for one class from one start state. ``s[k]`` is the
+    strength the student saw at tick k (k < steps); ``cte`` has steps + 1 entries."""
+
+    profile_class: str
+    worst_cte_m: float
+    leaves_lane: bool
+    steps: int
+    s: np.ndarray
+    cte: np.ndarray
+    row_ticks: int  # ticks simulated over every partial lap of the search
+    renders: int
+    seconds: float
+    options: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {"profile_class": self.profile_class, "worst_cte_m": float(self.worst_cte_m),
+                "leaves_lane": bool(self.leaves_lane), "steps": int(self.steps),
+                "s": [float(v) for v in self.s], "cte_m": np.round(self.cte, 6).tolist(),
+                "row_ticks": int(self.row_ticks), "renders": int(self.renders),
+                "seconds": float(self.seconds), "options": dict(self.options)}
+
+
+class _Beam:
+    """Partial laps in lockstep: plant states and, per row, its history."""
+
+    def __init__(self, plant, route, start, n_rows: int):
+        self.plant, self.route = plant, route
+        self.ps = plant.start(np.repeat(np.asarray(start, dtype=np.float64)[None, :], n_rows, axis=0))
+        st, cte = _where(route, self.ps.pose)
+        self.last = st.copy()
+        self.travelled = np.zeros(n_rows)
+        self.s_hist = [[] for _ in range(n_rows)]
+        self.cte_hist = [[float(c)] for c in cte]
+        self.worst = np.abs(cte)
+        self.now = np.abs(cte)
+        self.done = np.zeros(n_rows, dtype=bool)
+
+    def take(self, rows) -> None:
+        rows = np.asarray(rows, dtype=np.int64)
+        self.ps = self.ps.take(rows)
+        self.last, self.travelled = self.last[rows].copy(), self.travelled[rows].copy()
+        self.s_hist = [list(self.s_hist[i]) for i in rows]
+        self.cte_hist = [list(self.cte_hist[i]) for i in rows]
+        self.worst, self.now, self.done = self.worst[rows].copy(), self.now[rows].copy(), self.done[rows].copy()
+
+
+def _allowed(cls: ProfileClass, levels, first: bool, current: float | None):
+    if cls.kind == "circle":
+        return (1.0,)
+    if cls.kind == "single" and not first:
+        return (current,)
+    return levels
+
+
+def falsify(spec, net, route, condition, profile_class, start, options: FalsifyOptions = FalsifyOptions(),
+            stop_at: float = STOP_AT, max_steps: int | None = None) -> Falsified:
+    """The worst |CTE| the beam search finds over ``profile_class`` (a name or a
+    ProfileClass; see :data:`SEARCHED`) on ``route`` from the plant start state ``start``
+    (x, y, yaw), for the float64 student ``net`` seeing the pixel blend of clear and
+    ``condition`` (a name or a condition object), in the world study ``spec``'s loop."""
+    t0 = time.perf_counter()
+    cls = parse_profile(profile_class) if isinstance(profile_class, str) else profile_class
+    if cls.window is not None or cls.kind not in SEARCHED:
+        raise ValueError(f"the falsifier searches {', '.join(SEARCHED)} (whole lap), not {cls.name}")
+    every = options.every or spec.capture_every
+    levels = options.levels
+    clear = get_condition("clear")
+    cond = get_condition(condition) if isinstance(condition, str) else condition
+    cam = Camera()
+    plant = Plant(spec.loop, spec.params)
+    budget = cte_budget(params=spec.params)
+    max_steps = default_max_steps(route, spec.params) if max_steps is None else max_steps
+    length = route.length
+    beam = _Beam(plant, route, start, 1)
+    current = np.array([np.nan])  # the strength each row holds
+    lane = np.array([0])  # 0 searched, 1 the constant lowest level, 2 the constant highest
+    renders0 = CACHE.misses
+    row_ticks = 0
+    for k in range(max_steps):
+        live = np.flatnonzero(~beam.done)
+        if live.size == 0:
+            break
+        if k % every == 0:  # a decision: every live row branches, then the beam is cut
+            if k > 0:
+                keep = _select(beam, lane, options.beam)
+                beam.take(keep)
+                current, lane = current[keep], lane[keep]
+            rows, s_new, lane_new = [], [], []
+            for i in range(len(current)):
+                if beam.done[i]:
+                    rows.append(i), s_new.append(current[i]), lane_new.append(lane[i])
+                    continue
+                if lane[i] in (1, 2):  # the constant lanes keep their level
+                    opts = (current[i],)
+                elif k == 0 and cls.kind != "circle":
+                    opts = levels
+                else:
+                    opts = _allowed(cls, levels, False, current[i])
+                for v in opts:
+                    rows.append(i), s_new.append(v), lane_new.append(lane[i])
+            if k == 0 and cls.kind != "circle":
+                # the constant profiles at the lowest and the highest level, kept throughout
+                rows += [0, 0]
+                s_new += [levels[0], levels[-1]]
+                lane_new += [1, 2]
+            beam.take(rows)
+            current, lane = np.array(s_new, dtype=np.float64), np.array(lane_new)
+            live = np.flatnonzero(~beam.done)
+        row_ticks += live.size
+        poses = beam.ps.pose[live].copy()
+        x = _frames(route, poses, current[live], clear, cond, spec.crop, cam, False, CACHE)
+        with torch.no_grad():
+            u = np.asarray(net(torch.as_tensor(x)).numpy(), dtype=np.float64).reshape(-1)
+        beam.ps.put(live, plant.step(beam.ps.take(live), u))
+        st, cte = _where(route, beam.ps.pose[live])
+        beam.travelled[live] += np.mod(st - beam.last[live] + length / 2, length) - length / 2
+        beam.last[live] = st
+        for j, i in enumerate(live):
+            c = float(cte[j])
+            beam.s_hist[i].append(float(current[i]))
+            beam.cte_hist[i].append(c)
+            beam.now[i] = abs(c)
+            beam.worst[i] = max(beam.worst[i], abs(c))
+            if abs(c) > stop_at or beam.travelled[i] >= length:
+                beam.done[i] = True
+    best = int(np.lexsort((beam.now, beam.worst))[-1])
+    cte = np.asarray(beam.cte_hist[best])
+    return Falsified(cls.name, float(beam.worst[best]), bool(beam.worst[best] > budget), len(cte) - 1,
+                     np.asarray(beam.s_hist[best]), cte, row_ticks, CACHE.misses - renders0,
+                     time.perf_counter() - t0,
+                     {"beam": options.beam, "levels": list(levels), "every": every})
+
+
+def _select(beam: _Beam, lane: np.ndarray, width: int) -> np.ndarray:
+    """The rows kept at a decision: the constant lanes, and the ``width`` searched rows with
+    the largest worst |CTE| (ties: the larger |CTE| now; then the earlier row)."""
+    searched = np.flatnonzero(lane == 0)
+    order = searched[np.lexsort((searched, -beam.now[searched], -beam.worst[searched]))]
+    return np.concatenate([order[:width], np.flatnonzero(lane != 0)])
+
+
+def replay(spec, net, route, condition, s, start, stop_at: float = STOP_AT) -> np.ndarray:
+    """The CTE trace of driving the per-tick strengths ``s`` from ``start``: the very loop
+    the falsifier drives (a found profile is reproduced tick for tick)."""
+    s = np.asarray(s, dtype=np.float64)
+    clear = get_condition("clear")
+    cond = get_condition(condition) if isinstance(condition, str) else condition
+    cam = Camera()
+    plant = Plant(spec.loop, spec.params)
+    beam = _Beam(plant, route, start, 1)
+    length = route.length
+    for k in range(len(s)):
+        x = _frames(route, beam.ps.pose.copy(), s[k:k + 1], clear, cond, spec.crop, cam, False, CACHE)
+        with torch.no_grad():
+            u = np.asarray(net(torch.as_tensor(x)).numpy(), dtype=np.float64).reshape(-1)
+        beam.ps = plant.step(beam.ps, u)
+        st, cte = _where(route, beam.ps.pose)
+        beam.travelled += np.mod(st - beam.last + length / 2, length) - length / 2
+        beam.last = st
+        beam.cte_hist[0].append(float(cte[0]))
+        if abs(cte[0]) > stop_at or beam.travelled[0] >= length:
+            break
+    return np.asarray(beam.cte_hist[0])
+
+
+__all__ = ["Falsified", "FalsifyOptions", "SEARCHED", "falsify", "replay"]

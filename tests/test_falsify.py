@@ -1,0 +1,76 @@
+"""The falsifier that drives: beam search over a profile class in the real closed loop, on
+the tiny world study with the handmade student (tests/test_world_drive.py)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import build_tiny_study
+from sensopt.closedloop.drive import CACHE, _frames
+from sensopt.closedloop.falsify import FalsifyOptions, falsify, replay
+from sensopt.sim.conditions import get_condition
+from sensopt.sim.laps import LAP_OFFSETS, drive, start_states
+from sensopt.sim.render import Camera
+from sensopt.sim.roads import get_route
+from test_world_drive import TOML, handmade_student
+
+FAST = FalsifyOptions(beam=2, every=40)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("falsify")
+    _, built = build_tiny_study(root, "tinydrive", TOML, train=handmade_student)
+    spec = built.config.spec
+    route = get_route(spec.route)
+    start = start_states(route, [LAP_OFFSETS[1]])[0]
+    return spec, built.network("handmade"), route, start
+
+
+def test_a_constant_profile_is_the_lap_the_world_drives(world):
+    """The falsifier's own stepping is sim.laps.drive's: s = 1 at every tick, searched as the
+    circle class, gives the lap drive() gives with the condition rendered, tick for tick."""
+    spec, net, route, start = world
+    found = falsify(spec, net, route, "fog", "circle", start, FAST)
+    assert np.all(found.s == 1.0)
+    cond, cam = get_condition("fog"), Camera()
+
+    def policy(states, active):
+        x = _frames(route, states, np.ones(len(states)), get_condition("clear"), cond, spec.crop, cam, False, CACHE)
+        with torch.no_grad():
+            return net(torch.as_tensor(x)).numpy().reshape(-1)
+
+    (lap,) = drive(route, policy, start[None, :], spec.params, loop=spec.loop)
+    assert len(found.cte) == len(lap.cte) > 10  # both end where the car leaves the road
+    assert np.array_equal(found.cte, lap.cte)
+
+
+def test_the_worst_found_replays_and_is_never_below_one_strength(world):
+    """What the search reports is driven again tick for tick; the free class's worst is at
+    least the square's (one strength), which is at least both constant laps."""
+    spec, net, route, start = world
+    free = falsify(spec, net, route, "fog", "triangle", start, FAST)
+    again = replay(spec, net, route, "fog", free.s, start)
+    assert np.array_equal(again, free.cte)
+    assert free.worst_cte_m == pytest.approx(np.max(np.abs(free.cte)), abs=0)
+    single = falsify(spec, net, route, "fog", "square", start, FAST)
+    assert len(set(single.s.tolist())) == 1  # one strength for the whole lap
+    ones = replay(spec, net, route, "fog", np.ones(single.steps), start)
+    zeros = replay(spec, net, route, "fog", np.zeros(single.steps), start)
+    assert single.worst_cte_m >= max(np.abs(ones).max(), np.abs(zeros).max()) - 1e-12
+    assert free.worst_cte_m >= single.worst_cte_m - 1e-12
+    assert set(np.unique(free.s).tolist()) <= {0.0, 1.0}  # the piece ends only
+
+
+@pytest.mark.parametrize("kw,needle", [({"beam": 0}, "beam"), ({"levels": (0.0, 2.0)}, "levels"),
+                                       ({"levels": ()}, "levels"), ({"every": 0}, "every")])
+def test_bad_options_are_one_line_errors(kw, needle):
+    with pytest.raises(ValueError, match=needle):
+        FalsifyOptions(**kw)
+
+
+def test_classes_not_yet_searched_are_refused_by_name(world):
+    spec, net, route, start = world
+    with pytest.raises(ValueError, match="rate:0.1"):
+        falsify(spec, net, route, "fog", "rate:0.1", start, FAST)
