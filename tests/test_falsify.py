@@ -70,7 +70,24 @@ def test_bad_options_are_one_line_errors(kw, needle):
         FalsifyOptions(**kw)
 
 
-def test_classes_not_yet_searched_are_refused_by_name(world):
+@pytest.mark.parametrize("name", ["rate:0.5", "segments:2", "monotone", "onset", "clearing"])
+def test_every_class_s_search_stays_in_its_class(world, name):
+    """The profile found, read per decision (a pose), is a member of the class, and the
+    search is never below the constant laps (members of every class)."""
+    from sensopt.criterion.profile import parse_profile
+
     spec, net, route, start = world
-    with pytest.raises(ValueError, match="rate:0.1"):
-        falsify(spec, net, route, "fog", "rate:0.1", start, FAST)
+    found = falsify(spec, net, route, "night", name, start, FAST)
+    per_pose = found.s[::FAST.every]
+    assert parse_profile(name).contains(per_pose), per_pose
+    assert np.all(found.s == np.repeat(per_pose, FAST.every)[: found.steps])  # held between decisions
+    ones = replay(spec, net, route, "night", np.ones(found.steps), start)
+    assert found.worst_cte_m >= np.abs(ones).max() - 1e-12
+
+
+def test_windowed_classes_are_refused_by_name(world):
+    from sensopt.criterion.profile import parse_profile
+
+    spec, net, route, start = world
+    with pytest.raises(ValueError, match="window"):
+        falsify(spec, net, route, "fog", parse_profile("triangle").windowed(3), start, FAST)

@@ -4,9 +4,11 @@ The CTE certificate covers every strength profile of its class; a lap driven at 
 strength is one member of the class, not its worst. Here the class is searched in the world
 itself (renderer, student, latency, actuator, tyres), from the lap's start state:
 
-* a *decision* is taken every ``every`` ticks (default: the study's ticks per captured pose):
-  each partial lap of the beam branches over the class's allowed strengths (the piece ends
-  ``levels``; for ``square`` one strength for the whole lap, for ``circle`` s = 1) and holds
+* a *decision* is taken every ``every`` ticks (default: the study's ticks per captured pose,
+  so a decision is a pose of the class): each partial lap of the beam branches over the
+  strengths its class allows next (the piece ends ``levels``; ``square`` keeps its first
+  choice, ``circle`` is s = 1, ``rate:R`` also takes the farthest step R either way,
+  ``segments:K`` counts its changes, the monotone classes keep their direction) and holds
   that strength until the next decision;
 * every child is driven to the next decision, and the ``beam`` children with the largest
   worst |CTE| so far (ties: the larger |CTE| now) are kept; the constant profiles at the
@@ -40,8 +42,9 @@ from ..sim.render import Camera
 from ..sim.vehicle import cte_budget
 from .drive import CACHE, _frames
 
-#: the classes the falsifier searches (the others are the next step: rate, segments, monotone)
-SEARCHED = ("circle", "single", "free")
+#: the classes the falsifier searches (whole lap; windowed classes are the next step)
+SEARCHED = ("circle", "single", "free", "rate", "segments", "onset", "clearing", "monotone")
+_SLACK = 1e-12  # a rate step of r (1 + _SLACK) is a step of r (rounding)
 
 
 @dataclass(frozen=True)
@@ -114,12 +117,31 @@ class _Beam:
         self.worst, self.now, self.done = self.worst[rows].copy(), self.now[rows].copy(), self.done[rows].copy()
 
 
-def _allowed(cls: ProfileClass, levels, first: bool, current: float | None):
-    if cls.kind == "circle":
-        return (1.0,)
-    if cls.kind == "single" and not first:
-        return (current,)
-    return levels
+def _choices(cls: ProfileClass, levels, s: float, changes: int, trend: int):
+    """(strength, changes, trend) a row holding ``s`` may take at a decision after the first:
+    the class's constraint between consecutive poses, over the piece ends ``levels`` (and,
+    for a rate limit, the farthest step either way)."""
+    k = cls.kind
+    if k == "circle":
+        return [(1.0, 0, 0)]
+    if k == "single":
+        return [(s, 0, 0)]
+    if k == "free":
+        return [(v, 0, 0) for v in levels]
+    if k == "rate":
+        r = float(cls.param) * (1 + _SLACK)
+        cand = {v for v in levels if abs(v - s) <= r} | {min(1.0, s + float(cls.param)), max(0.0, s - float(cls.param))}
+        return [(v, 0, 0) for v in sorted(cand)]
+    if k == "segments":
+        more = changes < int(cls.param) - 1
+        return [(v, changes + (v != s), 0) for v in levels if v == s or more] + \
+            ([] if s in levels else [(s, changes, 0)])
+    up = k == "onset" or (k == "monotone" and trend >= 0)
+    down = k == "clearing" or (k == "monotone" and trend <= 0)
+    out = [(s, changes, trend)]
+    out += [(v, changes, 1) for v in levels if v > s and up]
+    out += [(v, changes, -1) for v in levels if v < s and down]
+    return out
 
 
 def falsify(spec, net, route, condition, profile_class, start, options: FalsifyOptions = FalsifyOptions(),
@@ -142,8 +164,10 @@ def falsify(spec, net, route, condition, profile_class, start, options: FalsifyO
     max_steps = default_max_steps(route, spec.params) if max_steps is None else max_steps
     length = route.length
     beam = _Beam(plant, route, start, 1)
-    current = np.array([np.nan])  # the strength each row holds
-    lane = np.array([0])  # 0 searched, 1 the constant lowest level, 2 the constant highest
+    # per row: the strength it holds, its lane (0 searched, 1 and 2 the constant profiles at
+    # the lowest and the highest level), its changes so far and its trend (monotone classes)
+    current, lane = np.array([np.nan]), np.array([0])
+    changes, trend = np.array([0]), np.array([0])
     renders0 = CACHE.misses
     row_ticks = 0
     for k in range(max_steps):
@@ -154,27 +178,27 @@ def falsify(spec, net, route, condition, profile_class, start, options: FalsifyO
             if k > 0:
                 keep = _select(beam, lane, options.beam)
                 beam.take(keep)
-                current, lane = current[keep], lane[keep]
-            rows, s_new, lane_new = [], [], []
+                current, lane, changes, trend = current[keep], lane[keep], changes[keep], trend[keep]
+            rows, new = [], []
             for i in range(len(current)):
-                if beam.done[i]:
-                    rows.append(i), s_new.append(current[i]), lane_new.append(lane[i])
-                    continue
-                if lane[i] in (1, 2):  # the constant lanes keep their level
-                    opts = (current[i],)
-                elif k == 0 and cls.kind != "circle":
-                    opts = levels
+                if beam.done[i] or lane[i] != 0:  # finished, or a constant lane: it holds
+                    opts = [(current[i], changes[i], trend[i])]
+                elif k == 0:
+                    opts = [(1.0, 0, 0)] if cls.kind == "circle" else [(v, 0, 0) for v in levels]
                 else:
-                    opts = _allowed(cls, levels, False, current[i])
-                for v in opts:
-                    rows.append(i), s_new.append(v), lane_new.append(lane[i])
+                    opts = _choices(cls, levels, float(current[i]), int(changes[i]), int(trend[i]))
+                for o in opts:
+                    rows.append(i)
+                    new.append((o, lane[i]))
             if k == 0 and cls.kind != "circle":
                 # the constant profiles at the lowest and the highest level, kept throughout
                 rows += [0, 0]
-                s_new += [levels[0], levels[-1]]
-                lane_new += [1, 2]
+                new += [((levels[0], 0, 0), 1), ((levels[-1], 0, 0), 2)]
             beam.take(rows)
-            current, lane = np.array(s_new, dtype=np.float64), np.array(lane_new)
+            current = np.array([o[0] for o, _ in new], dtype=np.float64)
+            changes = np.array([o[1] for o, _ in new])
+            trend = np.array([o[2] for o, _ in new])
+            lane = np.array([ln for _, ln in new])
             live = np.flatnonzero(~beam.done)
         row_ticks += live.size
         poses = beam.ps.pose[live].copy()
