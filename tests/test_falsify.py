@@ -2,6 +2,8 @@
 the tiny world study with the handmade student (tests/test_world_drive.py)."""
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -91,3 +93,23 @@ def test_windowed_classes_are_refused_by_name(world):
     spec, net, route, start = world
     with pytest.raises(ValueError, match="window"):
         falsify(spec, net, route, "fog", parse_profile("triangle").windowed(3), start, FAST)
+
+
+def test_a_case_is_searched_from_every_start_of_the_study_s_laps(world, tmp_path):
+    """falsify_case: per class the worst over the study's directions x start offsets, with
+    where it started; the classes nest (circle in square in triangle), and so do their worsts."""
+    import json
+
+    from sensopt.closedloop.falsify import falsify_case
+
+    spec, net, route, start = world
+    built = SimpleNamespace(config=SimpleNamespace(spec=spec, name="tinydrive"), manifest={"digest": "d"},
+                            network=lambda name=None: net)
+    rec = falsify_case(built, net, "night", options=FAST)
+    json.dumps(rec)  # JSON-ready
+    k = rec["classes"]
+    assert set(k) == {"circle", "square", "triangle"}
+    assert k["triangle"]["worst_cte_m"] >= k["square"]["worst_cte_m"] >= k["circle"]["worst_cte_m"]
+    one = falsify(spec, net, route, "night", "triangle", start, FAST)
+    assert k["triangle"]["worst_cte_m"] >= one.worst_cte_m  # the centre start is among the starts
+    assert rec["provenance"]["parameters"]["options"]["beam"] == FAST.beam

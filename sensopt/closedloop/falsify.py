@@ -36,11 +36,12 @@ import torch
 
 from ..criterion.profile import ProfileClass, parse_profile
 from ..sim.conditions import get_condition
-from ..sim.laps import STOP_AT, _where, default_max_steps
+from ..core.provenance import provenance
+from ..sim.laps import LAP_OFFSETS, STOP_AT, _where, default_max_steps, start_states
 from ..sim.plant import Plant
 from ..sim.render import Camera
 from ..sim.vehicle import cte_budget
-from .drive import CACHE, _frames
+from .drive import CACHE, _frames, _network
 
 #: the classes the falsifier searches (whole lap; windowed classes are the next step)
 SEARCHED = ("circle", "single", "free", "rate", "segments", "onset", "clearing", "monotone")
@@ -257,4 +258,35 @@ def replay(spec, net, route, condition, s, start, stop_at: float = STOP_AT) -> n
     return np.asarray(beam.cte_hist[0])
 
 
-__all__ = ["Falsified", "FalsifyOptions", "SEARCHED", "falsify", "replay"]
+def falsify_case(built, student, condition: str, classes=("circle", "square", "triangle"),
+                 options: FalsifyOptions = FalsifyOptions()) -> dict:
+    """Every class of ``classes`` searched from every start of the world study's laps (its
+    directions x ``LAP_OFFSETS[:laps]``): per class the worst lap found, with its direction,
+    start offset and per-tick strengths (JSON-ready, with the inputs' provenance). A class's
+    worst is a lower bound on its worst driven |CTE| (a search), never a bound on it."""
+    t0 = time.perf_counter()
+    spec = built.config.spec
+    name, net = _network(built, student)
+    tour = spec.tour
+    offsets = tuple(tuple(float(v) for v in o) for o in LAP_OFFSETS[: spec.laps])
+    out = {}
+    for cname in classes:
+        best = None
+        for direction, route in zip(tour.directions, tour.routes):
+            for off in offsets:
+                f = falsify(spec, net, route, condition, cname, start_states(route, [off])[0], options)
+                if best is None or f.worst_cte_m > best["worst_cte_m"]:
+                    best = {"direction": direction, "offset": {"lateral_m": off[0], "heading_rad": off[1]},
+                            **f.as_dict()}
+        out[cname] = best
+    budget = cte_budget(params=spec.params)
+    return {"study": built.config.name, "student": name, "condition": condition, "budget_m": float(budget),
+            "what": "worst |CTE| found by beam search in the world (a lower bound on the class's worst)",
+            "classes": out, "leaves_lane": {c: r["leaves_lane"] for c, r in out.items()},
+            "seconds": time.perf_counter() - t0,
+            "provenance": provenance(inputs={"study": {"digest": (built.manifest or {}).get("digest")}},
+                                     parameters={"options": {"beam": options.beam, "levels": list(options.levels),
+                                                             "every": options.every}, "classes": list(classes)})}
+
+
+__all__ = ["Falsified", "FalsifyOptions", "SEARCHED", "falsify", "falsify_case", "replay"]
