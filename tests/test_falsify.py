@@ -21,9 +21,15 @@ FAST = FalsifyOptions(beam=2, every=40)
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
+def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("falsify")
     _, built = build_tiny_study(root, "tinydrive", TOML, train=handmade_student)
+    return built, root
+
+
+@pytest.fixture(scope="module")
+def world(tiny):
+    built, _ = tiny
     spec = built.config.spec
     route = get_route(spec.route)
     start = start_states(route, [LAP_OFFSETS[1]])[0]
@@ -113,3 +119,78 @@ def test_a_case_is_searched_from_every_start_of_the_study_s_laps(world, tmp_path
     one = falsify(spec, net, route, "night", "triangle", start, FAST)
     assert k["triangle"]["worst_cte_m"] >= one.worst_cte_m  # the centre start is among the starts
     assert rec["provenance"]["parameters"]["options"]["beam"] == FAST.beam
+
+
+def test_the_worst_profile_found_drives_again_with_world_drive(tiny, tmp_path):
+    """The CSV written for a class's worst lap is a profile world drive reads: the lap at the
+    same direction and start is the lap the search found, tick for tick (the student reads
+    the knot at its tick's station exactly), and the study's other laps are driven too."""
+    from sensopt.closedloop.drive import drive_profile
+    from sensopt.closedloop.falsify import falsify_case, profile_csv
+
+    built, _ = tiny
+    rec = falsify_case(built, "handmade", "night", ["triangle"], FalsifyOptions(beam=2, every=20))
+    r = rec["classes"]["triangle"]
+    assert r["leaves_lane"] and set(r["s"]) == {0.0, 1.0}  # it switches: not one strength
+    assert len(r["station_m"]) == len(r["s"]) == r["steps"]
+    path = tmp_path / "worst.csv"
+    path.write_text(profile_csv(built.config.spec.tour, r["direction"], r["station_m"], r["s"]))
+    res = drive_profile(built, "handmade", "night", str(path))
+    off = (r["offset"]["lateral_m"], r["offset"]["heading_rad"])
+    (lap,) = [lap for lap in res.laps if lap.direction == r["direction"] and tuple(lap.offset) == off]
+    assert len(lap.cte) == len(r["cte_m"])
+    assert np.max(np.abs(np.asarray(lap.cte) - np.asarray(r["cte_m"]))) < 1e-5  # the record rounds to 1e-6
+    # the search's worst runs to the lap's end; world drive's stops at the first tick out of the lane
+    assert np.max(np.abs(lap.cte)) == pytest.approx(r["worst_cte_m"], abs=1e-9)
+    assert lap.fail_step == r["fail_step"] and lap.worst_cte_m == pytest.approx(r["worst_cte_to_fail_m"], abs=1e-9)
+    assert np.array_equal(np.asarray(lap.s[: r["steps"]]), np.asarray(r["s"]))
+
+
+def test_profile_csv_refuses_what_is_not_a_profile(tiny):
+    from sensopt.closedloop.falsify import profile_csv
+
+    tour = tiny[0].config.spec.tour
+    with pytest.raises(ValueError, match="direction"):
+        profile_csv(tour, "sideways", [0.0], [1.0])
+    with pytest.raises(ValueError, match="one station per strength"):
+        profile_csv(tour, tour.directions[0], [0.0, 1.0], [1.0])
+    with pytest.raises(ValueError, match="twice"):
+        profile_csv(tour, tour.directions[0], [2.0, 2.0], [1.0, 0.0])
+
+
+def test_cli_falsify_writes_the_record_and_drivable_profiles(tiny, tmp_path, capsys, monkeypatch):
+    from sensopt.cli import main
+    from sensopt.core.storage import read_json
+
+    built, root = tiny
+    monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
+    out, folder = tmp_path / "f.json", tmp_path / "worst"
+    argv = ["world", "falsify", str(built.config.path), "--student", "handmade", "--condition", "night",
+            "--profiles", "circle,triangle", "--beam", "2", "--every", "40", "--to", str(folder),
+            "--out", str(out), "--quiet"]
+    assert main(argv) == 1  # a lap left the lane: a violation, with its profile
+    text = capsys.readouterr().out
+    assert "LEAVES THE LANE" in text and "not a proof" in text
+    rec = read_json(out)  # sealed
+    assert set(rec["classes"]) == {"circle", "triangle"}
+    assert rec["provenance"]["inputs"]["student"]["sha256"] == built.manifest["files"]["handmade.pt"]
+    assert rec["provenance"]["parameters"]["options"] == {"beam": 2, "levels": [0.0, 1.0], "every": 40}
+    assert (folder / "triangle.csv").is_file() and rec["classes"]["triangle"]["profile_csv"] == str(folder / "triangle.csv")
+    assert main(["world", "drive", str(built.config.path), "--student", "handmade", "--condition", "night",
+                 "--profile", str(folder / "triangle.csv"), "--quiet"]) == 0  # drive reports, exit 0
+    assert f"{rec['classes']['triangle']['worst_cte_to_fail_m']:.3f} m" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra,needle", [(["--profiles", "triangle@window3"], "whole-lap"),
+                                          (["--levels", "0,x"], "--levels"),
+                                          (["--beam", "0"], "beam"),
+                                          (["--condition", "snow"], "snow")])
+def test_cli_falsify_bad_input_is_one_line_exit_2(tiny, capsys, monkeypatch, extra, needle):
+    from sensopt.cli import main
+
+    built, root = tiny
+    monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
+    argv = ["world", "falsify", str(built.config.path), "--student", "handmade", "--condition", "night", *extra]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and "\n" not in err

@@ -1,11 +1,11 @@
-"""The built-in lane-keeping world: ``world build``, ``world calibrate``, ``world drive`` and
-``world strengths``."""
+"""The built-in lane-keeping world: ``world build``, ``world calibrate``, ``world drive``,
+``world falsify`` and ``world strengths``."""
 from __future__ import annotations
 
 import time
 from pathlib import Path
 
-from .common import _log
+from .common import _guard, _log
 
 
 def add_parsers(sub) -> None:
@@ -42,6 +42,21 @@ def add_parsers(sub) -> None:
                     help="read a result file that does not verify against its digest")
     wd.add_argument("--out", help="write the JSON record (with provenance) here")
     wd.add_argument("--quiet", action="store_true")
+    wf = wsub.add_parser("falsify", help="search a profile class in the world itself: the worst lap a beam "
+                         "search over per-tick strengths finds (a search, not a proof)")
+    wf.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
+    wf.add_argument("--student", dest="model", required=True, help="the student that drives")
+    wf.add_argument("--condition", required=True, help="the condition blended in (fog, night, low_sun)")
+    wf.add_argument("--profiles", default="circle,square,triangle",
+                    help="comma-separated profile classes (circle, square, triangle, rate:R, segments:K, "
+                         "onset, clearing, monotone; default circle,square,triangle)")
+    wf.add_argument("--beam", type=int, default=8, help="partial laps kept per decision (default 8)")
+    wf.add_argument("--every", type=int, help="ticks between decisions (default: ticks per captured pose)")
+    wf.add_argument("--levels", default="0,1", help="the strengths a decision branches over (default 0,1)")
+    wf.add_argument("--to", help="write each class's worst profile into this folder as CLASS.csv "
+                    "(drive it again with world drive --profile FILE.csv)")
+    wf.add_argument("--out", help="write the JSON record (with provenance) here")
+    wf.add_argument("--quiet", action="store_true")
     ws = wsub.add_parser("strengths", help="a sweep of condition strength: the lap-mean and the CTE "
                                            "verdicts against driven laps, with agreement counts")
     ws.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
@@ -69,6 +84,8 @@ def cmd_world(args) -> int:
         return _drive(config, args)
     if args.world_command == "strengths":
         return _strengths(config, args)
+    if args.world_command == "falsify":
+        return _falsify(config, args)
     t0 = time.perf_counter()
     built = build_study(config, log=_log(args) or (lambda m: None),
                         into=Path(args.into) if args.into else None)
@@ -169,3 +186,52 @@ def _drive(config, args) -> int:
         write_json(args.out, drive_record(built, result, args.profile, args.trust_edited))
         print(f"wrote {args.out}")
     return 0
+
+
+def _falsify(config, args) -> int:
+    from ..core.storage import write_json, write_text
+    from ..criterion.profile import parse_profile
+    from ..study.studies import build_study
+    from ..closedloop.drive import check_condition, check_student
+    from ..closedloop.falsify import SEARCHED, FalsifyOptions, falsify_case, profile_csv
+    check_student(config, args.model)  # before any build
+    check_condition(args.condition)
+    try:
+        levels = tuple(float(v) for v in args.levels.split(","))
+    except ValueError:
+        raise ValueError(f"--levels: comma-separated strengths in [0, 1], got {args.levels!r}") from None
+    options = FalsifyOptions(beam=args.beam, levels=levels, every=args.every)
+    classes = [c.strip() for c in args.profiles.split(",") if c.strip()]
+    for c in classes:
+        cls = parse_profile(c)
+        if cls.window is not None or cls.kind not in SEARCHED:
+            raise ValueError(f"--profiles: the falsifier searches whole-lap classes ({', '.join(SEARCHED)}), not {c}")
+    files = {c: Path(args.to) / (c.replace(":", "_") + ".csv") for c in classes} if args.to else {}
+    _guard(args, outputs=[(f"the {c} profile", f, False) for c, f in files.items()])
+    log = _log(args) or (lambda m: None)
+    built = build_study(config, log=log)
+    rec = falsify_case(built, args.model, args.condition, classes, options, log=log)
+    budget = rec["budget_m"]
+    print(f"{rec['student']} in {rec['condition']} on {config.name}: worst |CTE| a beam search found per class "
+          f"(beam {options.beam}, levels {','.join(f'{v:g}' for v in options.levels)}, a decision every "
+          f"{rec['provenance']['parameters']['options']['every']} ticks); budget {budget:.3f} m. "
+          "A search: a lower bound on the class's worst, not a proof.")
+    for c, r in rec["classes"].items():
+        const = ", ".join(f"s = {k}: {max(s['constant_worst_cte_m'].get(k, 0.0) for s in r['starts']):.3f} m"
+                          for k in r["constant_worst_cte_m"])
+        word = "LEAVES THE LANE" if r["leaves_lane"] else "keeps the lane"
+        print(f"  {c:14s} {r['worst_cte_m']:.3f} m  {word}  ({r['direction']}, {r['offset']['lateral_m']:+.2f} m; "
+              f"one strength: {const or '-'})")
+    if files:
+        Path(args.to).mkdir(parents=True, exist_ok=True)
+        tour = built.config.spec.tour
+        for c, f in files.items():
+            r = rec["classes"][c]
+            write_text(f, profile_csv(tour, r["direction"], r["station_m"], r["s"]))
+            rec["classes"][c]["profile_csv"] = str(f)
+        print(f"wrote {len(files)} profiles to {args.to}")
+    if args.out:
+        write_json(args.out, {"what": "sensopt world falsify: the worst laps a search of each class found",
+                              **rec})
+        print(f"wrote {args.out}")
+    return 1 if any(rec["leaves_lane"].values()) else 0

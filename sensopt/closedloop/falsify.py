@@ -28,6 +28,7 @@ keyed by exact pose) shares the frames of children that are still in the same st
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -73,7 +74,11 @@ class FalsifyOptions:
 @dataclass(frozen=True)
 class Falsified:
     """The worst lap the search found for one class from one start state. ``s[k]`` is the
-    strength the student saw at tick k (k < steps); ``cte`` has steps + 1 entries."""
+    strength the student saw at tick k (k < steps), read at ``station[k]`` (m, on the route
+    searched); ``cte`` has steps + 1 entries. ``worst_cte_m`` is the search's objective, max
+    |CTE| until the lap ends (a full traversal, or past ``STOP_AT``); a driven lap reports
+    max |CTE| up to its first tick out of the lane (``worst_cte_to_fail_m``). ``constant``: the worst |CTE| of the laps held
+    at the lowest and the highest level throughout (searched beside the beam)."""
 
     profile_class: str
     worst_cte_m: float
@@ -85,13 +90,31 @@ class Falsified:
     renders: int
     seconds: float
     options: dict = field(default_factory=dict)
+    station: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    constant: dict = field(default_factory=dict)
+    budget_m: float = math.inf
+
+    @property
+    def fail_step(self) -> int | None:
+        """The first tick out of the lane (None: the lap keeps it), as a driven lap's."""
+        out = np.flatnonzero(np.abs(self.cte) > self.budget_m)
+        return int(out[0]) if out.size else None
+
+    @property
+    def worst_cte_to_fail_m(self) -> float:
+        """max |CTE| up to the first tick out of the lane: what ``world drive`` reports."""
+        end = len(self.cte) if self.fail_step is None else self.fail_step + 1
+        return float(np.max(np.abs(self.cte[:end])))
 
     def as_dict(self) -> dict:
         return {"profile_class": self.profile_class, "worst_cte_m": float(self.worst_cte_m),
                 "leaves_lane": bool(self.leaves_lane), "steps": int(self.steps),
                 "s": [float(v) for v in self.s], "cte_m": np.round(self.cte, 6).tolist(),
                 "row_ticks": int(self.row_ticks), "renders": int(self.renders),
-                "seconds": float(self.seconds), "options": dict(self.options)}
+                "seconds": float(self.seconds), "options": dict(self.options),
+                "station_m": [float(v) for v in self.station],
+                "fail_step": self.fail_step, "worst_cte_to_fail_m": self.worst_cte_to_fail_m,
+                "constant_worst_cte_m": {f"{k:g}": float(v) for k, v in self.constant.items()}}
 
 
 class _Beam:
@@ -103,6 +126,7 @@ class _Beam:
         st, cte = _where(route, self.ps.pose)
         self.last = st.copy()
         self.travelled = np.zeros(n_rows)
+        self.st_hist = [[float(v)] for v in st]
         self.s_hist = [[] for _ in range(n_rows)]
         self.cte_hist = [[float(c)] for c in cte]
         self.worst = np.abs(cte)
@@ -114,6 +138,7 @@ class _Beam:
         self.ps = self.ps.take(rows)
         self.last, self.travelled = self.last[rows].copy(), self.travelled[rows].copy()
         self.s_hist = [list(self.s_hist[i]) for i in rows]
+        self.st_hist = [list(self.st_hist[i]) for i in rows]
         self.cte_hist = [list(self.cte_hist[i]) for i in rows]
         self.worst, self.now, self.done = self.worst[rows].copy(), self.now[rows].copy(), self.done[rows].copy()
 
@@ -214,16 +239,21 @@ def falsify(spec, net, route, condition, profile_class, start, options: FalsifyO
             c = float(cte[j])
             beam.s_hist[i].append(float(current[i]))
             beam.cte_hist[i].append(c)
+            beam.st_hist[i].append(float(st[j]))
             beam.now[i] = abs(c)
             beam.worst[i] = max(beam.worst[i], abs(c))
             if abs(c) > stop_at or beam.travelled[i] >= length:
                 beam.done[i] = True
     best = int(np.lexsort((beam.now, beam.worst))[-1])
     cte = np.asarray(beam.cte_hist[best])
+    constant = {float(current[i]): float(beam.worst[i]) for i in np.flatnonzero(lane != 0)}
+    if cls.kind == "circle":
+        constant = {1.0: float(beam.worst[best])}
     return Falsified(cls.name, float(beam.worst[best]), bool(beam.worst[best] > budget), len(cte) - 1,
                      np.asarray(beam.s_hist[best]), cte, row_ticks, CACHE.misses - renders0,
                      time.perf_counter() - t0,
-                     {"beam": options.beam, "levels": list(levels), "every": every})
+                     {"beam": options.beam, "levels": list(levels), "every": every},
+                     np.asarray(beam.st_hist[best][: len(cte) - 1]), constant, float(budget))
 
 
 def _select(beam: _Beam, lane: np.ndarray, width: int) -> np.ndarray:
@@ -258,35 +288,75 @@ def replay(spec, net, route, condition, s, start, stop_at: float = STOP_AT) -> n
     return np.asarray(beam.cte_hist[0])
 
 
-def falsify_case(built, student, condition: str, classes=("circle", "square", "triangle"),
-                 options: FalsifyOptions = FalsifyOptions()) -> dict:
+def profile_csv(tour, direction: str, station, s) -> str:
+    """The text of a ``station,s`` table that ``world drive --profile FILE.csv`` reads: one
+    knot at the tour station of every tick of the lap found in ``direction`` (the student
+    reads a knot's strength exactly, so the drive replays the lap's strengths tick for
+    tick), and on every other loop of the tour one knot at s = 0 (its laps are driven
+    clear). Stations are written with every digit (``repr``), so they read back the same."""
+    if direction not in tour.directions:
+        raise ValueError(f"direction {direction!r} is not one of the tour's {', '.join(tour.directions)}")
+    st, sv = np.asarray(station, dtype=np.float64), np.asarray(s, dtype=np.float64)
+    if st.shape != sv.shape or st.ndim != 1 or st.size == 0:
+        raise ValueError("need one station per strength, at least one")
+    rows = []
+    for d, at in zip(tour.directions, tour.offsets):
+        if d == direction:
+            rows += [(at + float(a), float(b)) for a, b in zip(st, sv)]
+        else:
+            rows.append((float(at), 0.0))
+    rows.sort()
+    if any(b[0] <= a[0] for a, b in zip(rows, rows[1:])):
+        raise ValueError("the lap passes a station twice: not a profile along the road")
+    return "station,s\n" + "".join(f"{a!r},{b!r}\n" for a, b in rows)
+
+
+def falsify_case(built, student, condition, classes=("circle", "square", "triangle"),
+                 options: FalsifyOptions = FalsifyOptions(), log=None) -> dict:
     """Every class of ``classes`` searched from every start of the world study's laps (its
     directions x ``LAP_OFFSETS[:laps]``): per class the worst lap found, with its direction,
-    start offset and per-tick strengths (JSON-ready, with the inputs' provenance). A class's
+    start offset, per-tick strengths and stations, and the worst of every start (JSON-ready,
+    with the inputs' provenance). ``condition``: a name or a condition object. A class's
     worst is a lower bound on its worst driven |CTE| (a search), never a bound on it."""
     t0 = time.perf_counter()
     spec = built.config.spec
     name, net = _network(built, student)
     tour = spec.tour
     offsets = tuple(tuple(float(v) for v in o) for o in LAP_OFFSETS[: spec.laps])
+    cond = get_condition(condition) if isinstance(condition, str) else condition
     out = {}
     for cname in classes:
-        best = None
+        best, starts = None, []
         for direction, route in zip(tour.directions, tour.routes):
             for off in offsets:
-                f = falsify(spec, net, route, condition, cname, start_states(route, [off])[0], options)
+                f = falsify(spec, net, route, cond, cname, start_states(route, [off])[0], options)
+                where = {"direction": direction, "offset": {"lateral_m": off[0], "heading_rad": off[1]}}
+                starts.append({**where, "worst_cte_m": f.worst_cte_m, "steps": f.steps,
+                               "constant_worst_cte_m": f.as_dict()["constant_worst_cte_m"]})
                 if best is None or f.worst_cte_m > best["worst_cte_m"]:
-                    best = {"direction": direction, "offset": {"lateral_m": off[0], "heading_rad": off[1]},
-                            **f.as_dict()}
+                    best = {**where, **f.as_dict()}
+                if log:
+                    log(f"{cname} {direction} {off[0]:+.2f} m: worst |CTE| {f.worst_cte_m:.3f} m "
+                        f"({f.row_ticks} ticks, {f.renders} renders, {f.seconds:.0f} s)")
+        best["starts"] = starts
         out[cname] = best
     budget = cte_budget(params=spec.params)
-    return {"study": built.config.name, "student": name, "condition": condition, "budget_m": float(budget),
-            "what": "worst |CTE| found by beam search in the world (a lower bound on the class's worst)",
+    files = (built.manifest or {}).get("files", {})
+    cond_fields = {k: v for k, v in vars(cond).items() if isinstance(v, (int, float, str, bool))}
+    return {"study": built.config.name, "student": name, "condition": type(cond).__name__.lower(),
+            "condition_parameters": cond_fields, "budget_m": float(budget),
+            "what": "worst |CTE| found by beam search in the world (a search: a lower bound on the "
+                    "class's worst driven |CTE|, never a bound on it)",
             "classes": out, "leaves_lane": {c: r["leaves_lane"] for c, r in out.items()},
             "seconds": time.perf_counter() - t0,
-            "provenance": provenance(inputs={"study": {"digest": (built.manifest or {}).get("digest")}},
-                                     parameters={"options": {"beam": options.beam, "levels": list(options.levels),
-                                                             "every": options.every}, "classes": list(classes)})}
+            "provenance": provenance(
+                inputs={"study": {"name": built.config.name, "digest": (built.manifest or {}).get("digest")},
+                        "student": {"name": name, "sha256": files.get(f"{name}.pt")}},
+                parameters={"options": {"beam": options.beam, "levels": list(options.levels),
+                                        "every": options.every or spec.capture_every},
+                            "classes": list(classes), "condition": cond_fields, "budget_m": float(budget),
+                            "loop": spec.loop.as_dict(), "laps": spec.laps, "route": spec.route,
+                            "stop_at_m": STOP_AT})}
 
 
-__all__ = ["Falsified", "FalsifyOptions", "SEARCHED", "falsify", "falsify_case", "replay"]
+__all__ = ["Falsified", "FalsifyOptions", "SEARCHED", "falsify", "falsify_case", "profile_csv", "replay"]
