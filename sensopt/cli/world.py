@@ -1,5 +1,5 @@
 """The built-in lane-keeping world: ``world build``, ``world calibrate``, ``world drive``,
-``world falsify`` and ``world strengths``."""
+``world falsify``, ``world contract`` and ``world strengths``."""
 from __future__ import annotations
 
 import time
@@ -57,6 +57,20 @@ def add_parsers(sub) -> None:
                     "(drive it again with world drive --profile FILE.csv)")
     wf.add_argument("--out", help="write the JSON record (with provenance) here")
     wf.add_argument("--quiet", action="store_true")
+    wk = wsub.add_parser("contract", help="the lane certificate under a perception contract: a tube round "
+                         "each direction's nominal lap, checked against the falsifier's laps")
+    wk.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
+    wk.add_argument("--student", dest="model", required=True, help="the student that drives")
+    wk.add_argument("--condition", required=True, help="the condition blended in (fog, night, low_sun)")
+    wk.add_argument("--pieces", type=int, default=8, help="pieces of [0, 1] per tick (default 8)")
+    wk.add_argument("--box", default="0.03,0.15,0.10",
+                    help="the contract's initial box: lateral m, heading deg, longitudinal m (default 0.03,0.15,0.10)")
+    wk.add_argument("--fresh", type=int, default=8, help="fresh random renders per tick checked (default 8)")
+    wk.add_argument("--d-poses", type=int, default=2, help="sample poses per tick bounding D (default 2)")
+    wk.add_argument("--beam", type=int, default=2, help="the falsifier's beam (default 2; 0: do not drive)")
+    wk.add_argument("--every", type=int, help="the falsifier's ticks between decisions (default: per pose)")
+    wk.add_argument("--out", help="write the JSON record (with provenance) here")
+    wk.add_argument("--quiet", action="store_true")
     ws = wsub.add_parser("strengths", help="a sweep of condition strength: the lap-mean and the CTE "
                                            "verdicts against driven laps, with agreement counts")
     ws.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
@@ -86,6 +100,8 @@ def cmd_world(args) -> int:
         return _strengths(config, args)
     if args.world_command == "falsify":
         return _falsify(config, args)
+    if args.world_command == "contract":
+        return _contract(config, args)
     t0 = time.perf_counter()
     built = build_study(config, log=_log(args) or (lambda m: None),
                         into=Path(args.into) if args.into else None)
@@ -235,3 +251,49 @@ def _falsify(config, args) -> int:
                               **rec})
         print(f"wrote {args.out}")
     return 1 if any(rec["leaves_lane"].values()) else 0
+
+
+def _contract(config, args) -> int:
+    import math
+
+    from ..core.storage import write_json
+    from ..core.verdict import CERTIFIED, VIOLATED
+    from ..study.studies import build_study
+    from ..closedloop.contract import ContractOptions, contract_case
+    from ..closedloop.drive import check_condition, check_student
+    from ..closedloop.falsify import FalsifyOptions
+
+    check_student(config, args.model)  # before any build
+    check_condition(args.condition)
+    try:
+        e, psi, lon = (float(v) for v in args.box.split(","))
+    except ValueError:
+        raise ValueError(f"--box: three numbers, lateral m, heading deg, longitudinal m; got {args.box!r}") from None
+    options = ContractOptions(box=(e, math.radians(psi), lon), fresh=args.fresh, d_poses=args.d_poses)
+    if args.pieces < 1:
+        raise ValueError(f"--pieces must be at least 1, got {args.pieces}")
+    if args.beam < 0:
+        raise ValueError(f"--beam must be at least 0 (0: do not drive), got {args.beam}")
+    fopts = FalsifyOptions(beam=args.beam, every=args.every) if args.beam else None
+    log = _log(args) or (lambda m: None)
+    built = build_study(config, log=log)
+    rec = contract_case(built, args.model, args.condition, options, args.pieces, falsify_options=fopts, log=log)
+    print(f"{rec['student']} in {rec['condition']} on {config.name}, triangle class (any strength per pose); "
+          f"budget {rec['budget_m']:.3f} m")
+    for d in rec["directions"]:
+        ev = d["evidence"]
+        drv = d.get("driven", {})
+        fz = drv.get("triangle", {}).get("worst_cte_m")
+        print(f"  {d['direction']:8s} {d['verdict'].upper()}: {d['why']}")
+        print(f"           certified {d['certified_worst_cte_m']:.3f} m (model only {d['model_only_m']:.3f} m, "
+              f"plant remainder {d['remainder_m']:.1e} m), modelled witness {d['exhibited_worst_cte_m']:.3f} m, "
+              f"falsified (driven) {'-' if fz is None else f'{fz:.3f} m'}")
+        print(f"           contract: {ev['renders_per_tick']} renders per tick, largest residual "
+              f"{ev['largest_residual']:.2e}, box up to {ev['box_max']['e_m']:.3f} m / {ev['box_max']['psi_deg']:.3f} deg"
+              f" / {ev['box_max']['l_m']:.3f} m ({d['box_rounds']} fits); tube inside its boxes: {d['inside_boxes']}; "
+              f"driven ticks breaking it: {d.get('contract_violations', '-')}")
+    print(f"{rec['verdict'].upper()}: {rec['words']}")
+    if args.out:
+        write_json(args.out, {**rec, "what": "sensopt world contract: " + rec["what"]})
+        print(f"wrote {args.out}")
+    return {CERTIFIED: 0, VIOLATED: 1}.get(rec["verdict"], 3)

@@ -141,9 +141,9 @@ class ErrorModel:
         return out
 
 
-def error_model(spec, lap: NominalLap, fb: Feedback) -> ErrorModel:
-    """The LTV closed loop of ``lap`` under its feedback ``fb``, and its impulse response."""
-    t0 = time.perf_counter()
+def closed_loop(spec, lap: NominalLap, fb: Feedback):
+    """(Acl (K, n, n), B (K, n), c (K + 1, n)): the linearised plant along ``lap`` closed by the
+    feedback ``fb``, its command input, and the CTE's gradient in the state at every tick."""
     plant = Plant(spec.loop, spec.params)
     A, B = linearize(plant, lap)
     K, n = B.shape
@@ -155,6 +155,14 @@ def error_model(spec, lap: NominalLap, fb: Feedback) -> ErrorModel:
     Acl = A + B[:, :, None] * Kfb[:, None, :]
     c = np.zeros((K + 1, n))
     c[:, :2] = cte_gradient(lap.route, lap.pose)
+    return Acl, B, c
+
+
+def error_model(spec, lap: NominalLap, fb: Feedback) -> ErrorModel:
+    """The LTV closed loop of ``lap`` under its feedback ``fb``, and its impulse response."""
+    t0 = time.perf_counter()
+    Acl, B, c = closed_loop(spec, lap, fb)
+    K, n = B.shape
     H = np.zeros((K + 1, K))
     X = np.zeros((n, K))
     for k in range(K):
@@ -241,4 +249,4 @@ def lap_worst_error(laps: list) -> float:
     return max(abs(r["model_worst_cte_m"] - r["world_worst_cte_m"]) for r in laps)
 
 
-__all__ = ["ErrorModel", "cte_gradient", "drive_bias", "error_model", "linearize", "validate"]
+__all__ = ["ErrorModel", "closed_loop", "cte_gradient", "drive_bias", "error_model", "linearize", "validate"]

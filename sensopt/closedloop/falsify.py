@@ -93,6 +93,9 @@ class Falsified:
     station: np.ndarray = field(default_factory=lambda: np.zeros(0))
     constant: dict = field(default_factory=dict)
     budget_m: float = math.inf
+    pose: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (steps + 1, 3)
+    u: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (steps,) the commands
+    monitored: dict = field(default_factory=dict)
 
     @property
     def fail_step(self) -> int | None:
@@ -114,7 +117,8 @@ class Falsified:
                 "seconds": float(self.seconds), "options": dict(self.options),
                 "station_m": [float(v) for v in self.station],
                 "fail_step": self.fail_step, "worst_cte_to_fail_m": self.worst_cte_to_fail_m,
-                "constant_worst_cte_m": {f"{k:g}": float(v) for k, v in self.constant.items()}}
+                "constant_worst_cte_m": {f"{k:g}": float(v) for k, v in self.constant.items()},
+                "monitored": dict(self.monitored)}
 
 
 class _Beam:
@@ -127,6 +131,8 @@ class _Beam:
         self.last = st.copy()
         self.travelled = np.zeros(n_rows)
         self.st_hist = [[float(v)] for v in st]
+        self.pose_hist = [[p.copy()] for p in self.ps.pose]
+        self.u_hist = [[] for _ in range(n_rows)]
         self.s_hist = [[] for _ in range(n_rows)]
         self.cte_hist = [[float(c)] for c in cte]
         self.worst = np.abs(cte)
@@ -139,6 +145,8 @@ class _Beam:
         self.last, self.travelled = self.last[rows].copy(), self.travelled[rows].copy()
         self.s_hist = [list(self.s_hist[i]) for i in rows]
         self.st_hist = [list(self.st_hist[i]) for i in rows]
+        self.pose_hist = [list(self.pose_hist[i]) for i in rows]
+        self.u_hist = [list(self.u_hist[i]) for i in rows]
         self.cte_hist = [list(self.cte_hist[i]) for i in rows]
         self.worst, self.now, self.done = self.worst[rows].copy(), self.now[rows].copy(), self.done[rows].copy()
 
@@ -171,11 +179,15 @@ def _choices(cls: ProfileClass, levels, s: float, changes: int, trend: int):
 
 
 def falsify(spec, net, route, condition, profile_class, start, options: FalsifyOptions = FalsifyOptions(),
-            stop_at: float = STOP_AT, max_steps: int | None = None) -> Falsified:
+            stop_at: float = STOP_AT, max_steps: int | None = None, monitor=None) -> Falsified:
     """The worst |CTE| the beam search finds over ``profile_class`` (a name or a
     ProfileClass; see :data:`SEARCHED`) on ``route`` from the plant start state ``start``
     (x, y, yaw), for the float64 student ``net`` seeing the pixel blend of clear and
-    ``condition`` (a name or a condition object), in the world study ``spec``'s loop."""
+    ``condition`` (a name or a condition object), in the world study ``spec``'s loop.
+    ``monitor(k, poses (M, 3), u (M,), s (M,)) -> (M,) bool``, if given, is called at every
+    tick of every partial lap with the poses the student saw, its commands and strengths; the
+    result counts the ticks it flags (``monitored``: ticks checked, ticks flagged, over every
+    partial lap, and the flagged ticks of the lap reported)."""
     t0 = time.perf_counter()
     cls = parse_profile(profile_class) if isinstance(profile_class, str) else profile_class
     if cls.window is not None or cls.kind not in SEARCHED:
@@ -196,6 +208,8 @@ def falsify(spec, net, route, condition, profile_class, start, options: FalsifyO
     changes, trend = np.array([0]), np.array([0])
     renders0 = CACHE.misses
     row_ticks = 0
+    flagged_total = 0
+    flagged = np.array([0])
     for k in range(max_steps):
         live = np.flatnonzero(~beam.done)
         if live.size == 0:
@@ -205,6 +219,7 @@ def falsify(spec, net, route, condition, profile_class, start, options: FalsifyO
                 keep = _select(beam, lane, options.beam)
                 beam.take(keep)
                 current, lane, changes, trend = current[keep], lane[keep], changes[keep], trend[keep]
+                flagged = flagged[keep]
             rows, new = [], []
             for i in range(len(current)):
                 if beam.done[i] or lane[i] != 0:  # finished, or a constant lane: it holds
@@ -221,6 +236,7 @@ def falsify(spec, net, route, condition, profile_class, start, options: FalsifyO
                 rows += [0, 0]
                 new += [((levels[0], 0, 0), 1), ((levels[-1], 0, 0), 2)]
             beam.take(rows)
+            flagged = flagged[np.asarray(rows, dtype=np.int64)]
             current = np.array([o[0] for o, _ in new], dtype=np.float64)
             changes = np.array([o[1] for o, _ in new])
             trend = np.array([o[2] for o, _ in new])
@@ -231,6 +247,10 @@ def falsify(spec, net, route, condition, profile_class, start, options: FalsifyO
         x = _frames(route, poses, current[live], clear, cond, spec.crop, cam, False, CACHE)
         with torch.no_grad():
             u = np.asarray(net(torch.as_tensor(x)).numpy(), dtype=np.float64).reshape(-1)
+        if monitor is not None:
+            bad = np.asarray(monitor(k, poses, u, current[live]), dtype=bool)
+            flagged[live] += bad
+            flagged_total += int(bad.sum())
         beam.ps.put(live, plant.step(beam.ps.take(live), u))
         st, cte = _where(route, beam.ps.pose[live])
         beam.travelled[live] += np.mod(st - beam.last[live] + length / 2, length) - length / 2
@@ -240,6 +260,8 @@ def falsify(spec, net, route, condition, profile_class, start, options: FalsifyO
             beam.s_hist[i].append(float(current[i]))
             beam.cte_hist[i].append(c)
             beam.st_hist[i].append(float(st[j]))
+            beam.pose_hist[i].append(beam.ps.pose[i].copy())
+            beam.u_hist[i].append(float(u[j]))
             beam.now[i] = abs(c)
             beam.worst[i] = max(beam.worst[i], abs(c))
             if abs(c) > stop_at or beam.travelled[i] >= length:
@@ -253,7 +275,10 @@ def falsify(spec, net, route, condition, profile_class, start, options: FalsifyO
                      np.asarray(beam.s_hist[best]), cte, row_ticks, CACHE.misses - renders0,
                      time.perf_counter() - t0,
                      {"beam": options.beam, "levels": list(levels), "every": every},
-                     np.asarray(beam.st_hist[best][: len(cte) - 1]), constant, float(budget))
+                     np.asarray(beam.st_hist[best][: len(cte) - 1]), constant, float(budget),
+                     np.asarray(beam.pose_hist[best]), np.asarray(beam.u_hist[best]),
+                     {"ticks": row_ticks, "flagged": flagged_total, "flagged_on_worst": int(flagged[best])}
+                     if monitor is not None else {})
 
 
 def _select(beam: _Beam, lane: np.ndarray, width: int) -> np.ndarray:
