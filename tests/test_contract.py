@@ -92,3 +92,70 @@ def test_a_linear_policy_is_fitted_exactly_and_its_residual_is_its_rounding():
 def test_bad_contract_options_are_one_line_errors(kw, needle):
     with pytest.raises(ValueError, match=needle):
         ContractOptions(**kw)
+
+
+def _tube(**kw):
+    base = dict(inside=True, rate_inactive=True, clip_inactive=True, certified_worst_m=0.5)
+    return SimpleNamespace(**{**base, **kw})
+
+
+@pytest.mark.parametrize("kw,leaves,violations,verdict,needle", [
+    ({}, False, 0, "certified", "under the perception contract"),
+    ({"certified_worst_m": 0.7}, False, 0, "inconclusive", "exceeds the budget"),
+    ({}, True, 0, "violated", "leaves the lane"),
+    ({"inside": False}, True, 0, "violated", "leaves the lane"),
+    ({"inside": False}, False, 0, "inconclusive", "boxes"),
+    ({"rate_inactive": False}, False, 0, "inconclusive", "rate limit"),
+    ({"clip_inactive": False}, False, 0, "inconclusive", "clip"),
+    ({}, False, 3, "inconclusive", "broken on 3 driven ticks"),
+])
+def test_a_verdict_is_certified_only_when_every_check_closes(kw, leaves, violations, verdict, needle):
+    from sensopt.closedloop.contract import verdict_of
+
+    v, why = verdict_of(_tube(**kw), 0.668, leaves, violations)
+    assert v == verdict and needle in why
+
+
+
+@pytest.fixture(scope="module")
+def dynamic_world(tmp_path_factory):
+    """The tiny world with the dynamic vehicle, a latency tick and a rate limit."""
+    from helpers import build_tiny_study
+    from test_world_drive import TOML, handmade_student
+
+    root = tmp_path_factory.mktemp("contract")
+    text = (TOML.replace('vehicle_model = "kinematic"', 'vehicle_model = "dynamic"')
+            .replace("latency_ticks = 0", "latency_ticks = 1").replace('rate_limit_deg_s = "inf"', "rate_limit_deg_s = 20.8"))
+    _, built = build_tiny_study(root, "tinydyn", text, train=handmade_student)
+    return built, root
+
+
+def test_cli_contract_runs_the_tube_and_checks_the_driven_laps(dynamic_world, tmp_path, capsys, monkeypatch):
+    """On the tiny world the handmade student leaves the lane even in the clear: the falsifier's
+    lap leaves it, so the verdict is violated (exit 1), never certified; every driven tick was
+    checked against the contract, and the record is sealed with its parameters."""
+    from sensopt.cli import main
+    from sensopt.core.storage import read_json
+
+    built, root = dynamic_world
+    monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
+    out = tmp_path / "c.json"
+    argv = ["world", "contract", str(built.config.path), "--student", "handmade", "--condition", "fog",
+            "--pieces", "2", "--fresh", "2", "--d-poses", "1", "--beam", "1", "--every", "40", "--out", str(out), "--quiet"]
+    assert main(argv) == 1
+    text = capsys.readouterr().out
+    assert "VIOLATED" in text and "renders per tick" in text and "falsified (driven)" in text
+    rec = read_json(out)
+    (d,) = rec["directions"]
+    assert d["verdict"] == "violated" and d["driven"]["triangle"]["leaves_lane"]
+    assert d["driven"]["triangle"]["monitored"]["ticks"] >= d["driven"]["triangle"]["steps"]
+    assert rec["provenance"]["parameters"]["contract"]["fresh"] == 2
+    assert rec["provenance"]["inputs"]["student"]["sha256"] == built.manifest["files"]["handmade.pt"]
+
+
+def test_the_contract_tube_refuses_the_kinematic_vehicle():
+    from sensopt.closedloop.contract import contract_tube
+
+    spec = SimpleNamespace(loop=SimpleNamespace(vehicle_model="kinematic"))
+    with pytest.raises(ValueError, match="kinematic"):
+        contract_tube(spec, None, SimpleNamespace(K=1), "fog")
