@@ -194,3 +194,39 @@ def test_cli_falsify_bad_input_is_one_line_exit_2(tiny, capsys, monkeypatch, ext
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert needle in err and "\n" not in err
+
+
+def test_the_falsifier_sweep_judges_a_sweep_s_verdicts_against_the_class(tiny, tmp_path, capsys, monkeypatch):
+    """world strengths --falsify-beam: the falsifier at every point (kept, resumed), and a
+    sweep record's verdicts counted against the falsifier's class verdict point by point."""
+    from sensopt.cli import main
+    from sensopt.closedloop.strengths import SWEEP
+    from sensopt.core.storage import read_json, write_json
+
+    built, root = tiny
+    monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
+    values = SWEEP["fog"][1]
+    # a made-up sweep: the CTE certifies the two lightest fogs, every fixed-strength lap passes
+    pts = [{"student": "handmade", "kind": "fog", "parameter": "density", "value": v,
+            "cte": {"certified": i < 2, "certified_worst_cte_m": 0.1 if i < 2 else 5.0},
+            "passed": True, "driven_worst_cte_m": 0.2, "lap_mean": {"certified_worst": 0.001 * (i + 1)}}
+           for i, v in enumerate(values)]
+    sweep = tmp_path / "sweep.json"
+    write_json(sweep, {"what": "made up", "points": pts})
+    out = tmp_path / "f.json"
+    argv = ["world", "strengths", str(built.config.path), "--students", "handmade", "--conditions", "fog",
+            "--falsify-beam", "1", "--falsify-every", "40", "--against", str(sweep), "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "6 points searched" in text and "agreement with the falsifier's class verdict" in text
+    rec = read_json(out)
+    s = rec["against"]
+    assert s["points"] == 6
+    keeps = [not r["leaves_lane"] for r in rec["points"]]
+    assert s["falsifier_keeps_lane"] == sum(keeps)
+    assert s["cte_agrees"] == sum(k == (i < 2) for i, k in enumerate(keeps))
+    assert s["fixed_strength_agrees_with_falsifier"] == sum(keeps)
+    worst = [r["worst_cte_m"] for r in rec["points"]]
+    assert s["certified_below_falsified"] == sum((0.1 if i < 2 else 5.0) < w for i, w in enumerate(worst))
+    assert rec["provenance"]["inputs"]["against"]["sha256"]
+    assert main(argv) == 0  # resumed: every point taken back from its part

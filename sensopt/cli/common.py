@@ -246,7 +246,7 @@ def _drop_parts(folder: Path | None) -> None:
 _INPUTS = {"model": "--model", "arch": "--arch", "captures": "--captures", "preprocess": "--preprocess",
            "config": "--config", "study": "--study", "closed_loop": "--closed-loop", "drive": "--drive",
            "cte": "--cte", "source": "the source", "result": "the result", "name": "the study",
-           "profile": "--profile"}
+           "profile": "--profile", "against": "--against"}
 #: argparse dest -> flag, of the files and the folders a command writes
 _OUTPUT_FILES = {"out": "--out", "csv": "--csv", "plot": "--plot"}
 _OUTPUT_FOLDERS = {"to": "--to", "into": "--into"}

@@ -81,6 +81,12 @@ def add_parsers(sub) -> None:
     ws.add_argument("--refine-rounds", type=int, default=4,
                     help="rounds of targeted refinement of the CTE bound, until the verdict is decided (default 4)")
     ws.add_argument("--workers", type=int, default=1, help="processes, one thread each (default 1)")
+    ws.add_argument("--falsify-beam", type=int,
+                    help="run the falsifier at every point instead (the triangle class from each direction's "
+                         "centre start, this beam), the reference a CTE certificate is judged against")
+    ws.add_argument("--falsify-every", type=int, help="the falsifier's ticks between decisions (default: per pose)")
+    ws.add_argument("--against", help="with --falsify-beam: a strength sweep record (world strengths --out, or "
+                    "docs/measurements/cte-strength-sweep.json) whose verdicts are judged against the falsifier")
     ws.add_argument("--out", help="write the JSON record (with provenance) here")
     ws.add_argument("--quiet", action="store_true")
     w.set_defaults(func=cmd_world)
@@ -171,6 +177,8 @@ def _strengths(config, args) -> int:
     if args.refine_rounds < 0:
         raise ValueError(f"--refine-rounds must be at least 0, got {args.refine_rounds}")
     opts = {"cte_pieces": args.cte_pieces, "lap_pieces": args.lap_pieces, "refine_rounds": args.refine_rounds}
+    if args.falsify_beam is not None:
+        return _falsify_sweep(built, students, conditions, args, log)
     res = run_sweep(built, students, conditions, cache_root() / "cte", args.workers, log, **opts)
     sm = res["summary"]
     print(f"{config.name}: {sm['points']} points, {sm['driven_pass']} drive clean")
@@ -297,3 +305,49 @@ def _contract(config, args) -> int:
         write_json(args.out, {**rec, "what": "sensopt world contract: " + rec["what"]})
         print(f"wrote {args.out}")
     return {CERTIFIED: 0, VIOLATED: 1}.get(rec["verdict"], 3)
+
+
+def _falsify_sweep(built, students, conditions, args, log) -> int:
+    from ..core.provenance import file_sha256, provenance
+    from ..core.storage import read_json, write_json
+    from ..study.studies import cache_root
+    from ..closedloop.falsify import FalsifyOptions
+    from ..closedloop.strengths import against_falsifier, run_falsify_sweep
+
+    options = FalsifyOptions(beam=args.falsify_beam, every=args.falsify_every)
+    against = None
+    if args.against:
+        rec = read_json(args.against, what="strength sweep record")
+        against = rec.get(built.config.name, rec) if "points" not in rec else rec
+        if not isinstance(against, dict) or not isinstance(against.get("points"), list):
+            raise ValueError(f"--against {args.against}: no strength sweep points of study {built.config.name}")
+    recs = run_falsify_sweep(built, students, conditions, cache_root() / "falsify", args.workers, log, options)
+    n_out = sum(r["leaves_lane"] for r in recs)
+    print(f"{built.config.name}: {len(recs)} points searched (triangle class, beam {options.beam}); "
+          f"the falsifier drove {n_out} out of the lane. A search: a lower bound on each class's worst.")
+    summary = None
+    if against is not None:
+        summary = against_falsifier(against["points"], recs, built.config.spec.params)
+        s = summary
+        print(f"  against {args.against} ({s['points']} points in common): the falsifier keeps the lane at "
+              f"{s['falsifier_keeps_lane']}, fixed-strength laps at {s['fixed_strength_keeps_lane']}")
+        print(f"  agreement with the falsifier's class verdict: CTE {s['cte_agrees']}, lap mean at 1.85 s "
+              f"{s['lap_mean_1.85s_agrees']}, lap mean at its best T_cl ({s['lap_mean_best_t_cl_s'] or float('nan'):.2f} s) "
+              f"{s['lap_mean_best_agrees']}, fixed-strength laps {s['fixed_strength_agrees_with_falsifier']}")
+        print(f"  certified worst CTE below the falsifier's driven worst at {s['certified_below_falsified']} points; "
+              f"within 1.25x of it at {s['certified_within_1.25x']}; the falsifier above the fixed-strength laps at "
+              f"{s['falsified_above_fixed_strength']}")
+    if args.out:
+        manifest = built.manifest or {}
+        inputs = {"study": {"name": built.config.name, "digest": manifest.get("digest")},
+                  "students": {s: manifest.get("files", {}).get(f"{s}.pt") for s in (students or [x for x, _, _ in built.students])}}
+        if args.against:
+            inputs["against"] = {"path": args.against, "sha256": file_sha256(args.against)}
+        write_json(args.out, {"what": "sensopt strength sweep: the falsifier's worst lap per point", "points": recs,
+                              "against": summary,
+                              "provenance": provenance(inputs, {"falsify": {"beam": options.beam, "levels": list(options.levels),
+                                                                            "every": options.every},
+                                                                "class": "triangle", "start": "centre line",
+                                                                "loop": built.config.spec.loop.as_dict()})})
+        print(f"wrote {args.out}")
+    return 0

@@ -341,6 +341,9 @@ def contract_tube(spec, net, lap, condition, options: ContractOptions = Contract
         lin_p, lin_v = np.abs(P) @ g, np.abs(V) @ g  # (K + 1, 3)
         ext_p, ext_v, rem = lin_p, lin_v, np.zeros(K)
         for _ in range(20):  # the remainder's fixed point: increasing, a few rounds suffice
+            if not (np.all(np.isfinite(ext_p)) and ext_p[:, 1].max() < 0.5):  # beyond any linearisation
+                ok = False
+                break
             rem = _remainder(spec, lap, _over_tick(ext_p[:, 1]) * 1.01, _over_tick(ext_v[:, :2]) * 1.01)
             new_p, new_v = lin_p + GP @ rem, lin_v + GV @ rem
             ok = np.all(new_p <= ext_p * 1.01 + 1e-15) and np.all(new_v <= ext_v * 1.01 + 1e-15)
@@ -350,9 +353,12 @@ def contract_tube(spec, net, lap, condition, options: ContractOptions = Contract
                 break
         else:
             ok = False
+        if not ok:  # the remainder is not bounded: neither is the tube
+            rem = np.full(K, np.inf)
         dpos = np.hypot(ext_p[:, 0], ext_p[:, 2])
         proj = np.where(dpos < R - np.abs(lap.cte), 0.5 * dpos ** 2 / np.maximum(R - np.abs(lap.cte) - dpos, 1e-9), np.inf)
-        rem_cte = G @ rem + proj
+        with np.errstate(invalid="ignore"):
+            rem_cte = np.where(np.isfinite(rem).all(), G @ np.where(np.isfinite(rem), rem, 0.0), np.inf) + proj
         env = np.abs(H) @ contract.w + rem_cte
         prob = CteProblem(H, lap.cte, env, hull, (grid, dgrid), deviations, ticks_per_pose)
         tri = prob.triangle()

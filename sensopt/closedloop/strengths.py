@@ -41,12 +41,14 @@ from ..core.workers import one_thread_pool
 from ..criterion import certified
 from ..family import make_family
 from ..sim.conditions import get_condition
+from ..sim.laps import LAP_OFFSETS, start_states
 from ..sim.render import render_crop
 from ..sim.vehicle import cte_budget
 from ..study.studies import build_study, load_study
 from ..vehicle.inputs import linear_tolerance
 from .calibrate import linear_t_cl, tolerance_inputs
 from .cte import CteOptions, cte_problem, drive_witness, lap_models, validated_margin
+from .falsify import FalsifyOptions, falsify
 
 SWEEP = {
     "fog": ("density", (0.004, 0.008, 0.015, 0.03, 0.05, 0.08)),
@@ -266,4 +268,118 @@ def sweep_record(built, sweep: dict, students, **opts) -> dict:
                                               "loop": built.config.spec.loop.as_dict()})}
 
 
-__all__ = ["SWEEP", "points", "run_sweep", "summarise", "sweep_point", "sweep_record"]
+# ------------------------------------------------------------------------------ the falsifier
+
+
+def falsify_point(built, student, kind, param, value, options: FalsifyOptions) -> dict:
+    """The falsifier at one sweep point: the triangle class (any strength per captured pose)
+    searched in the world from each direction's centre-line start, the very lap and class
+    the CTE certificate covers (a search: a lower bound on the class's worst)."""
+    t0 = time.perf_counter()
+    spec = built.config.spec
+    net = built.network(student)
+    cond = _cond(kind, param, value)
+    every = options.every or spec.capture_every
+    per = []
+    for direction, route in zip(spec.tour.directions, spec.tour.routes):
+        f = falsify(spec, net, route, cond, "triangle", start_states(route, [LAP_OFFSETS[1]])[0], options)
+        per.append({"direction": direction, "worst_cte_m": f.worst_cte_m, "worst_cte_to_fail_m": f.worst_cte_to_fail_m,
+                    "leaves_lane": f.leaves_lane, "fail_step": f.fail_step, "steps": f.steps,
+                    "constant_worst_cte_m": f.as_dict()["constant_worst_cte_m"], "renders": f.renders,
+                    "seconds": f.seconds, "s": [float(v) for v in f.s], "station_m": [float(v) for v in f.station]})
+    return {"student": student, "kind": kind, "parameter": param, "value": value, "falsified": per,
+            "leaves_lane": any(d["leaves_lane"] for d in per), "worst_cte_m": max(d["worst_cte_m"] for d in per),
+            "options": {"beam": options.beam, "levels": list(options.levels), "every": every},
+            "seconds": time.perf_counter() - t0}
+
+
+def _falsify_job(args):
+    name, student, kind, param, value, options = args
+    torch.set_num_threads(1)
+    return falsify_point(build_study(load_study(name)), student, kind, param, value, options)
+
+
+def run_falsify_sweep(built, students=None, conditions=None, parts=None, workers: int = 1, log=None,
+                      options: FalsifyOptions = FalsifyOptions(beam=2)) -> list:
+    """:func:`falsify_point` at every point of every student, kept in ``parts`` as they
+    finish (a killed sweep resumes)."""
+    students = list(students or [s for s, _, _ in built.students])
+    parts = Path(parts) if parts else None
+    opts = {"beam": options.beam, "levels": list(options.levels), "every": options.every}
+    jobs, records, entries = [], {}, []
+    for (kind, param, value), student in ((p, s) for p in points(conditions) for s in students):
+        e = cache.entry(parts, {"what": "falsify", "study": built.config.name,
+                                "digest": (built.manifest or {}).get("digest"), "student": student, "kind": kind,
+                                "parameter": param, "value": value, "options": opts}, prefix="falsify-")
+        entries.append(e)
+        rec, why = cache.load(e, "falsifier part")
+        if rec is not None:
+            records[e.key] = rec
+            continue
+        if why and log:
+            log(f"falsifier part {e.name} not reused: it {why}; computing it again")
+        jobs.append((e, (built.config.name, student, kind, param, value, options)))
+
+    def done(e, rec):
+        records[e.key] = rec
+        cache.store(e, rec)
+        if log:
+            log(f"{rec['student']} {rec['kind']} {rec['parameter']}={rec['value']}: falsified worst "
+                f"{rec['worst_cte_m']:.3f} m{' LEAVES THE LANE' if rec['leaves_lane'] else ''} [{rec['seconds']:.0f} s]")
+
+    if workers > 1 and len(jobs) > 1:
+        with one_thread_pool(workers) as ex:
+            futs = {ex.submit(_falsify_job, j): e for e, j in jobs}
+            for f in as_completed(futs):
+                done(futs[f], f.result())
+    else:
+        for e, j in jobs:
+            done(e, falsify_point(built, *j[1:5], j[5]))
+    return [records[e.key] for e in entries]
+
+
+def _point_key(r) -> tuple:
+    return (r["student"], r["kind"], r["parameter"], float(r["value"]))
+
+
+def against_falsifier(sweep_points: list, falsified: list, params) -> dict:
+    """The sweep's verdicts judged against the falsifier's class verdict at the same points
+    (a point *fails its class* when a lap the falsifier drove leaves the lane): the CTE
+    verdict, the lap mean at 1.85 s and at its best single T_cl, and the fixed-strength
+    laps; whether the certified worst |CTE| is ever below the falsifier's driven worst; and
+    how often it is within 1.25 times of it."""
+    by = {_point_key(r): r for r in falsified}
+    pts = [r for r in sweep_points if _point_key(r) in by]
+    n = len(pts)
+    if not n:
+        return {"points": 0}
+    fails = np.array([by[_point_key(r)]["leaves_lane"] for r in pts])
+    keeps = ~fails
+    cte_ok = np.array([r["cte"]["certified"] for r in pts])
+    cert = np.array([r["cte"]["certified_worst_cte_m"] for r in pts])
+    worst = np.array([by[_point_key(r)]["worst_cte_m"] for r in pts])
+    fixed = np.array([r["passed"] for r in pts])
+    lm = np.array([r["lap_mean"]["certified_worst"] for r in pts])
+    tol_185 = linear_tolerance(tolerance_inputs(params, t_cl=1.85))
+    cuts = np.concatenate([[0.0], np.sort(lm), [np.inf]])
+    best = (-1, None)
+    for i in range(len(cuts) - 1):
+        thr = 0.5 * (cuts[i] + cuts[i + 1]) if math.isfinite(cuts[i + 1]) else cuts[i] * 2 + 1e-9
+        agree = int(np.sum((lm <= thr) == keeps))
+        if agree > best[0]:
+            best = (agree, thr)
+    below = [f"{r['student']} {r['kind']} {r['parameter']}={r['value']}" for r, c, w in zip(pts, cert, worst) if c < w]
+    return {"points": n, "falsifier_keeps_lane": int(keeps.sum()),
+            "fixed_strength_keeps_lane": int(fixed.sum()),
+            "fixed_strength_agrees_with_falsifier": int(np.sum(fixed == keeps)),
+            "cte_agrees": int(np.sum(cte_ok == keeps)),
+            "lap_mean_1.85s_agrees": int(np.sum((lm <= tol_185) == keeps)),
+            "lap_mean_best_agrees": best[0],
+            "lap_mean_best_t_cl_s": linear_t_cl(best[1], params) if best[1] else None,
+            "certified_below_falsified": len(below), "certified_below_falsified_points": below,
+            "certified_within_1.25x": int(np.sum(cert <= 1.25 * worst)),
+            "falsified_above_fixed_strength": int(np.sum(worst > np.array([r["driven_worst_cte_m"] for r in pts]) + 1e-9))}
+
+
+__all__ = ["SWEEP", "against_falsifier", "falsify_point", "points", "run_falsify_sweep", "run_sweep", "summarise",
+           "sweep_point", "sweep_record"]
