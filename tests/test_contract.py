@@ -151,6 +151,11 @@ def test_cli_contract_runs_the_tube_and_checks_the_driven_laps(dynamic_world, tm
     assert d["driven"]["triangle"]["monitored"]["ticks"] >= d["driven"]["triangle"]["steps"]
     assert rec["provenance"]["parameters"]["contract"]["fresh"] == 2
     assert rec["provenance"]["inputs"]["student"]["sha256"] == built.manifest["files"]["handmade.pt"]
+    kept = sorted((root / "cache" / "contract").glob("contract-*.json"))
+    assert kept  # the fits are kept (they do not depend on the condition)
+    stamps = [f.stat().st_mtime_ns for f in kept]
+    assert main(argv[:-3] + ["--quiet"]) == 1
+    assert [f.stat().st_mtime_ns for f in kept] == stamps  # taken back, not fitted again
 
 
 def test_the_contract_tube_refuses_the_kinematic_vehicle():

@@ -266,7 +266,7 @@ def _contract(config, args) -> int:
 
     from ..core.storage import write_json
     from ..core.verdict import CERTIFIED, VIOLATED
-    from ..study.studies import build_study
+    from ..study.studies import build_study, cache_root
     from ..closedloop.contract import ContractOptions, contract_case
     from ..closedloop.drive import check_condition, check_student
     from ..closedloop.falsify import FalsifyOptions
@@ -285,7 +285,8 @@ def _contract(config, args) -> int:
     fopts = FalsifyOptions(beam=args.beam, every=args.every) if args.beam else None
     log = _log(args) or (lambda m: None)
     built = build_study(config, log=log)
-    rec = contract_case(built, args.model, args.condition, options, args.pieces, falsify_options=fopts, log=log)
+    rec = contract_case(built, args.model, args.condition, options, args.pieces, falsify_options=fopts, log=log,
+                        parts=cache_root() / "contract")
     print(f"{rec['student']} in {rec['condition']} on {config.name}, triangle class (any strength per pose); "
           f"budget {rec['budget_m']:.3f} m")
     for d in rec["directions"]:

@@ -36,6 +36,7 @@ start (the centre-line start of each direction).
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -44,6 +45,7 @@ import numpy as np
 
 from ..bounds import PieceSet, bound_family
 from ..certification.witness import evaluate
+from ..core import cache
 from ..core.provenance import provenance
 from ..core.verdict import CERTIFIED, INCONCLUSIVE, VIOLATED
 from ..criterion.cte import CteProblem
@@ -291,8 +293,34 @@ def _over_tick(ext: np.ndarray) -> np.ndarray:
     return np.maximum(ext[:-1], ext[1:])
 
 
+def _fit(spec, net, lap, box, options, parts, identity, log) -> Contract:
+    """:func:`fit_contract`, kept in ``parts`` under ``identity`` and the box (the fit does not
+    depend on the condition: every condition of a student shares it)."""
+    if parts is None or identity is None:
+        return fit_contract(spec, net, lap, box, options)
+    ident = {"what": "contract", **identity, "direction": lap.direction, "options": options.as_dict(),
+             "box_sha256": hashlib.sha256(np.ascontiguousarray(box, dtype=np.float64).tobytes()).hexdigest(),
+             "u_sha256": hashlib.sha256(np.ascontiguousarray(lap.u, dtype=np.float64).tobytes()).hexdigest()}
+    fields = ("box", "gains", "f0", "w", "w_design", "w_fresh")
+
+    def compute():
+        c = fit_contract(spec, net, lap, box, options)
+        return {**{f: getattr(c, f).tolist() for f in fields}, "renders_per_tick": c.renders_per_tick,
+                "seconds": c.seconds}
+
+    def fits(rec):
+        if np.asarray(rec.get("gains", [])).shape != (lap.K, 3) or not np.array_equal(np.asarray(rec["box"]), box):
+            return "is not the fit of this lap and box"
+        return None
+
+    rec = cache.cached(cache.entry(parts, ident, prefix="contract-"), compute, "contract part", log, fits)
+    return Contract(lap.direction, *(np.asarray(rec[f], dtype=np.float64) for f in fields),
+                    int(rec["renders_per_tick"]), float(rec["seconds"]))
+
+
 def contract_tube(spec, net, lap, condition, options: ContractOptions = ContractOptions(), pieces: int = 8,
-                  method: str = "fast", ticks_per_pose: int = 1, clear=None, log=None) -> Tube:
+                  method: str = "fast", ticks_per_pose: int = 1, clear=None, log=None, parts=None,
+                  identity: dict | None = None) -> Tube:
     """The contract tube of one direction's nominal ``lap`` under ``condition`` (see the
     module note): the certified worst |CTE| over the triangle class (any strength per pose,
     held ``ticks_per_pose`` ticks), the checks that close it, and the contract behind it."""
@@ -326,7 +354,7 @@ def contract_tube(spec, net, lap, condition, options: ContractOptions = Contract
     box = np.tile(np.asarray(options.box, dtype=np.float64), (K, 1))
     R = float(route.min_radius)
     for rnd in range(1, options.rounds + 1):
-        contract = fit_contract(spec, net, lap, box, options)
+        contract = _fit(spec, net, lap, box, options, parts, identity, log)
         others = []
         corners = _corners(box, options.d_poses)
         for c in range(corners.shape[1]):
@@ -487,7 +515,7 @@ def verdict_of(tube: "Tube", budget: float, leaves_lane: bool, violations: int) 
 
 def contract_case(built, student, condition, options: ContractOptions = ContractOptions(), pieces: int = 8,
                   method: str = "fast", falsify_options: FalsifyOptions | None = FalsifyOptions(beam=2),
-                  log=None) -> dict:
+                  log=None, parts=None) -> dict:
     """The contract tube of every direction of the study's tour, the falsifier's worst lap of
     the triangle class from the same start (the nominal lap's), and every tick of every
     partial lap it drove checked against the contract (JSON-ready, with provenance)."""
@@ -499,7 +527,10 @@ def contract_case(built, student, condition, options: ContractOptions = Contract
     out = []
     for k, direction in enumerate(spec.tour.directions):
         lap = nominal_lap(spec, net, k)
-        tube = contract_tube(spec, net, lap, cond, options, pieces, method, spec.capture_every, log=log)
+        tube = contract_tube(spec, net, lap, cond, options, pieces, method, spec.capture_every, log=log, parts=parts,
+                             identity={"study": built.config.name, "digest": (built.manifest or {}).get("digest"),
+                                       "student": (built.manifest or {}).get("files", {}).get(f"{name}.pt"),
+                                       "loop": spec.loop.as_dict()})
         d = {"direction": direction, "ticks": lap.K, "certified_worst_cte_m": tube.certified_worst_m,
              "model_only_m": tube.model_only_m, "exhibited_worst_cte_m": tube.exhibited_m,
              "remainder_m": tube.remainder_m, "inside_boxes": tube.inside, "rate_limit_inactive": tube.rate_inactive,
