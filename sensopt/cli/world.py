@@ -87,6 +87,8 @@ def add_parsers(sub) -> None:
     ws.add_argument("--falsify-every", type=int, help="the falsifier's ticks between decisions (default: per pose)")
     ws.add_argument("--against", help="with --falsify-beam: a strength sweep record (world strengths --out, or "
                     "docs/measurements/cte-strength-sweep.json) whose verdicts are judged against the falsifier")
+    ws.add_argument("--trust-edited", action="store_true",
+                    help="read an --against record that has no integrity digest (assembled by hand)")
     ws.add_argument("--out", help="write the JSON record (with provenance) here")
     ws.add_argument("--quiet", action="store_true")
     w.set_defaults(func=cmd_world)
@@ -318,7 +320,7 @@ def _falsify_sweep(built, students, conditions, args, log) -> int:
     options = FalsifyOptions(beam=args.falsify_beam, every=args.falsify_every)
     against = None
     if args.against:
-        rec = read_json(args.against, what="strength sweep record")
+        rec = read_json(args.against, what="strength sweep record", trust_edited=args.trust_edited)
         against = rec.get(built.config.name, rec) if "points" not in rec else rec
         if not isinstance(against, dict) or not isinstance(against.get("points"), list):
             raise ValueError(f"--against {args.against}: no strength sweep points of study {built.config.name}")
@@ -343,7 +345,8 @@ def _falsify_sweep(built, students, conditions, args, log) -> int:
         inputs = {"study": {"name": built.config.name, "digest": manifest.get("digest")},
                   "students": {s: manifest.get("files", {}).get(f"{s}.pt") for s in (students or [x for x, _, _ in built.students])}}
         if args.against:
-            inputs["against"] = {"path": args.against, "sha256": file_sha256(args.against)}
+            inputs["against"] = {"path": args.against, "sha256": file_sha256(args.against),
+                                 "trust_edited": bool(args.trust_edited)}
         write_json(args.out, {"what": "sensopt strength sweep: the falsifier's worst lap per point", "points": recs,
                               "against": summary,
                               "provenance": provenance(inputs, {"falsify": {"beam": options.beam, "levels": list(options.levels),
