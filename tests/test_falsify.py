@@ -225,8 +225,10 @@ def test_the_falsifier_sweep_judges_a_sweep_s_verdicts_against_the_class(tiny, t
     keeps = [not r["leaves_lane"] for r in rec["points"]]
     assert s["falsifier_keeps_lane"] == sum(keeps)
     assert s["cte_agrees"] == sum(k == (i < 2) for i, k in enumerate(keeps))
-    assert s["fixed_strength_agrees_with_falsifier"] == sum(keeps)
-    worst = [r["worst_cte_m"] for r in rec["points"]]
-    assert s["certified_below_falsified"] == sum((0.1 if i < 2 else 5.0) < w for i, w in enumerate(worst))
+    assert s["class_keeps_lane"] == sum(keeps)  # every made-up sweep lap passed: the falsifier decides
+    assert s["fixed_strength_agrees_with_class"] == sum(keeps)
+    worst = [max(r["worst_cte_m"], 0.2) for r in rec["points"]]  # the class worst: the sweep's laps too
+    assert s["certified_below_class_worst"] == sum((0.1 if i < 2 else 5.0) < w for i, w in enumerate(worst))
+    assert s["certified_within_1.25x"] == sum((0.1 if i < 2 else 5.0) <= 1.25 * w for i, w in enumerate(worst))
     assert rec["provenance"]["inputs"]["against"]["sha256"]
     assert main(argv) == 0  # resumed: every point taken back from its part

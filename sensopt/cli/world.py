@@ -332,14 +332,17 @@ def _falsify_sweep(built, students, conditions, args, log) -> int:
     if against is not None:
         summary = against_falsifier(against["points"], recs, built.config.spec.params)
         s = summary
-        print(f"  against {args.against} ({s['points']} points in common): the falsifier keeps the lane at "
-              f"{s['falsifier_keeps_lane']}, fixed-strength laps at {s['fixed_strength_keeps_lane']}")
-        print(f"  agreement with the falsifier's class verdict: CTE {s['cte_agrees']}, lap mean at 1.85 s "
+        print(f"  against {args.against} ({s['points']} points in common): the class (the falsifier's lap and the "
+              f"sweep's driven laps) keeps the lane at {s['class_keeps_lane']}; the falsifier's lap alone at "
+              f"{s['falsifier_keeps_lane']}, the sweep's laps at {s['sweep_laps_keep_lane']}, fixed-strength laps at "
+              f"{s['fixed_strength_keeps_lane']}")
+        print(f"  agreement with the class verdict: CTE {s['cte_agrees']}, lap mean at 1.85 s "
               f"{s['lap_mean_1.85s_agrees']}, lap mean at its best T_cl ({s['lap_mean_best_t_cl_s'] or float('nan'):.2f} s) "
-              f"{s['lap_mean_best_agrees']}, fixed-strength laps {s['fixed_strength_agrees_with_falsifier']}")
-        print(f"  certified worst CTE below the falsifier's driven worst at {s['certified_below_falsified']} points; "
-              f"within 1.25x of it at {s['certified_within_1.25x']}; the falsifier above the fixed-strength laps at "
-              f"{s['falsified_above_fixed_strength']}")
+              f"{s['lap_mean_best_agrees']}, fixed-strength laps {s['fixed_strength_agrees_with_class']}")
+        print(f"  certified worst CTE below the class worst at {s['certified_below_class_worst']} points; within "
+              f"1.25x of it at {s['certified_within_1.25x']}; the falsifier drove worse than the sweep's laps at "
+              f"{s['falsifier_above_sweep_laps']} (less at {s['falsifier_below_sweep_laps']}); it alone left the lane at "
+              f"{len(s['falsifier_alone_leaves_lane'])}")
     if args.out:
         manifest = built.manifest or {}
         inputs = {"study": {"name": built.config.name, "digest": manifest.get("digest")},

@@ -343,22 +343,31 @@ def _point_key(r) -> tuple:
 
 
 def against_falsifier(sweep_points: list, falsified: list, params) -> dict:
-    """The sweep's verdicts judged against the falsifier's class verdict at the same points
-    (a point *fails its class* when a lap the falsifier drove leaves the lane): the CTE
-    verdict, the lap mean at 1.85 s and at its best single T_cl, and the fixed-strength
-    laps; whether the certified worst |CTE| is ever below the falsifier's driven worst; and
-    how often it is within 1.25 times of it."""
+    """The sweep's verdicts judged against the class at the same points. The reference is
+    every driven member of the class known there: the falsifier's worst lap, and the sweep's
+    own laps (s = 1 and the modelled witness, both members of the triangle class); a point
+    *fails its class* when any of them leaves the lane, and its *class worst* is the largest
+    of their worst |CTE|. Counted: agreement of the CTE verdict, the lap mean at 1.85 s and
+    at its best single T_cl, and the fixed-strength laps with the class verdict; whether the
+    certified worst |CTE| is ever below the class worst, and how often within 1.25 times of
+    it; how often the falsifier alone drove worse than the sweep's laps."""
     by = {_point_key(r): r for r in falsified}
     pts = [r for r in sweep_points if _point_key(r) in by]
     n = len(pts)
     if not n:
         return {"points": 0}
-    fails = np.array([by[_point_key(r)]["leaves_lane"] for r in pts])
+    fz = [by[_point_key(r)] for r in pts]
+    swept_pass = np.array([r["passed"] for r in pts])
+    fz_fails = np.array([f["leaves_lane"] for f in fz])
+    fails = fz_fails | ~swept_pass
     keeps = ~fails
     cte_ok = np.array([r["cte"]["certified"] for r in pts])
     cert = np.array([r["cte"]["certified_worst_cte_m"] for r in pts])
-    worst = np.array([by[_point_key(r)]["worst_cte_m"] for r in pts])
-    fixed = np.array([r["passed"] for r in pts])
+    fz_worst = np.array([f["worst_cte_m"] for f in fz])
+    swept_worst = np.array([r["driven_worst_cte_m"] for r in pts])
+    worst = np.maximum(fz_worst, swept_worst)
+    fixed = np.array([all(d["passed"] for d in r.get("driven", []) if d.get("what", "").startswith("s = 1"))
+                      if r.get("driven") else r["passed"] for r in pts])
     lm = np.array([r["lap_mean"]["certified_worst"] for r in pts])
     tol_185 = linear_tolerance(tolerance_inputs(params, t_cl=1.85))
     cuts = np.concatenate([[0.0], np.sort(lm), [np.inf]])
@@ -368,17 +377,21 @@ def against_falsifier(sweep_points: list, falsified: list, params) -> dict:
         agree = int(np.sum((lm <= thr) == keeps))
         if agree > best[0]:
             best = (agree, thr)
-    below = [f"{r['student']} {r['kind']} {r['parameter']}={r['value']}" for r, c, w in zip(pts, cert, worst) if c < w]
-    return {"points": n, "falsifier_keeps_lane": int(keeps.sum()),
-            "fixed_strength_keeps_lane": int(fixed.sum()),
-            "fixed_strength_agrees_with_falsifier": int(np.sum(fixed == keeps)),
+    name = [f"{r['student']} {r['kind']} {r['parameter']}={r['value']}" for r in pts]
+    below = [m for m, c, w in zip(name, cert, worst) if c < w]
+    return {"points": n, "class_keeps_lane": int(keeps.sum()), "falsifier_keeps_lane": int((~fz_fails).sum()),
+            "sweep_laps_keep_lane": int(swept_pass.sum()), "fixed_strength_keeps_lane": int(fixed.sum()),
+            "fixed_strength_agrees_with_class": int(np.sum(fixed == keeps)),
             "cte_agrees": int(np.sum(cte_ok == keeps)),
             "lap_mean_1.85s_agrees": int(np.sum((lm <= tol_185) == keeps)),
             "lap_mean_best_agrees": best[0],
             "lap_mean_best_t_cl_s": linear_t_cl(best[1], params) if best[1] else None,
-            "certified_below_falsified": len(below), "certified_below_falsified_points": below,
+            "certified_below_class_worst": len(below), "certified_below_class_worst_points": below,
             "certified_within_1.25x": int(np.sum(cert <= 1.25 * worst)),
-            "falsified_above_fixed_strength": int(np.sum(worst > np.array([r["driven_worst_cte_m"] for r in pts]) + 1e-9))}
+            "falsifier_above_sweep_laps": int(np.sum(fz_worst > swept_worst + 1e-9)),
+            "falsifier_below_sweep_laps": int(np.sum(fz_worst < swept_worst - 1e-9)),
+            "falsifier_alone_leaves_lane": [m for m, a, b in zip(name, fz_fails, swept_pass) if a and b],
+            "class_worst_m": {m: float(w) for m, w in zip(name, worst)}}
 
 
 __all__ = ["SWEEP", "against_falsifier", "falsify_point", "points", "run_falsify_sweep", "run_sweep", "summarise",
