@@ -218,7 +218,7 @@ def test_the_falsifier_sweep_judges_a_sweep_s_verdicts_against_the_class(tiny, t
             "--falsify-beam", "1", "--falsify-every", "40", "--against", str(sweep), "--out", str(out), "--quiet"]
     assert main(argv) == 0
     text = capsys.readouterr().out
-    assert "6 points searched" in text and "agreement with the falsifier's class verdict" in text
+    assert "6 points searched" in text and "agreement with the class verdict" in text
     rec = read_json(out)
     s = rec["against"]
     assert s["points"] == 6
