@@ -167,6 +167,20 @@ def sweep_point(built, student, kind, param, value, cte_pieces=4, lap_pieces=8, 
     }
 
 
+def best_threshold(lm: np.ndarray, keeps: np.ndarray) -> tuple:
+    """(agreements, threshold): the lap mean certifies a point when its certified worst is
+    within the threshold (tol at some T_cl); the threshold, among every one the data allows,
+    that agrees most often with ``keeps`` (the points whose laps keep the lane)."""
+    cuts = np.concatenate([[0.0], np.sort(lm), [np.inf]])
+    best = (-1, None)
+    for i in range(len(cuts) - 1):
+        thr = 0.5 * (cuts[i] + cuts[i + 1]) if math.isfinite(cuts[i + 1]) else cuts[i] * 2 + 1e-9
+        agree = int(np.sum((lm <= thr) == keeps))
+        if agree > best[0]:
+            best = (agree, thr)
+    return best
+
+
 def summarise(records: list, params) -> dict:
     """Agreement counts of both criteria with the driven laps, and the CTE soundness check."""
     n = len(records)
@@ -174,15 +188,7 @@ def summarise(records: list, params) -> dict:
     cte_ok = np.array([r["cte"]["certified"] for r in records])
     agree_cte = int(np.sum(cte_ok == passed))
     lm = np.array([r["lap_mean"]["certified_worst"] for r in records])
-    # the lap mean certifies at T_cl when lm <= tol(T_cl): every threshold between the data
-    cuts = np.concatenate([[0.0], np.sort(lm), [np.inf]])
-    best = (-1, None)
-    for i in range(len(cuts) - 1):
-        thr = 0.5 * (cuts[i] + cuts[i + 1]) if math.isfinite(cuts[i + 1]) else cuts[i] * 2 + 1e-9
-        agree = int(np.sum((lm <= thr) == passed))
-        if agree > best[0]:
-            best = (agree, thr)
-    agree_lm, thr = best
+    agree_lm, thr = best_threshold(lm, passed)
     t_cl = None
     if thr and thr > 0:  # tol = 2 L B / (v^2 T^2 delta_max) inverted
         t_cl = linear_t_cl(thr, params)
@@ -370,13 +376,7 @@ def against_falsifier(sweep_points: list, falsified: list, params) -> dict:
                       if r.get("driven") else r["passed"] for r in pts])
     lm = np.array([r["lap_mean"]["certified_worst"] for r in pts])
     tol_185 = linear_tolerance(tolerance_inputs(params, t_cl=1.85))
-    cuts = np.concatenate([[0.0], np.sort(lm), [np.inf]])
-    best = (-1, None)
-    for i in range(len(cuts) - 1):
-        thr = 0.5 * (cuts[i] + cuts[i + 1]) if math.isfinite(cuts[i + 1]) else cuts[i] * 2 + 1e-9
-        agree = int(np.sum((lm <= thr) == keeps))
-        if agree > best[0]:
-            best = (agree, thr)
+    best = best_threshold(lm, keeps)
     name = [f"{r['student']} {r['kind']} {r['parameter']}={r['value']}" for r in pts]
     below = [m for m, c, w in zip(name, cert, worst) if c < w]
     return {"points": n, "class_keeps_lane": int(keeps.sum()), "falsifier_keeps_lane": int((~fz_fails).sum()),
