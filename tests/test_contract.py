@@ -141,7 +141,7 @@ def test_cli_contract_runs_the_tube_and_checks_the_driven_laps(dynamic_world, tm
     monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
     out = tmp_path / "c.json"
     argv = ["world", "contract", str(built.config.path), "--student", "handmade", "--condition", "fog",
-            "--pieces", "2", "--fresh", "2", "--d-poses", "1", "--beam", "1", "--every", "40", "--out", str(out), "--quiet"]
+            "--pieces", "2", "--fresh", "2", "--d-poses", "1", "--rounds", "1", "--beam", "1", "--every", "40", "--out", str(out), "--quiet"]
     assert main(argv) == 1
     text = capsys.readouterr().out
     assert "VIOLATED" in text and "renders per tick" in text and "falsified (driven)" in text
@@ -150,6 +150,7 @@ def test_cli_contract_runs_the_tube_and_checks_the_driven_laps(dynamic_world, tm
     assert d["verdict"] == "violated" and d["driven"]["triangle"]["leaves_lane"]
     assert d["driven"]["triangle"]["monitored"]["ticks"] >= d["driven"]["triangle"]["steps"]
     assert rec["provenance"]["parameters"]["contract"]["fresh"] == 2
+    assert rec["provenance"]["parameters"]["contract"]["rounds"] == 1 and d["box_rounds"] == 1
     assert rec["provenance"]["inputs"]["student"]["sha256"] == built.manifest["files"]["handmade.pt"]
     kept = sorted((root / "cache" / "contract").glob("contract-*.json"))
     assert kept  # the fits are kept (they do not depend on the condition)

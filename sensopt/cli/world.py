@@ -67,6 +67,7 @@ def add_parsers(sub) -> None:
                     help="the contract's initial box: lateral m, heading deg, longitudinal m (default 0.03,0.15,0.10)")
     wk.add_argument("--fresh", type=int, default=8, help="fresh random renders per tick checked (default 8)")
     wk.add_argument("--d-poses", type=int, default=2, help="sample poses per tick bounding D (default 2)")
+    wk.add_argument("--rounds", type=int, default=3, help="fits of the box's fixed point (default 3)")
     wk.add_argument("--beam", type=int, default=2, help="the falsifier's beam (default 2; 0: do not drive)")
     wk.add_argument("--every", type=int, help="the falsifier's ticks between decisions (default: per pose)")
     wk.add_argument("--out", help="write the JSON record (with provenance) here")
@@ -279,7 +280,8 @@ def _contract(config, args) -> int:
         e, psi, lon = (float(v) for v in args.box.split(","))
     except ValueError:
         raise ValueError(f"--box: three numbers, lateral m, heading deg, longitudinal m; got {args.box!r}") from None
-    options = ContractOptions(box=(e, math.radians(psi), lon), fresh=args.fresh, d_poses=args.d_poses)
+    options = ContractOptions(box=(e, math.radians(psi), lon), fresh=args.fresh, d_poses=args.d_poses,
+                              rounds=args.rounds)
     if args.pieces < 1:
         raise ValueError(f"--pieces must be at least 1, got {args.pieces}")
     if args.beam < 0:
