@@ -29,6 +29,11 @@ clip stay inactive over the whole tube, and the tube's extent lies inside every 
 (else the boxes grow and the contract is fitted again, ``rounds`` times). A check that fails
 makes the verdict inconclusive.
 
+Two numerical shortcuts remain inside the proof, both far below the bound's other terms but
+not bounded: the plant's Jacobians and the CTE's gradient are central differences (their
+truncation, of order 1e-8 relative, is not counted), and the remainder takes the deviations
+within a tick as the larger of the tick's two ends.
+
 The contract is the assumption: it is *evidence-backed*, not proved (a render between the
 design points may break it). :func:`check_lap` checks it on a driven lap, tick by tick; a
 lap that breaks it makes a certified verdict inconclusive. The scope is the nominal lap's
