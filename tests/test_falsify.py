@@ -232,3 +232,30 @@ def test_the_falsifier_sweep_judges_a_sweep_s_verdicts_against_the_class(tiny, t
     assert s["certified_within_1.25x"] == sum((0.1 if i < 2 else 5.0) <= 1.25 * w for i, w in enumerate(worst))
     assert rec["provenance"]["inputs"]["against"]["sha256"]
     assert main(argv) == 0  # resumed: every point taken back from its part
+
+
+def test_the_strength_sweep_keeps_each_point_and_resumes(tiny, tmp_path, monkeypatch):
+    """run_sweep (the CTE sweep) and the falsifier sweep share one resumable runner: every
+    point is computed once, kept, and taken back on a rerun (the point's work stubbed here:
+    the runner is what is tested)."""
+    import sensopt.closedloop.strengths as ss
+
+    built, _ = tiny
+    calls = []
+
+    def point(built_, student, kind, param, value, parts=None, **opts):
+        calls.append((kind, value))
+        return {"student": student, "kind": kind, "parameter": param, "value": value, "passed": value < 0.02,
+                "cte": {"certified": value < 0.01, "certified_worst_cte_m": 1.0}, "driven_worst_cte_m": 0.5,
+                "lap_mean": {"certified_worst": value}, "seconds": 0.0}
+
+    monkeypatch.setattr(ss, "sweep_point", point)
+    monkeypatch.setattr(ss, "_models", lambda *a: None)
+    first = ss.run_sweep(built, ["handmade"], ["fog"], tmp_path / "parts", cte_pieces=2)
+    assert len(calls) == len(ss.SWEEP["fog"][1]) == first["summary"]["points"]
+    again = ss.run_sweep(built, ["handmade"], ["fog"], tmp_path / "parts", cte_pieces=2)
+    assert len(calls) == len(ss.SWEEP["fog"][1])  # nothing computed again
+    assert [r["value"] for r in again["points"]] == [r["value"] for r in first["points"]]
+    assert again["summary"]["cte_agrees"] == first["summary"]["cte_agrees"]
+    ss.run_sweep(built, ["handmade"], ["fog"], tmp_path / "parts", cte_pieces=3)  # other options: computed
+    assert len(calls) == 2 * len(ss.SWEEP["fog"][1])

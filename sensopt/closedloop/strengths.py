@@ -216,6 +216,43 @@ def _job(args):
     return sweep_point(built, student, kind, param, value, parts=parts, **opts)
 
 
+def _run_points(built, students, conditions, parts, workers, log, what, opts, job, extra, here, line) -> list:
+    """Every (point, student) of the sweep, each kept in ``parts`` as it finishes under the
+    cache's rule (identity: ``what``, the study's build, the student, the point, ``opts``), so
+    a killed sweep resumes. A point is computed by ``job((study, student, kind, parameter,
+    value, *extra))`` in a pool of ``workers`` processes, or by ``here(student, kind,
+    parameter, value)`` in this one; ``line(record)`` is logged as each finishes."""
+    jobs, records, entries = [], {}, []
+    for (kind, param, value), student in ((p, s) for p in points(conditions) for s in students):
+        e = cache.entry(parts, {"what": what, "study": built.config.name,
+                                "digest": (built.manifest or {}).get("digest"), "student": student, "kind": kind,
+                                "parameter": param, "value": value, "options": opts}, prefix=f"{what}-")
+        entries.append(e)
+        rec, why = cache.load(e, f"{what} part")
+        if rec is not None:
+            records[e.key] = rec
+            continue
+        if why and log:
+            log(f"{what} part {e.name} not reused: it {why}; computing it again")
+        jobs.append((e, (student, kind, param, value)))
+
+    def done(e, rec):
+        records[e.key] = rec
+        cache.store(e, rec)
+        if log:
+            log(line(rec))
+
+    if workers > 1 and len(jobs) > 1:
+        with one_thread_pool(workers) as ex:
+            futs = {ex.submit(job, (built.config.name, *point, *extra)): e for e, point in jobs}
+            for f in as_completed(futs):
+                done(futs[f], f.result())
+    else:
+        for e, point in jobs:
+            done(e, here(*point))
+    return [records[e.key] for e in entries]
+
+
 def run_sweep(built, students=None, conditions=None, parts=None, workers: int = 1, log=None,
               **opts) -> dict:
     """Every point of every student (resumed from ``parts``); ``{"points", "summary"}``."""
@@ -224,41 +261,19 @@ def run_sweep(built, students=None, conditions=None, parts=None, workers: int = 
     if workers > 1 and parts is not None and len(students) > 1:
         with one_thread_pool(min(workers, len(students))) as ex:
             list(ex.map(_prebuild, [(built.config.name, s, str(parts)) for s in students]))
-    jobs, records, entries = [], {}, []
     if workers <= 1:
         for student in students:
             _models(built, student, parts)  # identified (and cached) once
-    for (kind, param, value), student in ((p, s) for p in points(conditions) for s in students):
-        e = cache.entry(parts, {"what": "strength", "study": built.config.name,
-                                "digest": (built.manifest or {}).get("digest"), "student": student, "kind": kind,
-                                "parameter": param, "value": value, "options": opts}, prefix="strength-")
-        entries.append(e)
-        rec, why = cache.load(e, "sweep part")
-        if rec is not None:
-            records[e.key] = rec
-            continue
-        if why and log:
-            log(f"sweep part {e.name} not reused: it {why}; computing it again")
-        jobs.append((e, (built.config.name, student, kind, param, value, opts, str(parts) if parts else None)))
 
-    def done(e, rec):
-        records[e.key] = rec
-        cache.store(e, rec)
-        if log:
-            log(f"{rec['student']} {rec['kind']} {rec['parameter']}={rec['value']}: driven "
+    def line(rec):
+        return (f"{rec['student']} {rec['kind']} {rec['parameter']}={rec['value']}: driven "
                 f"{'pass' if rec['passed'] else 'FAIL'} (worst {rec['driven_worst_cte_m']:.3f} m), "
                 f"CTE certified {rec['cte']['certified_worst_cte_m']:.3f} m, lap mean "
                 f"{rec['lap_mean']['certified_worst']:.5f} [{rec['seconds']:.0f} s]")
 
-    if workers > 1 and len(jobs) > 1:
-        with one_thread_pool(workers) as ex:
-            futs = {ex.submit(_job, j): e for e, j in jobs}
-            for f in as_completed(futs):
-                done(futs[f], f.result())
-    else:
-        for e, j in jobs:
-            done(e, sweep_point(built, *j[1:5], parts=parts, **opts))
-    recs = [records[e.key] for e in entries]
+    recs = _run_points(built, students, conditions, parts, workers, log, "strength", opts, _job,
+                       (opts, str(parts) if parts else None),
+                       lambda *point: sweep_point(built, *point, parts=parts, **opts), line)
     return {"points": recs, "summary": summarise(recs, built.config.spec.params)}
 
 
@@ -312,36 +327,13 @@ def run_falsify_sweep(built, students=None, conditions=None, parts=None, workers
     students = list(students or [s for s, _, _ in built.students])
     parts = Path(parts) if parts else None
     opts = {"beam": options.beam, "levels": list(options.levels), "every": options.every}
-    jobs, records, entries = [], {}, []
-    for (kind, param, value), student in ((p, s) for p in points(conditions) for s in students):
-        e = cache.entry(parts, {"what": "falsify", "study": built.config.name,
-                                "digest": (built.manifest or {}).get("digest"), "student": student, "kind": kind,
-                                "parameter": param, "value": value, "options": opts}, prefix="falsify-")
-        entries.append(e)
-        rec, why = cache.load(e, "falsifier part")
-        if rec is not None:
-            records[e.key] = rec
-            continue
-        if why and log:
-            log(f"falsifier part {e.name} not reused: it {why}; computing it again")
-        jobs.append((e, (built.config.name, student, kind, param, value, options)))
 
-    def done(e, rec):
-        records[e.key] = rec
-        cache.store(e, rec)
-        if log:
-            log(f"{rec['student']} {rec['kind']} {rec['parameter']}={rec['value']}: falsified worst "
+    def line(rec):
+        return (f"{rec['student']} {rec['kind']} {rec['parameter']}={rec['value']}: falsified worst "
                 f"{rec['worst_cte_m']:.3f} m{' LEAVES THE LANE' if rec['leaves_lane'] else ''} [{rec['seconds']:.0f} s]")
 
-    if workers > 1 and len(jobs) > 1:
-        with one_thread_pool(workers) as ex:
-            futs = {ex.submit(_falsify_job, j): e for e, j in jobs}
-            for f in as_completed(futs):
-                done(futs[f], f.result())
-    else:
-        for e, j in jobs:
-            done(e, falsify_point(built, *j[1:5], j[5]))
-    return [records[e.key] for e in entries]
+    return _run_points(built, students, conditions, parts, workers, log, "falsify", opts, _falsify_job, (options,),
+                       lambda *point: falsify_point(built, *point, options), line)
 
 
 def _point_key(r) -> tuple:
