@@ -13,8 +13,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from sensopt.bounds import PieceSet, bound_family
-from sensopt.closedloop.contract import (ContractOptions, _displaced, deviation_band, displacement, fit_contract,
+from sensopt.closedloop.contract import (ContractOptions, deviation_band, displacement, fit_contract,
                                          hull_pieces, road_pieces)
+from sensopt.closedloop.feedback import offset_poses
 from sensopt.family import make_family
 from sensopt.sim.roads import get_route
 from test_bounds import SMALLER, build_mlp
@@ -57,7 +58,7 @@ def test_displacement_reads_back_the_offsets_it_was_moved_by():
     rng = np.random.default_rng(3)
     pose = np.column_stack([rng.normal(0, 50, 20), rng.normal(0, 50, 20), rng.uniform(-math.pi, math.pi, 20)])
     off = np.column_stack([rng.normal(0, 0.1, 20), rng.normal(0, 0.01, 20), rng.normal(0, 0.3, 20)])
-    moved = _displaced(pose, off[:, None, :])[:, 0]
+    moved = offset_poses(pose, off[:, None, :])[:, 0]
     assert np.allclose(displacement(pose, moved), off, atol=1e-12)
 
 

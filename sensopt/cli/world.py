@@ -8,6 +8,13 @@ from pathlib import Path
 from .common import _guard, _log
 
 
+def _case_args(p) -> None:
+    """The study, the student and the condition of a command that drives one case."""
+    p.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
+    p.add_argument("--student", dest="model", required=True, help="the student that drives (a student name of the study)")
+    p.add_argument("--condition", required=True, help="the condition blended in (fog, night, low_sun)")
+
+
 def add_parsers(sub) -> None:
     """world build, calibrate, drive, strengths."""
     w = sub.add_parser("world", help="the built-in lane-keeping world")
@@ -29,9 +36,7 @@ def add_parsers(sub) -> None:
     wc.add_argument("--quiet", action="store_true")
     wd = wsub.add_parser("drive", help="drive a student round the study's laps through a disturbance "
                                        "strength profile (a constant, a certify witness or a CSV)")
-    wd.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
-    wd.add_argument("--student", dest="model", required=True, help="the student that drives (a student name of the study)")
-    wd.add_argument("--condition", required=True, help="the condition blended in (fog, night, low_sun)")
+    _case_args(wd)
     wd.add_argument("--profile", required=True,
                     help="the strength s along the route: a number in [0, 1], RESULT.json:MODEL/CONDITION:CLASS"
                          "[:lo|:hi] (a certify witness, worse side by default) or a CSV 'station,s'")
@@ -44,9 +49,7 @@ def add_parsers(sub) -> None:
     wd.add_argument("--quiet", action="store_true")
     wf = wsub.add_parser("falsify", help="search a profile class in the world itself: the worst lap a beam "
                          "search over per-tick strengths finds (a search, not a proof)")
-    wf.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
-    wf.add_argument("--student", dest="model", required=True, help="the student that drives")
-    wf.add_argument("--condition", required=True, help="the condition blended in (fog, night, low_sun)")
+    _case_args(wf)
     wf.add_argument("--profiles", default="circle,square,triangle",
                     help="comma-separated profile classes (circle, square, triangle, rate:R, segments:K, "
                          "onset, clearing, monotone; default circle,square,triangle)")
@@ -59,9 +62,7 @@ def add_parsers(sub) -> None:
     wf.add_argument("--quiet", action="store_true")
     wk = wsub.add_parser("contract", help="the lane certificate under a perception contract: a tube round "
                          "each direction's nominal lap, checked against the falsifier's laps")
-    wk.add_argument("name", help="a world study name (highway, arterial) or a .toml path")
-    wk.add_argument("--student", dest="model", required=True, help="the student that drives")
-    wk.add_argument("--condition", required=True, help="the condition blended in (fog, night, low_sun)")
+    _case_args(wk)
     wk.add_argument("--pieces", type=int, default=8, help="pieces of [0, 1] per tick (default 8)")
     wk.add_argument("--box", default="0.03,0.15,0.10",
                     help="the contract's initial box: lateral m, heading deg, longitudinal m (default 0.03,0.15,0.10)")

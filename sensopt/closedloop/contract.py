@@ -35,8 +35,8 @@ truncation, of order 1e-8 relative, is not counted), and the remainder takes the
 within a tick as the larger of the tick's two ends.
 
 The contract is the assumption: it is *evidence-backed*, not proved (a render between the
-design points may break it). :func:`check_lap` checks it on a driven lap, tick by tick; a
-lap that breaks it makes a certified verdict inconclusive. The scope is the nominal lap's
+design points may break it). :func:`monitor` checks it on every tick of every lap the
+falsifier drives; a lap that breaks it makes a certified verdict inconclusive. The scope is the nominal lap's
 start (the centre-line start of each direction).
 """
 from __future__ import annotations
@@ -62,7 +62,7 @@ from .cte import _condition, _condition_name
 from .drive import _network
 from .errormodel import closed_loop
 from .falsify import FalsifyOptions, falsify
-from .feedback import Feedback, _response, nominal_lap
+from .feedback import Feedback, _response, nominal_lap, offset_poses
 
 #: the initial box half widths: lateral (m), heading (rad), longitudinal (m)
 BOX = (0.03, math.radians(0.15), 0.10)
@@ -141,18 +141,6 @@ def _star(box: np.ndarray) -> np.ndarray:
     return out
 
 
-def _displaced(pose: np.ndarray, off: np.ndarray) -> np.ndarray:
-    """Poses (K, S, 3): pose k moved by its own offsets ``off[k]`` (K, S, 3)."""
-    yaw = pose[:, 2][:, None]
-    c, s = np.cos(yaw), np.sin(yaw)
-    e, psi, lon = off[..., 0], off[..., 1], off[..., 2]
-    x = pose[:, 0][:, None] + lon * c - e * s
-    y = pose[:, 1][:, None] + lon * s + e * c
-    out = np.stack([x, y, yaw + psi], axis=-1)
-    out[..., 2] = np.mod(out[..., 2] + math.pi, 2 * math.pi) - math.pi
-    return out
-
-
 def road_pieces(route, station) -> np.ndarray:
     """The index of the road piece (straight or arc) under every station."""
     starts = np.asarray([p[0] for p in route.piece_starts], dtype=np.float64)
@@ -170,7 +158,7 @@ def fit_contract(spec, net, lap, box, options: ContractOptions = ContractOptions
     fresh = rng.uniform(-1.0, 1.0, size=(K, options.fresh, 3)) * box[:, None, :]
     off = np.concatenate([star, fresh], axis=1)
     S = off.shape[1]
-    vals = np.asarray(respond(_displaced(lap.pose[:K], off).reshape(-1, 3)), dtype=np.float64).reshape(K, S)
+    vals = np.asarray(respond(offset_poses(lap.pose[:K], off).reshape(-1, 3)), dtype=np.float64).reshape(K, S)
     f0 = vals[:, 0]
     dv = vals - f0[:, None]
     piece = road_pieces(lap.route, lap.station[:K])
@@ -237,10 +225,6 @@ class Tube:
     rounds: int
     seconds: float
     info: dict = field(default_factory=dict)
-
-    @property
-    def closed(self) -> bool:
-        return self.inside and self.rate_inactive and self.clip_inactive
 
 
 def _responses(spec, lap, fb):
@@ -363,7 +347,7 @@ def contract_tube(spec, net, lap, condition, options: ContractOptions = Contract
         others = []
         corners = _corners(box, options.d_poses)
         for c in range(corners.shape[1]):
-            poses = _displaced(lap.pose[:K], corners[:, c:c + 1])[:, 0]
+            poses = offset_poses(lap.pose[:K], corners[:, c:c + 1])[:, 0]
             fc = make_family(render_crop(route, poses, clear_c, spec.crop), render_crop(route, poses, cond, spec.crop),
                              cname)
             others.append(PieceSet.from_bounds(bound_family(net, fc, pieces=pieces, method=method)))
@@ -430,48 +414,6 @@ def displacement(nominal_pose: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return np.column_stack([-s * d[:, 0] + c * d[:, 1], dpsi, c * d[:, 0] + s * d[:, 1]])
 
 
-def deviation_band(hull: PieceSet, s: np.ndarray) -> tuple:
-    """(lo, hi) (P,): the hull's bounds on D_k(s_k) at one strength per tick."""
-    s = np.asarray(s, dtype=np.float64)
-    P = hull.P
-    k = np.arange(P)
-    # the piece of tick k holding s_k (pieces sorted by (tick, a); a tick's pieces tile [0, 1])
-    first = np.searchsorted(hull.pose, k, side="left")
-    last = np.searchsorted(hull.pose, k, side="right") - 1
-    idx = np.empty(P, dtype=np.int64)
-    for t in range(P):
-        j = first[t] + np.searchsorted(hull.b[first[t]:last[t] + 1], s[t], side="left")
-        idx[t] = min(j, last[t])
-    f0 = hull.f0
-    lo = np.maximum(hull.lo[idx], hull.lin_lo[idx, 0] * s + hull.lin_lo[idx, 1]) - f0
-    hi = np.minimum(hull.hi[idx], hull.lin_hi[idx, 0] * s + hull.lin_hi[idx, 1]) - f0
-    return lo, hi
-
-
-def check_lap(tube: "Tube", lap, pose, u, s) -> dict:
-    """The contract checked on a driven lap from the nominal lap's start: at every tick k it
-    was called, the pose ``pose[k]`` within ``B_k`` and the command ``u[k]`` (seeing strength
-    ``s[k]``) within f0_k + K_k dp + D_k(s_k) +- w_k. Ticks past the nominal lap's last are
-    counted apart (the contract says nothing there)."""
-    pose, u, s = (np.asarray(a, dtype=np.float64) for a in (pose, u, s))
-    K = lap.K
-    T = min(len(u), K)
-    c = tube.contract
-    dp = displacement(lap.pose[:T], pose[:T])
-    out_box = np.any(np.abs(dp) > c.box[:T], axis=1)
-    lo, hi = deviation_band(tube.hull, np.concatenate([s[:T], np.zeros(K - T)]))
-    pred = c.f0[:T] + np.einsum("ki,ki->k", c.gains[:T], dp)
-    r = u[:T] - pred
-    out_band = (r < lo[:T] - c.w[:T]) | (r > hi[:T] + c.w[:T])
-    bad = np.flatnonzero(out_box | out_band)
-    excess = np.maximum(lo[:T] - c.w[:T] - r, r - hi[:T] - c.w[:T])
-    return {"ticks": int(T), "beyond_nominal_lap": int(len(u) - T), "outside_box": int(out_box.sum()),
-            "outside_band": int(out_band.sum()), "violations": int(bad.size),
-            "first_violation": int(bad[0]) if bad.size else None,
-            "largest_excess": float(excess.max()) if T else 0.0,
-            "largest_box_fraction": float((np.abs(dp) / c.box[:T]).max()) if T else 0.0}
-
-
 def _band_at(hull: PieceSet, k: int, s: np.ndarray) -> tuple:
     """(lo, hi): the hull's bounds on D_k at strengths ``s`` (any number) at tick k."""
     first = int(np.searchsorted(hull.pose, k, side="left"))
@@ -481,6 +423,13 @@ def _band_at(hull: PieceSet, k: int, s: np.ndarray) -> tuple:
     lo = np.maximum(hull.lo[j], hull.lin_lo[j, 0] * s + hull.lin_lo[j, 1]) - f0
     hi = np.minimum(hull.hi[j], hull.lin_hi[j, 0] * s + hull.lin_hi[j, 1]) - f0
     return lo, hi
+
+
+def deviation_band(hull: PieceSet, s: np.ndarray) -> tuple:
+    """(lo, hi) (P,): the hull's bounds on D_k(s_k) at one strength per tick."""
+    s = np.asarray(s, dtype=np.float64)
+    out = np.array([[v[0] for v in _band_at(hull, k, s[k:k + 1])] for k in range(hull.P)])
+    return out[:, 0], out[:, 1]
 
 
 def monitor(tube: "Tube", lap):
@@ -582,5 +531,5 @@ def contract_case(built, student, condition, options: ContractOptions = Contract
                             "route": spec.route, "class": "triangle"})}
 
 
-__all__ = ["BOX", "WORDS", "Contract", "ContractOptions", "Tube", "check_lap", "contract_case", "contract_tube",
+__all__ = ["BOX", "WORDS", "Contract", "ContractOptions", "Tube", "contract_case", "contract_tube",
            "deviation_band", "displacement", "fit_contract", "hull_pieces", "monitor", "road_pieces", "verdict_of"]

@@ -141,11 +141,13 @@ def nominal_lap(spec, policy, k: int) -> NominalLap:
 
 
 def offset_poses(pose: np.ndarray, stencil=STENCIL) -> np.ndarray:
-    """Poses (K, S, 3): every pose moved by every stencil offset in its own frame."""
+    """Poses (K, S, 3): every pose moved by every stencil offset (lateral, heading,
+    longitudinal) in its own frame; a (K, S, 3) stencil gives each pose its own offsets."""
     off = np.asarray(stencil, dtype=np.float64)
+    off = off[None] if off.ndim == 2 else off
     yaw = pose[:, 2][:, None]
     c, s = np.cos(yaw), np.sin(yaw)
-    e, psi, lon = off[None, :, 0], off[None, :, 1], off[None, :, 2]
+    e, psi, lon = off[..., 0], off[..., 1], off[..., 2]
     x = pose[:, 0][:, None] + lon * c - e * s
     y = pose[:, 1][:, None] + lon * s + e * c
     out = np.stack([x, y, np.broadcast_to(yaw + psi, x.shape)], axis=-1)
