@@ -11,6 +11,7 @@ float32, is within the export's rigorous error bound of the float64 network.
 from __future__ import annotations
 
 import ast
+import math
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +28,10 @@ from sensopt.bounds import bound_family
 from sensopt.bounds.compiled import compile_network
 from sensopt.family import make_family
 from sensopt.network import layers
+from sensopt.bounds.output_map import apply_maps, split_output
 from sensopt.network import (AvgPool2d, BatchNorm, Conv2d, Flatten, Linear, MaxPool2d, NetworkError, ReLU,
                              from_module, from_traced, network_from_layers, read_onnx)
+from sensopt.network.layers import Atan, Clamp, Residual, Sigmoid, Tanh
 
 ROOT = Path(__file__).resolve().parents[1]
 IN = (2, 6, 7)
@@ -42,8 +45,18 @@ def _bn(rng, n, rank):
     return BatchNorm(_t(rng, n), torch.tensor(rng.uniform(0.2, 2.0, size=n)), _t(rng, n), _t(rng, n), 1e-3, rank)
 
 
+def _residual_conv(rng):
+    conv = lambda: Conv2d(_t(rng, 2, 2, 3, 3, scale=0.4), _t(rng, 2, scale=0.3), (1, 1), (1, 1))  # noqa: E731
+    return Residual((conv(), ReLU(), conv()))
+
+
+def _residual_linear(rng):
+    return Residual((Linear(_t(rng, 6, 84, scale=0.2), _t(rng, 6)), ReLU(),
+                     Linear(_t(rng, 84, 6, scale=0.3), _t(rng, 84, scale=0.2))))
+
+
 #: name -> (a function of a numpy Generator giving an instance, whether it takes the flat
-#: input (84,) rather than IN)
+#: input (84,) rather than IN, or "out": an output map, the last layer)
 EXAMPLES = {
     "Conv2d": (lambda rng: Conv2d(_t(rng, 3, 2, 3, 3, scale=0.5), _t(rng, 3), (2, 1), (1, 0)), False),
     "Linear": (lambda rng: Linear(_t(rng, 5, 84, scale=0.2), _t(rng, 5)), True),
@@ -53,7 +66,21 @@ EXAMPLES = {
     "MaxPool2d": (lambda rng: MaxPool2d((2, 2), (2, 1), (0, 0)), False),
     "BatchNorm2d": (lambda rng: _bn(rng, 2, 3), False),
     "BatchNorm1d": (lambda rng: _bn(rng, 84, 1), True),
+    "Clamp": (lambda rng: Clamp(-0.3, 0.4), False),
+    "Clamp(lo)": (lambda rng: Clamp(-0.2, math.inf), True),
+    "Clamp(hi)": (lambda rng: Clamp(-math.inf, 0.1), False),
+    "Residual": (_residual_conv, False),
+    "Residual(linear)": (_residual_linear, True),
+    "Residual(affine)": (lambda rng: Residual((Linear(_t(rng, 84, 84, scale=0.1), _t(rng, 84)),)), True),
+    "Tanh": (lambda rng: Tanh(), "out"),
+    "Tanh(scaled)": (lambda rng: Tanh(-0.7, 0.2), "out"),
+    "Sigmoid": (lambda rng: Sigmoid(), "out"),
+    "Atan": (lambda rng: Atan(2.0, 0.1), "out"),
 }
+
+
+def _shape(flat):
+    return (1,) if flat == "out" else (84,) if flat else IN
 
 
 def _network(name, seed=0):
@@ -62,6 +89,9 @@ def _network(name, seed=0):
     make, flat = EXAMPLES[name]
     layer = make(rng)
     front = Conv2d(_t(rng, 2, 2, 1, 1), _t(rng, 2, scale=0.3), (1, 1), (0, 0))
+    if flat == "out":
+        return network_from_layers([front, Flatten(), Linear(_t(rng, 4, 84, scale=0.3), _t(rng, 4)), ReLU(),
+                                    Linear(_t(rng, 1, 4, scale=2.0), _t(rng, 1)), layer], IN, name), layer
     shape = layer.out_shape((84,) if flat else IN)
     body = [front, Flatten(), layer] if flat else [front, layer]
     n = int(np.prod(shape))
@@ -87,7 +117,8 @@ def test_the_registry_finds_every_kind_by_its_readers():
         for fn in kind.torch_calls:
             assert layers.call_kind(fn) is kind
     assert layers.module_kind(torch.nn.Conv2d(1, 1, 1)) is Conv2d
-    assert layers.module_kind(torch.nn.Tanh()) is None
+    assert layers.module_kind(torch.nn.Tanh()) is Tanh and layers.module_kind(torch.nn.ReLU6()) is Clamp
+    assert layers.module_kind(torch.nn.GELU()) is None
     assert layers.dropped(torch.nn.Dropout()) and not layers.dropped(torch.nn.ReLU())
 
 
@@ -99,7 +130,8 @@ def test_torch_module_lowering_and_forward_agree(kind):
     body = torch.nn.Sequential(*[lay.torch_module(torch.device("cpu"), torch.float64) for lay in net.layers])
     with torch.no_grad():
         assert torch.allclose(body(x).reshape(-1), y, rtol=1e-12, atol=1e-12)
-        assert torch.allclose(compile_network(net).forward(x), y, rtol=1e-12, atol=1e-12)
+        pre, maps = split_output(net)
+        assert torch.allclose(apply_maps(maps, compile_network(pre).forward(x)), y, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("kind", list(EXAMPLES))
@@ -120,7 +152,7 @@ def test_bounds_hold_on_dense_samples(kind):
 def test_simplification_rules_bound_the_layer(kind):
     make, flat = EXAMPLES[kind]
     layer = make(np.random.default_rng(4))
-    shape = (84,) if flat else IN
+    shape = _shape(flat)
     x = torch.tensor(np.random.default_rng(5).uniform(-1, 1, size=(6,) + shape))
     h = x.abs().amax(dim=0, keepdim=True)
     assert torch.all(layer.forward(x).abs() <= layer.magnitude(h) + 1e-12)

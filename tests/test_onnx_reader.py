@@ -251,18 +251,26 @@ def _simple(tmp_path, middle, inits=None, **kw):
 
 
 def test_unsupported_op_is_named_with_type_name_and_position(tmp_path):
-    path = _simple(tmp_path, [helper.make_node("Sigmoid", ["f"], ["m"], name="squash")])
-    msg = raises("unsupported Sigmoid 'squash' (node 1)", read_onnx, path)
+    path = _simple(tmp_path, [helper.make_node("Elu", ["f"], ["m"], name="squash")])
+    msg = raises("unsupported Elu 'squash' (node 1)", read_onnx, path)
     assert msg.startswith("m.onnx: ")
     path = _simple(tmp_path, [helper.make_node("Relu", ["f"], ["m"], domain="com.example")])
     raises("unsupported Relu (node 1) from the op domain 'com.example'", read_onnx, path)
 
 
-def test_residual_add_is_refused(tmp_path):
+def test_skips_that_are_not_identity_skips_after_a_layer_are_refused(tmp_path):
+    """An identity skip x + F(x) is a Residual record (tests/test_activations.py); a skip from
+    before the first Conv/Linear, and a skip with a layer of its own, are refused by name."""
     nodes = [helper.make_node("Relu", ["f"], ["r"], name="relu"),
              helper.make_node("Add", ["f", "r"], ["m"], name="skip")]
-    msg = raises("Add 'skip' (node 2) adds two computed tensors", read_onnx, _simple(tmp_path, nodes))
-    assert "residual" in msg and "chain" in msg
+    raises("a skip connection from before the first Conv or Linear layer", read_onnx, _simple(tmp_path, nodes))
+    nodes = [helper.make_node("Flatten", ["x"], ["f"]), helper.make_node("Gemm", ["f", "A"], ["a"], transB=1),
+             helper.make_node("Relu", ["a"], ["r"]), helper.make_node("Gemm", ["a", "B"], ["p"], transB=1),
+             helper.make_node("Add", ["r", "p"], ["m"], name="proj"),
+             helper.make_node("Gemm", ["m", "G"], ["y"], transB=1)]
+    msg = raises("Gemm (node 3) reads 'a', not the output of the node before it ('r')", read_onnx,
+                 _save(tmp_path, nodes, {"A": _f32(4, 16), "B": _f32(4, 4), "G": _f32(1, 4)}))
+    assert "projection shortcut" in msg
 
 
 def test_non_chain_graph_is_refused(tmp_path):
@@ -378,7 +386,31 @@ def test_unreadable_files_and_external_data(tmp_path):
     onnx.external_data_helper.convert_model_to_external_data(model, size_threshold=0, location="w.bin")
     ext = tmp_path / "ext.onnx"
     onnx.save(model, str(ext))
-    raises("initializer 'G' is stored in an external file", read_onnx, ext)
+    assert read_onnx(ext).fingerprint() == read_onnx(path).fingerprint()  # read from beside it
+    (tmp_path / "w.bin").write_bytes((tmp_path / "w.bin").read_bytes()[:8])
+    raises("runs past the end of 'w.bin'", read_onnx, ext)
+    (tmp_path / "w.bin").unlink()
+    raises("w.bin: cannot read", read_onnx, ext)
+    for where, match in (("../w.bin", "only from a file in the model's own folder"),
+                         ("/etc/passwd", "only from a file in the model's own folder")):
+        model = onnx.load(str(path))
+        onnx.external_data_helper.convert_model_to_external_data(model, size_threshold=0, location="w.bin")
+        for t in model.graph.initializer:
+            for e in t.external_data:
+                if e.key == "location":
+                    e.value = where
+        bad = tmp_path / "out.onnx"
+        bad.write_bytes(model.SerializeToString())
+        raises(match, read_onnx, bad)
+    # a link out of the folder is not followed
+    inner = tmp_path / "sub"
+    inner.mkdir()
+    model = onnx.load(str(path))
+    onnx.external_data_helper.convert_model_to_external_data(model, size_threshold=0, location="w.bin")
+    onnx.save(model, str(tmp_path / "keep.onnx"))
+    (inner / "w.bin").symlink_to(tmp_path / "w.bin")
+    (inner / "m.onnx").write_bytes((tmp_path / "keep.onnx").read_bytes())
+    raises("leads out of the model's folder", read_onnx, inner / "m.onnx")
 
 
 def test_load_model_routes_onnx_without_arch(tmp_path):

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from ..family import Family, require_frames_match
+from ..network.errors import NetworkError
 from ..network.model import Network
 from ..solvers.dp import PiecewiseUpper
 from .compiled import CompiledNetwork, compile_network
@@ -112,8 +113,15 @@ def _compiled(network_or_compiled) -> CompiledNetwork:
     if isinstance(obj, CompiledNetwork):
         compiled = obj
     elif isinstance(obj, Network):
+        maps = [layer.kind() for layer in obj.layers if getattr(layer, "output_only", False)]
+        if maps:
+            raise NetworkError(f"the exact line restriction is for piecewise-linear networks; this one ends "
+                               f"in {maps[0]}, which is not (certify without --exact)")
         compiled = compile_network(obj.to(dtype=torch.float64))
     elif isinstance(getattr(obj, "compiled", None), CompiledNetwork):  # PreparedNetwork
+        if getattr(obj, "maps", ()):
+            raise NetworkError(f"the exact line restriction is for piecewise-linear networks; this one ends "
+                               f"in {obj.maps[0].kind()}, which is not (certify without --exact)")
         compiled = obj.compiled
     else:
         raise TypeError(f"expected a Network or CompiledNetwork, got {type(obj).__name__}")

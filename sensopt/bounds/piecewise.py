@@ -22,6 +22,7 @@ from .compiled import compile_network
 from .crown import propagate
 from .margin import point_error, safety_factor, safety_margin
 from .methods import ENGINE_METHODS, METHODS
+from .output_map import apply_maps, margin_through, split_output, through
 from .simplify import simplify
 
 
@@ -81,7 +82,11 @@ def uniform_edges(pieces: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class PreparedNetwork:
-    """A network compiled for bounding, with its simplification and margin."""
+    """A network compiled for bounding, with its simplification and margin.
+
+    A network that ends in an output map (tanh, sigmoid, atan) is compiled without it:
+    ``compiled``, ``search`` and ``simplified`` are the network before the map, ``maps`` the
+    map, which :func:`~sensopt.bounds.output_map.through` carries the bounds through."""
 
     network: Network
     compiled: object  # simplified, float64: what the bounds are computed on
@@ -90,31 +95,38 @@ class PreparedNetwork:
     removed_units: int
     search: object  # simplified, float32: fast forward passes for witness search only
     simplified: Network | None = None  # the float64 Network ``compiled`` is compiled from
+    maps: tuple = ()  # the output maps after ``compiled``
+    before_maps: Network | None = None  # the unsimplified network before ``maps``
 
     @staticmethod
     def of(network: Network, simplify_units: bool = True, threshold: float = 1e-30):
         net = network.to(dtype=torch.float64)
+        pre, maps = split_output(net)
         err, removed = 0.0, 0
         if simplify_units:
-            s = simplify(net, threshold)
+            s = simplify(pre, threshold)
             net_b, err, removed = s.network, s.error, s.removed_total
         else:
-            net_b = net
+            net_b = pre
         compiled = compile_network(net_b)
         search = compile_network(net_b.to(dtype=torch.float32))
-        return PreparedNetwork(net, compiled, safety_margin(compiled, err), err, removed, search,
-                               net_b)
+        return PreparedNetwork(net, compiled, margin_through(maps, safety_margin(compiled, err)), err, removed,
+                               search, net_b, maps, pre)
 
     def original(self):
-        """The unsimplified network compiled in float64 (what ``f0``, ``f1`` and witnesses
-        are evaluated on)."""
+        """The unsimplified network before its output maps compiled in float64 (what the
+        rounding of ``f0``, ``f1`` and witnesses is bounded on)."""
         if not self.removed_units:
             return self.compiled
         kept = self.__dict__.get("_original")
         if kept is None:
-            kept = compile_network(self.network)
+            kept = compile_network(self.before_maps if self.before_maps is not None else self.network)
             object.__setattr__(self, "_original", kept)
         return kept
+
+    def search_forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The float32 search network with the output maps: proposes profiles only."""
+        return apply_maps(self.maps, self.search.forward(x))
 
 
 BATCH_VALUES = 1 << 19  # values per (batch, widest layer) tensor when the batch is sized
@@ -158,11 +170,13 @@ class SegmentBounder:
             self.f0 = self.prep.network.forward(family.clear.to(dev)).cpu().numpy()
             self.f1 = self.prep.network.forward(family.cond.to(dev)).cpu().numpy()
             orig = self.prep.original()
+            self.z0 = orig.forward(family.clear.to(dev)).cpu().numpy()  # before the output maps
             ends = torch.maximum(point_error(orig, family.clear.to(dev)),
                                  point_error(orig, family.cond.to(dev)))
         self.factor = safety_factor(self.prep.compiled)
         self.point_rounding = ends.cpu().numpy()  # (P,) at s = 0 and s = 1, the larger
-        self.largest_margin = float(self.margin_of(np.arange(family.P), np.zeros(family.P)).max())
+        self.largest_margin = margin_through(self.prep.maps, float(
+            self.margin_of(np.arange(family.P), np.zeros(family.P)).max()))
         self.pieces_bounded = 0
         self.seconds = 0.0
         self.stats = {"unstable": None, "backward_rows": None}
@@ -200,7 +214,7 @@ class SegmentBounder:
         out = {k: torch.empty(N, dtype=torch.float64, device=dev)
                for k in ("lo", "hi", "lo_w", "lo_k", "hi_w", "hi_k", "rounding")}
         if self.family.vacuous:  # every segment is a point: the bound is the forward value
-            point = torch.as_tensor(self.f0[pose], device=dev)
+            point = torch.as_tensor(self.z0[pose], device=dev)
             for k in ("lo", "hi", "lo_k", "hi_k"):
                 out[k][:] = point
             out["lo_w"][:] = 0.0
@@ -239,7 +253,7 @@ class SegmentBounder:
                         progress(sl.stop - sl.start)
         m = self.margin_of(pose, out["rounding"].cpu().numpy())
         if N:
-            self.largest_margin = max(self.largest_margin, float(m.max()))
+            self.largest_margin = max(self.largest_margin, margin_through(self.prep.maps, float(m.max())))
         r = (b - a) / 2
         c = (a + b) / 2
 
@@ -254,8 +268,8 @@ class SegmentBounder:
         lin_hi[:, 1] += m
         self.pieces_bounded += N
         self.seconds += time.perf_counter() - t0
-        return {"lo": out["lo"].cpu().numpy() - m, "hi": out["hi"].cpu().numpy() + m,
-                "lin_lo": lin_lo, "lin_hi": lin_hi}
+        return through(self.prep.maps, {"lo": out["lo"].cpu().numpy() - m, "hi": out["hi"].cpu().numpy() + m,
+                                        "lin_lo": lin_lo, "lin_hi": lin_hi}, a, b)
 
     def block(self, pose, a, b) -> dict:
         """``bound`` of these pairs on a fresh bounder, with what ``adopt`` needs to make

@@ -185,6 +185,9 @@ def certify_case(network: Network, family: Family, spec: CaseSpec, *, prepared: 
     tol, classes, budget, solver = spec.tol, list(spec.classes), spec.budget, spec.solver
     method, batch, pieces, check = spec.method, spec.batch, spec.pieces, spec.check
     prep = prepared or PreparedNetwork.of(network)
+    if spec.exact and prep.maps:  # before any bound is computed
+        raise ParameterError(f"--exact (the exact line restriction) is for piecewise-linear networks; "
+                             f"{network.name or 'this network'} ends in {prep.maps[0].kind()}")
     t0 = time.perf_counter()
     bounder = SegmentBounder(network, family, method, batch, prep)
     pb = bound_family(network, family, pieces, method, progress=progress, bounder=bounder, blocks=blocks)
@@ -196,7 +199,7 @@ def certify_case(network: Network, family: Family, spec: CaseSpec, *, prepared: 
         # search on the simplified network in float32: it only proposes profiles, every
         # reported value is a float64 replay on the original network
         calls[0] += x.shape[0]
-        return prep.search.forward(x.to(device=prep.compiled.device, dtype=torch.float32)).double()
+        return prep.search_forward(x.to(device=prep.compiled.device, dtype=torch.float32)).double()
 
     P = family.P
     ref = Refinement(network, family, bounder, PieceSet.from_bounds(pb), budget, solver)

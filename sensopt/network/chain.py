@@ -5,7 +5,7 @@ import torch
 
 from ..core import params
 from .errors import NetworkError
-from .layers import BATCH, Flatten
+from .layers import BATCH, Flatten, Residual
 from .model import Network
 from .tensors import checked_float64, numel, shape_str
 
@@ -27,6 +27,11 @@ class LayerChain:
     - BatchNorm is folded into the Conv2d/Linear right before it, or is a normalisation
       when it comes before the first one (``layers/batchnorm.py``).
 
+    An identity skip, ``x + F(x)``, is read in two calls: ``fork`` where ``x`` is computed
+    and used twice (nothing after it may fold into the layers before it), and ``residual``
+    at the addition, which makes the layers read since the fork the body of one
+    :class:`~sensopt.network.layers.Residual` record.
+
     ``where`` names the node in every message (its op type and position).
     """
 
@@ -41,6 +46,7 @@ class LayerChain:
         self.layers: list = []
         self.pending = None  # (a, b), tensors of self.shape: the input normalisation so far
         self.squeezed = None  # where the output was squeezed to (batch,): nothing may follow
+        self.fence = 0  # no fold reaches into layers before this index (a fork's)
 
     def _open(self, where: str) -> None:
         if self.squeezed is not None:
@@ -48,6 +54,38 @@ class LayerChain:
 
     def _before_layers(self) -> bool:
         return all(layer.reshape_only for layer in self.layers)
+
+    def _can_fold(self) -> bool:
+        return len(self.layers) > self.fence
+
+    def fork(self, where: str) -> tuple:
+        """The live tensor is used twice (a skip starts here): a token for :meth:`residual`."""
+        self._open(where)
+        early = self.pending is not None or self._before_layers()
+        if not early:
+            self.fence = len(self.layers)
+        return (len(self.layers), self.shape, early)
+
+    def residual(self, token: tuple, where: str) -> None:
+        """The live tensor plus the tensor of ``token`` (a :meth:`fork`): the layers since
+        then become one Residual record, ``x + F(x)``."""
+        self._open(where)
+        start, shape, early = token
+        if early:
+            raise NetworkError(f"{where}: a skip connection from before the first Conv or Linear layer "
+                               "is not supported")
+        if tuple(shape) != tuple(self.shape):
+            raise NetworkError(f"{where}: adds a tensor of shape {shape_str(shape)} to one of shape "
+                               f"{shape_str(self.shape)}")
+        body = self.layers[start:]
+        if not body:
+            raise NetworkError(f"{where}: adds a tensor to itself (2 x); write it as a multiplication")
+        try:
+            record = Residual(tuple(body))
+        except NetworkError as exc:
+            raise NetworkError(f"{where}: {exc}") from None
+        self.layers[start:] = [record]
+        self.fence = len(self.layers)
 
     def _constant(self, value, where: str) -> torch.Tensor:
         """``value`` (a number or a tensor) broadcast to one sample, float64."""
@@ -108,7 +146,7 @@ class LayerChain:
             self.pending = (a, b)
             return
         last = self.layers[-1]
-        record = last.absorb_affine(a, b, where)
+        record = last.absorb_affine(a, b, where) if self._can_fold() else None
         if record is None:
             raise NetworkError(
                 f"{where}: arithmetic with a constant after {type(last).__name__} is not supported "
@@ -128,7 +166,7 @@ class LayerChain:
             if norm is not None:
                 self._affine(*norm, where)
                 return
-        else:
+        elif self._can_fold():
             merged = record.fold_into(self.layers[-1], where)
             if merged is not None:
                 self.layers[-1] = merged

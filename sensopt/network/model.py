@@ -15,7 +15,7 @@ import torch
 
 from ..core import params
 from .errors import NetworkError
-from .layers import KINDS, LAYER_TYPES, Layer, ReLU, names
+from .layers import KINDS, LAYER_TYPES, Layer, names
 from .tensors import numel
 
 
@@ -52,6 +52,12 @@ class Network:
                     f"unsupported layer {kind.__name__} at {i} ({kind.__module__}.{kind.__qualname__}); "
                     f"a Network holds sensopt.network.layers {names()} records"
                 )
+            if getattr(layer, "output_only", False) and not all(
+                    later.reshape_only or getattr(later, "output_only", False) for later in self.layers[i + 1:]):
+                raise NetworkError(
+                    f"{type(layer).__name__} at layer {i} is inside the network: sensopt bounds tanh, "
+                    "sigmoid and atan as the output map only (the last layer); inside, use ReLU, "
+                    "Hardtanh or clamp")
             shape = layer.out_shape(shape)
             _require_sample_memory(f"the output of layer {i} ({type(layer).__name__})", shape)
             shapes.append(shape)
@@ -78,8 +84,7 @@ class Network:
         return torch.float64 if t is None else t.dtype
 
     def relu_count(self) -> int:
-        return sum(numel(shape) for layer, shape in zip(self.layers, self.shapes[1:])
-                   if isinstance(layer, ReLU))
+        return sum(layer.relu_units(shape) for layer, shape in zip(self.layers, self.shapes))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Evaluate on a batch (N,C,H,W); returns (N,) in the network's dtype."""

@@ -1,7 +1,9 @@
 """ONNX files read into a Network.
 
-``read_onnx(path)`` parses the file's bytes with ``onnx`` (no external data, no custom
-ops) and reads its graph node by node into the layer records of
+``read_onnx(path)`` parses the file's bytes with ``onnx`` (no custom ops; weights stored
+beside the file, as torch 2.13's default exporter writes them to ``model.onnx.data``, are
+read only from the model's own folder, checked in size and place: ``_Reader._inline``) and
+reads its graph node by node into the layer records of
 :mod:`sensopt.network.layers`, through the same :class:`~sensopt.network.chain.LayerChain` as the
 torch.fx reader. Each op a layer kind reads is read by that kind (its ``onnx_ops`` and
 ``read_onnx``); the reshapes, constants and arithmetic are read here. Supported (default domain):
@@ -35,6 +37,7 @@ installed, else the network cast to float32) and, on certify, at the family's en
 from __future__ import annotations
 
 import os
+from collections import Counter
 from pathlib import Path
 from typing import Union
 
@@ -88,8 +91,8 @@ def _read_bytes(path: Path) -> bytes:
 def read_onnx(path: Union[str, os.PathLike], name: str | None = None) -> Network:
     """Read an ONNX file into a float64 Network (named ``name``, default the file's stem).
 
-    Only ``onnx.load_model_from_string`` parses the file's bytes (external data is refused,
-    never fetched); nothing in it is executed. A float32 (or narrower) graph is evaluated
+    Only ``onnx.load_model_from_string`` parses the file's bytes, and external data is read
+    only from the file's own folder; nothing in it is executed. A float32 (or narrower) graph is evaluated
     in its own precision at the ends of the input box, all zeros and all ones, and refused
     when that is not finite (:func:`check_float32`), as is a weight that float32 cannot
     hold.
@@ -110,8 +113,9 @@ def read_onnx(path: Union[str, os.PathLike], name: str | None = None) -> Network
             f"cannot read ONNX file {path}: not an ONNX model ({type(exc).__name__}: {one_line(exc)})"
         ) from None
     try:
-        reader = _Reader(onnx, model)
+        reader = _Reader(onnx, model, path.parent)
         network = reader.read(path.stem if name is None else name)
+        data = reader.inlined(data)
         if reader.elem_type != onnx.TensorProto.DOUBLE:  # the box's ends, all zeros and all ones
             ones = np.ones((1,) + tuple(network.input_shape))
             _check_finite(data, reader, network, {"the input box's end x = 0": 0 * ones,
@@ -206,8 +210,9 @@ def check_float32(path, frames: dict) -> None:
     path = Path(path)
     data = _read_bytes(path)
     try:
-        reader = _Reader(onnx, onnx.load_model_from_string(data))
+        reader = _Reader(onnx, onnx.load_model_from_string(data), path.parent)
         network = reader.read(path.stem)
+        data = reader.inlined(data)
         if reader.elem_type != onnx.TensorProto.DOUBLE:
             _check_finite(data, reader, network, frames)
     except NetworkError as exc:
@@ -222,8 +227,11 @@ def _where(node, i: int) -> str:
 
 
 class _Reader:
-    def __init__(self, onnx, model):
+    def __init__(self, onnx, model, base: Path | None = None):
         self.onnx = onnx
+        self.model, self.base = model, base  # base: the model's folder (its external data's)
+        self._external: dict = {}  # external data files read, path -> bytes
+        self.external = False  # some tensor was read from an external data file
         graph = model.graph
         self.graph = graph
         if len(graph.sparse_initializer):
@@ -242,13 +250,25 @@ class _Reader:
         self.shapes: dict = {}  # shape values: name -> (list of ints and BATCH, rank 0 or 1)
         self.used = {name for node in graph.node for name in node.input if name}
         self.used.update(v.name for v in graph.output)
+        # how many ops read each tensor's values (a Shape reads only its shape)
+        self.uses = Counter(name for node in graph.node if node.op_type != "Shape"
+                            for name in node.input if name)
+
+    def inlined(self, data: bytes) -> bytes:
+        """The file's bytes, or, when tensors were read from external data, the model with
+        them inside (what onnxruntime is handed: it never opens files beside it)."""
+        if not self.external:
+            return data
+        try:
+            return self.model.SerializeToString()
+        except ValueError:  # over protobuf's 2 GiB: the torch check alone
+            return b""
 
     # -- constants ---------------------------------------------------------------------------
 
     def _array(self, tensor, what: str) -> np.ndarray:
         if tensor.data_location == self.onnx.TensorProto.EXTERNAL:
-            raise NetworkError(f"{what} is stored in an external file; sensopt reads only "
-                               "self-contained ONNX files")
+            self._inline(tensor, what)
         try:
             arr = self.onnx.numpy_helper.to_array(tensor)
         except Exception as exc:
@@ -258,6 +278,55 @@ class _Reader:
             if bad:
                 raise NetworkError(f"{what} holds {bad} NaN/inf value(s) of {arr.size}")
         return arr
+
+    def _inline(self, tensor, what: str) -> None:
+        """Read a tensor stored beside the file (``torch.onnx.export``'s ``model.onnx.data``)
+        into the tensor itself. The file must be in the model's own folder (a plain name or a
+        path below it, no link out of it), a regular file, and the slice within it and
+        within the memory limit; nothing else the entry names is followed."""
+        if self.base is None:
+            raise NetworkError(f"{what} is stored in an external file, and this graph was not read from "
+                               "a file (re-export with external_data=False)")
+        info = {e.key: e.value for e in tensor.external_data}
+        where = info.get("location", "")
+        rel = Path(where)
+        if not where or rel.is_absolute() or ".." in rel.parts or where.startswith(("~", "\\")):
+            raise NetworkError(f"{what} is stored in {where!r}: sensopt reads external data only from a "
+                               "file in the model's own folder")
+        path = self.base / rel
+        try:
+            inside = path.resolve().is_relative_to(self.base.resolve())
+        except OSError:
+            inside = False
+        if not inside:
+            raise NetworkError(f"{what} is stored in {where!r}, which leads out of the model's folder")
+        try:
+            offset, length = int(info.get("offset", 0)), int(info["length"]) if "length" in info else None
+        except ValueError:
+            raise NetworkError(f"{what}: its external data offset/length are not whole numbers") from None
+        dtype = self.onnx.helper.tensor_dtype_to_np_dtype(tensor.data_type)
+        count = 1
+        for d in tensor.dims:
+            count *= int(d)
+        want = count * np.dtype(dtype).itemsize
+        if length is None:
+            length = want
+        if offset < 0 or length != want:
+            raise NetworkError(f"{what}: its external data holds {length} bytes at offset {offset}, its "
+                               f"shape {list(tensor.dims)} of {np.dtype(dtype).name} needs {want}")
+        blob = self._external.get(path)
+        if blob is None:
+            limit = min(params.memory_limit(), 2**31 - 1)
+            blob = params.read_input_bytes(path, "ONNX external data file", limit,
+                                           lambda problem: NetworkError(f"{path}: {problem}"))
+            self._external[path] = blob
+        if offset + length > len(blob):
+            raise NetworkError(f"{what}: its external data runs past the end of {where!r} "
+                               f"({offset} + {length} > {len(blob)} bytes)")
+        tensor.raw_data = blob[offset:offset + length]
+        del tensor.external_data[:]
+        tensor.data_location = self.onnx.TensorProto.DEFAULT
+        self.external = True
 
     def _input_shape(self, value_info):
         what = f"the input {ascii(value_info.name)}"
@@ -329,6 +398,7 @@ class _Reader:
         self.chain = chain
         live = self.input
         data = {live: chain.shape}  # every computed tensor -> its per-sample shape
+        tokens = {}  # tensors used twice (a skip starts there) -> their LayerChain.fork token
         for i, node in enumerate(self.graph.node):
             where = _where(node, i)
             if node.domain not in ("", "ai.onnx"):
@@ -353,19 +423,17 @@ class _Reader:
                 raise NetworkError(f"unsupported {where}: it computes from constants only; "
                                    "sensopt reads constants from initializers and Constant nodes")
             if len(computed) > 1:
-                if op in ("Add", "Sum"):
-                    raise NetworkError(
-                        f"{where} adds two computed tensors ({ascii(computed[0])} and "
-                        f"{ascii(computed[1])}): a residual (skip) connection; a sensopt Network "
-                        "is a chain of layers"
-                    )
-                raise NetworkError(f"{where} combines {len(computed)} computed tensors; a sensopt "
-                                   "Network is a chain of layers")
+                self._combine(node, op, computed, live, tokens, where)
+                live = node.output[0]
+                data[live] = chain.shape
+                if self.uses[live] > 1:
+                    tokens[live] = chain.fork(where)
+                continue
             if computed[0] != live:
                 raise NetworkError(
                     f"{where} reads {ascii(computed[0])}, not the output of the node before it "
-                    f"({ascii(live)}): the graph branches, and a sensopt Network is a chain of layers"
-                )
+                    f"({ascii(live)}): the graph branches; sensopt reads chains of layers with identity "
+                    "skips x + F(x), not a branch with layers of its own (such as a projection shortcut)")
             if op not in _ATTRS:
                 raise NetworkError(f"unsupported {where}; sensopt reads a chain of {SUPPORTED}")
             attrs = self._attributes(node, where)
@@ -382,6 +450,8 @@ class _Reader:
                 raise NetworkError(f"{where} has no output")
             live = node.output[0]
             data[live] = chain.shape
+            if self.uses[live] > 1:
+                tokens[live] = chain.fork(where)
         out = self.graph.output[0].name
         if out != live:
             raise NetworkError(f"the graph output {ascii(out)} is not the last tensor computed "
@@ -390,6 +460,25 @@ class _Reader:
         if self.elem_type != self.onnx.TensorProto.DOUBLE:
             _check_float32_weights(network)
         return network
+
+    def _combine(self, node, op, computed, live, tokens, where: str) -> None:
+        """A node reading two computed tensors: an identity skip ``x + F(x)`` (an Add or a
+        Sum of the live tensor and one it was computed from), else refused by name."""
+        other = [n for n in computed if n != live]
+        if op in ("Add", "Sum") and len(computed) == 2 and live in computed and len(other) == 1 \
+                and other[0] in tokens and not node.attribute:
+            self.chain.residual(tokens[other[0]], where)
+            return
+        if op in ("Add", "Sum"):
+            raise NetworkError(
+                f"{where} adds two computed tensors ({ascii(computed[0])} and {ascii(computed[1])}) "
+                "that are not a tensor and one computed from it by a chain of layers: sensopt reads "
+                "identity skips x + F(x), not a skip with layers of its own (a projection shortcut)")
+        if op == "Concat":
+            raise NetworkError(f"unsupported {where}: a concatenation of computed tensors (sensopt reads "
+                               "chains of layers with identity skips x + F(x))")
+        raise NetworkError(f"{where} combines {len(computed)} computed tensors; sensopt reads chains "
+                           "of layers with identity skips x + F(x)")
 
     def _attributes(self, node, where: str) -> dict:
         out = {}

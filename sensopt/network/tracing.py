@@ -180,6 +180,7 @@ class _Reader:
         self.kind: dict = {}  # node -> "data" | "const" | "size"
         self.value: dict = {}  # const and size nodes -> their value
         self.shape: dict = {}  # data nodes -> the per-sample shape they had
+        self.tokens: dict = {}  # data nodes read twice -> their LayerChain.fork token
         self.live = None
 
     # -- values ------------------------------------------------------------------------------
@@ -239,10 +240,30 @@ class _Reader:
                 ) from None
         raise NetworkError("the graph has no output")
 
-    def _set_data(self, node) -> None:
+    def _set_data(self, node, where: str = "") -> None:
         self.kind[node] = "data"
         self.shape[node] = self.chain.shape
         self.live = node
+        # read twice for its values (not only its size): a skip starts here
+        if node.op != "placeholder" and sum(1 for user in node.users if not _size_only(user)) > 1:
+            self.tokens[node] = self.chain.fork(where)
+
+    def _combine(self, node, op, data, where: str) -> None:
+        """A node reading two computed tensors: an identity skip ``x + F(x)``, else refused."""
+        args = [a for a in node.args if isinstance(a, fx.Node)]
+        other = [n for n in data if n is not self.live]
+        plain_add = op == "add" and not node.kwargs and len(node.args) == 2 and len(args) == 2
+        if plain_add and len(data) == 2 and self.live in data and len(other) == 1 and other[0] in self.tokens:
+            self.chain.residual(self.tokens[other[0]], where)
+            self._set_data(node, where)
+            return
+        if op == "add":
+            raise NetworkError(
+                f"{where} adds two computed tensors ({data[0].name!r} and {data[1].name!r}) that are "
+                "not a tensor and one computed from it by a chain of layers: sensopt reads identity "
+                "skips x + F(x), not a skip with layers of its own (a projection shortcut)")
+        raise NetworkError(f"{where} combines {len(data)} computed tensors; sensopt reads chains of "
+                           "layers with identity skips x + F(x)")
 
     def _constant(self, node, value) -> None:
         self.kind[node] = "const"
@@ -287,13 +308,8 @@ class _Reader:
         if op is None or (isinstance(op, tuple) and op[0] == "module" and not _leaf(op[1])):
             raise NetworkError(f"unsupported {where}; supported: {SUPPORTED}")
         if len(data) > 1:
-            if op == "add":
-                raise NetworkError(
-                    f"{where} adds two computed tensors ({data[0].name!r} and {data[1].name!r}): "
-                    "a residual (skip) connection; a sensopt Network is a chain of layers"
-                )
-            raise NetworkError(f"{where} combines {len(data)} computed tensors; a sensopt Network "
-                               "is a chain of layers")
+            self._combine(node, op, data, where)
+            return
         if data[0] is not self.live:
             raise _NotChain(data[0])
         args, kwargs = self._resolve(node.args), self._resolve(node.kwargs)
@@ -303,7 +319,7 @@ class _Reader:
             op[1].from_call(self, node.target, args, kwargs, where)
         else:
             self._function(op, node, args, kwargs, where)
-        self._set_data(node)
+        self._set_data(node, where)
 
     # -- sizes and constants -----------------------------------------------------------------
 
@@ -454,6 +470,12 @@ class _Reader:
         if isinstance(other, torch.Tensor):
             other = checked_float64(f"{where}: constant", other) if other.is_floating_point() else other
         self.chain.arithmetic(op, other, where, constant_first=not first)
+
+
+def _size_only(user) -> bool:
+    """``user`` reads only a tensor's size (``x.size(0)``, ``x.shape``)."""
+    return (user.op == "call_method" and user.target == "size") or (
+        user.op == "call_function" and user.target is getattr)
 
 
 class _NotChain(Exception):

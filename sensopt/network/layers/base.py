@@ -225,6 +225,10 @@ class Layer:
         """Whether the output is known to be >= 0, given whether the input is."""
         return False
 
+    def relu_units(self, in_shape) -> int:
+        """How many ReLU units it applies to one sample of ``in_shape``."""
+        return 0
+
     # -- torch, export -----------------------------------------------------------------------
 
     def torch_module(self, device=None, dtype=None) -> nn.Module:

@@ -48,6 +48,12 @@ class ReLU(Layer):
     def nonneg_after(self, nonneg):
         return True
 
+    def relu_units(self, in_shape):
+        n = 1
+        for d in in_shape:
+            n *= int(d)
+        return n
+
     def torch_module(self, device=None, dtype=None):
         return nn.ReLU()
 

@@ -1,0 +1,301 @@
+"""The Residual kind: an identity skip, ``y = x + F(x)``, with ``F`` a chain of layer records.
+
+A Network is then a series-parallel graph: a chain whose links may be residual blocks,
+nested to any depth. The readers make one where a graph adds a tensor to an earlier one it
+was computed from (``LayerChain.residual``); a skip with layers of its own (a projection
+shortcut) or a concatenation is refused by name.
+
+The bound engine needs no new rule: the kind lowers to the affine operators and ReLUs it
+already bounds. Each operator of the body becomes a :class:`BoundCarry` that computes that
+operator on its part of the input and carries the block's input beside it, so the ReLUs of
+the body see the carried copy too. When the block's input is known to be >= 0 (it follows a
+ReLU: the usual case) the copy passes those ReLUs unchanged, ``relu(x) = x``, and the engine
+knows it (``nonneg_reach``: those units are stable). Otherwise, when the body has a ReLU,
+the copy is carried as the pair ``(x, -x)`` and restored as ``relu(x) - relu(-x) = x``: the
+same function, with the pair's relaxations. A body without a ReLU is affine and carries
+``x`` as it is. The last operator adds the copy to the body's output.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..errors import NetworkError
+from ..ops import BoundAffine
+from ..tensors import numel
+from .base import Layer
+
+_U64 = 2.0 ** -53
+
+
+class BoundIdentity(BoundAffine):
+    """The identity on one shape: a body stage with no operator of its own (a ReLU first)."""
+
+    reshape_only = True
+
+    def __init__(self, shape):
+        self.in_shape = self.out_shape = tuple(shape)
+
+    def apply(self, x):
+        return x
+
+    apply_linear = apply_abs = apply
+
+    def vjp(self, lam):
+        return lam
+
+    abs_vjp = vjp
+
+    def nonneg_reach(self, bad):
+        return bad
+
+
+class BoundCarry(BoundAffine):
+    """One operator ``inner`` of a residual body with the block's input ``x`` carried beside it.
+
+    The input is ``x`` itself (the body's first operator: ``split`` False) or the flat pair
+    (the body's value, the carry); the output is the flat pair, or, for the body's last
+    operator (``join``), ``inner``'s output plus the restored ``x``. The carry is ``x``
+    (``pair`` False: x >= 0) or ``(x, -x)``, flattened.
+    """
+
+    def __init__(self, inner: BoundAffine, skip_shape, pair: bool, split: bool, join: bool):
+        self.inner, self.pair, self.split, self.join = inner, bool(pair), bool(split), bool(join)
+        self.skip_shape = tuple(skip_shape)
+        self.n_x = numel(self.skip_shape)
+        self.n_c = self.n_x * (2 if self.pair else 1)
+        self.n_in, self.n_out = numel(inner.in_shape), numel(inner.out_shape)
+        self.in_shape = (self.n_in + self.n_c,) if self.split else tuple(inner.in_shape)
+        self.out_shape = tuple(inner.out_shape) if self.join else (self.n_out + self.n_c,)
+        if not self.split and tuple(inner.in_shape) != self.skip_shape:
+            raise NetworkError(f"a residual body starts on shape {inner.in_shape}, its input is {self.skip_shape}")
+        if self.join and tuple(inner.out_shape) != self.skip_shape:
+            raise NetworkError(f"a residual body ends in shape {inner.out_shape}, its input is {self.skip_shape}")
+
+    # -- the parts ---------------------------------------------------------------------------
+
+    def _take(self, x, fork_abs: bool = False):
+        """(the inner operator's input, the carry) of an input batch."""
+        if self.split:
+            return x[:, :self.n_in].reshape((x.shape[0],) + tuple(self.inner.in_shape)), x[:, self.n_in:]
+        flat = x.reshape(x.shape[0], -1)
+        if not self.pair:
+            return x, flat
+        return x, torch.cat([flat, flat if fork_abs else -flat], dim=1)
+
+    def _give(self, y, c, absolute: bool = False):
+        """The output batch from the inner operator's output ``y`` and the carry ``c``."""
+        if not self.join:
+            return torch.cat([y.reshape(y.shape[0], -1), c], dim=1)
+        x = c if not self.pair else (c[:, :self.n_x] + c[:, self.n_x:] if absolute else c[:, :self.n_x] - c[:, self.n_x:])
+        return y + x.reshape(y.shape)
+
+    def apply(self, x):
+        h, c = self._take(x)
+        return self._give(self.inner.apply(h), c)
+
+    def apply_linear(self, x):
+        h, c = self._take(x)
+        return self._give(self.inner.apply_linear(h), c)
+
+    def apply_abs(self, x):
+        h, c = self._take(x, fork_abs=True)
+        return self._give(self.inner.apply_abs(h), c, absolute=True)
+
+    def _back(self, lam, inner_t, absolute: bool):
+        R = lam.shape[0]
+        if self.join:
+            lam_y = lam.reshape((R,) + tuple(self.inner.out_shape))
+            flat = lam.reshape(R, -1)
+            lam_c = flat if not self.pair else torch.cat([flat, flat if absolute else -flat], dim=1)
+        else:
+            lam_y = lam[:, :self.n_out].reshape((R,) + tuple(self.inner.out_shape))
+            lam_c = lam[:, self.n_out:]
+        lam_h = inner_t(lam_y)
+        if self.split:
+            return torch.cat([lam_h.reshape(R, -1), lam_c], dim=1)
+        back = lam_c if not self.pair else (
+            lam_c[:, :self.n_x] + lam_c[:, self.n_x:] if absolute else lam_c[:, :self.n_x] - lam_c[:, self.n_x:])
+        return lam_h + back.reshape(lam_h.shape)
+
+    def vjp(self, lam):
+        return self._back(lam, self.inner.vjp, False)
+
+    def abs_vjp(self, a):
+        return self._back(a, self.inner.abs_vjp, True)
+
+    def _inner_lam(self, lam):
+        R = lam.shape[0]
+        part = lam if self.join else lam[:, :self.n_out]
+        return part.reshape((R,) + tuple(self.inner.out_shape))
+
+    def bias_dot(self, lam):
+        return self.inner.bias_dot(self._inner_lam(lam))
+
+    def fan_in(self):
+        return self.inner.fan_in() + ((2 if self.pair else 1) if self.join else 0)
+
+    def abs_bias(self, like):
+        if self.join:
+            return self.inner.abs_bias(like)
+        return self.bias_vector(self.n_out + self.n_c).to(device=like.device, dtype=like.dtype)
+
+    def bias_vector(self, size):
+        if self.join:
+            return self.inner.bias_vector(size)
+        return torch.cat([self.inner.bias_vector(self.n_out), torch.zeros(self.n_c, dtype=torch.float64)])
+
+    def nonneg_reach(self, bad):
+        if self.split:
+            bad_h = bad[:, :self.n_in].reshape((1,) + tuple(self.inner.in_shape))
+            bad_c = bad[:, self.n_in:]
+        else:
+            bad_h, flat = bad, bad.reshape(1, -1)
+            bad_c = flat if not self.pair else torch.cat([flat, torch.ones_like(flat)], dim=1)
+        reach = self.inner.nonneg_reach(bad_h)
+        if reach is None:
+            reach = torch.ones((1,) + tuple(self.inner.out_shape), dtype=bad.dtype, device=bad.device)
+        if self.join:
+            back = bad_c if not self.pair else torch.ones_like(bad_c[:, :self.n_x])
+            return reach + back.reshape(reach.shape)
+        return torch.cat([reach.reshape(1, -1), bad_c], dim=1)
+
+
+class _ResidualModule(nn.Module):
+    def __init__(self, body: nn.Sequential):
+        super().__init__()
+        self.body = body
+
+    def forward(self, x):
+        return x + self.body(x)
+
+
+@dataclass(frozen=True, eq=False)
+class Residual(Layer):
+    """``x + F(x)``, ``F`` the layer records of ``body`` (the same shape in and out)."""
+
+    body: tuple
+
+    def __post_init__(self):
+        body = tuple(self.body)
+        if not body:
+            raise NetworkError("a residual block needs at least one layer in its body")
+        for layer in body:
+            if not isinstance(layer, Layer):
+                raise NetworkError(f"a residual body holds layer records, got {type(layer).__name__}")
+            if getattr(layer, "output_only", False):
+                raise NetworkError(f"{layer.kind()} inside a residual body: it is bounded at the "
+                                   "network's output only")
+        object.__setattr__(self, "body", body)
+
+    def _shapes(self, shape):
+        shapes = [tuple(shape)]
+        for layer in self.body:
+            shapes.append(layer.out_shape(shapes[-1]))
+        return shapes
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = x
+        for layer in self.body:
+            y = layer.forward(y)
+        return x + y
+
+    def out_shape(self, shape):
+        out = self._shapes(shape)[-1]
+        if tuple(out) != tuple(shape):
+            raise NetworkError(f"a residual body maps shape {tuple(shape)} to {tuple(out)}; an identity "
+                               "skip needs the same shape")
+        return tuple(shape)
+
+    def tensors(self) -> tuple:
+        return tuple(t for layer in self.body for t in layer.tensors())
+
+    def signature(self) -> str:
+        return "Residual[" + ";".join(layer.signature() for layer in self.body) + "]"
+
+    def describe(self) -> str:
+        return "Residual(" + " ".join(layer.describe() for layer in self.body) + ")"
+
+    def to(self, device=None, dtype=None) -> "Residual":
+        return Residual(tuple(layer.to(device, dtype) for layer in self.body))
+
+    def as_float64(self, label: str) -> "Residual":
+        return Residual(tuple(layer.as_float64(f"{label} body {j}") for j, layer in enumerate(self.body)))
+
+    def relu_units(self, in_shape) -> int:
+        return sum(layer.relu_units(s) for layer, s in zip(self.body, self._shapes(in_shape)))
+
+    # -- the bound engine --------------------------------------------------------------------
+
+    def lower(self, in_shape, out_shape, nonneg, device, dtype):
+        stages, shape, known = [[]], tuple(in_shape), nonneg
+        starts = [shape]  # the shape each stage starts on
+        for layer in self.body:
+            after = layer.out_shape(shape)
+            parts = layer.lower(shape, after, known, device, dtype)
+            stages[-1].extend(parts[0])
+            for part in parts[1:]:
+                cur = stages[-1][-1].out_shape if stages[-1] else starts[-1]
+                stages.append(list(part))
+                starts.append(tuple(cur))
+            known = layer.nonneg_after(known)
+            shape = after
+        for stage, start in zip(stages, starts):
+            if not stage:
+                stage.append(BoundIdentity(start))
+        flat = [(k, j) for k, stage in enumerate(stages) for j in range(len(stage))]
+        first, last = flat[0], flat[-1]
+        pair = not nonneg and len(stages) > 1  # a signed copy that crosses a ReLU
+        out = []
+        for k, stage in enumerate(stages):
+            out.append([BoundCarry(op, in_shape, pair=pair, split=(k, j) != first, join=(k, j) == last)
+                        for j, op in enumerate(stage)])
+        return out
+
+    def nonneg_after(self, nonneg):
+        known = nonneg
+        for layer in self.body:
+            known = layer.nonneg_after(known)
+        return nonneg and known
+
+    # -- torch, export -----------------------------------------------------------------------
+
+    def torch_module(self, device=None, dtype=None):
+        return _ResidualModule(nn.Sequential(*[layer.torch_module(device, dtype) for layer in self.body]))
+
+    def onnx_nodes(self, w, cur, i):
+        y = cur
+        for j, layer in enumerate(self.body):
+            y = layer.onnx_nodes(w, y, f"{i}_{j}")
+        w.node("Add", [cur, y], [f"r{i}"], name=f"residual{i}")
+        return f"r{i}"
+
+    def float_error(self, st):
+        """The body's rule on a copy of the interval and error, then the sum: intervals add,
+        errors add, and the graph's own addition rounds by at most u times the magnitude."""
+        lo, hi, err = st.lo, st.hi, st.err
+        for layer in self.body:
+            layer.float_error(st)
+        mag = torch.maximum(lo.abs(), hi.abs()) + torch.maximum(st.lo.abs(), st.hi.abs())
+        slack = 4 * _U64 * mag
+        st.lo, st.hi = lo + st.lo - slack, hi + st.hi + slack
+        st.err = (err + st.err + st.u * (mag + err + st.err)) * (1 + 8 * _U64)
+
+    # -- simplification ----------------------------------------------------------------------
+
+    def magnitude(self, h):
+        y = h
+        for layer in self.body:
+            y = layer.magnitude(y)
+        return h + y
+
+    def abs_apply(self, err):
+        y = err
+        for layer in self.body:
+            y = layer.abs_apply(y)
+        return err + y
+
+
+__all__ = ["BoundCarry", "BoundIdentity", "Residual"]
