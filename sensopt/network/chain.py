@@ -115,8 +115,9 @@ class LayerChain:
 
     def arithmetic(self, op: str, value, where: str, constant_first: bool = False) -> None:
         """The live tensor ``op`` (add, sub, mul, div) a constant (``constant_first``:
-        the constant ``op`` the tensor)."""
-        self._open(where)
+        the constant ``op`` the tensor). A scalar may follow the squeezed output (``2 * y``)."""
+        if self.squeezed is None or numel(getattr(value, "shape", ())) != 1:
+            self._open(where)
         c = self._constant(value, where)
         one, zero = torch.ones_like(c), torch.zeros_like(c)
         if op == "add":
