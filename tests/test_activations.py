@@ -220,3 +220,46 @@ def test_a_residual_pilotnet_with_a_tanh_output_from_the_default_exporter_certif
     for s in np.linspace(lo, hi, 5, dtype=np.float32):
         y = float(sess.run(None, {"X": np.array([[s]], dtype=np.float32)})[0][0, 0])
         assert -1.0 <= y <= 1.0 and math.isfinite(y)
+
+
+class Normed(nn.Module):
+    """BatchNorm after a bias-free Conv2d and after a bias-free Linear, a 2 atan output."""
+
+    def __init__(self):
+        super().__init__()
+        self.c, self.bn = nn.Conv2d(1, 2, 3, bias=False), nn.BatchNorm2d(2)
+        self.f, self.bn1 = nn.Linear(12, 4, bias=False), nn.BatchNorm1d(4)
+        self.o = nn.Linear(4, 1)
+
+    def forward(self, x):
+        x = torch.relu(self.bn(self.c(x)))
+        x = x.reshape(x.shape[0], -1)
+        return 2 * torch.atan(self.o(torch.relu(self.bn1(self.f(x)))))
+
+
+@pytest.mark.parametrize("dynamo", [True, False])
+def test_both_torch_exporters_batchnorm_and_gemm_variants_read_as_the_module(tmp_path, dynamo):
+    """torch 2.13's default exporter folds the BatchNorms and writes Gemm; the TorchScript one
+    writes MatMul and BatchNormalization: both read as the module's function."""
+    pytest.importorskip("onnx")
+    if dynamo:
+        pytest.importorskip("onnxscript", reason="torch.onnx.export's default exporter needs onnxscript")
+    import warnings
+
+    from sensopt.network import read_onnx
+
+    torch.manual_seed(1)
+    module = Normed().eval()
+    with torch.no_grad():
+        for bn in (module.bn, module.bn1):
+            bn.running_mean.uniform_(-0.2, 0.2)
+            bn.running_var.uniform_(0.5, 2.0)
+    path = tmp_path / "normed.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, (torch.rand(1, *IN),), str(path), dynamo=dynamo)
+    net = read_onnx(path)
+    assert net.layers[-1].kind() == "Atan" and net.layers[-1].scale == 2.0
+    x = torch.rand(5, *IN)
+    with torch.no_grad():
+        assert torch.allclose(net.forward(x.double()), module(x).double().reshape(-1), atol=1e-6)
