@@ -6,18 +6,20 @@ import argparse
 
 import numpy as np
 
-from .common import _guard, _write_record
+from .common import _guard, _log, _write_record
 from .results import _source_file
 
 
-def _source_args(p: argparse.ArgumentParser) -> None:
+VEHICLE_HELP = ("a vehicle preset (tesla_model_3, compact_car, suv, delivery_van); its geometry "
+                "and dynamics replace the defaults")
+
+
+def _source_args(p: argparse.ArgumentParser, vehicle_help: str = VEHICLE_HELP) -> None:
     p.add_argument("source", help="a sensopt result JSON, a CSV 'case,lo,hi[,truth]' of certified "
                                   "bounds (steering units), or a study name (certified first, as demo does)")
     p.add_argument("--profile-class", dest="profile_class", default="triangle",
                    help="the profile class whose bounds are read from a result (default triangle)")
-    p.add_argument("--vehicle", default=None,
-                   help="a vehicle preset (tesla_model_3, compact_car, suv, delivery_van); its geometry "
-                        "and dynamics replace the defaults")
+    p.add_argument("--vehicle", default=None, help=vehicle_help)
     p.add_argument("--out", help="write the JSON record (with provenance) here")
     p.add_argument("--trust-edited", action="store_true",
                    help="read a result JSON even when it does not match its integrity digest "
@@ -25,8 +27,9 @@ def _source_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true")
 
 
-def _override_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("inputs (each defaults to the result's own, or the vehicle preset's)")
+def _override_args(p: argparse.ArgumentParser, title: str = "inputs (each defaults to the result's own, "
+                                                                 "or the vehicle preset's)") -> None:
+    g = p.add_argument_group(title)
     g.add_argument("--wheelbase", type=float, help="m")
     g.add_argument("--vehicle-width", type=float, help="m, mirrors included")
     g.add_argument("--lane-width", type=float, help="m")
@@ -53,11 +56,35 @@ def add_parsers(sub) -> None:
                    help=f"tolerance model: {models} (default linear)")
     s.add_argument("--csv", help="write one row per grid point here")
     s.add_argument("--plot", help="write a contour figure of tol and each verdict here (needs matplotlib)")
-    f = sub.add_parser("whatif", help="the verdict table under new inputs beside the nominal one")
-    _source_args(f)
-    _override_args(f)
+    f = sub.add_parser("whatif", help="every case's verdict under a baseline and alternatives side by side "
+                                      "(tol, its change, the verdicts; --drive: the laps driven again)",
+                       description="e.g. sensopt whatif result.json --baseline tesla_model_3 --vs delivery_van "
+                                   "--vs speed=25mph --vs suv,t_cl=2.2. A CHANGE is a vehicle preset and/or "
+                                   "PARAM=VALUE items, comma-separated: wheelbase, vehicle_width, lane_width "
+                                   "(m, mm, ft), speed (m/s, mph, km/h), t_cl (s, ms), delta_max_deg (deg); "
+                                   "a bare number is in the first unit.")
+    _source_args(f, "the old single-change form: with the flags below, one alternative against the result's "
+                    "inputs (the same as --vs vehicle=NAME,...); not with --vs or --baseline")
+    _override_args(f, "the old single-change form (one alternative; the same as --vs PARAM=VALUE,...)")
+    f.add_argument("--baseline", metavar="CHANGE",
+                   help="the baseline: the result's recorded inputs with this change (default: them unchanged)")
+    f.add_argument("--vs", action="append", metavar="CHANGE", default=[],
+                   help="an alternative, applied to the baseline (repeat for more), e.g. delivery_van, "
+                        "speed=25mph, lane_width=3.2, suv,t_cl=2.2")
     f.add_argument("--tolerance-model", dest="model", default="linear",
                    help=f"tolerance model: {models} (default linear)")
+    d = f.add_argument_group("--drive: the laps driven again on each column's vehicle and at its speed")
+    d.add_argument("--drive", action="store_true",
+                   help="re-drive each case's student round its world study's laps on every column's vehicle "
+                        "and speed, and report the worst |CTE| against the lane budget")
+    d.add_argument("--study", help="the world study to drive (default: the one the result names)")
+    d.add_argument("--student", help="the student that drives every case (default: each case's model, "
+                                     "when it is a student of the study)")
+    d.add_argument("--drive-profile", dest="drive_profile", default="1",
+                   help="the strength s along the route: a number in [0, 1] (default 1, the rendered "
+                        "condition) or 'witness' (the case's witness of --profile-class, worse side)")
+    d.add_argument("--case", dest="cases", action="append", default=[], metavar="MODEL/CONDITION",
+                   help="drive only this case (repeat for more; default every case)")
     w.set_defaults(func=cmd_window)
     s.set_defaults(func=cmd_sweep)
     f.set_defaults(func=cmd_whatif)
@@ -207,22 +234,178 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+OVERRIDES = ("wheelbase", "vehicle_width", "lane_width", "speed", "t_cl", "delta_max_deg")
+
+
+def _whatif_changes(args):
+    """(baseline, alternatives, note) from --baseline/--vs, or from the old single-change
+    flags (--vehicle, --speed, ...: one alternative against the result's inputs)."""
+    old = [f"--{k.replace('_', '-')}" for k in OVERRIDES if getattr(args, k) is not None]
+    old = (["--vehicle"] if args.vehicle else []) + old
+    if old and (args.vs or args.baseline):
+        raise ValueError(f"whatif: {old[0]} is the old single-change form; with --vs or --baseline give every "
+                         f"change as a CHANGE, e.g. --vs {_old_spec(args)}")
+    if old:
+        spec = _old_spec(args)
+        return None, [spec], f"{' '.join(old)} read as --vs {spec} (one alternative against the result's inputs)"
+    return args.baseline, list(args.vs), None
+
+
+def _old_spec(args) -> str:
+    items = [f"vehicle={args.vehicle}"] if args.vehicle else []
+    items += [f"{k}={getattr(args, k):g}" for k in OVERRIDES if getattr(args, k) is not None]
+    return ",".join(items) or "speed=25mph"
+
+
 def cmd_whatif(args) -> int:
-    from ..sensitivity import whatif
+    from ..core.provenance import file_sha256
+    from ..sensitivity import read_source
+    from ..sensitivity.whatif import compare
 
     _check_model(args.model)
-    cases, nominal, inputs = _sensitivity_inputs(args)
-    new, changes = _overridden(nominal, args)
-    if args.vehicle:  # the preset replaced the geometry: say so against the result's own inputs
-        nominal_source = "the result's inputs with the vehicle preset"
-    else:
-        nominal_source = "the result's inputs"
-    res = whatif(cases, nominal, new, model=args.model, vehicle=args.vehicle)
-    print(f"nominal: {nominal_source}")
-    print(res.format())
-    _write_record(args, "sensopt what-if: verdicts under new inputs beside the nominal ones",
-                  {"whatif": res.as_dict()}, inputs,
-                  {"nominal_inputs": nominal.as_dict(), "new_inputs": new.as_dict(),
-                   "vehicle": args.vehicle, "model": args.model, "profile_class": args.profile_class})
+    baseline, alternatives, note = _whatif_changes(args)
+    if args.drive:
+        _check_drive_profile(args.drive_profile)
+    elif args.study or args.student or args.cases or args.drive_profile != "1":
+        flag = next(f for f, v in (("--study", args.study), ("--student", args.student),
+                                   ("--case", args.cases), ("--drive-profile", True)) if v)
+        raise ValueError(f"whatif: {flag} is for --drive (the laps driven again); add --drive or leave it out")
+    src = _source_file(args.source, args.quiet)
+    _guard(args, [("the source", src)])
+    cases, recorded = read_source(src, args.profile_class, trust_edited=args.trust_edited)
+    res = compare(cases, recorded, alternatives, baseline, model=args.model, source=str(src))
+    if note:
+        res.notes.append(note)
+    if not res.alternatives:
+        res.notes.append("no alternative given: only the baseline is shown (compare with --vs CHANGE, "
+                         "e.g. --vs delivery_van or --vs speed=25mph)")
+    record = {"whatif": res.as_dict()}
+    inputs = {"cases": {"path": str(src), "sha256": file_sha256(src), "profile_class": args.profile_class}}
+    text = res.format()
+    if args.drive:
+        drives, study = _whatif_drives(res, src, args)
+        record["driven"] = drives
+        inputs["study"] = study
+        text += "\n\n" + _format_drives(res, drives)
+    print(text)
+    _write_record(args, "sensopt what-if: every verdict under a baseline and alternatives side by side",
+                  record, inputs,
+                  {"recorded_inputs": None if recorded is None else recorded.as_dict(),
+                   "baseline": baseline, "alternatives": alternatives, "model": args.model,
+                   "profile_class": args.profile_class, "drive": bool(args.drive),
+                   "drive_profile": args.drive_profile if args.drive else None,
+                   "study": args.study, "student": args.student, "drive_cases": args.cases or None})
     return 0
 
+
+def _check_drive_profile(text: str) -> None:
+    if text.strip().lower() == "witness":
+        return
+    try:
+        s = float(text)
+    except ValueError:
+        s = None
+    if s is None or not 0.0 <= s <= 1.0:
+        raise ValueError(f"--drive-profile {text!r}: give a strength in [0, 1] or 'witness'")
+
+
+def _whatif_drives(res, src, args):
+    """Every case driven under every column: {case: {column label: summary or {"not_driven": why}}},
+    and the study's provenance. Columns that drive the same vehicle at the same speed (a T_cl
+    change) share one drive."""
+    from ..closedloop.drive import DriveError, check_condition, check_student
+    from ..closedloop.redrive import drive_summary, redrive, world_setup
+    from ..results.records import ResultError, read_result
+    from ..study.studies import build_study, load_study
+
+    name = args.study
+    if name is None:
+        try:
+            name = read_result(src, trust_edited=args.trust_edited).study
+        except ResultError:  # a CSV of bounds names no study
+            name = None
+    if not name:
+        raise ValueError(f"whatif --drive: {src} names no world study; pass --study NAME")
+    config = load_study(name)
+    if config.kind != "world":
+        raise ValueError(f"whatif --drive --study {name}: not a world study ({config.kind}); nothing to drive")
+    built = build_study(config, log=_log(args))
+    known = {r.name for r in res.rows}
+    unknown = [c for c in args.cases if c not in known]
+    if unknown:
+        raise ValueError(f"whatif --case {unknown[0]!r}: no such case; cases: {', '.join(sorted(known))}")
+    rows = [r for r in res.rows if not args.cases or r.name in args.cases]
+    plan = []
+    for r in rows:
+        model, sep, condition = r.name.rpartition("/")
+        if not sep:
+            raise ValueError(f"whatif --drive: case {r.name!r} is not MODEL/CONDITION; nothing names what to drive")
+        if condition == "clear":
+            continue  # clear against clear: the vacuous case, nothing to disturb
+        check_condition(condition)
+        student = args.student or model
+        try:
+            check_student(config, student)
+        except DriveError as exc:
+            raise ValueError(f"whatif --drive: case {r.name}: {exc} (pass --student)") from None
+        profile = args.drive_profile.strip()
+        if profile.lower() == "witness":
+            profile = f"{src}:{r.name}:{args.profile_class}"
+        plan.append((r.name, student, condition, profile))
+    log = _log(args)
+    out, memo = {}, {}
+    for case, student, condition, profile in plan:
+        out[case] = {}
+        for col in res.columns:
+            try:
+                params, loop = world_setup(config.spec, col.inputs, col.vehicle)
+            except DriveError as exc:
+                out[case][col.label] = {"not_driven": str(exc)}
+                continue
+            key = (student, condition, profile, params, loop)
+            if key not in memo:
+                if log:
+                    log(f"driving {student} in {condition} ({col.label}: {params.vehicle.name}, "
+                        f"{params.speed:.4g} m/s)")
+                d = redrive(built, student, condition, col.inputs, col.vehicle, profile,
+                            trust_edited=args.trust_edited)
+                memo[key] = drive_summary(d, params)
+            out[case][col.label] = memo[key]
+    files = (built.manifest or {}).get("files", {})
+    study = {"name": config.name, "digest": (built.manifest or {}).get("digest"),
+             "students": {s: files.get(f"{s}.pt") for s in sorted({p[1] for p in plan})},
+             "captures": {"sha256": files.get("captures.npz")}}
+    return out, study
+
+
+def _format_drives(res, drives: dict) -> str:
+    from ..closedloop.drive import _word
+    from ..core.names import safe_text
+    from ..sensitivity.whatif import _wrap
+
+    keys = ["baseline"] + [chr(ord("A") + i) if i < 26 else f"#{i + 1}" for i in range(len(res.alternatives))]
+    lines = ["  driven: each case's student round its world study's laps on each column's vehicle and at its "
+             "speed; worst |CTE| / lane budget, m:"]
+    if not drives:
+        return "\n".join(lines + ["  (no case to drive: only vacuous clear cases)"])
+    w = max(len(safe_text(c)) for c in drives) + 2
+    cells = {c: [] for c in drives}
+    for c, per in drives.items():
+        for col in res.columns:
+            d = per[col.label]
+            cells[c].append("not driven" if "not_driven" in d else
+                            f"{_word(d['verdict'])} {d['worst_cte_m']:.3f} / {d['budget_m']:.3f}")
+    cw = max([len(v) for vs in cells.values() for v in vs] + [len(k) for k in keys]) + 2
+    lines.append("  " + "case".ljust(w) + "".join(k.ljust(cw) for k in keys))
+    for c, vs in cells.items():
+        lines.append(("  " + safe_text(c).ljust(w) + "".join(v.ljust(cw) for v in vs)).rstrip())
+    first = next(iter(drives.values()))
+    profile = next((d["profile"] for d in first.values() if "profile" in d), "")
+    lines += _wrap(f"profile: {profile}. pass: every lap kept |CTE| within the budget (lane - vehicle width) / 2 "
+                   "of the column's vehicle; FAIL: a lap left the lane. A driven lap is one profile observed in "
+                   "the simulator, not a proof; T_cl changes nothing that is driven.")
+    for k, col in zip(keys, res.columns):
+        why = sorted({per[col.label]["not_driven"] for per in drives.values() if "not_driven" in per[col.label]})
+        for r in why:
+            lines += _wrap(f"{k} not driven: {r}")
+    return "\n".join(lines)

@@ -57,8 +57,9 @@ from ..core.provenance import provenance
 from ..core.verdict import FAIL, PASS, REPRODUCIBILITY_MARGIN_M, case_verdict, lap_verdict
 from ..sim.conditions import CONDITIONS, Clear, ConditionError, Fog, LowSun, Night, get_condition
 from ..sim.laps import LAP_OFFSETS, _where, drive, start_states, ticks_within, worst_cte_after
+from ..sim.plant import LoopSpec
 from ..sim.render import Camera, render_crop
-from ..sim.vehicle import cte_budget
+from ..sim.vehicle import VehicleParams, cte_budget
 from .profiles import DriveError, Profile, _strength, _world_spec, parse_profile_spec, witness_profile
 
 __all__ = [
@@ -340,7 +341,8 @@ def _frames(route, states, s, clear, cond, crop, camera, physical, cache):
 
 def drive_profile(built, student, condition: str, profile, physical: bool = False, *,
                   trust_edited: bool = False, cache: RenderCache | None = None,
-                  camera: Camera | None = None, max_steps: int | None = None, log=None) -> DriveResult:
+                  camera: Camera | None = None, max_steps: int | None = None, params: VehicleParams | None = None,
+                  loop: LoopSpec | None = None, log=None) -> DriveResult:
     """Drive the study's laps with ``student`` seeing ``condition`` at the strengths of
     ``profile`` (a :class:`Profile`, or a spec for :func:`parse_profile_spec`).
 
@@ -350,6 +352,9 @@ def drive_profile(built, student, condition: str, profile, physical: bool = Fals
     (:func:`physical_condition`) instead of blending pixels. ``cache``: the render cache
     (default: the module's :data:`CACHE`, shared by every call). ``max_steps``: stop every
     lap after that many ticks (unfinished: it does not pass); default a full traversal.
+    ``params``, ``loop``: another vehicle or speed, and its loop (default the study's own
+    ``spec.params`` and ``spec.loop``; :mod:`.redrive` makes them for a what-if); the lane
+    budget is that vehicle's.
     """
     t0 = time.perf_counter()
     spec = _world_spec(built)
@@ -359,8 +364,8 @@ def drive_profile(built, student, condition: str, profile, physical: bool = Fals
     cache = CACHE if cache is None else cache
     camera = camera or Camera()
     tour = spec.tour
-    params = spec.params
-    loop = spec.loop
+    params = spec.params if params is None else params
+    loop = spec.loop if loop is None else loop
     crop = spec.crop
     budget = cte_budget(params=params)
     offsets = tuple(tuple(float(v) for v in o) for o in LAP_OFFSETS[: spec.laps])
