@@ -11,6 +11,7 @@ from sensopt import cli
 from sensopt.report.tables import write_json
 from sensopt.results.records import stamp
 from sensopt.vehicle.inputs import linear_tolerance
+from sensopt.vehicle.presets import PRESETS
 
 TOL = linear_tolerance()
 CSV = f"""case,lo,hi,truth
@@ -72,12 +73,73 @@ def test_whatif_marks_changes_and_unchanged_inputs_change_nothing(table, tmp_pat
     rc, same, err = run(["whatif", str(table), "--out", str(tmp_path / "same.json")], capsys)
     assert rc == 0, err
     rec = json.loads((tmp_path / "same.json").read_text())["whatif"]
-    assert not any(c["changed"] for c in rec["cases"])
+    assert len(rec["columns"]) == 1 and not any(any(c["changed"]) for c in rec["cases"])
+    assert "no alternative given" in same and "--vs" in same
+    # the old single-change form is one alternative against the result's inputs
     rc, text, err = run(["whatif", str(table), "--speed", "12", "--out", str(tmp_path / "fast.json")], capsys)
     assert rc == 0, err
     rec = json.loads((tmp_path / "fast.json").read_text())["whatif"]
-    changed = {c["name"] for c in rec["cases"] if c["changed"]}
+    changed = {c["name"] for c in rec["cases"] if c["changed"][1]}
     assert changed == {"close"}  # tol falls as 1/v^2: 0.555 tol at 12 m/s, "safe" needs 0.5
+    assert rec["changes"] == {"speed=12": ["close"]} and "read as --vs speed=12" in text
+
+
+def test_whatif_compares_a_baseline_with_alternatives_side_by_side(table, tmp_path, capsys):
+    """Two vehicles and a speed in one command: each column's tol, its change from the
+    baseline and every case's verdict under it (a preset no longer replaces the nominal)."""
+    out = tmp_path / "w.json"
+    rc, text, err = run(["whatif", str(table), "--baseline", "tesla_model3", "--vs", "delivery_van",
+                         "--vs", "speed=25mph", "--out", str(out)], capsys)
+    assert rc == 0, err
+    rec = json.loads(out.read_text())
+    cols = rec["whatif"]["columns"]
+    assert [c["label"] for c in cols] == ["tesla_model3", "delivery_van", "speed=25mph"]
+    van = linear_tolerance(PRESETS["delivery_van"].inputs())
+    fast = linear_tolerance(PRESETS["tesla_model_3"].inputs(speed=25 * 0.44704))
+    assert cols[0]["tol"] == pytest.approx(TOL) and cols[1]["tol"] == pytest.approx(van)
+    assert cols[2]["tol"] == pytest.approx(fast) and cols[2]["changed"] == {"speed": [8.9408, 25 * 0.44704]}
+    assert cols[1]["changed"]["wheelbase"] == [3.005, 3.3]
+    rows = {c["name"]: c for c in rec["whatif"]["cases"]}
+    # "close" (0.9 tol) certifies on the van (tol 1.48x) and not at 25 mph (0.64x); no witness: never violated
+    assert rows["close"]["verdicts"] == ["certified", "certified", "inconclusive"]
+    assert rows["close"]["changed"] == [False, False, True]
+    assert rows["bad"]["verdicts"] == ["inconclusive", "inconclusive", "inconclusive"]
+    # tol ~ 1/v^2 and ~ 1/T^2: each column's highest certified speed and longest certified T_cl
+    assert rows["close"]["max_speed"][1] == pytest.approx(8.9408 * (van / (0.9 * TOL)) ** 0.5, rel=1e-9)
+    assert rows["close"]["max_tcl"][2] == pytest.approx(1.85 * (fast / (0.9 * TOL)) ** 0.5, rel=1e-9)
+    assert rec["whatif"]["changes"] == {"delivery_van": [], "speed=25mph": ["close"]}
+    assert f"tol {van:.6g} (+{van - TOL:.6g}" in text and "11.18 m/s = 25 mph" in text
+    flat = " ".join(text.split())  # the notes are wrapped
+    for words in ("baseline", "bound", "witness", "steering units", "certified while tol >= bound",
+                  "violated while tol < witness", "verdict differs from the baseline's"):
+        assert words in flat
+    assert rec["provenance"]["parameters"]["alternatives"] == ["delivery_van", "speed=25mph"]
+
+
+def test_whatif_vehicle_alone_is_an_alternative_not_a_new_nominal(table, tmp_path, capsys):
+    """The issue's symptom: --vehicle delivery_van printed 'what if nothing: tol 0.022715 ->
+    0.022715' (the preset replaced the nominal). Now it is compared with the result's inputs."""
+    rc, text, err = run(["whatif", str(table), "--vehicle", "delivery_van", "--out", str(tmp_path / "v.json")],
+                        capsys)
+    assert rc == 0, err
+    cols = json.loads((tmp_path / "v.json").read_text())["whatif"]["columns"]
+    assert cols[0]["tol"] == pytest.approx(TOL) and cols[0]["inputs"]["wheelbase"] == 3.005
+    assert cols[1]["tol"] == pytest.approx(linear_tolerance(PRESETS["delivery_van"].inputs()))
+    assert "what if nothing" not in text and "read as --vs vehicle=delivery_van" in " ".join(text.split())
+
+
+def test_whatif_verdicts_flip_at_the_bound_and_at_the_witness(tmp_path, capsys):
+    """A verdict flips where tol crosses the certified bound (certified <-> not) or the
+    exhibited witness value (violated <-> not): T_cl chosen around both thresholds."""
+    p = tmp_path / "w.csv"
+    p.write_text(f"case,lo,hi,exh_lo,exh_hi\nc,{-0.5 * TOL},{0.8 * TOL},{-0.2 * TOL},{0.6 * TOL}\n")
+    t = [1.85 / (r ** 0.5) for r in (0.81, 0.79, 0.61, 0.59)]  # tol = r TOL: just above/below each threshold
+    rc, text, err = run(["whatif", str(p), *[f"--vs=t_cl={x!r}" for x in t], "--out", str(tmp_path / "f.json")],
+                        capsys)
+    assert rc == 0, err
+    row = json.loads((tmp_path / "f.json").read_text())["whatif"]["cases"][0]
+    assert row["verdicts"] == ["certified", "certified", "inconclusive", "inconclusive", "violated"]
+    assert row["bound"] == pytest.approx(0.8 * TOL) and row["witness"] == pytest.approx(0.6 * TOL)
 
 
 def test_whatif_reads_a_result_file(tmp_path, capsys):
@@ -111,6 +173,13 @@ def test_whatif_reads_a_result_file(tmp_path, capsys):
     (("--t-cl", "0"), "t_cl"),
     (("--vehicle", "tractor"), "tractor"),
     (("--tolerance-model", "quantum"), "quantum"),
+    (("--vs", "tractor"), "unknown vehicle 'tractor'"),
+    (("--vs", "speed=fast"), "speed='fast' is not a number"),
+    (("--vs", "gearbox=5"), "unknown parameter 'gearbox'"),
+    (("--vs", "suv,compact_car"), "names two vehicles"),
+    (("--vs", "speed=10,speed=12"), "speed is given twice"),
+    (("--vs", "lane_width=7ft"), "lane_width"),
+    (("--baseline", "suv", "--speed", "12"), "--vs speed=12"),
 ])
 def test_bad_parameters_get_one_line_errors(table, capsys, extra, needle):
     rc, out, err = run(["whatif", str(table), *extra], capsys)

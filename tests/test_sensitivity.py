@@ -246,6 +246,50 @@ def test_whatif_marks_changes_and_finds_the_limits():
     assert "* b" in r.format()
 
 
+@pytest.mark.parametrize("spec, vehicle, values", [
+    ("delivery_van", "delivery_van", {}),
+    ("vehicle=SUV", "suv", {}),
+    ("tesla_model3", "tesla_model_3", {}),  # a missing underscore is forgiven
+    ("speed=25mph", None, {"speed": 25 * 0.44704}),
+    ("speed=36km/h", None, {"speed": 10.0}),
+    ("speed=12 m/s", None, {"speed": 12.0}),
+    ("t-cl=2500ms", None, {"t_cl": 2.5}),
+    ("lane=12ft", None, {"lane_width": 12 * 0.3048}),
+    ("compact_car, wheelbase=2.7, delta_max=30", "compact_car", {"wheelbase": 2.7, "delta_max_deg": 30.0}),
+])
+def test_a_change_reads_presets_parameters_and_units(spec, vehicle, values):
+    from sensopt.sensitivity.whatif import Change
+
+    c = Change.parse(spec)
+    assert c.vehicle == vehicle
+    assert dict(c.values) == pytest.approx(values)
+
+
+def test_compare_applies_each_alternative_to_the_baseline_and_reads_its_own_dynamics():
+    """A preset replaces the column's geometry (not the nominal), parameters apply after it,
+    and the dynamic model reads the column's preset (its own, else the baseline's)."""
+    from sensopt.sensitivity.whatif import compare
+    from sensopt.vehicle.models import tolerance
+    from sensopt.vehicle.presets import PRESETS
+
+    cases = [case("a", 0.9 * TOL0, 0.5 * TOL0), case("b", 2 * TOL0, 1.2 * TOL0)]
+    r = compare(cases, BASE, ["delivery_van", "speed=12"], baseline="suv", model="dynamic", limits=False)
+    suv, van = PRESETS["suv"], PRESETS["delivery_van"]
+    base, a, b = r.columns
+    assert base.inputs == suv.inputs() and base.vehicle == "suv"
+    assert a.inputs == van.inputs() and a.vehicle == "delivery_van"
+    assert b.inputs == suv.inputs(speed=12.0) and b.vehicle == "suv" and b.changed == {"speed": [BASE.speed, 12.0]}
+    assert close(a.tol, tolerance(van.inputs(), "dynamic", van, grad=False).tol)
+    assert close(b.tol, tolerance(suv.inputs(speed=12.0), "dynamic", suv, grad=False).tol)
+    for row, c in zip(r.rows, cases):
+        assert row.verdicts == [verdict_at(c, col.tol) for col in r.columns]
+        assert row.changed == [v != row.verdicts[0] for v in row.verdicts]
+    assert r.as_dict()["changes"] == {col.label: r.changes(i + 1) for i, col in enumerate(r.alternatives)}
+    assert all(row.max_speed == row.max_tcl == [] for row in r.rows) and "not looked for" in r.format()
+    with pytest.raises(SensitivityError, match="lane_width"):
+        compare(cases, BASE, ["lane_width=2"])
+
+
 def test_whatif_with_a_fake_model():
     def fake(p):
         return 0.03 * math.exp(-p.t_cl) * 9 / p.speed

@@ -73,6 +73,9 @@ def add_parsers(sub) -> None:
                         "speed=25mph, lane_width=3.2, suv,t_cl=2.2")
     f.add_argument("--tolerance-model", dest="model", default="linear",
                    help=f"tolerance model: {models} (default linear)")
+    f.add_argument("--no-limits", dest="limits", action="store_false",
+                   help="leave out each case's highest certified speed and longest certified T_cl per column "
+                        "(under the dynamic model they take about 5 s a column)")
     d = f.add_argument_group("--drive: the laps driven again on each column's vehicle and at its speed")
     d.add_argument("--drive", action="store_true",
                    help="re-drive each case's student round its world study's laps on every column's vehicle "
@@ -273,7 +276,7 @@ def cmd_whatif(args) -> int:
     src = _source_file(args.source, args.quiet)
     _guard(args, [("the source", src)])
     cases, recorded = read_source(src, args.profile_class, trust_edited=args.trust_edited)
-    res = compare(cases, recorded, alternatives, baseline, model=args.model, source=str(src))
+    res = compare(cases, recorded, alternatives, baseline, model=args.model, source=str(src), limits=args.limits)
     if note:
         res.notes.append(note)
     if not res.alternatives:
@@ -292,7 +295,7 @@ def cmd_whatif(args) -> int:
                   record, inputs,
                   {"recorded_inputs": None if recorded is None else recorded.as_dict(),
                    "baseline": baseline, "alternatives": alternatives, "model": args.model,
-                   "profile_class": args.profile_class, "drive": bool(args.drive),
+                   "profile_class": args.profile_class, "limits": bool(args.limits), "drive": bool(args.drive),
                    "drive_profile": args.drive_profile if args.drive else None,
                    "study": args.study, "student": args.student, "drive_cases": args.cases or None})
     return 0

@@ -240,7 +240,7 @@ class CaseRow:
     witnesses (violated iff tol < witness; None when it has none, or they stay at zero).
     Per column: the verdict, whether it differs from the baseline's, and the highest
     certified speed (m/s) and longest certified T_cl (s) at that column's other inputs (inf:
-    over the whole range looked at; None: nowhere in it)."""
+    over the whole range looked at; None: nowhere in it; both lists empty when not looked for)."""
 
     name: str
     truth: bool | None
@@ -333,6 +333,11 @@ class Comparison:
         def lim(v, unit):
             return "never" if v is None else ("beyond range" if v == math.inf else f"{v:.4g} {unit}")
         lw = cw + 10
+        if not any(r.max_speed for r in self.rows):
+            out += [""] + _wrap("highest certified speed / longest certified T_cl: not looked for (--no-limits).")
+            for n in self.notes:
+                out += _wrap(f"note: {n}")
+            return "\n".join(line.rstrip() for line in out)
         out.append("")
         out.append("  highest certified speed / longest certified T_cl, the rest at the column's inputs:")
         out.append(f"  {'case'.ljust(w)}  " + "".join(k.ljust(lw) for k in keys))
@@ -353,7 +358,7 @@ def _wrap(text: str, width: int = 100) -> list:
 
 def compare(cases: Sequence[CaseBounds], nominal: ToleranceInputs | None = None,
             alternatives: Sequence = (), baseline=None, model="linear", *, source: str = "",
-            speed_range: tuple = SPEED_RANGE, tcl_range: tuple = (T_MIN, T_MAX)) -> Comparison:
+            speed_range: tuple = SPEED_RANGE, tcl_range: tuple = (T_MIN, T_MAX), limits: bool = True) -> Comparison:
     """Each case's verdict under a baseline and every alternative, side by side.
 
     ``nominal``: the inputs the certificate recorded (default the seed paper's car);
@@ -361,7 +366,9 @@ def compare(cases: Sequence[CaseBounds], nominal: ToleranceInputs | None = None,
     for the nominal itself; ``alternatives``: Changes (or texts) each applied to the baseline
     (a preset replaces the baseline's vehicle; values replace its parameters). A column's
     preset (its own, else the baseline's) is the vehicle whose dynamics the ``dynamic`` model
-    reads."""
+    reads. ``limits``: find each case's highest certified speed and longest certified T_cl
+    per column (a scan of each; about 5 s a column under the ``dynamic`` model); without,
+    ``max_speed`` and ``max_tcl`` are empty."""
     recorded = nominal is not None
     nominal = nominal or ToleranceInputs()
     speed_range = check_domain("speed", *pair_of(speed_range, "speed_range"))
@@ -396,7 +403,8 @@ def compare(cases: Sequence[CaseBounds], nominal: ToleranceInputs | None = None,
         d = inputs.as_dict()
         changed = {k: [bd[k], d[k]] for k in bd if d[k] != bd[k]} if columns else {}
         columns.append(Column(label, change, inputs, vehicle_name(vehicle), tol, changed))
-        scans.append((scan(f, inputs, vehicle, "speed", speed_range), scan(f, inputs, vehicle, "t_cl", tcl_range)))
+        if limits:
+            scans.append((scan(f, inputs, vehicle, "speed", speed_range), scan(f, inputs, vehicle, "t_cl", tcl_range)))
     rows = []
     for c in cases:
         vs = [verdict_at(c, col.tol) for col in columns]
