@@ -71,6 +71,22 @@ def test_whatif_drive_redrives_each_column_and_says_whether_the_lap_holds(tiny, 
     assert prov["parameters"]["alternatives"] == ["speed=30mph", "delivery_van", "lane_width=3.2"]
 
 
+def test_whatif_drive_the_witness_of_the_class(tiny, tmp_path, capsys, monkeypatch):
+    """--drive-profile witness drives the case's witness of --profile-class (worse side), as
+    world drive --profile RESULT:CASE:CLASS does."""
+    built, root, result = tiny
+    monkeypatch.setenv("SENSOPT_CACHE", str(root / "cache"))
+    out = tmp_path / "w.json"
+    rc = main(["whatif", str(result), "--drive", "--study", str(built.config.path), "--quiet",
+               "--drive-profile", "witness", "--profile-class", "square", "--out", str(out)])
+    text, err = capsys.readouterr()
+    assert rc == 0, err
+    (d,) = read_json(out)["driven"][f"{STUDENT}/fog"].values()
+    own = wd.drive_profile(built, STUDENT, "fog", f"{result}:{STUDENT}/fog:square")
+    assert d["worst_cte_m"] == own.worst_cte_m and d["profile"] == own.profile.describe()
+    assert "square" in d["profile"] and "no alternative given" in text
+
+
 def test_world_setup_is_the_studys_own_at_its_inputs_and_refuses_what_cannot_be_driven():
     spec = SimpleNamespace(params=LoopSpec().params(VehicleParams()), loop=LoopSpec())  # the dynamic loop
     params, loop = world_setup(spec, ToleranceInputs())

@@ -75,7 +75,7 @@ def add_parsers(sub) -> None:
                    help=f"tolerance model: {models} (default linear)")
     f.add_argument("--no-limits", dest="limits", action="store_false",
                    help="leave out each case's highest certified speed and longest certified T_cl per column "
-                        "(under the dynamic model they take about 5 s a column)")
+                        "(under the dynamic model they take several seconds a column)")
     d = f.add_argument_group("--drive: the laps driven again on each column's vehicle and at its speed")
     d.add_argument("--drive", action="store_true",
                    help="re-drive each case's student round its world study's laps on every column's vehicle "

@@ -317,11 +317,13 @@ class Comparison:
         def cell(v, changed):
             return (v + ("*" if changed else "")).ljust(cw)
 
+        bounds = [f"{r.bound:.6g}" for r in self.rows]
+        wits = ["-" if r.witness is None else f"{r.witness:.6g}" for r in self.rows]
+        bw, ww = max(map(len, bounds + ["bound"])), max(map(len, wits + ["witness"]))
         out.append("")
-        out.append(f"  {'case'.ljust(w)}  {'bound':>9}  {'witness':>9}  " + "".join(k.ljust(cw) for k in keys))
-        for r in self.rows:
-            wit = "-" if r.witness is None else f"{r.witness:.6g}"
-            out.append(f"  {safe_text(r.name).ljust(w)}  {r.bound:>9.6g}  {wit:>9}  "
+        out.append(f"  {'case'.ljust(w)}  {'bound'.rjust(bw)}  {'witness'.rjust(ww)}  " + "".join(k.ljust(cw) for k in keys))
+        for r, bd_, wt in zip(self.rows, bounds, wits):
+            out.append(f"  {safe_text(r.name).ljust(w)}  {bd_.rjust(bw)}  {wt.rjust(ww)}  "
                        + "".join(cell(v, ch) for v, ch in zip(r.verdicts, r.changed)))
         counts = ", ".join(f"{k} {len(self.changes(i + 1))}" for i, k in enumerate(keys[1:]))
         out += _wrap("bound: the certified bound max(|lo|, |hi|) on the road-averaged bias, steering units; "
@@ -338,12 +340,13 @@ class Comparison:
             for n in self.notes:
                 out += _wrap(f"note: {n}")
             return "\n".join(line.rstrip() for line in out)
+        cells = [[f"{lim(v, 'm/s')} / {lim(t, 's')}" for v, t in zip(r.max_speed, r.max_tcl)] for r in self.rows]
+        lw = max([len(c) + 2 for row in cells for c in row] + [lw])
         out.append("")
         out.append("  highest certified speed / longest certified T_cl, the rest at the column's inputs:")
         out.append(f"  {'case'.ljust(w)}  " + "".join(k.ljust(lw) for k in keys))
-        for r in self.rows:
-            out.append(f"  {safe_text(r.name).ljust(w)}  " + "".join(
-                f"{lim(v, 'm/s')} / {lim(t, 's')}".ljust(lw) for v, t in zip(r.max_speed, r.max_tcl)))
+        for r, row in zip(self.rows, cells):
+            out.append(f"  {safe_text(r.name).ljust(w)}  " + "".join(c.ljust(lw) for c in row))
         out += _wrap(f"looked for over {self.speed_range[0]:g}-{self.speed_range[1]:g} m/s and "
                      f"{self.tcl_range[0]:g}-{self.tcl_range[1]:g} s ('beyond range': certified over all of "
                      "it; 'never': nowhere in it).")
@@ -367,7 +370,7 @@ def compare(cases: Sequence[CaseBounds], nominal: ToleranceInputs | None = None,
     (a preset replaces the baseline's vehicle; values replace its parameters). A column's
     preset (its own, else the baseline's) is the vehicle whose dynamics the ``dynamic`` model
     reads. ``limits``: find each case's highest certified speed and longest certified T_cl
-    per column (a scan of each; about 5 s a column under the ``dynamic`` model); without,
+    per column (a scan of each; several seconds a column under the ``dynamic`` model); without,
     ``max_speed`` and ``max_tcl`` are empty."""
     recorded = nominal is not None
     nominal = nominal or ToleranceInputs()
