@@ -152,7 +152,8 @@ def test_whatif_reads_a_result_file(tmp_path, capsys):
                                             "exhibited": [-0.4 * TOL, 0.4 * TOL], "verdict": "certified"}}}]})
     p = tmp_path / "r.json"
     write_json(p, result)
-    rc, text, err = run(["whatif", str(p), "--vehicle", "suv", "--tolerance-model", "dynamic"], capsys)
+    # --no-limits: the dynamic model's scans take seconds a column (test_window_under_every_model scans it)
+    rc, text, err = run(["whatif", str(p), "--vehicle", "suv", "--tolerance-model", "dynamic", "--no-limits"], capsys)
     assert rc == 0, err
     assert "m/fog" in text
     # a result edited after it was written, or never sealed, is refused unless trusted

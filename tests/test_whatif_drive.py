@@ -49,6 +49,7 @@ def test_whatif_drive_redrives_each_column_and_says_whether_the_lap_holds(tiny, 
     assert rc == 0, err
     assert "driven:" in text and "worst |CTE| / lane budget, m" in text and "not a proof" in text
     assert "C not driven: lane width 3.2 m" in text
+    assert "tol (steering units)" in text
     rec = read_json(out)
     per = rec["driven"][f"{STUDENT}/fog"]
     base, fast, van, lane = (per[c["label"]] for c in rec["whatif"]["columns"])
@@ -110,6 +111,7 @@ def test_world_setup_is_the_studys_own_at_its_inputs_and_refuses_what_cannot_be_
     (["--student", "x"], "--student is for --drive"),
     (["--drive", "--study", "synthetic"], "not a world study"),
     (["--drive", "--drive-profile", "2"], "--drive-profile '2'"),
+    (["--drive", "--drive-profile", "witness"], "holds no witness"),
 ])
 def test_whatif_drive_bad_input_is_one_line(tmp_path, capsys, extra, needle):
     p = tmp_path / "b.csv"

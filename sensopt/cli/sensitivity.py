@@ -268,7 +268,7 @@ def cmd_whatif(args) -> int:
     _check_model(args.model)
     baseline, alternatives, note = _whatif_changes(args)
     if args.drive:
-        _check_drive_profile(args.drive_profile)
+        _check_drive_profile(args.drive_profile, args.source)
     elif args.study or args.student or args.cases or args.drive_profile != "1":
         flag = next(f for f, v in (("--study", args.study), ("--student", args.student),
                                    ("--case", args.cases), ("--drive-profile", True)) if v)
@@ -301,8 +301,11 @@ def cmd_whatif(args) -> int:
     return 0
 
 
-def _check_drive_profile(text: str) -> None:
+def _check_drive_profile(text: str, source: str) -> None:
     if text.strip().lower() == "witness":
+        if str(source).lower().endswith(".csv"):
+            raise ValueError(f"--drive-profile witness: {source} is a CSV of bounds, which holds no witness; "
+                             "give a result JSON or a strength")
         return
     try:
         s = float(text)
@@ -386,12 +389,12 @@ def _format_drives(res, drives: dict) -> str:
     from ..core.names import safe_text
     from ..sensitivity.whatif import _wrap
 
-    keys = ["baseline"] + [chr(ord("A") + i) if i < 26 else f"#{i + 1}" for i in range(len(res.alternatives))]
-    lines = ["  driven: each case's student round its world study's laps on each column's vehicle and at its "
-             "speed; worst |CTE| / lane budget, m:"]
+    keys = res.keys()
+    lines = _wrap("driven: each case's student round its world study's laps on each column's vehicle and at its "
+                  "speed; the drive's verdict and worst |CTE| / lane budget, m:")
     if not drives:
         return "\n".join(lines + ["  (no case to drive: only vacuous clear cases)"])
-    w = max(len(safe_text(c)) for c in drives) + 2
+    w = max([len(safe_text(c)) for c in drives] + [len("tol (steering units)")]) + 2
     cells = {c: [] for c in drives}
     for c, per in drives.items():
         for col in res.columns:
@@ -399,7 +402,10 @@ def _format_drives(res, drives: dict) -> str:
             cells[c].append("not driven" if "not_driven" in d else
                             f"{_word(d['verdict'])} {d['worst_cte_m']:.3f} / {d['budget_m']:.3f}")
     cw = max([len(v) for vs in cells.values() for v in vs] + [len(k) for k in keys]) + 2
-    lines.append("  " + "case".ljust(w) + "".join(k.ljust(cw) for k in keys))
+    tols = [f"{res.baseline.tol:.6g}"] + [f"{c.tol:.6g} ({c.tol - res.baseline.tol:+.2g})" for c in res.alternatives]
+    cw = max([cw] + [len(t) + 2 for t in tols])
+    lines.append(("  " + "case".ljust(w) + "".join(k.ljust(cw) for k in keys)).rstrip())
+    lines.append(("  " + "tol (steering units)".ljust(w) + "".join(t.ljust(cw) for t in tols)).rstrip())
     for c, vs in cells.items():
         lines.append(("  " + safe_text(c).ljust(w) + "".join(v.ljust(cw) for v in vs)).rstrip())
     first = next(iter(drives.values()))

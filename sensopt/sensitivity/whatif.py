@@ -282,6 +282,10 @@ class Comparison:
     def alternatives(self) -> list:
         return self.columns[1:]
 
+    def keys(self) -> list:
+        """The columns' short names in the tables: baseline, A, B, ..."""
+        return ["baseline"] + [chr(ord("A") + i) if i < 26 else f"#{i + 1}" for i in range(len(self.alternatives))]
+
     def changes(self, i: int) -> list:
         """The names of the cases whose verdict under column ``i`` differs from the baseline's."""
         return [r.name for r in self.rows if r.changed[i]]
@@ -299,7 +303,7 @@ class Comparison:
 
     def format(self) -> str:
         base = self.baseline
-        keys = ["baseline"] + [chr(ord("A") + i) if i < 26 else f"#{i + 1}" for i in range(len(self.alternatives))]
+        keys = self.keys()
         out = [f"what if, tolerance model {self.model}" + (f", from {safe_text(self.source)}" if self.source else "")]
         b = base.inputs
         out.append(f"  baseline  {safe_text(base.label)}: wheelbase {b.wheelbase:.4g} m, width {b.vehicle_width:.4g} m "
