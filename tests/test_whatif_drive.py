@@ -86,6 +86,18 @@ def test_whatif_drive_the_witness_of_the_class(tiny, tmp_path, capsys, monkeypat
     own = wd.drive_profile(built, STUDENT, "fog", f"{result}:{STUDENT}/fog:square")
     assert d["worst_cte_m"] == own.worst_cte_m and d["profile"] == own.profile.describe()
     assert "square" in d["profile"] and "no alternative given" in text
+    # a rerun takes the kept drive ($SENSOPT_CACHE/whatif) and drives nothing
+
+    def no_drive(*a, **k):
+        raise AssertionError("drove again")
+
+    monkeypatch.setattr("sensopt.closedloop.redrive.drive_profile", no_drive)
+    again = tmp_path / "again.json"
+    assert main(["whatif", str(result), "--drive", "--study", str(built.config.path), "--quiet",
+                 "--drive-profile", "witness", "--profile-class", "square", "--out", str(again)]) == 0, \
+        capsys.readouterr().err
+    assert read_json(again)["driven"] == read_json(out)["driven"]
+    assert list((root / "cache" / "whatif").glob("whatif-drive-*.json"))
 
 
 def test_world_setup_is_the_studys_own_at_its_inputs_and_refuses_what_cannot_be_driven():

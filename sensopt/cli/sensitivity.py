@@ -318,11 +318,11 @@ def _check_drive_profile(text: str, source: str) -> None:
 def _whatif_drives(res, src, args):
     """Every case driven under every column: {case: {column label: summary or {"not_driven": why}}},
     and the study's provenance. Columns that drive the same vehicle at the same speed (a T_cl
-    change) share one drive."""
+    change) share one drive; every drive is kept in $SENSOPT_CACHE/whatif for the next run."""
     from ..closedloop.drive import DriveError, check_condition, check_student
-    from ..closedloop.redrive import drive_summary, redrive, world_setup
+    from ..closedloop.redrive import redrive_kept, world_setup
     from ..results.records import ResultError, read_result
-    from ..study.studies import build_study, load_study
+    from ..study.studies import build_study, cache_root, load_study
 
     name = args.study
     if name is None:
@@ -373,9 +373,8 @@ def _whatif_drives(res, src, args):
                 if log:
                     log(f"driving {student} in {condition} ({col.label}: {params.vehicle.name}, "
                         f"{params.speed:.4g} m/s)")
-                d = redrive(built, student, condition, col.inputs, col.vehicle, profile,
-                            trust_edited=args.trust_edited)
-                memo[key] = drive_summary(d, params)
+                memo[key] = redrive_kept(built, student, condition, col.inputs, col.vehicle, profile,
+                                         folder=cache_root() / "whatif", trust_edited=args.trust_edited, log=log)
             out[case][col.label] = memo[key]
     files = (built.manifest or {}).get("files", {})
     study = {"name": config.name, "digest": (built.manifest or {}).get("digest"),

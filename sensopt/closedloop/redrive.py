@@ -19,17 +19,24 @@ a vehicle preset. :func:`world_setup` turns them into the simulator's vehicle an
 At the study's own vehicle and speed the setup is the study's (``spec.params``,
 ``spec.loop``), so a baseline at the recorded inputs drives the laps ``world drive`` drives,
 bit for bit. A lap driven here is one profile observed in the simulator, not a proof.
+
+:func:`redrive_kept` keeps each drive's summary in a folder under :mod:`sensopt.core.cache`'s
+rule (``whatif --drive`` uses ``$SENSOPT_CACHE/whatif``), named by what it is driven from:
+the study's build digest, the student's file digest, the condition, the profile, the loop,
+the laps, the vehicle and the speed; a rerun with one more alternative drives only that one.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import replace
 
+from ..core import cache
 from ..sim.roads import LANE_WIDTH
 from ..vehicle.presets import get_vehicle
 from ..vehicle.record import GEOMETRY, VehicleError
+from .confirm import _student_sha
 from .drive import DriveError, DriveResult, drive_profile
-from .profiles import _world_spec
+from .profiles import _world_spec, parse_profile_spec
 
 
 def world_setup(spec, inputs, preset: str | None = None):
@@ -70,6 +77,29 @@ def redrive(built, student, condition: str, inputs, preset: str | None = None, p
                          loop=loop, log=log)
 
 
+def redrive_kept(built, student: str, condition: str, inputs, preset: str | None = None, profile="1", *,
+                 folder=None, trust_edited: bool = False, log=None) -> dict:
+    """:func:`drive_summary` of :func:`redrive`, kept in ``folder`` (None: driven each time)
+    and taken back from it when it was driven from the same study, student, condition,
+    profile, loop, laps, vehicle and speed by this sensopt."""
+    spec = _world_spec(built)
+    params, loop = world_setup(spec, inputs, preset)
+    prof = parse_profile_spec(profile, built, trust_edited=trust_edited)
+    identity = {"what": "whatif drive", "study": built.config.name, "digest": (built.manifest or {}).get("digest"),
+                "student": _student_sha(built, student), "condition": condition,
+                "profile": {"kind": prof.kind, "value": prof.value, "stations": list(prof.stations),
+                            "values": list(prof.values)},
+                "loop": loop.as_dict(), "laps": spec.laps, "vehicle": params.vehicle.as_dict(),
+                "speed": params.speed, "dt": params.dt}
+    e = cache.entry(folder, identity, prefix="whatif-drive-")
+
+    def compute() -> dict:
+        result = drive_profile(built, student, condition, prof, params=params, loop=loop, log=log)
+        return cache.json_value(drive_summary(result, params))
+
+    return cache.cached(e, compute, "what-if drive", log)
+
+
 def drive_summary(result: DriveResult, params) -> dict:
     """A drive's outcome without its traces: the verdict, the worst |CTE| against the budget,
     the vehicle and speed driven, and each lap's outcome (``margin_m``: the budget less the
@@ -84,4 +114,4 @@ def drive_summary(result: DriveResult, params) -> dict:
             "seconds": float(result.seconds)}
 
 
-__all__ = ["drive_summary", "redrive", "world_setup"]
+__all__ = ["drive_summary", "redrive", "redrive_kept", "world_setup"]
