@@ -181,6 +181,7 @@ def test_whatif_reads_a_result_file(tmp_path, capsys):
     (("--vs", "speed=10,speed=12"), "speed is given twice"),
     (("--vs", "lane_width=7ft"), "lane_width"),
     (("--baseline", "suv", "--speed", "12"), "--vs speed=12"),
+    (("--vs", "suv", "--vs", "suv"), "given twice"),
 ])
 def test_bad_parameters_get_one_line_errors(table, capsys, extra, needle):
     rc, out, err = run(["whatif", str(table), *extra], capsys)

@@ -383,6 +383,11 @@ def compare(cases: Sequence[CaseBounds], nominal: ToleranceInputs | None = None,
     base_change = (baseline if isinstance(baseline, Change) else
                    Change.parse(baseline, "--baseline") if baseline is not None else Change())
     alts = [a if isinstance(a, Change) else Change.parse(a) for a in alternatives]
+    seen = {base_change.spec}
+    for a in alts:
+        if a.spec in seen:
+            raise SensitivityError(f"--vs {a.spec!r} is given twice (or is the baseline); give each column once")
+        seen.add(a.spec)
     base_inputs = base_change.apply(nominal, f"--baseline {base_change.spec!r}")
     base_label = base_change.spec or ("the result's inputs" if recorded else "the seed paper's inputs (the source "
                                                                                 "records none)")
