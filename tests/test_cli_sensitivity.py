@@ -168,6 +168,25 @@ def test_whatif_reads_a_result_file(tmp_path, capsys):
         assert rc == 0, err
 
 
+def test_whatif_says_the_cte_criterion_is_not_rederived(tmp_path, capsys):
+    """A result with the CTE criterion: its verdicts are of the study's own vehicle and
+    speed, and whatif moves only tol, so it says it leaves them (nothing dropped silently)."""
+    cte = {"verdict": "certified", "budget_m": 0.668, "certified_worst_cte_m": 0.4, "margin_m": 0.268,
+           "driven_leaves_lane": False,
+           "classes": {"triangle": {"certified_worst_cte_m": 0.4, "exhibited_worst_cte_m": 0.3}}}
+    result = stamp({"tol": TOL, "provenance": {"parameters": {"tolerance_inputs": {
+        "wheelbase": 3.005, "vehicle_width": 2.164, "lane_width": 3.5, "speed": 8.9408,
+        "t_cl": 1.85, "delta_max_deg": 70.0}}},
+        "cases": [{"model": "m", "condition": "fog", "vacuous": False, "verdict": "certified", "tol": TOL, "cte": cte,
+                   "classes": {"triangle": {"certified": [-0.5 * TOL, 0.5 * TOL],
+                                            "exhibited": [-0.4 * TOL, 0.4 * TOL], "verdict": "certified"}}}]})
+    p = tmp_path / "r.json"
+    write_json(p, result)
+    rc, text, err = run(["whatif", str(p), "--vs", "delivery_van", "--no-limits"], capsys)
+    assert rc == 0, err
+    assert "CTE criterion (certified on the validated model" in " ".join(text.split())
+
+
 @pytest.mark.parametrize("extra, needle", [
     (("--speed", "-3"), "speed"),
     (("--lane-width", "2.0"), "lane_width"),

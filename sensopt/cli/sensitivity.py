@@ -279,6 +279,10 @@ def cmd_whatif(args) -> int:
     res = compare(cases, recorded, alternatives, baseline, model=args.model, source=str(src), limits=args.limits)
     if note:
         res.notes.append(note)
+    if res.alternatives and _has_cte(src, args):
+        res.notes.append("the result's CTE criterion (certified on the validated model of the study's own vehicle "
+                         "and speed) is not re-derived for the alternatives: its closed-loop model changes with "
+                         "them (certify --cte again; --drive shows the laps)")
     if not res.alternatives:
         res.notes.append("no alternative given: only the baseline is shown (compare with --vs CHANGE, "
                          "e.g. --vs delivery_van or --vs speed=25mph)")
@@ -299,6 +303,15 @@ def cmd_whatif(args) -> int:
                    "drive_profile": args.drive_profile if args.drive else None,
                    "study": args.study, "student": args.student, "drive_cases": args.cases or None})
     return 0
+
+
+def _has_cte(path, args) -> bool:
+    from ..results.records import ResultError, read_result
+
+    try:
+        return any(c.cte is not None for c in read_result(path, trust_edited=args.trust_edited).cases)
+    except ResultError:  # a CSV of bounds
+        return False
 
 
 def _check_drive_profile(text: str, source: str) -> None:
