@@ -36,8 +36,8 @@ def _t(rng, *shape, scale=1.0):
     return torch.tensor(rng.normal(size=shape) * scale)
 
 
-def _random_network(seed: int, residual: str, clamp: bool, out: str):
-    """conv -> [relu] -> [residual] -> [clamp] -> flatten -> linear -> relu -> linear -> [map]."""
+def _random_network(seed: int, residual: str, clamp: bool, out: str, inner: str = "relu"):
+    """conv -> [relu] -> [residual] -> [clamp] -> flatten -> linear -> inner -> linear -> [map]."""
     rng = np.random.default_rng(seed)
     conv = lambda c_in, c_out: Conv2d(_t(rng, c_out, c_in, 3, 3, scale=0.6), _t(rng, c_out, scale=0.3),  # noqa: E731
                                       (1, 1), (1, 1))
@@ -50,7 +50,8 @@ def _random_network(seed: int, residual: str, clamp: bool, out: str):
         layers += [Residual((ReLU(), conv(2, 2)))]
     if clamp:
         layers += [Clamp(-0.4, 0.5)]
-    layers += [Flatten(), Linear(_t(rng, 6, 40, scale=0.4), _t(rng, 6)), ReLU(), Linear(_t(rng, 1, 6), _t(rng, 1))]
+    act = {"relu": ReLU(), "tanh": Tanh(), "sigmoid": Sigmoid(2.0, -1.0), "atan": Atan()}[inner]
+    layers += [Flatten(), Linear(_t(rng, 6, 40, scale=0.4), _t(rng, 6)), act, Linear(_t(rng, 1, 6), _t(rng, 1))]
     maps = {"none": [], "tanh": [Tanh()], "sigmoid": [Sigmoid(1.5, -0.2)], "atan": [Atan(-2.0, 0.3)],
             "tanh scaled": [Tanh(0.5)]}[out]
     return network_from_layers(layers + maps, IN, "random")
@@ -59,9 +60,10 @@ def _random_network(seed: int, residual: str, clamp: bool, out: str):
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1), residual=st.sampled_from(["none", "after relu", "signed", "relu first"]),
        clamp=st.booleans(), out=st.sampled_from(["none", "tanh", "sigmoid", "atan", "tanh scaled"]),
-       method=st.sampled_from(METHODS), pieces=st.integers(1, 3))
-def test_bounds_hold_on_samples_of_random_networks(seed, residual, clamp, out, method, pieces):
-    net = _random_network(seed, residual, clamp, out)
+       inner=st.sampled_from(["relu", "tanh", "sigmoid", "atan"]), method=st.sampled_from(METHODS),
+       pieces=st.integers(1, 3))
+def test_bounds_hold_on_samples_of_random_networks(seed, residual, clamp, out, inner, method, pieces):
+    net = _random_network(seed, residual, clamp, out, inner)
     rng = np.random.default_rng(seed + 1)
     clear, cond = rng.uniform(size=(2,) + IN), rng.uniform(size=(2,) + IN)
     fam = make_family(clear, cond, "c")
@@ -114,8 +116,8 @@ def test_a_residual_after_a_relu_carries_its_input_exactly():
 def test_refusals_name_the_layer():
     rng = np.random.default_rng(0)
     lin = Linear(_t(rng, 1, 20), _t(rng, 1))
-    with pytest.raises(NetworkError, match="Tanh at layer 1 is inside the network"):
-        network_from_layers([Flatten(), Tanh(), lin], IN)
+    with pytest.raises(NetworkError, match="Tanh inside a residual body is not supported"):
+        Residual((Linear(_t(rng, 20, 20), _t(rng, 20)), Tanh()))
     with pytest.raises(NetworkError, match="an identity skip needs the same shape"):
         network_from_layers([Flatten(), Residual((Linear(_t(rng, 3, 20), _t(rng, 3)),)), lin], IN)
     with pytest.raises(NetworkError, match="Clamp needs lo < hi"):
@@ -126,6 +128,9 @@ def test_refusals_name_the_layer():
     fam = make_family(np.zeros((1,) + IN), np.ones((1,) + IN), "c")
     with pytest.raises(NetworkError, match="piecewise-linear networks; this one ends in Sigmoid"):
         line_restriction(net, fam)
+    inside = network_from_layers([Flatten(), Linear(_t(rng, 3, 20), _t(rng, 3)), Tanh(), Linear(_t(rng, 1, 3), _t(rng, 1))], IN)
+    with pytest.raises(NetworkError, match="this one has Tanh inside"):
+        line_restriction(inside, fam)
 
 
 # -- the torch readers: tanh, 2 atan, clamp, relu6, residuals -------------------------------------

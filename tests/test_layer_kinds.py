@@ -76,6 +76,9 @@ EXAMPLES = {
     "Tanh(scaled)": (lambda rng: Tanh(-0.7, 0.2), "out"),
     "Sigmoid": (lambda rng: Sigmoid(), "out"),
     "Atan": (lambda rng: Atan(2.0, 0.1), "out"),
+    "Tanh(inside)": (lambda rng: Tanh(0.8, 0.1), False),
+    "Sigmoid(inside)": (lambda rng: Sigmoid(), True),
+    "Atan(inside)": (lambda rng: Atan(), False),
 }
 
 

@@ -445,8 +445,6 @@ class SneakyConv(nn.Conv2d):
     "model, match",
     [
         (nn.Sequential(nn.Flatten(), nn.GELU()), "unsupported layer GELU at 1"),
-        # a smooth map is bounded at the output only
-        (nn.Sequential(nn.Flatten(), nn.Sigmoid(), nn.Linear(16, 1)), "Sigmoid at layer 1 is inside the network"),
         (
             nn.Sequential(nn.Sequential(nn.Conv2d(1, 1, 1), nn.ELU())),
             "unsupported layer ELU at 0.1",

@@ -141,7 +141,6 @@ def _sneaky_skip(self, x):
 @pytest.mark.parametrize("body, match", [
     (lambda self, x: F.gelu(x), "unsupported call_function torch._C._nn.gelu (node 2)"),
     (lambda self, x: x.exp(), "unsupported call_method exp (node 2)"),
-    (lambda self, x: torch.sigmoid(x), "Sigmoid at layer 1 is inside the network"),
     (_sneaky_skip, "call_function _operator.add (node 2) adds two computed tensors ('conv' and 'conv')"),
     (lambda self, x: torch.cat([x, x], 1), "unsupported call_function torch.cat (node 2)"),
     (lambda self, x: (torch.relu(x), x)[1], "reads 'conv', not the output of the op before it ('relu')"),

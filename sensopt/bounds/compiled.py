@@ -20,8 +20,10 @@ from dataclasses import dataclass
 import torch
 
 from ..network.layers import ReLU
+from ..network.layers.residual import BoundIdentity
 from ..network.model import Network
 from ..network.ops import BoundAffine
+from .relu import ReluRelaxation, smooth_relaxation
 
 
 @dataclass
@@ -86,22 +88,76 @@ class Block:
         return n
 
 
+@dataclass(frozen=True)
+class Gap:
+    """What sits between two blocks: a ReLU (``layer`` None), or a smooth map ``g`` of an
+    activation kind (tanh, sigmoid, atan inside the network), relaxed by
+    :func:`~sensopt.bounds.relu.smooth_relaxation`."""
+
+    layer: object = None
+
+    @property
+    def relu(self) -> bool:
+        return self.layer is None
+
+    @property
+    def nonneg(self) -> bool:
+        """Its outputs are >= 0 whatever its input."""
+        return self.layer is None or self.layer.g_range[0] >= 0
+
+    def apply(self, z):
+        return torch.relu(z) if self.layer is None else self.layer.g(z)
+
+    def relax(self, l, u) -> ReluRelaxation:
+        return ReluRelaxation.from_bounds(l, u) if self.layer is None else smooth_relaxation(self.layer, l, u)
+
+    def magnitude(self, h):
+        """A bound on |gap(z)| for |z| <= h (a float or a tensor)."""
+        if self.layer is None:
+            return h
+        L, g0, top = self.layer.lipschitz, abs(self.layer.g_zero), self.layer.g_sup
+        return min(L * h + g0, top) if isinstance(h, (int, float)) else torch.clamp(L * h + g0, max=top)
+
+    @property
+    def rounding(self) -> float:
+        """A bound on one float evaluation's error per unit, in units of u: 0 for a ReLU
+        (exact), 4 sup|g| for a map (libm's and SLEEF's are within 1 ulp, taken twice)."""
+        return 0.0 if self.layer is None else 4.0 * self.layer.g_sup
+
+
+RELU = Gap()
+
+
 @dataclass
 class CompiledNetwork:
-    blocks: list  # list[Block]; a ReLU follows every block but the last
+    blocks: list  # list[Block]; a gap (``gaps``: a ReLU, or a smooth map) follows every block but the last
     input_shape: tuple
     device: torch.device
     dtype: torch.dtype
+    gaps: tuple = ()  # one per block but the last; () when every one is a ReLU
+
+    def __post_init__(self):
+        if not self.gaps:
+            self.gaps = (RELU,) * max(len(self.blocks) - 1, 0)
 
     @property
     def depth(self) -> int:
         return len(self.blocks)
 
+    @property
+    def relu_only(self) -> bool:
+        """Every gap is a ReLU: the network is piecewise linear."""
+        return all(gap.relu for gap in self.gaps)
+
+    def act(self, i: int, z):
+        """The gap after block ``i`` applied to ``z``."""
+        return self.gaps[i].apply(z)
+
     def forward(self, x):
         for i, block in enumerate(self.blocks):
             x = block.apply(x)
             if i < len(self.blocks) - 1:
-                x = torch.relu(x)
+                x = self.gaps[i].apply(x)
         return x.reshape(x.shape[0])
 
 
@@ -136,23 +192,30 @@ def compile_network(network: Network) -> CompiledNetwork:
     if layers != list(network.layers):
         network = Network(tuple(layers), network.input_shape, network.name)
     blocks: list[Block] = []
+    gaps: list[Gap] = []
     ops: list[BoundAffine] = []
     block_in = network.shapes[0]
     nonneg = False  # the current layer's input is known to be >= 0
 
     def close(out_shape):
-        mask = _nonneg_units(ops, block_in, device, dtype) if blocks else None
+        # the units known >= 0 after a block whose input is >= 0: a ReLU's (or a sigmoid's) output
+        known = bool(blocks) and gaps[-1].nonneg
+        mask = _nonneg_units(ops, block_in, device, dtype) if known else None
         blocks.append(Block(ops, block_in, out_shape, mask))
 
     for layer, in_shape, out_shape in zip(network.layers, network.shapes[:-1], network.shapes[1:]):
         stages = layer.lower(in_shape, out_shape, nonneg, device, dtype)
+        gap = Gap(layer.gap_map()) if layer.gap_map() is not None else RELU
         ops.extend(stages[0])
-        for stage in stages[1:]:  # a ReLU between consecutive stages
-            if not ops and blocks:
+        for stage in stages[1:]:  # a gap (a ReLU, or the layer's map) between consecutive stages
+            if not ops and blocks and gap.relu and gaps[-1].relu:
                 continue  # relu(relu(z)) = relu(z)
+            if not ops and blocks:  # a map right after another gap: an identity block between
+                ops = [BoundIdentity(block_in)]
             shape = ops[-1].out_shape if ops else in_shape
             close(shape)
+            gaps.append(gap)
             ops, block_in = list(stage), shape
         nonneg = layer.nonneg_after(nonneg)
     close(network.shapes[-1])
-    return CompiledNetwork(blocks, network.shapes[0], device, dtype)
+    return CompiledNetwork(blocks, network.shapes[0], device, dtype, tuple(gaps))

@@ -123,7 +123,7 @@ class _Engine:
                 for i in range(k - 1, -1, -1):
                     relax, shape = views[i]
                     a, b, c, d = win
-                    lam, c_relu = relax_step(lam, *(t[r] for t in _crop(relax, shape, win)))
+                    lam, c_relu = relax_step(lam, *(None if t is None else t[r] for t in _crop(relax, shape, win)))
                     const = const + c_relu
                     if i == 0:
                         out_k[g] = const + (lam * K1[r, :, a:b, c:d]).sum(dim=(1, 2, 3))
@@ -194,8 +194,8 @@ class _Engine:
                     z = self.first.ends[side]
                     zs.append(z)
                     rest = net.blocks[2:k]
-                for block in rest:
-                    z = _flat(block.apply(torch.relu(z).reshape((B,) + block.in_shape)))
+                for j, block in enumerate(rest, start=len(zs)):
+                    z = _flat(block.apply(net.act(j - 1, z).reshape((B,) + block.in_shape)))
                     zs.append(z)
                 self._ends.append(zs)
         return self._ends
@@ -206,9 +206,12 @@ class _Engine:
         is 0, the relaxation's own. Every one is in {0, 1}, so every one is sound."""
         minus, plus = self.end_values(k)
         out = []
-        for relax, zm, zp in zip(self.relax[:k], minus, plus):
+        for i, (relax, zm, zp) in enumerate(zip(self.relax[:k], minus, plus)):
             if relax is None:  # the sparse first ReLU takes the end itself (FirstRelu.close)
                 out.append(None)
+                continue
+            if not self.net.gaps[i].relu:  # a smooth map's slopes are its relaxation's, fixed
+                out.append(relax.lower_slope[r])
                 continue
             exact = torch.where((end > 0)[:, None], zp[r] > 0, zm[r] > 0).to(zm.dtype)
             out.append(torch.where((end == 0)[:, None], relax.lower_slope[r],
@@ -254,8 +257,8 @@ def _crop(relax: ReluRelaxation, shape, win):
     """The relaxation's slopes and intercepts on a window of a (C, H, W) map, all batch rows."""
     a, b, c, d = win
     B = relax.upper_slope.shape[0]
-    return tuple(t.reshape((B,) + tuple(shape))[:, :, a:b, c:d]
-                 for t in (relax.upper_slope, relax.lower_slope, relax.upper_icpt))
+    return tuple(None if t is None else t.reshape((B,) + tuple(shape))[:, :, a:b, c:d]
+                 for t in (relax.upper_slope, relax.lower_slope, relax.upper_icpt, relax.lower_icpt))
 
 
 def first_block(net: CompiledNetwork, centre: torch.Tensor, direction: torch.Tensor):
@@ -352,7 +355,7 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
     mags = [float(input_abs), K1.abs() + aw]  # |input| of every block, for the rounding error
     del aw
     sparse = None
-    if method in ("forward", "fast"):
+    if method in ("forward", "fast") and net.gaps[0].relu:
         op = sparse_operator(net.blocks[1])
         sparse = None if op is None else FirstRelu(op, K1, W1, l, u, max_elems)
     eng = _Engine(net, K1, W1, max_elems, sparse)
@@ -366,7 +369,7 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
             stats["unstable"].append(sparse.unstable)
             chain = _Chain(*sparse.chain)
         else:
-            relax = ReluRelaxation.from_bounds(l, u)
+            relax = net.gaps[idx - 1].relax(l, u)
             eng.relax.append(relax)
             stats["unstable"].append(int(relax.unstable.sum()))
             chain = chain.step(relax, block)
@@ -376,7 +379,7 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
             pure = chain
             y = None if last else _mag(l, u)
         else:
-            pure = pure.step(ReluRelaxation.from_bounds(*_floor(net.blocks[idx - 1], *pure.interval())), block)
+            pure = pure.step(net.gaps[idx - 1].relax(*_floor(net.blocks[idx - 1], *pure.interval())), block)
             lf, uf = pure.interval()
             y = None if last else torch.maximum(_mag(l, u), _mag(lf, uf))
             l, u = torch.maximum(l, lf), torch.minimum(u, uf)
@@ -399,8 +402,10 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
         if last:
             rows = torch.arange(B, device=net.device)
             units = torch.zeros(B, dtype=torch.long, device=net.device)
-        else:
+        elif net.gaps[idx].relu:
             rows, units = torch.nonzero((l < 0) & (u > 0), as_tuple=True)
+        else:  # a smooth map's relaxation is as tight as [l, u] on every unit
+            rows, units = torch.nonzero(u > l, as_tuple=True)
         n = rows.shape[0]
         stats["backward_rows"].append((4 if last else 2) * n)  # the output gets two passes
         if n == 0:

@@ -26,6 +26,7 @@ from ..network.errors import NetworkError
 from ..network.model import Network
 from ..solvers.dp import PiecewiseUpper
 from .compiled import CompiledNetwork, compile_network
+from .output_map import split_output
 
 DEDUP = 1e-12  # crossings closer than this to a kept breakpoint are merged into it
 
@@ -113,10 +114,10 @@ def _compiled(network_or_compiled) -> CompiledNetwork:
     if isinstance(obj, CompiledNetwork):
         compiled = obj
     elif isinstance(obj, Network):
-        maps = [layer.kind() for layer in obj.layers if getattr(layer, "output_only", False)]
+        maps = split_output(obj)[1]
         if maps:
             raise NetworkError(f"the exact line restriction is for piecewise-linear networks; this one ends "
-                               f"in {maps[0]}, which is not (certify without --exact)")
+                               f"in {maps[0].kind()}, which is not (certify without --exact)")
         compiled = compile_network(obj.to(dtype=torch.float64))
     elif isinstance(getattr(obj, "compiled", None), CompiledNetwork):  # PreparedNetwork
         if getattr(obj, "maps", ()):
@@ -125,6 +126,10 @@ def _compiled(network_or_compiled) -> CompiledNetwork:
         compiled = obj.compiled
     else:
         raise TypeError(f"expected a Network or CompiledNetwork, got {type(obj).__name__}")
+    if not compiled.relu_only:
+        smooth = next(gap.layer.kind() for gap in compiled.gaps if not gap.relu)
+        raise NetworkError(f"the exact line restriction is for piecewise-linear networks; this one has "
+                           f"{smooth} inside, which is not (certify without --exact)")
     if compiled.dtype != torch.float64:
         raise ValueError(f"the exact line restriction needs a float64 network, got {compiled.dtype}")
     return compiled

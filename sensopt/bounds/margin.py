@@ -35,7 +35,11 @@ def forward_error_bound(compiled: CompiledNetwork, input_abs: float = 1.0) -> fl
     h = torch.full((1,) + tuple(compiled.input_shape), float(input_abs),
                    device=compiled.device, dtype=compiled.dtype)
     err = torch.full_like(h, 4 * u * float(input_abs))  # the blend itself is rounded
-    for block in compiled.blocks:
+    for k, block in enumerate(compiled.blocks):
+        if k and not compiled.gaps[k - 1].relu:  # a smooth map: Lipschitz <= 1, rounded itself
+            gap = compiled.gaps[k - 1]
+            h = gap.magnitude(h)
+            err = gap.layer.lipschitz * err + gap.rounding * u
         for op in block.ops:
             n = op.fan_in()
             gamma = n * u / (1 - n * u)
@@ -94,6 +98,17 @@ class RoundingModel:
         self.ops = per_block[::-1]  # [block][op] -> (op, a_in, a_out), flattened
         self.bias_terms = [[self._gamma(op) * float(a_out.double().cpu() @ op.bias_vector(a_out.numel()).cpu())
                             for op, _, a_out in ops] for ops in self.ops]
+        # a smooth map between blocks (tanh inside) is rounded itself: gap.rounding u per unit,
+        # carried to the output through the next block's a_in
+        self.gaps = compiled.gaps
+        self.gap_terms = [0.0]
+        for k in range(1, len(compiled.blocks)):
+            gap = compiled.gaps[k - 1]
+            if gap.relu:
+                self.gap_terms.append(0.0)
+                continue
+            reach = self.ops[k][0][1] if self.ops[k] else torch.ones(compiled.blocks[k].size, dtype=compiled.dtype)
+            self.gap_terms.append(gap.rounding * self.u * float(reach.double().sum()))
 
     def _gamma(self, op) -> float:
         n = op.fan_in()
@@ -106,6 +121,10 @@ class RoundingModel:
         total = None
         for k, (ops, biases) in enumerate(zip(self.ops, self.bias_terms)):
             Y = magnitudes[k]
+            if k:  # block k's input is the gap's output (a sigmoid's is not bounded by |z|)
+                Y = self.gaps[k - 1].magnitude(Y)
+            if self.gap_terms[k]:
+                total = self.gap_terms[k] if total is None else total + self.gap_terms[k]
             for j, ((op, a_in, _), bias) in enumerate(zip(ops, biases)):
                 if isinstance(Y, (int, float)):
                     share = torch.tensor(float(Y) * float(a_in.sum()), dtype=a_in.dtype,
@@ -146,6 +165,6 @@ def point_error(compiled: CompiledNetwork, x: torch.Tensor) -> torch.Tensor:
     with torch.no_grad():
         z = x
         for i, block in enumerate(compiled.blocks[:-1]):
-            z = block.apply(torch.relu(z) if i else z)
+            z = block.apply(compiled.act(i - 1, z) if i else z)
             mags.append(z.abs())
     return rounding_model(compiled).error(mags)

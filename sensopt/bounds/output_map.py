@@ -28,13 +28,18 @@ _SLACK = 64 * 2.0 ** -53
 
 
 def split_output(network: Network):
-    """(the network before its output maps, the maps in order): the maps are the output-only
-    layers (``OutputMap``); the reshapes after them stay with the network before."""
+    """(the network before its output maps, the maps in order): the maps are the trailing
+    output maps (``OutputMap``: after the last layer that is not a map or a reshape); the
+    reshapes among them stay with the network before. A map inside the network is a gap of
+    the engine (``compiled.Gap``)."""
     layers = list(network.layers)
-    maps = [layer for layer in layers if getattr(layer, "output_only", False)]
+    end = len(layers)
+    while end and (getattr(layers[end - 1], "output_only", False) or layers[end - 1].reshape_only):
+        end -= 1
+    maps = [layer for layer in layers[end:] if getattr(layer, "output_only", False)]
     if not maps:
         return network, ()
-    pre = [layer for layer in layers if not getattr(layer, "output_only", False)]
+    pre = layers[:end] + [layer for layer in layers[end:] if not getattr(layer, "output_only", False)]
     return Network(tuple(pre), network.input_shape, network.name), tuple(maps)
 
 

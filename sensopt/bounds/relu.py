@@ -27,7 +27,8 @@ class ReluRelaxation:
     upper_slope: torch.Tensor
     upper_icpt: torch.Tensor
     lower_slope: torch.Tensor
-    unstable: torch.Tensor  # bool
+    unstable: torch.Tensor  # bool: where a lower slope in [0, 1] may be chosen (``lower_rows``)
+    lower_icpt: torch.Tensor | None = None  # None: 0 (a ReLU's lower bounds pass through 0)
 
     @staticmethod
     def from_bounds(l: torch.Tensor, u: torch.Tensor) -> "ReluRelaxation":
@@ -45,9 +46,10 @@ class ReluRelaxation:
         Returns the forms bounding relu(z). Slopes are nonnegative, so the upper form
         comes from the upper input form and the lower from the lower one.
         """
+        lo_k = self.lower_slope * lo_k
         return (
             self.lower_slope * lo_w,
-            self.lower_slope * lo_k,
+            lo_k if self.lower_icpt is None else lo_k + self.lower_icpt,
             self.upper_slope * up_w,
             self.upper_slope * up_k + self.upper_icpt,
         )
@@ -59,7 +61,8 @@ class ReluRelaxation:
         the lower slopes of those rows (see :meth:`lower_rows`).
         """
         lower = self.lower_slope[rows] if lower is None else lower
-        return relax_step(lam, self.upper_slope[rows], lower, self.upper_icpt[rows])
+        return relax_step(lam, self.upper_slope[rows], lower, self.upper_icpt[rows],
+                          None if self.lower_icpt is None else self.lower_icpt[rows])
 
     def lower_rows(self, alpha: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """Lower slopes (R, n) for batch rows ``rows``: ``alpha`` clamped to [0, 1] on the
@@ -71,8 +74,9 @@ class ReluRelaxation:
         return torch.where(self.unstable[rows], alpha.clamp(0.0, 1.0), self.lower_slope[rows])
 
 
-def relax_step(lam, upper_slope, lower_slope, upper_icpt):
-    """An upper bound of lam . relu(z) as (coefficients on z, constant per row).
+def relax_step(lam, upper_slope, lower_slope, upper_icpt, lower_icpt=None):
+    """An upper bound of lam . relu(z) (or of lam . g(z) for a relaxed map g) as
+    (coefficients on z, constant per row).
 
     The upper relaxation is taken where a coefficient is positive, the lower where it is
     negative. All tensors share lam's shape, (R, ...).
@@ -80,4 +84,28 @@ def relax_step(lam, upper_slope, lower_slope, upper_icpt):
     pos = lam.clamp(min=0)
     neg = lam - pos
     const = (pos * upper_icpt).reshape(lam.shape[0], -1).sum(dim=1)
+    if lower_icpt is not None:
+        const = const + (neg * lower_icpt).reshape(lam.shape[0], -1).sum(dim=1)
     return pos * upper_slope + neg * lower_slope, const
+
+
+_SLACK = 16 * 2.0 ** -53
+
+
+def smooth_relaxation(layer, l: torch.Tensor, u: torch.Tensor) -> ReluRelaxation:
+    """A map ``g`` between blocks (tanh, sigmoid, atan: ``network/layers/activation.py``),
+    relaxed on [l, u] by two parallel lines of the least slope ``m`` of g there (g' falls
+    with |z|, so at the end farther from 0):
+
+        g(l) + m (z - l)  <=  g(z)  <=  g(u) + m (z - u)      for z in [l, u],
+
+    both by the mean value theorem; exact where l = u. The intercepts are widened outward
+    against their own rounding; no slope is left to choose (``unstable`` is all False)."""
+    far = torch.where(l.abs() > u.abs(), l, u)
+    m = layer.g_prime(far) * (1 - 1e-9)
+    gl, gu = layer.g(l), layer.g(u)
+    lo_i = gl - m * l
+    up_i = gu - m * u
+    lo_i = lo_i - _SLACK * (gl.abs() + (m * l).abs() + 1e-300)
+    up_i = up_i + _SLACK * (gu.abs() + (m * u).abs() + 1e-300)
+    return ReluRelaxation(m, up_i, m, torch.zeros_like(l, dtype=torch.bool), lo_i)

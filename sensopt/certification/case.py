@@ -185,9 +185,10 @@ def certify_case(network: Network, family: Family, spec: CaseSpec, *, prepared: 
     tol, classes, budget, solver = spec.tol, list(spec.classes), spec.budget, spec.solver
     method, batch, pieces, check = spec.method, spec.batch, spec.pieces, spec.check
     prep = prepared or PreparedNetwork.of(network)
-    if spec.exact and prep.maps:  # before any bound is computed
+    if spec.exact and (prep.maps or not prep.compiled.relu_only):  # before any bound is computed
+        smooth = prep.maps[0] if prep.maps else next(g.layer for g in prep.compiled.gaps if not g.relu)
         raise ParameterError(f"--exact (the exact line restriction) is for piecewise-linear networks; "
-                             f"{network.name or 'this network'} ends in {prep.maps[0].kind()}")
+                             f"{network.name or 'this network'} has {smooth.kind()}")
     t0 = time.perf_counter()
     bounder = SegmentBounder(network, family, method, batch, prep)
     pb = bound_family(network, family, pieces, method, progress=progress, bounder=bounder, blocks=blocks)

@@ -28,7 +28,8 @@ def _require_sample_memory(what: str, shape) -> None:
 
 @dataclass(frozen=True, eq=False)
 class Network:
-    """A feed-forward ReLU network with one scalar output (steering, network units)."""
+    """A feed-forward network (ReLU and the other activation kinds, identity skips) with one scalar
+    output (steering, network units)."""
 
     layers: tuple
     input_shape: tuple[int, int, int]
@@ -52,12 +53,6 @@ class Network:
                     f"unsupported layer {kind.__name__} at {i} ({kind.__module__}.{kind.__qualname__}); "
                     f"a Network holds sensopt.network.layers {names()} records"
                 )
-            if getattr(layer, "output_only", False) and not all(
-                    later.reshape_only or getattr(later, "output_only", False) for later in self.layers[i + 1:]):
-                raise NetworkError(
-                    f"{type(layer).__name__} at layer {i} is inside the network: sensopt bounds tanh, "
-                    "sigmoid and atan as the output map only (the last layer); inside, use ReLU, "
-                    "Hardtanh or clamp")
             shape = layer.out_shape(shape)
             _require_sample_memory(f"the output of layer {i} ({type(layer).__name__})", shape)
             shapes.append(shape)

@@ -3,10 +3,12 @@
 **Output maps** (:class:`Tanh`, :class:`Sigmoid`, :class:`Atan`) compute
 ``y = scale * g(z) + shift`` elementwise, ``g`` increasing with a derivative that is largest
 at 0 and falls with |z| on either side. They are the steering maps PilotNet variants end in
-(``tanh``, ``2 * atan``), so a Network takes them as its last layer (a reshape may follow):
-the bound engine bounds the network before the map and carries the bounds through it
+(``tanh``, ``2 * atan``). As a Network's last layer (a reshape may follow) the bound
+engine bounds the network before the map and carries the bounds through it
 (``sensopt/bounds/output_map.py``), soundly and exactly at the interval's ends. Inside a
-network they are refused by name; the engine's relaxations are piecewise linear.
+network, g is a gap between two blocks of the engine, as a ReLU is, relaxed by two
+parallel lines (``bounds/relu.py``'s ``smooth_relaxation``); the exact line restriction does
+not apply to such a network (it is not piecewise linear).
 
 **Clamp** (``torch.clamp``, ``nn.Hardtanh``, ``nn.ReLU6``, ONNX ``Clip``) is piecewise
 linear: ``clamp(x, lo, hi) = lo + relu(x - lo) - relu(x - hi)``, an identity the kind lowers
@@ -68,7 +70,7 @@ class OutputMap(Layer):
     g_sup = 1.0
     g_zero = 0.0
     g_range = (-1.0, 1.0)
-    output_only = True
+    output_only = True  # at the network's end, bounds are carried through it exactly at the ends
 
     def __post_init__(self):
         scale = _number(self.kind(), "scale", self.scale)
@@ -133,10 +135,17 @@ class OutputMap(Layer):
         c, d = float(a.reshape(-1)[0]), float(b.reshape(-1)[0])
         return type(self)(self.scale * c, self.shift * c + d)
 
-    # -- the bound engine: never lowered (bounds/output_map.py carries bounds through it) ---
+    # -- the bound engine ---------------------------------------------------------------------
+    # at the output, bounds are carried through the map (bounds/output_map.py); inside, g is
+    # the gap between two stages (relaxed by bounds/relu.py's smooth_relaxation), then the scale
 
     def lower(self, in_shape, out_shape, nonneg, device, dtype):
-        raise NetworkError(f"{self.kind()} is bounded at the network's output only, not lowered")
+        if (self.scale, self.shift) == (1.0, 0.0):
+            return [[], []]
+        return [[], [BoundStack([self.scale], [self.shift], in_shape, in_shape, True)]]
+
+    def gap_map(self):
+        return self
 
     def nonneg_after(self, nonneg):
         return min(self.scale * g for g in self.g_range) + self.shift >= 0

@@ -225,6 +225,11 @@ class Layer:
         """Whether the output is known to be >= 0, given whether the input is."""
         return False
 
+    def gap_map(self):
+        """The smooth map its lowering puts between its two stages (itself, for tanh, sigmoid
+        and atan inside a network), or None when every gap it makes is a ReLU."""
+        return None
+
     def relu_units(self, in_shape) -> int:
         """How many ReLU units it applies to one sample of ``in_shape``."""
         return 0

@@ -185,9 +185,9 @@ class Residual(Layer):
         for layer in body:
             if not isinstance(layer, Layer):
                 raise NetworkError(f"a residual body holds layer records, got {type(layer).__name__}")
-            if getattr(layer, "output_only", False):
-                raise NetworkError(f"{layer.kind()} inside a residual body: it is bounded at the "
-                                   "network's output only")
+            if layer.gap_map() is not None:
+                raise NetworkError(f"{layer.kind()} inside a residual body is not supported (only ReLU "
+                                   "and clamp activations there)")
         object.__setattr__(self, "body", body)
 
     def _shapes(self, shape):
