@@ -115,6 +115,9 @@ class CertifyOptions:
         if self.solver not in SOLVERS:
             raise ParameterError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         checks = _tuple("check_solvers", self.check_solvers)
+        if isinstance(self.check_solvers, str) and not checks:  # a list of nothing, never dropped in silence
+            raise ParameterError(f"check_solvers {self.check_solvers!r} names no back end "
+                                 f"(choose from {', '.join(SOLVERS)}, or leave the option out for none)")
         for s in checks:
             if s not in SOLVERS:
                 raise ParameterError(f"check_solvers: {s!r} is not a back end; choose from {', '.join(SOLVERS)}")
@@ -131,6 +134,9 @@ class CertifyOptions:
                                            or any(c.isspace() for c in self.scheduler)):
             raise ParameterError(f"scheduler must be 'local' or a scheduler address (tcp://host:port), "
                                  f"got {self.scheduler!r}")
+        if self.scheduler not in (None, "local") and self.workers != 1:  # it would change nothing
+            raise ParameterError(f"workers {self.workers}: the cluster at {self.scheduler} has its own workers "
+                                 "(workers sizes the process pool or a 'local' cluster); leave workers out")
         tol = self.tolerance
         if isinstance(tol, dict):
             tol = _tolerance_from(tol, "tolerance")

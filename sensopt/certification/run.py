@@ -33,7 +33,7 @@ from ..results.records import KIND, NOTES, SCHEMA_VERSION, WHAT, CaseRecord, Res
 from .case import CaseResult, Outcome, certify_case
 from . import cluster
 from .options import CertifyOptions
-from .spec import CaseSpec, study_spec, study_window
+from .spec import CaseSpec, profile_notes, study_spec, study_window
 
 #: the entry of a resume part that records what its case was computed from
 PART = cache.ENTRY
@@ -51,7 +51,8 @@ def _case_identity(parameters: dict, inputs: dict, condition: str) -> dict:
                for k, d in inputs.items()}
     # how, not what: the workers, the scheduler, and the options record (its verdict-changing fields are
     # in the parameters already; device and batch change only the rounding, inside the margin)
-    parameters = {k: v for k, v in parameters.items() if k not in ("workers", "scheduler", "options")}
+    parameters = {k: v for k, v in parameters.items() if k not in ("workers", "scheduler", "options",
+                                                                     "option_notes")}
     return cache.plain({"parameters": parameters, "inputs": content, "condition": condition})
 
 
@@ -177,8 +178,11 @@ def _plan(network, captures, o: CertifyOptions, conditions, inputs, ckpt, includ
     net = network.to(device=dev)
     prep = PreparedNetwork.of(net)
     W, window_note = study_window(o, caps)
-    if log and W is None and o.window != "off":
-        log(f"windowed criterion {window_note}")
+    notes = profile_notes(o.profiles, caps.P)
+    if W is None and o.window != "off":  # auto, and no window applies: said and recorded
+        notes.append(f"windowed criterion {window_note}")
+    for note in notes if log else ():  # an option that does not apply as given: said, and recorded
+        log(f"note: {note}")
     spec = study_spec(o, caps, prep, tol, W)  # every case of this model is certified with it
     parameters = {
         "pieces": int(spec.pieces), "stride": int(o.stride), "method": spec.method, "dtype": "float64",
@@ -190,7 +194,7 @@ def _plan(network, captures, o: CertifyOptions, conditions, inputs, ckpt, includ
         "profiles": [c.name for c in parse_profiles(",".join(o.profiles))], "gap_rel": o.gap, "budget": spec.budget.as_dict(),
         "criterion_solver": spec.solver, "cross_check": list(spec.check), "window_poses": W,
         "window_rule": window_note, "exact_restriction": bool(spec.exact), "workers": int(o.workers),
-        "scheduler": o.scheduler,
+        "scheduler": o.scheduler, "option_notes": notes,
         "options": o.as_dict(),
     }
     inputs = dict(inputs or {})

@@ -129,9 +129,42 @@ def study_window(options: CertifyOptions, captures) -> tuple:
             W = window_poses(inputs, spacing)
         except ToleranceError as exc:  # the stations' fault: say whose
             raise ToleranceError(f"{captures.source or 'captures'}: window auto: {exc} (pass --window N)") from None
-        return W, (f"auto: ceil(speed {inputs.speed:g} m/s x T_cl {inputs.t_cl:g} s / "
-                   f"pose spacing {spacing:.3f} m) = {W}")
-    return int(window), "set by the user"
+        rule = (f"auto: ceil(speed {inputs.speed:g} m/s x T_cl {inputs.t_cl:g} s / "
+                f"pose spacing {spacing:.3f} m) = {W}")
+        if W >= captures.P:  # the window is the whole route: its classes are the route's own
+            return None, (f"{rule}, not fewer than the run's {captures.P} poses: no windowed classes "
+                          "(a window of every pose is the whole route; pass --window N for a shorter one)")
+        return W, rule
+    W = int(window)
+    if W >= captures.P:  # asked for, and cannot apply: never dropped in silence
+        raise params.ParameterError(
+            f"window {W} (--window, or window in [certify]): the run has {captures.P} poses, and a window "
+            f"of {W} covers the whole route, so every windowed class would be its whole-route class; "
+            f"give fewer than {captures.P} poses, or off")
+    return W, "set by the user"
+
+
+#: the words of parse_profile that name a class by itself (a rate or segments spec may not)
+_NAMED = ("circle", "square", "single", "triangle", "free", "monotone", "onset", "clearing")
+
+
+def profile_notes(profiles, poses: int) -> list:
+    """What a run reports for the classes ``profiles`` (spec strings) asks for that is not a
+    row of that name: a spec that is another class (rate:1 is triangle, rate:0 and segments:1
+    are square), one line each. A class windowed over ``poses`` or more is an error (its
+    window is the whole route, so it would be its whole-route class)."""
+    notes = []
+    for spec in profiles:
+        cls = parse_profile(spec)
+        if cls.window is not None and cls.window >= poses:
+            raise params.ParameterError(
+                f"profiles: {spec.strip()}: the run has {poses} poses, and a window of {cls.window} "
+                f"covers the whole route (the class {cls.base.name} itself); give fewer than {poses} poses")
+        word = spec.strip().lower().split("@window", 1)[0]
+        if word not in _NAMED and cls.kind in ("single", "free"):
+            notes.append(f"profile class {spec.strip()} is the {cls.base.name} class ({cls.describe()}): "
+                         f"reported in the {cls.name} row")
+    return notes
 
 
 def study_spec(options: CertifyOptions, captures, prepared, tol: float, window: int | None) -> CaseSpec:
@@ -145,4 +178,5 @@ def study_spec(options: CertifyOptions, captures, prepared, tol: float, window: 
     return CaseSpec.of(options, captures.P, tol=tol, window=window, batch=batch)
 
 
-__all__ = ["CaseSpec", "PAPER_CLASSES", "case_classes", "options_budget", "study_spec", "study_window"]
+__all__ = ["CaseSpec", "PAPER_CLASSES", "case_classes", "options_budget", "profile_notes", "study_spec",
+           "study_window"]

@@ -13,9 +13,16 @@ from .common import _bound_args, _criterion_args, _defaults, _device, _finish, _
 
 
 def _cte_model_error_arg(p) -> None:
-    p.add_argument("--cte-model-error", choices=("validated", "envelope", "none"), default="validated",
-                   help="the CTE criterion's model-error allowance (default validated: the model's "
+    p.add_argument("--cte-model-error", choices=("validated", "envelope", "none"), default=None,
+                   help="with --cte: the CTE criterion's model-error allowance (default validated: the model's "
                         "measured error on a lap's worst |CTE| against driven bias laps; docs/cte.md)")
+
+
+def _check_cte_model_error(args) -> None:
+    """--cte-model-error is the CTE criterion's: without --cte it would change nothing."""
+    if args.cte_model_error is not None and not args.cte:
+        raise ValueError(f"--cte-model-error {args.cte_model_error} applies to the CTE criterion: "
+                         "add --cte, or leave it out")
 
 
 def add_parsers(sub) -> None:
@@ -116,11 +123,12 @@ def _cte(result, built, args, student=None):
     from ..closedloop.cte import CteOptions
 
     # the identified models are a cache, kept between runs
-    return certify_cte_cases(result, built, CteOptions(model_error=args.cte_model_error), cte_cache(),
+    return certify_cte_cases(result, built, CteOptions(model_error=args.cte_model_error or "validated"), cte_cache(),
                              _log(args), student)
 
 
 def cmd_certify(args) -> int:
+    _check_cte_model_error(args)
     if args.study:
         return _certify_models_study(args)
     if args.allow_code:
@@ -300,6 +308,7 @@ def cmd_demo(args) -> int:
     from ..results.records import StudyResult
     from ..study.studies import build_study, load_study, results_root
 
+    _check_cte_model_error(args)
     config = load_study(args.study)
     out = _out_path(args) if args.out else results_root() / f"demo-{config.name}.json"
     names = [s.name for s in getattr(config.spec, "students", ())] if out else []

@@ -97,6 +97,10 @@ def _options(args, base=None):
     changes = {name: getattr(args, name) for name in _OPTION_FLAGS if getattr(args, name, None) is not None}
     if getattr(args, "no_refine", None):
         changes["refine"] = False
+        unused = [f"--{k.replace('_', '-')}" for k in ("gap", "max_pieces") if k in changes]
+        if unused:  # branch and bound's stopping rules, and --no-refine turns it off
+            raise ParameterError(f"{' and '.join(unused)} {'steer' if len(unused) > 1 else 'steers'} branch "
+                                 "and bound, which --no-refine turns off: give one or the other")
     for name, v in changes.items():
         try:
             o = o.replace(**{name: v})

@@ -13,8 +13,9 @@ from .results import _source_file
 def _source_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("source", help="a sensopt result JSON, a CSV 'case,lo,hi[,truth]' of certified "
                                   "bounds (steering units), or a study name (certified first, as demo does)")
-    p.add_argument("--profile-class", dest="profile_class", default="triangle",
-                   help="the profile class whose bounds are read from a result (default triangle)")
+    p.add_argument("--profile-class", dest="profile_class", default=None,
+                   help="the profile class whose bounds are read from a result (default triangle; "
+                        "a CSV of bounds has no classes)")
     p.add_argument("--vehicle", default=None,
                    help="a vehicle preset (tesla_model_3, compact_car, suv, delivery_van); its geometry "
                         "and dynamics replace the defaults")
@@ -71,6 +72,10 @@ def _sensitivity_inputs(args):
 
     src = _source_file(args.source, args.quiet)
     _guard(args, [("the source", src)])  # a study's certificate, found or made just now
+    if args.profile_class is not None and _is_csv(src):
+        raise ValueError(f"--profile-class {args.profile_class}: {src} is a CSV of bounds, which has no "
+                         "profile classes; leave --profile-class out")
+    args.profile_class = args.profile_class or "triangle"
     cases, recorded = read_source(src, args.profile_class, trust_edited=args.trust_edited)
     nominal = recorded or ToleranceInputs()
     if args.vehicle:
@@ -82,19 +87,39 @@ def _sensitivity_inputs(args):
                                       "profile_class": args.profile_class}}
 
 
+#: the tolerance inputs a flag overrides (argparse dests, ToleranceInputs fields)
+_OVERRIDES = ("wheelbase", "vehicle_width", "lane_width", "speed", "t_cl", "delta_max_deg")
+
+
+def _is_csv(path) -> bool:
+    """A source read as a CSV of bounds (as sensitivity.read_source decides): not .json and
+    not a JSON object."""
+    from pathlib import Path
+
+    path = Path(path)
+    if path.suffix.lower() in (".json", ".csv"):
+        return path.suffix.lower() == ".csv"
+    try:
+        with open(path, "rb") as f:
+            return not f.read(4096).lstrip().startswith(b"{")
+    except OSError:
+        return False
+
+
 def _overridden(nominal, args):
     from dataclasses import replace
 
-    changes = {k: getattr(args, k) for k in ("wheelbase", "vehicle_width", "lane_width", "speed",
-                                              "t_cl", "delta_max_deg") if getattr(args, k) is not None}
+    changes = {k: getattr(args, k) for k in _OVERRIDES if getattr(args, k) is not None}
     return replace(nominal, **changes), changes
 
 
 def cmd_window(args) -> int:
     from ..sensitivity import tcl_window
 
-    models = [m.strip() for m in args.models.split(",") if m.strip()]
-    for m in models or [""]:
+    models = list(dict.fromkeys(m.strip() for m in args.models.split(",") if m.strip()))
+    if not models:  # never the default models in silence
+        raise ValueError(f"--tolerance-models {args.models!r} names no tolerance model; leave it out for all of them")
+    for m in models:
         _check_model(m, "--tolerance-models")
     cases, nominal, inputs = _sensitivity_inputs(args)
     base, changes = _overridden(nominal, args)
@@ -184,6 +209,13 @@ def cmd_sweep(args) -> int:
             raise ValueError(f"--grid {name} is given twice; give each parameter one grid")
         grids[name] = values
         require_sweep({k: len(v) for k, v in grids.items()})  # the product, before the next grid
+    for name in grids:  # a flag the grid replaces at every point would change nothing
+        if name in _OVERRIDES and getattr(args, name, None) is not None:
+            raise ValueError(f"--{name.replace('_', '-')} and --grid {name}=... both set {name}; the grid "
+                             "replaces the flag at every point: give one of them")
+    if args.plot and (len(grids) < 2 or min(len(v) for v in list(grids.values())[:2]) < 2):
+        raise ValueError("--plot draws the first two grid parameters against each other: give two --grid "
+                         "parameters with two values or more each (or --csv for one)")
     cases, nominal, inputs = _sensitivity_inputs(args)
     base, _ = _overridden(nominal, args)
     res = sweep(cases, base, grids, model=args.model, vehicle=args.vehicle)

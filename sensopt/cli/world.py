@@ -135,9 +135,11 @@ def _calibrate(config, args) -> int:
     from ..closedloop.calibrate import calibrate_study, check_precision
 
     check_precision(args.precision, "--precision")  # before the build
+    which = None if args.which == "all" else [w.strip() for w in args.which.split(",") if w.strip()]
+    if which == []:  # before the build too
+        raise ValueError(f"--which {args.which!r} names no policy (expert, a student's name, or all)")
     log = _log(args) or (lambda m: None)
     built = build_study(config, log=log)
-    which = None if args.which == "all" else [w.strip() for w in args.which.split(",") if w.strip()]
     rec = calibrate_study(built, which, log=log, condition=args.condition, tol=args.precision)
     print(f"T_cl calibration on {config.name} ({rec['route']} {'+'.join(rec['directions'])}, {rec['route_length_m']:.0f} m a loop, "
           f"budget {rec['budget_m']:.3f} m, {len(rec['offsets']) * len(rec['directions'])} laps per bias)")
@@ -229,7 +231,10 @@ def _falsify(config, args) -> int:
     except ValueError:
         raise ValueError(f"--levels: comma-separated strengths in [0, 1], got {args.levels!r}") from None
     options = FalsifyOptions(beam=args.beam, levels=levels, every=args.every)
-    classes = [c.strip() for c in args.profiles.split(",") if c.strip()]
+    classes = list(dict.fromkeys(c.strip() for c in args.profiles.split(",") if c.strip()))
+    if not classes:  # never the default classes in silence
+        raise ValueError(f"--profiles {args.profiles!r} names no profile class (leave it out for "
+                         "circle,square,triangle)")
     for c in classes:
         cls = parse_profile(c)
         if cls.window is not None or cls.kind not in SEARCHED:
