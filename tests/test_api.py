@@ -26,9 +26,14 @@ def test_the_readme_example_runs_in_five_lines(capsys):
     code = _example()
     lines = [line for line in code.splitlines() if line.strip() and not line.lstrip().startswith("#")]
     assert len(lines) <= 5, lines
-    exec(compile(code, "README.md example", "exec"), {})
-    lo, hi, tol = map(float, re.findall(r"-?\d+\.\d+(?:e-?\d+)?", capsys.readouterr().out)[:3])
+    names = {}
+    exec(compile(code, "README.md example", "exec"), names)
+    out = capsys.readouterr().out
+    lo, hi, tol = map(float, re.findall(r"-?\d+\.\d+(?:e-?\d+)?", out)[:3])
     assert lo <= 0 <= hi and tol == pytest.approx(sensopt.linear_tolerance())
+    # the bound is printed in units of tol (issue 24), not raw steering units
+    raw = names["result"].case("clear-trained/fog").classes["triangle"].certified
+    assert (lo, hi) == pytest.approx((raw[0] / tol, raw[1] / tol), rel=1e-9) and "in tol" in out
 
 
 def test_every_public_name_resolves_with_a_docstring():

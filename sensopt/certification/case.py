@@ -82,10 +82,7 @@ class Outcome:
         """This class's result record (its ``_rel`` fields over ``tol``; witnesses rounded to
         12 decimals, the square's s* from the unrounded witness)."""
         square = self.profile_class == "square"
-        other = {
-            "certified_rel": [float(self.cert_lo / tol), float(self.cert_hi / tol)],
-            "exhibited_rel": [float(self.exh_lo / tol), float(self.exh_hi / tol)],
-            "gap_rel": float(self.gap / tol),
+        other = {  # certified_rel, exhibited_rel, gap_rel: the record's own, over its tol
             "exact": bool(self.exact),
             "initial_certified": [float(self.initial[0]), float(self.initial[1])],
             "initial_certified_rel": [float(self.initial[0] / tol), float(self.initial[1] / tol)],
@@ -104,7 +101,7 @@ class Outcome:
             self.profile_class, (float(self.cert_lo), float(self.cert_hi)), (float(self.exh_lo), float(self.exh_hi)),
             self.verdict, tuple(round(float(v), 12) for v in self.witness_lo),
             tuple(round(float(v), 12) for v in self.witness_hi), self.s_star() if square else None,
-            tuple(self.status), self.description, FrozenMap(other), CLASS_KEYS)
+            tuple(self.status), self.description, FrozenMap(other), CLASS_KEYS, float(tol))
 
 
 @dataclass(frozen=True)

@@ -199,7 +199,8 @@ def check_class(where: str, got: dict, other: dict, tol: float) -> None:
     gap = max(hi - ehi, elo - lo)
     if "gap" in got and not close(got["gap"], gap):
         raise InconsistentResult(f"{where}: gap {got['gap']!r} is not certified minus exhibited ({gap!r})")
-    relative_columns(where, {**other, "certified": [lo, hi], "exhibited": [elo, ehi], "gap": gap}, tol)
+    rel = {k: v for k, v in got.items() if k.endswith("_rel")}  # declared, in units of tol
+    relative_columns(where, {**other, **rel, "certified": [lo, hi], "exhibited": [elo, ehi], "gap": gap}, tol)
     check_strength(where, "s_star", got.get("s_star"))
     for name in ("s_star_lo", "s_star_hi"):
         check_strength(where, name, other.get(name))

@@ -86,7 +86,12 @@ CLASS_FIELDS = {
     "witness_lo": (_PROFILE, False), "witness_hi": (_PROFILE, False), "s_star": ("number|null", False),
     "status": ("array", False), "description": ("string", False), "gap": (_NUM, False),
     "vnncomp_status": ("string", False),
+    # in units of tol (the case's): derived from the fields above, checked on reading and written
+    # back from them (a file without them reads the same; ClassOutcome.certified_rel, ...)
+    "certified_rel": (_PAIR, False), "exhibited_rel": (_PAIR, False), "gap_rel": (_NUM, False),
 }
+#: a class's fields in units of tol, each its steering-unit field over the case's tol
+CLASS_REL = ("certified_rel", "exhibited_rel", "gap_rel")
 CASE_FIELDS = {
     "model": ("string", True), "condition": ("string", True), "verdict": ("string", True),
     "vacuous": ("boolean", True), "tol": (_NUM, True), "poses": ("integer", False),
@@ -115,6 +120,7 @@ class ClassOutcome:
     description: str = ""
     other: Mapping = field(default_factory=FrozenMap)
     keys: tuple = field(default=(), compare=False)  # the fields in the order written
+    tol: float | None = None  # the case's tol: what the ``*_rel`` attributes divide by
 
     @property
     def gap(self) -> float:
@@ -154,12 +160,41 @@ class ClassOutcome:
         """All poses' pieces when the class was last solved."""
         return self.other.get("pieces")
 
-    def relative(self, name: str, tol: float):
-        """``name`` (certified, exhibited, gap, initial_certified) over tol: the ``NAME_rel``
-        recorded (checked to be it on reading), else computed."""
-        rec = self.other.get(f"{name}_rel")
-        if rec is not None:
-            return tuple(rec) if isinstance(rec, list) else rec
+    # ----- in units of tol (the case's; a file's recorded ``*_rel`` are checked to be these) -----
+    @property
+    def certified_rel(self) -> tuple:
+        """``certified`` [lo, hi] over tol."""
+        return self.relative("certified")
+
+    @property
+    def exhibited_rel(self) -> tuple:
+        """``exhibited`` [lo, hi] over tol."""
+        return self.relative("exhibited")
+
+    @property
+    def gap_rel(self) -> float:
+        """``gap`` over tol."""
+        return self.relative("gap")
+
+    @property
+    def initial_certified_rel(self) -> tuple | None:
+        """``initial_certified`` over tol (None where the class records none)."""
+        return self.relative("initial_certified")
+
+    def worst_rel(self, which: str = "certified") -> float:
+        """:meth:`worst` over tol: the signed extreme of larger magnitude, in tol."""
+        return self.worst(which) / self._tol()
+
+    def _tol(self, tol: float | None = None) -> float:
+        tol = self.tol if tol is None else tol
+        if tol is None:
+            raise ResultError(f"class {self.name!r} has no tol (made by hand without one): pass tol")
+        return tol
+
+    def relative(self, name: str, tol: float | None = None):
+        """``name`` (certified, exhibited, gap, initial_certified) over ``tol`` (default the
+        case's, :attr:`tol`)."""
+        tol = self._tol(tol)
         v = self.gap if name == "gap" else getattr(self, name)
         return None if v is None else tuple(x / tol for x in v) if isinstance(v, tuple) else v / tol
 
@@ -169,9 +204,10 @@ class ClassOutcome:
         got, other = declared_fields(where, d, CLASS_FIELDS)
         check_verdict(where, got)
         check_class(where, got, other, tol)
-        got.pop("gap", None)  # derived; recomputed
+        for derived in ("gap", *CLASS_REL):  # checked; recomputed
+            got.pop(derived, None)
         status = tuple(got.pop("status", ()))
-        return cls(name, status=status, other=frozen(other), keys=tuple(d), **got)
+        return cls(name, status=status, other=frozen(other), keys=tuple(d), tol=tol, **got)
 
     def to_dict(self) -> dict:
         d = {"certified": list(self.certified), "exhibited": list(self.exhibited), "gap": self.gap,
@@ -181,6 +217,11 @@ class ClassOutcome:
             d["witness_lo"], d["witness_hi"] = list(self.witness_lo), list(self.witness_hi)
         if self.s_star is not None:
             d["s_star"] = self.s_star
+        if self.tol is not None:  # a file read without them is written back without them
+            d.update((k, self.relative(k[:-4])) for k in CLASS_REL if not self.keys or k in self.keys)
+            for k in CLASS_REL:
+                if isinstance(d.get(k), tuple):
+                    d[k] = list(d[k])
         d.update(self.other)
         return ordered(d, self.keys)
 
@@ -209,6 +250,31 @@ class CaseRecord:
     def vnncomp_status(self) -> str:
         """The case verdict in VNN-COMP's words."""
         return VNNCOMP[self.verdict]
+
+    # ----- in units of tol: the case verdict's class (triangle), None for a vacuous case without it
+    @property
+    def certified_rel(self) -> tuple | None:
+        """The triangle class's certified [lo, hi] over tol (the case verdict's bound)."""
+        tri = self.classes.get("triangle")
+        return None if tri is None else tri.relative("certified", self.tol)
+
+    @property
+    def exhibited_rel(self) -> tuple | None:
+        """The triangle class's exhibited [lo, hi] over tol (its witnesses' values)."""
+        tri = self.classes.get("triangle")
+        return None if tri is None else tri.relative("exhibited", self.tol)
+
+    @property
+    def gap_rel(self) -> float | None:
+        """The triangle class's gap over tol."""
+        tri = self.classes.get("triangle")
+        return None if tri is None else tri.relative("gap", self.tol)
+
+    @property
+    def gap_target_rel(self) -> float | None:
+        """Branch and bound's gap target over tol (None where the case records none)."""
+        v = self.other.get("gap_target")
+        return None if v is None else v / self.tol
 
     # ----- the closed loop's sections (typed; their JSON is in ``other``) -------------------
     @property
