@@ -9,13 +9,17 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 
 def test_there_are_notebooks():
-    assert len(NOTEBOOKS) >= 3, NOTEBOOKS
+    assert len(NOTEBOOKS) >= 4, NOTEBOOKS
+    # a user's own network and captures (issue 24), not only the shipped study
+    assert "04_your_onnx_model" in [p.stem for p in NOTEBOOKS]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_runs(path, tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
+    if "onnx" in path.stem:  # it exports its stand-in network with torch.onnx
+        pytest.importorskip("onnx")
     monkeypatch.setenv("SENSOPT_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(path, as_version=4)
