@@ -321,7 +321,8 @@ def _finish(args, out: Path | None, result, parts: list) -> int:
 
     from ..core.storage import OutputError, json_text, save_fallback, write_text
 
-    text = json_text(result.to_dict())
+    # a file records its input paths relative to itself (read from any folder); stdout, the working folder's
+    text = json_text((result.located(out) if out and args.out != "-" else result).to_dict())
     tag = hashlib.sha256(text.encode("utf-8")).hexdigest()[:12]
     if args.out == "-":
         _to_stdout(text, tag)

@@ -362,7 +362,7 @@ def load_inputs(result, case, model=None, arch=None, captures=None):
     moved ones, each checked against the result's hashes."""
     inputs = result.provenance.get("inputs") or {}
     m = _model_entry(inputs, case)
-    path = model or m.get("path")
+    path = model or result.input_path(m.get("path"))  # relative to the result file (older: the working folder)
     if not arch:  # the result's own architecture: data only, never code to import
         arch = m.get("arch")
         named = torch_class_of(arch)
@@ -385,7 +385,7 @@ def load_inputs(result, case, model=None, arch=None, captures=None):
     if m.get("fingerprint") and network.fingerprint() != m["fingerprint"]:
         raise ExportError(f"model {path}: its weights' fingerprint is not the result's (another network)")
     cap = inputs.get("captures") or {}
-    cpath = captures or cap.get("path") or cap.get("source")
+    cpath = captures or result.input_path(cap.get("path") or cap.get("source"))
     if not cpath or not cap.get("sha256"):
         raise ExportError("the result records no captures file and sha256: pass --captures PATH "
                           "(and the result must record their sha256)")
@@ -395,11 +395,12 @@ def load_inputs(result, case, model=None, arch=None, captures=None):
     pre = None
     if cap.get("preprocess"):
         rec = inputs.get("preprocess") or {}
-        if not rec.get("path") or not Path(rec["path"]).is_file():
+        ppath = result.input_path(rec.get("path"))
+        if ppath is None or not ppath.is_file():
             raise ExportError("the captures were preprocessed by a spec whose file the result does not "
                               "record (or that moved): export cannot rebuild them")
-        _check_hash("preprocess", rec["path"], file_sha256(rec["path"]), rec.get("sha256", ""))
-        pre = Preprocess.from_toml(rec["path"])
+        _check_hash("preprocess", ppath, file_sha256(ppath), rec.get("sha256", ""))
+        pre = Preprocess.from_toml(ppath)
     caps = read_captures(cpath, preprocess=pre)
     _check_hash("captures", cpath, caps.sha256, cap["sha256"])
     record = {"model": model_record(path, network, source, sha256=model_sha),

@@ -47,9 +47,11 @@ if __name__ == "__main__":  # python -m sensopt.results.records: nothing from th
 
     drop_working_folder()
 
+import copy
 import csv
 import io
 import json
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Mapping
@@ -367,6 +369,7 @@ class StudyResult:
     kind: str = KIND
     other: Mapping = field(default_factory=FrozenMap)
     keys: tuple = field(default=(), compare=False)  # the fields in the order written
+    origin: str | None = field(default=None, compare=False)  # the file it was read from, if any
 
     @property
     def parameters(self) -> Mapping:
@@ -440,7 +443,54 @@ class StudyResult:
         return read_result(path, trust_edited)
 
     def write(self, path) -> Path:
-        return write_json(path, self.to_dict())
+        """Write the result to ``path``, its input paths relative to that file (:meth:`located`)."""
+        return write_json(path, self.located(path).to_dict())
+
+    # ----- where the inputs are: relative to the result file -------------------------------
+    def _paths_base(self) -> str | None:
+        """The folder the recorded relative input paths start from: the result file's (a
+        result that says so, read from a file), the working folder (one that does not: made
+        in this process, or written before paths were recorded so), or None (unknown)."""
+        if self.provenance.get(PATHS_KEY) == PATHS_RELATIVE:
+            return os.path.dirname(os.path.abspath(self.origin)) if self.origin else None
+        return os.getcwd()
+
+    def located(self, path) -> "StudyResult":
+        """This result as the file ``path`` records it: every relative input path (a model's,
+        the captures', a preprocess spec's, a study file's) rewritten relative to the folder
+        of ``path``, and ``provenance.input_paths`` saying so; the sha256s are unchanged and
+        stay the check. Absolute paths stay as they are."""
+        base = self._paths_base()
+        if base is None:  # relative to a result file that is not known: nothing to rebase from
+            return self
+        here = os.path.dirname(os.path.abspath(path))
+        prov = copy.deepcopy(dict(self.provenance))
+        for entry in _input_entries(prov.get("inputs")):
+            for key in _PATH_FIELDS:
+                v = entry.get(key)
+                # a path that names no file (a source's label) is left as it is
+                if isinstance(v, str) and v and not os.path.isabs(v) and os.path.exists(os.path.join(base, v)):
+                    entry[key] = os.path.relpath(os.path.join(base, v), here)
+        prov[PATHS_KEY] = PATHS_RELATIVE
+        return replace(self, provenance=frozen(prov), origin=str(path))
+
+    def input_path(self, recorded) -> Path | None:
+        """The file an input path of the provenance names, from wherever this runs: relative
+        to the result file where the result says so (written by this sensopt), else relative
+        to the working folder as older results were (and, failing that, to the result's
+        folder). None for none recorded. The caller checks the file's sha256."""
+        if not isinstance(recorded, str) or not recorded:
+            return None
+        if os.path.isabs(recorded):
+            return Path(recorded)
+        base = self._paths_base()
+        if self.provenance.get(PATHS_KEY) == PATHS_RELATIVE:
+            return Path(os.path.normpath(os.path.join(base, recorded))) if base else Path(recorded)
+        if not os.path.exists(recorded) and self.origin:  # an old result: the working folder, then its own
+            beside = os.path.join(os.path.dirname(os.path.abspath(self.origin)), recorded)
+            if os.path.exists(beside):
+                return Path(os.path.normpath(beside))
+        return Path(recorded)
 
 
     # ----- the flat table ------------------------------------------------------------------
@@ -475,6 +525,23 @@ class StudyResult:
         return buf.getvalue()
 
 
+#: provenance.input_paths of a result whose relative input paths start at its own folder
+#: (written by this sensopt; a result without it recorded them relative to the working folder)
+PATHS_KEY, PATHS_RELATIVE = "input_paths", "relative to the result file"
+#: the fields of a provenance input entry that hold a path
+_PATH_FIELDS = ("path", "config", "source")
+
+def _input_entries(inputs) -> list:
+    """The dict entries of ``provenance.inputs``: each input's, and each of a list's (models)."""
+    out = []
+    for v in (inputs.values() if isinstance(inputs, dict) else ()):
+        if isinstance(v, dict):
+            out.append(v)
+        elif isinstance(v, list):
+            out += [m for m in v if isinstance(m, dict)]
+    return out
+
+
 HOW_FIELDS = frozenset({"timings", "seconds", "created", "workers", "scheduler"})
 
 
@@ -501,7 +568,7 @@ def read_result(path, trust_edited: bool = False) -> StudyResult:
         doc = read_json(path, what="result", trust_edited=trust_edited)
     except (OSError, ValueError) as e:
         raise ResultError(str(e) if str(path) in str(e) else f"{path}: {e}") from None
-    return StudyResult.from_dict(doc, str(path))
+    return replace(StudyResult.from_dict(doc, str(path)), origin=str(path))
 
 
 # ----- the JSON Schema of the declarations --------------------------------------------------
@@ -540,7 +607,8 @@ def schema_path() -> Path:
     return Path(__file__).parent / "schema" / f"result-v{SCHEMA_VERSION}.json"
 
 
-__all__ = ["CaseRecord", "ClassOutcome", "HOW_FIELDS", "InconsistentResult", "KIND", "NOTES", "REL_TOL", "ResultError",
+__all__ = ["CaseRecord", "ClassOutcome", "HOW_FIELDS", "InconsistentResult", "KIND", "NOTES", "PATHS_KEY",
+           "PATHS_RELATIVE", "REL_TOL", "ResultError",
            "SCHEMA_VERSION", "StudyResult", "WHAT", "findings", "json_schema", "read_result", "schema_path", "stamp"]
 
 if __name__ == "__main__":
