@@ -87,7 +87,10 @@ def test_window_of_a_result(tmp_path):
     w = sensopt.window(result)
     assert "T_cl" in w.format()
     path = result.write(tmp_path / "r.json")
-    assert sensopt.read_result(path).to_dict() == result.to_dict()
+    # the file is the result with its input paths relative to itself (provenance.input_paths)
+    back = sensopt.read_result(path).to_dict()
+    assert back == result.located(path).to_dict()
+    assert {k: v for k, v in back["provenance"].items() if k != "input_paths"} == result.to_dict()["provenance"]
 
 
 def test_branch_and_bound_shows_a_progress_bar_per_class_and_side(capsys):
