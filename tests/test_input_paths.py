@@ -76,3 +76,17 @@ def test_a_file_whose_hash_does_not_match_is_refused(project):
     r = read_result(project / "out" / "result.json")
     with pytest.raises(ExportError, match="sha256 .* is not the result's"):
         load_inputs(r, r.case("student/fog"))
+
+
+
+def test_report_from_another_folder_reads_the_recorded_captures(project):
+    # what `sensopt report` draws the frame figures from when no study is named (before: skipped)
+    from sensopt.captures import captures_from_arrays, write_captures
+    from sensopt.cli.results import _recorded_captures
+
+    r = read_result(project / "out" / "result.json")
+    caps, why = _recorded_captures(r)
+    assert why is None and caps.sha256 == r.provenance["inputs"]["captures"]["sha256"]
+    write_captures(project / "caps.npz", captures_from_arrays(caps.clear * 0.5, {"fog": caps.clear}))
+    caps, why = _recorded_captures(r)  # another file: not drawn from, and said
+    assert caps is None and "caps.npz" in why and "sha256" in why

@@ -88,10 +88,42 @@ def cmd_report(args) -> int:
     _guard(args, [("the source", src)], [] if args.to else [("the report folder", folder, True)])
     result = read_result(src, trust_edited=args.trust_edited)
     built = _built_of(result)
-    write_report(result, folder, built=built)
+    captures, why = (None, None) if built else _recorded_captures(result)
+    if why and not args.quiet:  # said, not dropped: the figures that need the frames are skipped
+        print(f"note: {why}: figures that need the frames are skipped", file=sys.stderr)
+    write_report(result, folder, built=built, captures=captures)
     print(f"wrote {folder / 'report.md'} and {folder / 'report.html'}"
-          + ("" if built else " (no study to read frames and networks from: figures that need them are skipped)"))
+          + ("" if built or captures is not None else
+             " (no study to read frames and networks from: figures that need them are skipped)"))
     return 0
+
+
+def _recorded_captures(result):
+    """(captures, None) of a result's recorded captures file, found relative to the result
+    (StudyResult.input_path) and checked against its sha256; (None, why) where it records none,
+    the file is not there or is another one."""
+    from ..captures import Preprocess, read_captures
+    from ..core.names import safe_text
+    from ..core.provenance import file_sha256
+
+    inputs = result.provenance.get("inputs") or {}
+    rec = inputs.get("captures") or {}
+    path = result.input_path(rec.get("path") or rec.get("source"))
+    if path is None or not rec.get("sha256"):
+        return None, "the result records no captures file and sha256"
+    if not path.is_file() and not path.is_dir():
+        return None, f"captures {safe_text(str(path))} (as the result records them) not found"
+    pre = None
+    if rec.get("preprocess"):
+        spec = inputs.get("preprocess") or {}
+        ppath = result.input_path(spec.get("path"))
+        if ppath is None or not ppath.is_file() or file_sha256(ppath) != spec.get("sha256"):
+            return None, "the captures' preprocess spec is not recorded, not found or not the one certified"
+        pre = Preprocess.from_toml(ppath)
+    caps = read_captures(path, preprocess=pre)
+    if caps.sha256 != rec["sha256"]:
+        return None, f"captures {safe_text(str(path))}: sha256 is not the result's (another file)"
+    return caps, None
 
 
 def _source_file(source: str, quiet: bool, cte: bool = False) -> Path:
