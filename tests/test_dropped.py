@@ -83,8 +83,9 @@ def test_an_auto_window_longer_than_the_route_is_a_note_the_result_records(files
 def test_a_class_named_by_another_name_is_a_recorded_note(files, capsys):
     # before: rate:1 is the triangle class, folded into its row without a word
     assert profile_notes(("triangle", "rate:0.5"), 10) == []
-    notes = profile_notes(("triangle", "rate:1", "segments:1"), 10)
-    assert len(notes) == 2 and "rate:1 is the triangle class" in notes[0] and "square" in notes[1]
+    notes = profile_notes(("triangle", "rate:1", "segments:1", "segments:10"), 10)
+    assert len(notes) == 3 and "rate:1 is the triangle class" in notes[0] and "square" in notes[1]
+    assert "10 segments on 10 poses" in notes[2] and profile_notes(("segments:9",), 10) == []
     out = files["dir"] / "r.json"
     argv = base(files, "--window", "off", "--profiles", "triangle,rate:1", "--out", str(out))
     rc, _, err = run([a for a in argv if a != "--quiet"], capsys)
@@ -128,6 +129,19 @@ def test_world_commands_refuse_an_empty_list(capsys):
     fails(["world", "falsify", "highway", "--student", "clear-trained", "--condition", "fog",
            "--profiles", ",,,"], capsys, "--profiles", "names no profile class")
     fails(["world", "calibrate", "highway", "--which", ","], capsys, "--which", "names no policy")
+
+
+def test_world_flags_that_cannot_apply_are_errors(capsys):
+    fails(["world", "strengths", "highway", "--against", "sweep.json"], capsys, "--against", "--falsify-beam")
+    fails(["world", "strengths", "highway", "--falsify-every", "4"], capsys, "--falsify-every")
+    fails(["world", "contract", "highway", "--student", "clear-trained", "--condition", "fog", "--beam", "0",
+           "--every", "4"], capsys, "--every", "--beam 0")
+
+
+def test_report_cte_on_a_result_file_is_an_error(tmp_path, capsys):
+    path = tmp_path / "r.json"
+    path.write_text("{}")
+    fails(["report", str(path), "--cte", "--to", str(tmp_path / "rep")], capsys, "--cte", "study name")
 
 
 @pytest.fixture

@@ -164,6 +164,9 @@ def profile_notes(profiles, poses: int) -> list:
         if word not in _NAMED and cls.kind in ("single", "free"):
             notes.append(f"profile class {spec.strip()} is the {cls.base.name} class ({cls.describe()}): "
                          f"reported in the {cls.name} row")
+        elif cls.kind == "segments" and cls.param >= (cls.window or poses):
+            notes.append(f"profile class {spec.strip()}: {cls.param} segments on {cls.window or poses} poses "
+                         "allow any strength per pose: its row is the triangle class's bound")
     return notes
 
 

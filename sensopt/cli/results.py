@@ -83,6 +83,9 @@ def cmd_report(args) -> int:
     from ..report.pages import write_report
     from ..results.records import read_result
 
+    if args.cte and Path(args.source).exists():  # --cte certifies a study first; a result file is as it is
+        raise ValueError(f"--cte is for a study name (certify it with the CTE criterion first); "
+                         f"{args.source} is a result file: certify --cte STUDY makes one with CTE records")
     src = _source_file(args.source, args.quiet, cte=args.cte)
     folder = Path(args.to) if args.to else src.with_name(src.stem + "-report")
     _guard(args, [("the source", src)], [] if args.to else [("the report folder", folder, True)])

@@ -168,6 +168,10 @@ def _strengths(config, args) -> int:
     from ..study.studies import build_study, cache_root
     from ..closedloop.strengths import SWEEP, run_sweep, sweep_record
 
+    alone = [f for f, v in (("--against", args.against), ("--falsify-every", args.falsify_every)) if v is not None]
+    if alone and args.falsify_beam is None:  # the falsifier's flags, without the falsifier
+        raise ValueError(f"{' and '.join(alone)} {'go' if len(alone) > 1 else 'goes'} with --falsify-beam "
+                         "(the falsifier sweep); add it, or leave them out")
     log = _log(args)
     built = build_study(config, log=log or (lambda m: None))
     students = [s.strip() for s in args.students.split(",")] if args.students else None
@@ -292,6 +296,8 @@ def _contract(config, args) -> int:
         raise ValueError(f"--pieces must be at least 1, got {args.pieces}")
     if args.beam < 0:
         raise ValueError(f"--beam must be at least 0 (0: do not drive), got {args.beam}")
+    if args.beam == 0 and args.every is not None:
+        raise ValueError("--every is the falsifier's, and --beam 0 does not drive it: leave one out")
     fopts = FalsifyOptions(beam=args.beam, every=args.every) if args.beam else None
     log = _log(args) or (lambda m: None)
     built = build_study(config, log=log)
