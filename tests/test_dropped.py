@@ -161,3 +161,21 @@ def test_sensitivity_flags_that_cannot_apply_are_errors(bounds_csv, tmp_path, ca
     assert not plot.exists()
     rc, out, err = run(["sweep", src, "--grid", "t_cl=0.5:3:4", "--speed", "10"], capsys)
     assert rc == 0 and "4 points" in out, err
+
+
+def test_an_older_result_with_a_whole_route_window_still_verifies(files, tmp_path, capsys):
+    # written before a window of every pose was refused: window 3 on 3 poses, the route's classes
+    from sensopt.core.storage import write_json
+
+    out = tmp_path / "r.json"
+    assert cli.main(base(files, "--window", "off", "--profiles", "square,triangle", "--out", str(out))) == 0
+    d = json.loads(out.read_text())
+    p = d["provenance"]["parameters"]
+    p.pop("option_notes")
+    p.update(window_poses=3, window_rule="set by the user")
+    p["options"]["window"] = 3
+    d.pop("integrity", None)
+    write_json(tmp_path / "old.json", d)
+    capsys.readouterr()
+    rc, out_, err = run(["verify", str(tmp_path / "old.json"), "--quiet"], capsys)
+    assert rc == 0 and "stands" in out_, (out_, err)

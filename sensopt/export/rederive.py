@@ -54,7 +54,7 @@ from ..core.verdict import SoundnessError
 ABS_SLACK = 1e-12
 REL_SLACK = 1e-9
 #: parameters that say how a run went, or that differ per model of a several-model run
-_HOW = frozenset({"workers", "scheduler", "options", "margin_a_priori"})
+_HOW = frozenset({"workers", "scheduler", "options", "margin_a_priori", "option_notes"})
 _BATCH = 256  # images per forward pass of the witness replay
 
 
@@ -126,6 +126,8 @@ def _options(result, where: str) -> CertifyOptions:
         raise VerifyError(f"{where}: no provenance.parameters.options: the options it was certified with "
                           "are unknown, so it cannot be re-derived")
     o = CertifyOptions.from_mapping(dict(rec), f"{where}: provenance.parameters.options")
+    if _whole_route_window(result.parameters):  # an older run's: its windowed classes were the route's own
+        o = o.replace(window="off")
     if o.scheduler is not None:
         o = o.replace(scheduler=None, workers=max(o.workers, 2))
     return o
@@ -192,12 +194,20 @@ def verify(path, *, model=None, arch=None, captures=None, trust_edited: bool = F
                         tuple(checked), tuple(not_checked), how, time.perf_counter() - t0)
 
 
+def _whole_route_window(parameters) -> bool:
+    """A result an older sensopt wrote with a window of its poses or more: it certified the
+    whole-route classes only (a window that long is refused now), as window off does."""
+    W, P = parameters.get("window_poses"), parameters.get("poses")
+    return isinstance(W, int) and isinstance(P, int) and W >= P
+
+
 def _parameters(recorded, redone) -> list:
     """The recorded parameters that the recorded options do not give."""
     out = []
     rec, new = _plain(dict(recorded)), _plain(dict(redone))
+    skip = {"window_poses", "window_rule"} if _whole_route_window(rec) else set()
     for k in sorted(set(rec) | set(new)):
-        if k in _HOW or k == "conditions":
+        if k in _HOW or k in skip or k == "conditions":
             continue
         if rec.get(k) != new.get(k):
             out.append(f"provenance.parameters.{k}: recorded {rec.get(k)!r}, the recorded options give "
