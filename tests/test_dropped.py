@@ -179,3 +179,15 @@ def test_an_older_result_with_a_whole_route_window_still_verifies(files, tmp_pat
     capsys.readouterr()
     rc, out_, err = run(["verify", str(tmp_path / "old.json"), "--quiet"], capsys)
     assert rc == 0 and "stands" in out_, (out_, err)
+
+
+def test_certify_study_shows_the_classes_asked_for(files, capsys):
+    # before: only Table 1 (circle, square, triangle), so no rate:0.2 row was shown
+    toml = files["dir"] / "sweep.toml"
+    toml.write_text('[inputs]\ncaptures = "caps.npz"\nconditions = ["fog"]\n'
+                    f'[[models]]\npath = "student.pt"\narch = "{ARCH}"\n'
+                    '[certify]\npieces = 1\nrefine = false\nwindow = "off"\n')
+    rc, out, err = run(["certify", "--study", str(toml), "--profiles", "triangle,rate:0.2", "--quiet",
+                        "--fail-on", "never"], capsys)
+    assert rc == 0, err
+    assert "rate:0.2" in out

@@ -232,8 +232,8 @@ def _certify_models_study(args) -> int:
     prov = dict(result.provenance)
     prov["inputs"] = {**prov["inputs"], "study": {"config": str(study.path), "config_sha256": file_sha256(study.path)}}
     result = replace(result, provenance=FrozenMap(prov))
-    with _tables_to(args):
-        _print_tables(result.cases, classes=False)
+    with _tables_to(args):  # the classes asked for by name are shown, not only Table 1's three
+        _print_tables(result.cases, classes=bool(args.profiles))
     return _finish(args, out, result, [_parts(out)])
 
 
