@@ -90,3 +90,11 @@ def test_report_from_another_folder_reads_the_recorded_captures(project):
     write_captures(project / "caps.npz", captures_from_arrays(caps.clear * 0.5, {"fog": caps.clear}))
     caps, why = _recorded_captures(r)  # another file: not drawn from, and said
     assert caps is None and "caps.npz" in why and "sha256" in why
+
+
+def test_a_result_read_back_and_written_elsewhere_keeps_finding_its_inputs(project):
+    r = read_result(project / "out" / "result.json").checked()  # a copy keeps where it was read from
+    r.write(project / "deeper" / "again" / "r.json")
+    r2 = read_result(project / "deeper" / "again" / "r.json")
+    assert r2.provenance["inputs"]["model"]["path"] == "../../student.pt"
+    assert r2.input_path(r2.provenance["inputs"]["model"]["path"]) == project / "student.pt"

@@ -397,7 +397,7 @@ class StudyResult:
 
     def checked(self, where: str = "result") -> "StudyResult":
         """This record read back from its JSON: the self-check of a file, on a record made here."""
-        return StudyResult.from_dict(self.to_dict(), where)
+        return replace(StudyResult.from_dict(self.to_dict(), where), origin=self.origin)
 
     @classmethod
     def from_dict(cls, d, where: str = "result") -> "StudyResult":
