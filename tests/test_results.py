@@ -157,8 +157,9 @@ def test_report_writes_the_folder_from_a_result(certified, tmp_path, capsys):
     assert (folder / "report.md").exists() and (folder / "report.html").exists()
     assert (folder / "figures" / "certificates.png").exists()
     md = (folder / "report.md").read_text()
-    assert "Table 1" in md and "Skipped figures" in md  # no study: the frames are not at hand
-    assert "no study to read frames" in out
+    assert "Table 1" in md and "Skipped figures" in md  # the route: these captures have no poses
+    # no study, but the frames are at hand: the result's recorded captures, hash-checked (issue 24)
+    assert (folder / "figures" / "family_strip.png").exists() and "no study to read frames" not in out
     html = (folder / "report.html").read_text()
     assert html.count("data:image/png;base64,") == len(list((folder / "figures").glob("*.png")))
 
