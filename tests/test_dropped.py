@@ -94,6 +94,8 @@ def test_a_class_named_by_another_name_is_a_recorded_note(files, capsys):
     d = json.loads(out.read_text())
     assert any("rate:1" in n for n in d["provenance"]["parameters"]["option_notes"])
     assert "triangle" in d["cases"][0]["classes"]
+    rc, out_, _ = run(["show", str(out)], capsys)  # and said again where the result is read
+    assert rc in (0, 1, 3) and "note: profile class rate:1 is the triangle class" in out_
 
 
 def test_a_class_windowed_over_the_whole_route_is_an_error(files, capsys):

@@ -72,6 +72,8 @@ def cmd_show(args) -> int:
         print(f"{args.result}: {len(result.cases)} cases, tol {result.tol:.6g}"  # the file's text escaped
               + (f", study {safe_text(result.study)}" if result.study else "")
               + (f", {safe_text(p.get('pieces'))} pieces, method {safe_text(p.get('method'))}" if p else ""))
+        for note in (p.get("option_notes") if p else None) or ():  # what the run said of its options
+            print(f"note: {safe_text(note)}")
         _print_tables(result.cases, classes=True)
     if args.csv:
         _write_csv(args.csv, result)
