@@ -97,6 +97,10 @@ def _options(args, base=None):
     changes = {name: getattr(args, name) for name in _OPTION_FLAGS if getattr(args, name, None) is not None}
     if getattr(args, "no_refine", None):
         changes["refine"] = False
+        unused = [f"--{k.replace('_', '-')}" for k in ("gap", "max_pieces") if k in changes]
+        if unused:  # branch and bound's stopping rules, and --no-refine turns it off
+            raise ParameterError(f"{' and '.join(unused)} {'steer' if len(unused) > 1 else 'steers'} branch "
+                                 "and bound, which --no-refine turns off: give one or the other")
     for name, v in changes.items():
         try:
             o = o.replace(**{name: v})
@@ -317,7 +321,8 @@ def _finish(args, out: Path | None, result, parts: list) -> int:
 
     from ..core.storage import OutputError, json_text, save_fallback, write_text
 
-    text = json_text(result.to_dict())
+    # a file records its input paths relative to itself (read from any folder); stdout, the working folder's
+    text = json_text((result.located(out) if out and args.out != "-" else result).to_dict())
     tag = hashlib.sha256(text.encode("utf-8")).hexdigest()[:12]
     if args.out == "-":
         _to_stdout(text, tag)

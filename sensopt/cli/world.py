@@ -135,9 +135,11 @@ def _calibrate(config, args) -> int:
     from ..closedloop.calibrate import calibrate_study, check_precision
 
     check_precision(args.precision, "--precision")  # before the build
+    which = None if args.which == "all" else [w.strip() for w in args.which.split(",") if w.strip()]
+    if which == []:  # before the build too
+        raise ValueError(f"--which {args.which!r} names no policy (expert, a student's name, or all)")
     log = _log(args) or (lambda m: None)
     built = build_study(config, log=log)
-    which = None if args.which == "all" else [w.strip() for w in args.which.split(",") if w.strip()]
     rec = calibrate_study(built, which, log=log, condition=args.condition, tol=args.precision)
     print(f"T_cl calibration on {config.name} ({rec['route']} {'+'.join(rec['directions'])}, {rec['route_length_m']:.0f} m a loop, "
           f"budget {rec['budget_m']:.3f} m, {len(rec['offsets']) * len(rec['directions'])} laps per bias)")
@@ -166,6 +168,10 @@ def _strengths(config, args) -> int:
     from ..study.studies import build_study, cache_root
     from ..closedloop.strengths import SWEEP, run_sweep, sweep_record
 
+    alone = [f for f, v in (("--against", args.against), ("--falsify-every", args.falsify_every)) if v is not None]
+    if alone and args.falsify_beam is None:  # the falsifier's flags, without the falsifier
+        raise ValueError(f"{' and '.join(alone)} {'go' if len(alone) > 1 else 'goes'} with --falsify-beam "
+                         "(the falsifier sweep); add it, or leave them out")
     log = _log(args)
     built = build_study(config, log=log or (lambda m: None))
     students = [s.strip() for s in args.students.split(",")] if args.students else None
@@ -229,7 +235,10 @@ def _falsify(config, args) -> int:
     except ValueError:
         raise ValueError(f"--levels: comma-separated strengths in [0, 1], got {args.levels!r}") from None
     options = FalsifyOptions(beam=args.beam, levels=levels, every=args.every)
-    classes = [c.strip() for c in args.profiles.split(",") if c.strip()]
+    classes = list(dict.fromkeys(c.strip() for c in args.profiles.split(",") if c.strip()))
+    if not classes:  # never the default classes in silence
+        raise ValueError(f"--profiles {args.profiles!r} names no profile class (leave it out for "
+                         "circle,square,triangle)")
     for c in classes:
         cls = parse_profile(c)
         if cls.window is not None or cls.kind not in SEARCHED:
@@ -287,6 +296,8 @@ def _contract(config, args) -> int:
         raise ValueError(f"--pieces must be at least 1, got {args.pieces}")
     if args.beam < 0:
         raise ValueError(f"--beam must be at least 0 (0: do not drive), got {args.beam}")
+    if args.beam == 0 and args.every is not None:
+        raise ValueError("--every is the falsifier's, and --beam 0 does not drive it: leave one out")
     fopts = FalsifyOptions(beam=args.beam, every=args.every) if args.beam else None
     log = _log(args) or (lambda m: None)
     built = build_study(config, log=log)

@@ -47,9 +47,11 @@ if __name__ == "__main__":  # python -m sensopt.results.records: nothing from th
 
     drop_working_folder()
 
+import copy
 import csv
 import io
 import json
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Mapping
@@ -86,7 +88,12 @@ CLASS_FIELDS = {
     "witness_lo": (_PROFILE, False), "witness_hi": (_PROFILE, False), "s_star": ("number|null", False),
     "status": ("array", False), "description": ("string", False), "gap": (_NUM, False),
     "vnncomp_status": ("string", False),
+    # in units of tol (the case's): derived from the fields above, checked on reading and written
+    # back from them (a file without them reads the same; ClassOutcome.certified_rel, ...)
+    "certified_rel": (_PAIR, False), "exhibited_rel": (_PAIR, False), "gap_rel": (_NUM, False),
 }
+#: a class's fields in units of tol, each its steering-unit field over the case's tol
+CLASS_REL = ("certified_rel", "exhibited_rel", "gap_rel")
 CASE_FIELDS = {
     "model": ("string", True), "condition": ("string", True), "verdict": ("string", True),
     "vacuous": ("boolean", True), "tol": (_NUM, True), "poses": ("integer", False),
@@ -115,6 +122,7 @@ class ClassOutcome:
     description: str = ""
     other: Mapping = field(default_factory=FrozenMap)
     keys: tuple = field(default=(), compare=False)  # the fields in the order written
+    tol: float | None = None  # the case's tol: what the ``*_rel`` attributes divide by
 
     @property
     def gap(self) -> float:
@@ -154,12 +162,41 @@ class ClassOutcome:
         """All poses' pieces when the class was last solved."""
         return self.other.get("pieces")
 
-    def relative(self, name: str, tol: float):
-        """``name`` (certified, exhibited, gap, initial_certified) over tol: the ``NAME_rel``
-        recorded (checked to be it on reading), else computed."""
-        rec = self.other.get(f"{name}_rel")
-        if rec is not None:
-            return tuple(rec) if isinstance(rec, list) else rec
+    # ----- in units of tol (the case's; a file's recorded ``*_rel`` are checked to be these) -----
+    @property
+    def certified_rel(self) -> tuple:
+        """``certified`` [lo, hi] over tol."""
+        return self.relative("certified")
+
+    @property
+    def exhibited_rel(self) -> tuple:
+        """``exhibited`` [lo, hi] over tol."""
+        return self.relative("exhibited")
+
+    @property
+    def gap_rel(self) -> float:
+        """``gap`` over tol."""
+        return self.relative("gap")
+
+    @property
+    def initial_certified_rel(self) -> tuple | None:
+        """``initial_certified`` over tol (None where the class records none)."""
+        return self.relative("initial_certified")
+
+    def worst_rel(self, which: str = "certified") -> float:
+        """:meth:`worst` over tol: the signed extreme of larger magnitude, in tol."""
+        return self.worst(which) / self._tol()
+
+    def _tol(self, tol: float | None = None) -> float:
+        tol = self.tol if tol is None else tol
+        if tol is None:
+            raise ResultError(f"class {self.name!r} has no tol (made by hand without one): pass tol")
+        return tol
+
+    def relative(self, name: str, tol: float | None = None):
+        """``name`` (certified, exhibited, gap, initial_certified) over ``tol`` (default the
+        case's, :attr:`tol`)."""
+        tol = self._tol(tol)
         v = self.gap if name == "gap" else getattr(self, name)
         return None if v is None else tuple(x / tol for x in v) if isinstance(v, tuple) else v / tol
 
@@ -169,9 +206,10 @@ class ClassOutcome:
         got, other = declared_fields(where, d, CLASS_FIELDS)
         check_verdict(where, got)
         check_class(where, got, other, tol)
-        got.pop("gap", None)  # derived; recomputed
+        for derived in ("gap", *CLASS_REL):  # checked; recomputed
+            got.pop(derived, None)
         status = tuple(got.pop("status", ()))
-        return cls(name, status=status, other=frozen(other), keys=tuple(d), **got)
+        return cls(name, status=status, other=frozen(other), keys=tuple(d), tol=tol, **got)
 
     def to_dict(self) -> dict:
         d = {"certified": list(self.certified), "exhibited": list(self.exhibited), "gap": self.gap,
@@ -181,6 +219,11 @@ class ClassOutcome:
             d["witness_lo"], d["witness_hi"] = list(self.witness_lo), list(self.witness_hi)
         if self.s_star is not None:
             d["s_star"] = self.s_star
+        if self.tol is not None:  # a file read without them is written back without them
+            d.update((k, self.relative(k[:-4])) for k in CLASS_REL if not self.keys or k in self.keys)
+            for k in CLASS_REL:
+                if isinstance(d.get(k), tuple):
+                    d[k] = list(d[k])
         d.update(self.other)
         return ordered(d, self.keys)
 
@@ -209,6 +252,31 @@ class CaseRecord:
     def vnncomp_status(self) -> str:
         """The case verdict in VNN-COMP's words."""
         return VNNCOMP[self.verdict]
+
+    # ----- in units of tol: the case verdict's class (triangle), None for a vacuous case without it
+    @property
+    def certified_rel(self) -> tuple | None:
+        """The triangle class's certified [lo, hi] over tol (the case verdict's bound)."""
+        tri = self.classes.get("triangle")
+        return None if tri is None else tri.relative("certified", self.tol)
+
+    @property
+    def exhibited_rel(self) -> tuple | None:
+        """The triangle class's exhibited [lo, hi] over tol (its witnesses' values)."""
+        tri = self.classes.get("triangle")
+        return None if tri is None else tri.relative("exhibited", self.tol)
+
+    @property
+    def gap_rel(self) -> float | None:
+        """The triangle class's gap over tol."""
+        tri = self.classes.get("triangle")
+        return None if tri is None else tri.relative("gap", self.tol)
+
+    @property
+    def gap_target_rel(self) -> float | None:
+        """Branch and bound's gap target over tol (None where the case records none)."""
+        v = self.other.get("gap_target")
+        return None if v is None else v / self.tol
 
     # ----- the closed loop's sections (typed; their JSON is in ``other``) -------------------
     @property
@@ -301,6 +369,7 @@ class StudyResult:
     kind: str = KIND
     other: Mapping = field(default_factory=FrozenMap)
     keys: tuple = field(default=(), compare=False)  # the fields in the order written
+    origin: str | None = field(default=None, compare=False)  # the file it was read from, if any
 
     @property
     def parameters(self) -> Mapping:
@@ -328,7 +397,7 @@ class StudyResult:
 
     def checked(self, where: str = "result") -> "StudyResult":
         """This record read back from its JSON: the self-check of a file, on a record made here."""
-        return StudyResult.from_dict(self.to_dict(), where)
+        return replace(StudyResult.from_dict(self.to_dict(), where), origin=self.origin)
 
     @classmethod
     def from_dict(cls, d, where: str = "result") -> "StudyResult":
@@ -374,7 +443,54 @@ class StudyResult:
         return read_result(path, trust_edited)
 
     def write(self, path) -> Path:
-        return write_json(path, self.to_dict())
+        """Write the result to ``path``, its input paths relative to that file (:meth:`located`)."""
+        return write_json(path, self.located(path).to_dict())
+
+    # ----- where the inputs are: relative to the result file -------------------------------
+    def _paths_base(self) -> str | None:
+        """The folder the recorded relative input paths start from: the result file's (a
+        result that says so, read from a file), the working folder (one that does not: made
+        in this process, or written before paths were recorded so), or None (unknown)."""
+        if self.provenance.get(PATHS_KEY) == PATHS_RELATIVE:
+            return os.path.dirname(os.path.abspath(self.origin)) if self.origin else None
+        return os.getcwd()
+
+    def located(self, path) -> "StudyResult":
+        """This result as the file ``path`` records it: every relative input path (a model's,
+        the captures', a preprocess spec's, a study file's) rewritten relative to the folder
+        of ``path``, and ``provenance.input_paths`` saying so; the sha256s are unchanged and
+        stay the check. Absolute paths stay as they are."""
+        base = self._paths_base()
+        if base is None:  # relative to a result file that is not known: nothing to rebase from
+            return self
+        here = os.path.dirname(os.path.abspath(path))
+        prov = copy.deepcopy(dict(self.provenance))
+        for entry in _input_entries(prov.get("inputs")):
+            for key in _PATH_FIELDS:
+                v = entry.get(key)
+                # a path that names no file (a source's label) is left as it is
+                if isinstance(v, str) and v and not os.path.isabs(v) and os.path.exists(os.path.join(base, v)):
+                    entry[key] = os.path.relpath(os.path.join(base, v), here)
+        prov[PATHS_KEY] = PATHS_RELATIVE
+        return replace(self, provenance=frozen(prov), origin=str(path))
+
+    def input_path(self, recorded) -> Path | None:
+        """The file an input path of the provenance names, from wherever this runs: relative
+        to the result file where the result says so (written by this sensopt), else relative
+        to the working folder as older results were (and, failing that, to the result's
+        folder). None for none recorded. The caller checks the file's sha256."""
+        if not isinstance(recorded, str) or not recorded:
+            return None
+        if os.path.isabs(recorded):
+            return Path(recorded)
+        base = self._paths_base()
+        if self.provenance.get(PATHS_KEY) == PATHS_RELATIVE:
+            return Path(os.path.normpath(os.path.join(base, recorded))) if base else Path(recorded)
+        if not os.path.exists(recorded) and self.origin:  # an old result: the working folder, then its own
+            beside = os.path.join(os.path.dirname(os.path.abspath(self.origin)), recorded)
+            if os.path.exists(beside):
+                return Path(os.path.normpath(beside))
+        return Path(recorded)
 
 
     # ----- the flat table ------------------------------------------------------------------
@@ -409,6 +525,23 @@ class StudyResult:
         return buf.getvalue()
 
 
+#: provenance.input_paths of a result whose relative input paths start at its own folder
+#: (written by this sensopt; a result without it recorded them relative to the working folder)
+PATHS_KEY, PATHS_RELATIVE = "input_paths", "relative to the result file"
+#: the fields of a provenance input entry that hold a path
+_PATH_FIELDS = ("path", "config", "source")
+
+def _input_entries(inputs) -> list:
+    """The dict entries of ``provenance.inputs``: each input's, and each of a list's (models)."""
+    out = []
+    for v in (inputs.values() if isinstance(inputs, dict) else ()):
+        if isinstance(v, dict):
+            out.append(v)
+        elif isinstance(v, list):
+            out += [m for m in v if isinstance(m, dict)]
+    return out
+
+
 HOW_FIELDS = frozenset({"timings", "seconds", "created", "workers", "scheduler"})
 
 
@@ -435,7 +568,7 @@ def read_result(path, trust_edited: bool = False) -> StudyResult:
         doc = read_json(path, what="result", trust_edited=trust_edited)
     except (OSError, ValueError) as e:
         raise ResultError(str(e) if str(path) in str(e) else f"{path}: {e}") from None
-    return StudyResult.from_dict(doc, str(path))
+    return replace(StudyResult.from_dict(doc, str(path)), origin=str(path))
 
 
 # ----- the JSON Schema of the declarations --------------------------------------------------
@@ -474,7 +607,8 @@ def schema_path() -> Path:
     return Path(__file__).parent / "schema" / f"result-v{SCHEMA_VERSION}.json"
 
 
-__all__ = ["CaseRecord", "ClassOutcome", "HOW_FIELDS", "InconsistentResult", "KIND", "NOTES", "REL_TOL", "ResultError",
+__all__ = ["CaseRecord", "ClassOutcome", "HOW_FIELDS", "InconsistentResult", "KIND", "NOTES", "PATHS_KEY",
+           "PATHS_RELATIVE", "REL_TOL", "ResultError",
            "SCHEMA_VERSION", "StudyResult", "WHAT", "findings", "json_schema", "read_result", "schema_path", "stamp"]
 
 if __name__ == "__main__":
