@@ -485,3 +485,15 @@ def test_log_level_flags(files, capsys):
     assert rc == 0 and "fog:" in err and "in " in err
     rc, out, err = run(["-q"] + argv, capsys)
     assert rc == 0 and err == "" and "fog" in out  # the table still prints
+
+
+def test_every_progress_line_names_the_student(files, capsys):
+    """A run of one network names it in every case's progress line (issue 24: the demo's
+    ``fog: violated in 12.7 s`` said nothing of which student)."""
+    argv = [a for a in base(files, "certify", "--profiles", "square,triangle", "--window", "off",
+                            "--no-refine") if a != "--quiet"]
+    rc, out, err = run(argv, capsys)
+    assert rc == 0, err
+    lines = [line for line in err.splitlines() if " in " in line and line.split(":")[0].count("/") <= 1]
+    cases = [line.split(":")[0] for line in lines if line.rstrip().endswith(" s")]
+    assert sorted(cases) == ["student/clear", "student/fog", "student/night"], err

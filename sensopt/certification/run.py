@@ -208,6 +208,12 @@ def _plan(network, captures, o: CertifyOptions, conditions, inputs, ckpt, includ
     return plan
 
 
+def _who(net, condition: str) -> str:
+    """A case as a progress line names it: student/condition (the network's name, the file's
+    stem), or the condition alone for a network without a name."""
+    return f"{safe_text(net.name)}/{safe_text(condition)}" if net.name else safe_text(condition)
+
+
 def _segment(caps, name, memo: dict):
     """(clear, cond) frames of one condition, the same arrays every time they are asked for
     (so a cluster receives each array once)."""
@@ -226,9 +232,8 @@ def _run(plans, o: CertifyOptions, log, progress: bool) -> None:
         # with what it was computed from, which a resumed run must match
         cache.store(plan.entries[name], record.to_dict())
         if log:
-            who = f"{safe_text(plan.net.name)}/" if len(plans) > 1 else ""
             t = record.other.get("timings", {})
-            log(f"{who}{safe_text(name)}: {record.verdict} in "
+            log(f"{_who(plan.net, name)}: {record.verdict} in "
                 f"{sum(t.get(k, 0.0) for k in ('bounds_s', 'witness_s', 'refine_s')):.1f} s")
 
     memo = {}
@@ -303,10 +308,10 @@ def _resumed(e: cache.Entry, plan: _Plan, name: str, log) -> CaseRecord | None:
                        f"{plan.net.name}/{name} of {plan.caps.P}")
             else:
                 if log:
-                    log(f"{safe_text(name)}: resumed from {e.path}")
+                    log(f"{_who(plan.net, name)}: resumed from {e.path}")
                 return case
     # a warning even when quiet: something changed a file sensopt wrote
-    logging.getLogger("sensopt").warning(f"{safe_text(name)}: saved part {e.path} {safe_text(why)}; recomputing it")
+    logging.getLogger("sensopt").warning(f"{_who(plan.net, name)}: saved part {e.path} {safe_text(why)}; recomputing it")
     return None
 
 
