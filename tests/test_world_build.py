@@ -111,7 +111,7 @@ def test_demo_prints_closed_loop_and_certificate(built, capsys, monkeypatch):
     out = root / "demo.json"
     assert main(["demo", "--study", str(config.path), "--out", str(out), "--quiet"]) == 0
     table = capsys.readouterr().out
-    assert "closed loop" in table and "worst CTE after 1 s (ft)" in table and "clear-trained" in table
+    assert "closed loop" in table and "worst |CTE| after 1 s, m" in table and "clear-trained" in table
     d = json.loads(out.read_text())
     assert {c["condition"] for c in d["cases"]} == {"clear", "fog"}
     assert all(c["closed_loop"] is not None for c in d["cases"])

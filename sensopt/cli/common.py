@@ -332,7 +332,11 @@ def _finish(args, out: Path | None, result, parts: list) -> int:
         print(f"wrote {out}")
     if getattr(args, "csv", None):
         _write_csv(args.csv, result)
-    return exit_code(result.cases, getattr(args, "fail_on", "inconclusive"))
+    fail_on = getattr(args, "fail_on", "inconclusive")
+    why = exit_reason(result.cases, fail_on)
+    if why:  # with the tables: on stdout, or on stderr when the JSON is there
+        print(why, file=sys.stderr if args.out == "-" else sys.stdout)
+    return exit_code(result.cases, fail_on)
 
 
 def _to_stdout(text: str, tag: str) -> None:
@@ -373,6 +377,23 @@ def _write_csv(path, result) -> None:
     print(f"wrote {path}", file=sys.stderr)
 
 
+def _decisions(cases: list) -> list:
+    """(case name, its verdicts: the lap-mean one and the CTE one when it has one) of every
+    case that is not vacuous; ``cases``: CaseRecords, or records of their verdicts
+    (``vacuous``, ``verdict``, ``cte.verdict``, ``model``, ``condition``)."""
+    out = []
+    for c in cases:
+        if isinstance(c, dict):  # a case's JSON, or the part of it that decides
+            vacuous, verdict, cte = c.get("vacuous"), c["verdict"], (c.get("cte") or {}).get("verdict")
+            name = f"{c.get('model', '?')}/{c.get('condition', '?')}"
+        else:
+            vacuous, verdict, cte = c.vacuous, c.verdict, c.cte.verdict if c.cte is not None else None
+            name = c.name
+        if not vacuous:
+            out.append((name, {verdict} | ({cte} if cte is not None else set())))
+    return out
+
+
 def exit_code(cases: list, fail_on: str = "inconclusive") -> int:
     """0 certified, 1 a case violated, 3 a case inconclusive or timed out (see EXIT_CODES);
     a case's CTE verdict counts as well as its lap-mean one. ``cases``: CaseRecords (or
@@ -382,22 +403,33 @@ def exit_code(cases: list, fail_on: str = "inconclusive") -> int:
 
     if fail_on == "never":
         return 0
-    verdicts = set()
-    for c in cases:
-        if isinstance(c, dict):  # a case's JSON, or the part of it that decides
-            vacuous, verdict, cte = c.get("vacuous"), c["verdict"], (c.get("cte") or {}).get("verdict")
-        else:
-            vacuous, verdict, cte = c.vacuous, c.verdict, c.cte.verdict if c.cte is not None else None
-        if vacuous:
-            continue
-        verdicts.add(verdict)
-        if cte is not None:
-            verdicts.add(cte)
+    verdicts = set().union(*(v for _, v in _decisions(cases)))
     if VIOLATED in verdicts:
         return 1
     if fail_on == INCONCLUSIVE and verdicts & {INCONCLUSIVE, TIMEOUT}:
         return 3
     return 0
+
+
+def exit_reason(cases: list, fail_on: str = "inconclusive") -> str | None:
+    """The line that says why :func:`exit_code` is not 0 (None when it is): the exit code and
+    the cases that make it, e.g. ``exit 1: violated: clear-trained/fog, clear-trained/night``."""
+    from ..core.names import safe_text
+    from ..core.verdict import INCONCLUSIVE, TIMEOUT, VIOLATED
+
+    code = exit_code(cases, fail_on)
+    if code == 0:
+        return None
+    if code == 1:
+        names = [n for n, v in _decisions(cases) if VIOLATED in v]
+        why = "violated (a witness leaves the tolerance, or the lane for a CTE verdict)"
+        relax = "--fail-on never exits 0"
+    else:
+        names = [n for n, v in _decisions(cases) if v & {INCONCLUSIVE, TIMEOUT}]
+        why = "not decided (inconclusive or timeout)"
+        relax = "--fail-on violated exits 0 for these"
+    shown = ", ".join(safe_text(n) for n in names[:12]) + (f" and {len(names) - 12} more" if len(names) > 12 else "")
+    return f"exit {code}: {len(names)} case{'s' if len(names) != 1 else ''} {why}: {shown} ({relax})"
 
 
 class _stdout_to_stderr:

@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import FAIL_ON, _guard, _log, _print_tables, _stdout_to_stderr, _write_csv, exit_code
+from .common import FAIL_ON, _guard, _log, _print_tables, _stdout_to_stderr, _write_csv, exit_code, exit_reason
 from .certify import add_demo, cmd_demo
 
 
@@ -75,6 +75,9 @@ def cmd_show(args) -> int:
         _print_tables(result.cases, classes=True)
     if args.csv:
         _write_csv(args.csv, result)
+    why = exit_reason(result.cases, args.fail_on)
+    if why and not args.json:  # --json prints the JSON alone
+        print(why)
     return exit_code(result.cases, args.fail_on)
 
 

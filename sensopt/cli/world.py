@@ -123,8 +123,8 @@ def cmd_world(args) -> int:
     for key, c in built.closed_loop["cases"].items():
         lap = ClosedLoopRecord.from_dict(c, f"{built.folder}: closedloop.json: {key}")
         word = LAP_WORDS.get(lap.verdict) or ("PASS" if lap.passed else "FAIL")
-        worst = f"{lap.worst_cte_m / FEET:.2f} ft" if lap.passed else "exceeds"
-        print(f"  {safe_text(key):32s} {word}  worst |CTE| {worst}")
+        worst = f"{lap.worst_cte_m:.3f} m ({lap.worst_cte_m / FEET:.2f} ft)"
+        print(f"  {safe_text(key):32s} {word}  worst |CTE| {worst}" + ("" if lap.passed else ", left the lane"))
     return 0
 
 

@@ -13,8 +13,12 @@ import sys
 from ..core.names import printable, safe_text
 from ..core.storage import write_json  # noqa: F401 (storage's writer, kept here for callers)
 from ..core.verdict import CERTIFIED, FAIL, INCONCLUSIVE, PASS, TIMEOUT, UNFINISHED, VIOLATED, WITHIN_MARGIN
+from ..criterion.profile import parse_profile
 from ..results.records import NOTES, CaseRecord
 from ..results.sections import BETWEEN_NOTE
+
+#: the seed paper's classes, always certified, Table 1's columns
+PAPER_CLASSES = ("circle", "square", "triangle")
 
 FEET = 0.3048
 #: a lap verdict in Table 1's closed-loop column
@@ -78,11 +82,24 @@ def format_table(cases: list, extra_columns: dict | None = None) -> str:
     if any(c.vacuous for c in cases):
         out.append("\u2020 vacuous: " + NOTES["vacuous"])
     tol = cases[0].tol if cases else float("nan")
-    out.append(
-        f"values: road-averaged bias / tol (tol = {tol:.6f}); the worse side of [min, max] is shown; "
-        "cert = sound bound, exh = replayed witness; verdict = triangle (any strength per pose)."
-    )
+    out += [f"values: the road-averaged steering bias (the mean over the poses of f(x_p(s_p)) - f(x_p(0))) "
+            f"in units of tol (tol = {tol:.6f} steering units, the fraction of the steering limit), the worse "
+            "side of [min, max]; cert = the sound (certified) bound: no profile of the class goes beyond it; "
+            "exh = the exhibited value: a witness profile of the class replayed on the network.",
+            "classes -- " + "; ".join(f"{n}: {_class_words(n)}" for n in PAPER_CLASSES)
+            + "; s* = the strength of the square's witness.",
+            f"verdict (the triangle's): {CERTIFIED} = the certified bound within [-1, 1] tol; {VIOLATED} = a "
+            f"witness beyond it; {INCONCLUSIVE} = neither, the gap closed; {TIMEOUT} = neither, the budget spent."]
+    out += [f"{h}: {COLUMN_WORDS[h]}" for h in extra_columns if h in COLUMN_WORDS]
     return "\n".join(out)
+
+
+def _class_words(name: str) -> str:
+    """What a profile class holds, in words (``criterion.profile``'s own description)."""
+    try:
+        return parse_profile(name).describe()
+    except ValueError:  # a class this sensopt does not know (a result from elsewhere)
+        return "a profile class"
 
 
 def format_classes(cases: list) -> str:
@@ -104,10 +121,17 @@ def format_classes(cases: list) -> str:
     out = _grid(head, rows)
     tol = cases[0].tol if cases else float("nan")
     gap = cases[0].other.get("gap_target_rel") if cases else None
-    out.append(f"values / tol (tol = {tol:.6f}); gap = certified minus exhibited, worse side"
+    out.append(f"values: the road-averaged steering bias in units of tol (tol = {tol:.6f} steering units); "
+               "certified [lo, hi] = the sound bound (no profile of the class goes beyond it); exhibited [lo, hi] = "
+               "the witness profiles of each side replayed on the network; gap = certified minus exhibited, worse side"
                + (f" (target {gap:.1e})" if gap else "") + "; initial cert = the worse side "
                "on the uniform pieces, before branch and bound; pieces = all poses' pieces when the class was solved; "
                "vnn-comp = the verdict in VNN-COMP's words (unsat = no profile of the class leaves tol).")
+    names = list(dict.fromkeys(n.split("@")[0] for c in cases for n in c.classes))
+    windowed = any("@" in n for c in cases for n in c.classes)
+    out.append("classes -- " + "; ".join(f"{safe_text(n)}: {_class_words(n)}" for n in names)
+               + ("; CLASS@windowW: the class judged by its worst mean over W consecutive poses instead of "
+                  "the road's mean" if windowed else "") + ".")
     return "\n".join(out)
 
 
@@ -168,10 +192,11 @@ def _closed_loop_worst(c: CaseRecord) -> str:
     k = c.closed_loop
     if k is None:
         return ""
-    if not k.passed:
-        return "exceeds"
     w = k.worst_cte_after_1s_m
-    return "" if w is None else f"{w / FEET:.2f}"
+    if w is None:
+        return ""
+    cell = f"{w:.3f} ({w / FEET:.2f} ft)"
+    return cell if k.passed else f"{cell}, left the lane"
 
 
 def _lap_mean_calibrated(c: CaseRecord) -> str:
@@ -196,6 +221,25 @@ def _cte_driven(c: CaseRecord) -> str:
     return f"{'leaves' if k.driven_leaves_lane else 'keeps'} ({k.driven_worst_cte_m:.3f})"
 
 
+WORST_CTE = "worst |CTE| after 1 s, m"
+
+#: what each extra column of Table 1 holds, printed under the table when it is shown
+COLUMN_WORDS = {
+    "closed loop": "the study's own laps of the rendered condition (s = 1) driven by the student: PASS "
+                   "kept the lane (the vehicle's edge within it), FAIL left it",
+    WORST_CTE: "the largest |cross-track error| of those laps after their first second (before it the laps' "
+               "start offsets dominate), in metres (the seed paper's feet beside); a lap that left the lane is "
+               "followed on until |CTE| passes 3 ft (0.914 m, the seed paper's stop) or the lap ends",
+    "driven witnesses": "the case's witness profiles driven round the study's laps: whether they keep the lane",
+    "lap mean @ T_cl*": "the triangle's verdict at the T_cl the closed-loop error model calibrates (s)",
+    "CTE cert / exh (m)": "the CTE criterion: certified worst |CTE| over the lap (sound, through the closed-loop "
+                          "error model, no T_cl) / the exhibited worst, in metres",
+    "CTE verdict": "the CTE criterion's verdict against the lane budget",
+    "witness driven (m)": "the CTE criterion's worst witness driven in the world: keeps or leaves the lane, "
+                          "its worst |CTE| in metres",
+}
+
+
 def columns(cases: list) -> dict:
     """Table 1's extra columns that these case records support: the closed-loop laps, the
     driven witnesses, the CTE criterion (heading -> function of a case record)."""
@@ -203,7 +247,7 @@ def columns(cases: list) -> dict:
     has = lambda key: any(_has(c.section(key)) for c in cases)  # noqa: E731
     out = {}
     if has("closed_loop"):
-        out.update({"closed loop": _closed_loop, "worst CTE after 1 s (ft)": _closed_loop_worst})
+        out.update({"closed loop": _closed_loop, WORST_CTE: _closed_loop_worst})
     if has("driven"):
         out["driven witnesses"] = driven_column
     if has("cte"):
@@ -213,19 +257,39 @@ def columns(cases: list) -> dict:
 
 
 def summary(cases: list) -> str:
-    """One paragraph: how many cases, how many of each verdict, the worst certified and
-    exhibited values, and what the other criteria add."""
+    """One paragraph: how many cases, how many of each verdict, the largest certified bound
+    of the certified cases, the worst witness of the violated ones, and what the other
+    criteria add."""
     live = [c for c in as_records(cases) if not c.vacuous]
     if not live:
         return "Every case is vacuous (clear against clear): nothing to certify."
     count = {v: sum(c.verdict == v for c in live) for v in (CERTIFIED, VIOLATED, INCONCLUSIVE, TIMEOUT)}
     words = ", ".join(f"{n} {v}" for v, n in count.items() if n)
-    worst = max(live, key=lambda c: abs(_worst(c.classes["triangle"].relative("certified", c.tol))))
-    w = worst.classes["triangle"]
-    text = (f"{len(live)} cases (free strength per pose, the seed paper's criterion): {words}. "
-            f"The largest certified road-averaged deviation is {_worst(w.relative('certified', worst.tol)):+.2f} tol "
-            f"({safe_text(worst.model)}/{safe_text(worst.condition)}), against "
-            f"{_worst(w.relative('exhibited', worst.tol)):+.2f} tol exhibited by a witness the network evaluates.")
+    text = f"{len(live)} cases (the triangle class: any strength per pose, the seed paper's criterion): {words}."
+
+    def rel(c, what):
+        return _worst(c.classes["triangle"].relative(what, c.tol))
+
+    def name(c):
+        return f"{safe_text(c.model)}/{safe_text(c.condition)}"
+
+    ok = [c for c in live if c.verdict == CERTIFIED]
+    if ok:
+        w = max(ok, key=lambda c: abs(rel(c, "certified")))
+        text += (f" Of the certified cases, the largest certified bound is {rel(w, 'certified'):+.2f} tol "
+                 f"({name(w)}): no profile of the class goes beyond it, within [-1, 1]"
+                 f" (a witness the network evaluates reaches {rel(w, 'exhibited'):+.2f} tol).")
+    bad = [c for c in live if c.verdict == VIOLATED]
+    if bad:
+        w = max(bad, key=lambda c: abs(rel(c, "exhibited")))
+        text += (f" Of the violated cases, the worst is {name(w)}: a witness the network evaluates reaches "
+                 f"{rel(w, 'exhibited'):+.2f} tol, outside [-1, 1], and the certified bound "
+                 f"({rel(w, 'certified'):+.2f} tol) says no profile of the class goes further.")
+    open_ = [c for c in live if c.verdict in (INCONCLUSIVE, TIMEOUT)]
+    if open_:
+        w = max(open_, key=lambda c: abs(rel(c, "certified")))
+        text += (f" Undecided: {name(w)} is bounded by {rel(w, 'certified'):+.2f} tol and shown to reach "
+                 f"{rel(w, 'exhibited'):+.2f} tol, neither settling [-1, 1].")
     gaps = [c.classes["triangle"].relative("gap", c.tol) for c in live]
     text += f" The gap between proved and shown is at most {max(gaps):.2g} tol."
     if any(_has(c.cte) for c in live):
