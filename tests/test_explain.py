@@ -3,7 +3,6 @@ metres where the README speaks metres, the summary says what is true of a violat
 a command that exits 1 or 3 says why, the report states only what its result holds."""
 from __future__ import annotations
 
-
 from sensopt import cli
 from sensopt.cli.common import exit_reason
 from sensopt.report.tables import FEET, format_classes, format_table, columns, summary
