@@ -142,3 +142,25 @@ def test_world_calibrate_on_the_shipped_highway(tmp_path, capsys):
     assert "implied T_cl" in text
     rc, _, err = run(["world", "calibrate", "highway", "--which", "nobody", "--quiet"], capsys)
     assert rc == 2 and "nobody" in err
+
+
+def test_sweep_plot_along_one_grid_parameter(table, tmp_path, capsys):
+    """issue 24: one grid parameter ran the whole sweep, then the figure failed."""
+    pytest.importorskip("matplotlib")
+    rc, text, err = run(["sweep", str(table), "--grid", "t_cl=1:3:5", "--plot", str(tmp_path / "one.png")], capsys)
+    assert rc == 0, err
+    assert (tmp_path / "one.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("grid, plot, needle", [
+    (["--grid", "speed=5"], "s.png", "--plot: the figure needs a grid parameter with at least two values"),
+    (["--grid", "speed=5,9"], "s.nosuchformat", "cannot write .nosuchformat files"),
+])
+def test_sweep_plot_that_cannot_be_drawn_is_refused_before_any_work(tmp_path, capsys, grid, plot, needle):
+    """The refusal comes before the source is read: a source that does not exist is not
+    what the error names."""
+    pytest.importorskip("matplotlib")
+    rc, text, err = run(["sweep", str(tmp_path / "absent.json"), *grid, "--plot", str(tmp_path / plot),
+                         "--csv", str(tmp_path / "s.csv")], capsys)
+    assert rc == 2 and text == "" and needle in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "s.csv").exists()

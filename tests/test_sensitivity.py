@@ -308,8 +308,54 @@ def test_plot_sweep(tmp_path):
                             "lane_width": [3.5, 3.7]})
     out = plot_sweep(r, tmp_path / "s.png")
     assert out.exists() and out.stat().st_size > 1000
-    with pytest.raises(SensitivityError, match="two grid parameters"):
-        plot_sweep(sweep(cases, BASE, {"t_cl": [1.0, 2.0]}), tmp_path / "t.png")
+    with pytest.raises(SensitivityError, match="a grid parameter with at least two values"):
+        plot_sweep(sweep(cases, BASE, {"t_cl": [1.0], "speed": [9.0]}), tmp_path / "t.png")
+
+
+def test_plot_sweep_along_one_grid_parameter_draws_each_verdict_with_units(tmp_path):
+    """One grid parameter (issue 24: the sweep ran, then the figure failed): tol along it and
+    each case's verdict per grid point, the axes in the parameter's units."""
+    pytest.importorskip("matplotlib")
+    import matplotlib.pyplot as plt
+
+    from sensopt.sensitivity import sweep_figure
+
+    cases = [case("a", 0.5 * TOL0, 0.2 * TOL0, True), case("b", 2 * TOL0, 1.5 * TOL0, False)]
+    t = np.linspace(0.5, 3, 11)
+    r = sweep(cases, BASE, {"t_cl": t, "speed": [BASE.speed]})  # speed held: one value
+    fig = sweep_figure(r)
+    try:
+        tol_ax, verdict_ax = fig.axes[:2]
+        assert verdict_ax.get_xlabel() == "t_cl (s)" and "steering units" in tol_ax.get_ylabel()
+        assert np.allclose(tol_ax.lines[0].get_ydata(), r.tol[:, 0])
+        bars = {p.get_gid() for p in verdict_ax.patches if p.get_gid()}
+        assert {f"b:{v}" for v in r.verdicts["b"][:, 0]} <= bars and "b:violated" in bars
+        legend = [x.get_text() for x in fig.legends[0].get_texts()]
+        assert "the result's own inputs" in legend and any("edge of violated" in x for x in legend)
+        assert "speed = " in fig._suptitle.get_text()
+    finally:
+        plt.close(fig)
+    assert plot_sweep(r, tmp_path / "one.png").stat().st_size > 1000
+
+
+def test_sweep_figure_axes_carry_units_and_every_mark_a_legend_entry():
+    pytest.importorskip("matplotlib")
+    import matplotlib.pyplot as plt
+
+    from sensopt.sensitivity import sweep_figure
+
+    r = sweep([case("a", 0.5 * TOL0, 0.2 * TOL0, True)], BASE,
+              {"t_cl": np.linspace(0.5, 3, 6), "speed": np.linspace(4, 15, 5)})
+    fig = sweep_figure(r)
+    try:
+        shown = [ax for ax in fig.axes if ax.get_visible() and ax.get_xlabel()]
+        assert {(ax.get_xlabel(), ax.get_ylabel()) for ax in shown} == {("t_cl (s)", "speed (m/s)")}
+        legend = [x.get_text() for x in fig.legends[0].get_texts()]
+        for word in ("certified", "inconclusive", "violated", "the result's own inputs",
+                     "tol = the case's certified bound m (edge of certified)"):
+            assert word in legend, legend
+    finally:
+        plt.close(fig)
 
 
 # ------------------------------------------------------------------ reading cases

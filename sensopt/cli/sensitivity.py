@@ -52,7 +52,9 @@ def add_parsers(sub) -> None:
     s.add_argument("--tolerance-model", dest="model", default="linear",
                    help=f"tolerance model: {models} (default linear)")
     s.add_argument("--csv", help="write one row per grid point here")
-    s.add_argument("--plot", help="write a contour figure of tol and each verdict here (needs matplotlib)")
+    s.add_argument("--plot", help="write a figure of tol and each verdict here (needs matplotlib): contours "
+                                  "over the first two grid parameters of two values or more, or lines along "
+                                  "one; the file type from its suffix (.png, .pdf, .svg)")
     f = sub.add_parser("whatif", help="the verdict table under new inputs beside the nominal one")
     _source_args(f)
     _override_args(f)
@@ -184,6 +186,10 @@ def cmd_sweep(args) -> int:
             raise ValueError(f"--grid {name} is given twice; give each parameter one grid")
         grids[name] = values
         require_sweep({k: len(v) for k, v in grids.items()})  # the product, before the next grid
+    if args.plot:  # a figure that cannot be drawn is refused before any work
+        from ..sensitivity import check_plot
+
+        check_plot(grids, args.plot)
     cases, nominal, inputs = _sensitivity_inputs(args)
     base, _ = _overridden(nominal, args)
     res = sweep(cases, base, grids, model=args.model, vehicle=args.vehicle)

@@ -11,12 +11,12 @@ docs/sensitivity.md describes them.
 from .cases import (UNDEFINED, CaseBounds, SensitivityError, case_bounds, expected_verdict, read_cases, read_source,
                     verdict_at, verdicts_at)
 from .scan import SCAN_POINTS, T_MAX, T_MIN, tol_function, tol_of_param, tol_of_tcl
-from .sweep import INVALID, MAX_SWEEP_POINTS, SweepResult, plot_sweep, require_sweep, sweep
+from .sweep import INVALID, MAX_SWEEP_POINTS, SweepResult, check_plot, plot_sweep, require_sweep, sweep, sweep_figure
 from .whatif import SPEED_RANGE, WhatIfCase, WhatIfResult, whatif
 from .window import FlipHorizons, WindowEnd, WindowResult, flip_horizons, tcl_window
 
 __all__ = ["INVALID", "MAX_SWEEP_POINTS", "SCAN_POINTS", "SPEED_RANGE", "T_MAX", "T_MIN", "UNDEFINED", "CaseBounds",
            "FlipHorizons", "SensitivityError", "SweepResult", "WhatIfCase", "WhatIfResult", "WindowEnd",
-           "WindowResult", "case_bounds", "expected_verdict", "flip_horizons", "plot_sweep", "read_cases",
-           "read_source", "require_sweep", "sweep", "tcl_window", "tol_function", "tol_of_param", "tol_of_tcl",
+           "WindowResult", "case_bounds", "check_plot", "expected_verdict", "flip_horizons", "plot_sweep", "read_cases",
+           "read_source", "require_sweep", "sweep", "sweep_figure", "tcl_window", "tol_function", "tol_of_param", "tol_of_tcl",
            "verdict_at", "verdicts_at", "whatif"]

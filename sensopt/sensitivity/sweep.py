@@ -171,81 +171,81 @@ def sweep(cases: Sequence[CaseBounds], base_inputs: ToleranceInputs | None = Non
 
 
 VERDICT_CODES = {CERTIFIED: 0, INCONCLUSIVE: 1, VIOLATED: 2}
+VERDICT_COLOURS = ("#2e9e4f", "#e8c547", "#d1453b")  # in VERDICT_CODES' order
+#: the units of each tolerance input, for the figure's axes
+UNITS = {"wheelbase": "m", "vehicle_width": "m", "lane_width": "m", "speed": "m/s", "t_cl": "s",
+         "delta_max_deg": "deg"}
 
 
-def plot_sweep(result: SweepResult, path, cases: Sequence[str] | None = None) -> Path:
-    """Contours of tol and of each case's verdict over the first two grid parameters.
+def _axis(param: str) -> str:
+    unit = UNITS.get(param)
+    return f"{param} ({unit})" if unit else param
 
-    Each verdict panel shows the verdict at every grid point (cells, no interpolation between
-    verdicts) with the exact boundaries drawn as contours of tol: tol = m (solid, the edge of
-    certified) and tol = e (dashed, the edge of violated).
 
-    Further parameters are held at their base value when it is on the grid, else at their
-    first value. Needs matplotlib (``pip install matplotlib``); without it SensitivityError.
-    """
+def _matplotlib():
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        from matplotlib.colors import BoundaryNorm, ListedColormap, LogNorm
     except ImportError:
         raise SensitivityError("plot_sweep needs matplotlib (pip install matplotlib); "
                                "SweepResult.to_csv writes the same numbers") from None
-    if len(result.params) < 2 or min(len(v) for v in result.values[:2]) < 2:
-        raise SensitivityError("plot_sweep needs two grid parameters with at least two values each")
-    names = list(cases) if cases is not None else list(result.verdicts)
-    unknown = [n for n in names if n not in result.verdicts]
-    if unknown:
-        raise SensitivityError(f"no case {unknown[0]!r} in the sweep")
-    sl, held = [slice(None), slice(None)], []
-    for p, vals in zip(result.params[2:], result.values[2:]):
+    return plt
+
+
+def check_plot(grids: dict, path, flag: str = "--plot") -> None:
+    """Refuse, before a sweep is run, a figure :func:`plot_sweep` could not draw: no grid
+    parameter of at least two values, matplotlib missing, a file type it cannot write."""
+    if not any(len(v) >= 2 for v in grids.values()):
+        raise SensitivityError(f"{flag}: the figure needs a grid parameter with at least two values "
+                               f"(the grids have {', '.join(f'{k} {len(v)}' for k, v in grids.items())})")
+    plt = _matplotlib()
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    fig = plt.figure()
+    try:
+        kinds = fig.canvas.get_supported_filetypes()
+    finally:
+        plt.close(fig)
+    if fmt not in kinds:
+        raise SensitivityError(f"{flag} {path}: matplotlib cannot write .{fmt} files "
+                               f"(use one of {', '.join('.' + k for k in sorted(kinds))})")
+
+
+def _grid_axes(result: SweepResult) -> list:
+    """The indices of the parameters the figure draws along: those with two values or more."""
+    return [i for i, v in enumerate(result.values) if len(v) >= 2]
+
+
+def _held(result: SweepResult, drawn: list) -> tuple:
+    """(the index of every grid axis, the held parameters' words): an axis not drawn is held
+    at its base value when it is on the grid, else at its first value."""
+    sl, held = [], []
+    for i, (p, vals) in enumerate(zip(result.params, result.values)):
+        if i in drawn:
+            sl.append(slice(None))
+            continue
         b = result.base_inputs.get(p)
         j = vals.index(b) if b in vals else 0
         sl.append(j)
-        held.append(f"{p} = {vals[j]:g}")
-    sl = tuple(sl)
-    x, y = np.asarray(result.values[0], float), np.asarray(result.values[1], float)
-    px, py = result.params[0], result.params[1]
-    n = 1 + len(names)
-    cols = min(3, n)
-    rows = -(-n // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.8 * rows), squeeze=False)
-    ax = axes.flat[0]
-    tol = result.tol[sl].T
-    pos = tol[np.isfinite(tol) & (tol > 0)]
-    if pos.size and pos.max() > 10 * pos.min():  # tol ~ 1/(v T)^2 spans decades: log levels
-        levels = np.geomspace(pos.min(), pos.max(), 21)
-        cs = ax.contourf(x, y, tol, levels=levels, norm=LogNorm(pos.min(), pos.max()), cmap="viridis")
-    else:
-        cs = ax.contourf(x, y, tol, levels=20, cmap="viridis")
-    ax.contour(x, y, tol, levels=cs.levels[::4], colors="k", linewidths=0.4)
-    fig.colorbar(cs, ax=ax, label="tol (steering units)", format="%.3g")
-    ax.set_title(f"tol ({result.model})" if result.model else "tol")
-    cmap = ListedColormap(["#2e9e4f", "#e8c547", "#d1453b"])
-    norm = BoundaryNorm([-0.5, 0.5, 1.5, 2.5], cmap.N)
-    for ax, name in zip(list(axes.flat)[1:], names):
-        codes = np.vectorize(lambda v: VERDICT_CODES.get(v, np.nan), otypes=[float])(result.verdicts[name][sl]).T
-        ax.pcolormesh(x, y, np.ma.masked_invalid(codes), shading="nearest", cmap=cmap, norm=norm)
-        lines = sorted({t for t in result.thresholds.get(name, []) if t is not None and t > 0})
-        if lines and np.isfinite(tol).any():  # the exact boundaries: tol = m and tol = e
-            ax.contour(x, y, tol, levels=lines, colors="k", linewidths=0.8, linestyles=["-", "--"][:len(lines)])
-        ax.set_title(safe_text(name), fontsize=9)  # a case name from a file: never drawn raw
-    for ax in list(axes.flat)[:n]:
-        ax.set_xlabel(px)
-        ax.set_ylabel(py)
-        b = (result.base_inputs.get(px), result.base_inputs.get(py))
-        if all(isinstance(v, numbers.Real) for v in b):
-            ax.plot(*b, marker="+", color="w", markersize=10, mew=2)
-    for ax in list(axes.flat)[n:]:
-        ax.set_visible(False)
-    from matplotlib.patches import Patch
+        held.append(f"{p} = {vals[j]:g} {UNITS.get(p, '')}".rstrip())
+    return tuple(sl), held
 
-    fig.legend(handles=[Patch(color=cmap(i), label=v) for v, i in VERDICT_CODES.items()],
-               loc="lower center", ncol=3, frameon=False)
-    if held:
-        fig.suptitle(", ".join(held), fontsize=9)
-    fig.tight_layout(rect=(0, 0.05, 1, 0.97 if held else 1))
+
+def plot_sweep(result: SweepResult, path, cases: Sequence[str] | None = None) -> Path:
+    """tol and each case's verdict over the grid parameters of two values or more.
+
+    Over two such parameters (the first two): contours of tol and, per case, the verdict at
+    every grid point (cells, no interpolation between verdicts) with the exact boundaries
+    drawn as contours of tol: tol = m (solid, the edge of certified) and tol = e (dashed,
+    the edge of violated). Over one: tol against it and, per case, the verdict along it with
+    the same boundaries (where tol crosses m and e) marked.
+
+    Further parameters are held at their base value when it is on the grid, else at their
+    first value. Needs matplotlib (``pip install matplotlib``); without it SensitivityError.
+    """
+    plt = _matplotlib()
+    fig = sweep_figure(result, cases)
     path = Path(path)
     fmt = path.suffix.lstrip(".").lower() or "png"
     try:
@@ -255,3 +255,128 @@ def plot_sweep(result: SweepResult, path, cases: Sequence[str] | None = None) ->
     finally:
         plt.close(fig)
     return path
+
+
+def sweep_figure(result: SweepResult, cases: Sequence[str] | None = None):
+    """The matplotlib Figure :func:`plot_sweep` writes (close it with ``plt.close``)."""
+    plt = _matplotlib()
+    drawn = _grid_axes(result)[:2]
+    if not drawn:
+        raise SensitivityError("plot_sweep needs a grid parameter with at least two values")
+    names = list(cases) if cases is not None else list(result.verdicts)
+    unknown = [n for n in names if n not in result.verdicts]
+    if unknown:
+        raise SensitivityError(f"no case {unknown[0]!r} in the sweep")
+    sl, held = _held(result, drawn)
+    fig = (_plot_2d if len(drawn) == 2 else _plot_1d)(plt, result, names, drawn, sl)
+    if held:
+        fig.suptitle("held: " + ", ".join(held), fontsize=9)
+    fig.tight_layout(rect=(0, 0.08 if len(drawn) == 2 else 0.14, 1, 0.96 if held else 1))
+    return fig
+
+
+def _legend(fig, extra=()) -> None:
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [Patch(color=VERDICT_COLOURS[i], label=v) for v, i in VERDICT_CODES.items()]
+    handles += [Line2D([], [], color="k", lw=0.8, label="tol = the case's certified bound m (edge of certified)"),
+                Line2D([], [], color="k", lw=0.8, ls="--", label="tol = its exhibited value e (edge of violated)")]
+    fig.legend(handles=handles + list(extra), loc="lower center", ncol=3, frameon=False, fontsize=8)
+
+
+def _codes(result, name, sl):
+    return np.vectorize(lambda v: VERDICT_CODES.get(v, np.nan), otypes=[float])(result.verdicts[name][sl])
+
+
+def _plot_2d(plt, result, names, drawn, sl):
+    from matplotlib.colors import BoundaryNorm, ListedColormap, LogNorm
+    from matplotlib.lines import Line2D
+
+    (ix, iy) = drawn
+    x, y = np.asarray(result.values[ix], float), np.asarray(result.values[iy], float)
+    px, py = result.params[ix], result.params[iy]
+    n = 1 + len(names)
+    cols = min(3, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.8 * rows + 0.6), squeeze=False)
+    ax = axes.flat[0]
+    tol = result.tol[sl].T
+    pos = tol[np.isfinite(tol) & (tol > 0)]
+    if pos.size and pos.max() > 10 * pos.min():  # tol ~ 1/(v T)^2 spans decades: log levels
+        levels = np.geomspace(pos.min(), pos.max(), 21)
+        cs = ax.contourf(x, y, tol, levels=levels, norm=LogNorm(pos.min(), pos.max()), cmap="viridis")
+    else:
+        cs = ax.contourf(x, y, tol, levels=20, cmap="viridis")
+    ax.contour(x, y, tol, levels=cs.levels[::4], colors="k", linewidths=0.4)
+    fig.colorbar(cs, ax=ax, label="tol (steering units; thin lines: levels)", format="%.3g")
+    ax.set_title(f"tol ({result.model})" if result.model else "tol", fontsize=9)
+    cmap = ListedColormap(list(VERDICT_COLOURS))
+    norm = BoundaryNorm([-0.5, 0.5, 1.5, 2.5], cmap.N)
+    for ax, name in zip(list(axes.flat)[1:], names):
+        ax.pcolormesh(x, y, np.ma.masked_invalid(_codes(result, name, sl).T), shading="nearest", cmap=cmap, norm=norm)
+        m, e = result.thresholds.get(name, [None, None])
+        for t, ls in ((m, "-"), (e, "--")):  # the exact boundaries: tol = m and tol = e
+            if t is not None and t > 0 and np.isfinite(tol).any():
+                ax.contour(x, y, tol, levels=[t], colors="k", linewidths=0.8, linestyles=ls)
+        ax.set_title(safe_text(name), fontsize=9)  # a case name from a file: never drawn raw
+    base = False
+    for ax in list(axes.flat)[:n]:
+        ax.set_xlabel(_axis(px))
+        ax.set_ylabel(_axis(py))
+        b = (result.base_inputs.get(px), result.base_inputs.get(py))
+        if all(isinstance(v, numbers.Real) for v in b):
+            ax.plot(*b, marker="+", color="w", markersize=10, mew=2)
+            base = True
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    mark = [Line2D([], [], ls="none", marker="+", color="0.3", markersize=10, mew=2,
+                   label="the result's own inputs")] if base else []
+    _legend(fig, mark)
+    return fig
+
+
+def _plot_1d(plt, result, names, drawn, sl):
+    (ix,) = drawn
+    x = np.asarray(result.values[ix], float)
+    px = result.params[ix]
+    fig, (ax, bx) = plt.subplots(2, 1, figsize=(8.0, 2.6 + 0.38 * len(names) + 1.6), sharex=True,
+                                 gridspec_kw={"height_ratios": [2.6, max(0.38 * len(names), 0.8)]})
+    tol = result.tol[sl]
+    ax.plot(x, tol, color="#1f3fbf", marker=".", lw=1.2, label="tol")
+    pos = tol[np.isfinite(tol) & (tol > 0)]
+    if pos.size and pos.max() > 10 * pos.min():
+        ax.set_yscale("log")
+    ax.set_ylabel("tol (steering units)")
+    ax.set_title(f"tol ({result.model}) and each case's verdict" if result.model else "tol and each verdict",
+                 fontsize=9)
+    ys = np.arange(len(names))[::-1]
+    edges = np.concatenate([[x[0] - (x[1] - x[0]) / 2], (x[1:] + x[:-1]) / 2, [x[-1] + (x[-1] - x[-2]) / 2]])
+    for y, name in zip(ys, names):
+        codes = _codes(result, name, sl)
+        for j, c in enumerate(codes):
+            if np.isfinite(c):
+                bx.barh(y, edges[j + 1] - edges[j], left=edges[j], height=0.6, color=VERDICT_COLOURS[int(c)],
+                        gid=f"{name}:{result.verdicts[name][sl][j]}")
+        m, e = result.thresholds.get(name, [None, None])
+        for t, ls in ((m, "-"), (e, "--")):  # where tol crosses the case's m and e on the grid
+            if t is None or t <= 0:
+                continue
+            for j in range(len(x) - 1):
+                a, b = tol[j], tol[j + 1]
+                if np.isfinite(a) and np.isfinite(b) and (a - t) * (b - t) < 0:
+                    xc = x[j] + (t - a) / (b - a) * (x[j + 1] - x[j])
+                    bx.plot([xc, xc], [y - 0.35, y + 0.35], color="k", lw=1.0, ls=ls)
+    bx.set_yticks(ys, [safe_text(n) for n in names], fontsize=8)
+    bx.set_ylim(-0.6, len(names) - 0.4)
+    bx.set_xlabel(_axis(px))
+    from matplotlib.lines import Line2D
+
+    extra = [Line2D([], [], color="#1f3fbf", marker=".", lw=1.2, label="tol at each grid point")]
+    b = result.base_inputs.get(px)
+    if isinstance(b, numbers.Real):
+        for a in (ax, bx):
+            a.axvline(b, color="0.3", lw=1.0, ls=":")
+        extra.append(Line2D([], [], color="0.3", lw=1.0, ls=":", label="the result's own inputs"))
+    _legend(fig, extra)
+    return fig
