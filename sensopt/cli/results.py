@@ -22,6 +22,13 @@ def add_parsers(sub) -> None:
     r.add_argument("--cte", action="store_true",
                    help="for a study name: certify with the CTE criterion too (demo --cte; minutes a case), "
                         "so the report draws the CTE along the lap")
+    r.add_argument("--captures", metavar="FILE",
+                   help="the captures the result was certified on (sha256 checked), for the family strip "
+                        "and the route figure of a result with no built-in study")
+    r.add_argument("--model", metavar="FILE",
+                   help="the model of a one-model result (sha256 checked), so the route figure shows the "
+                        "per-pose deviation; its captures are --captures or the ones the result records")
+    r.add_argument("--arch", help="--model's architecture, when the result records none")
     r.add_argument("--quiet", action="store_true")
     s = sub.add_parser("show", help="reprint a saved result: Table 1, the class table, the CTE table")
     s.add_argument("result", help="a result JSON (certify --out, demo)")
@@ -91,10 +98,56 @@ def cmd_report(args) -> int:
     _guard(args, [("the source", src)], [] if args.to else [("the report folder", folder, True)])
     result = read_result(src, trust_edited=args.trust_edited)
     built = _built_of(result)
-    write_report(result, folder, built=built)
+    captures, networks = _report_inputs(result, args)
+    write_report(result, folder, built=built, captures=captures, networks=networks, how=REPORT_HOW)
+    given = built is not None or captures is not None
     print(f"wrote {folder / 'report.md'} and {folder / 'report.html'}"
-          + ("" if built else " (no study to read frames and networks from: figures that need them are skipped)"))
+          + ("" if given else " (no study, and no --captures: the figures that need frames are skipped)"))
     return 0
+
+
+#: what a skipped figure of ``sensopt report`` tells its reader to pass
+REPORT_HOW = {"captures": "pass --captures FILE, the captures the result was certified on, to sensopt report",
+              "network": "pass --model FILE (and --arch A if the result records none) to sensopt report"}
+
+
+def _report_inputs(result, args) -> tuple:
+    """(captures, {model: network}) for the report's figures from --captures and --model,
+    each checked against the result's recorded sha256 (None, None without them)."""
+    if args.arch and not args.model:
+        raise ValueError("--arch is --model's architecture: pass --model FILE too")
+    if not (args.captures or args.model):
+        return None, None
+    from ..core.names import safe_text
+    from ..export.piece import load_inputs
+
+    live = [c for c in result.cases if not c.vacuous] or list(result.cases)
+    models = sorted({c.model for c in live})
+    if args.model:
+        if len(models) != 1:
+            raise ValueError(f"--model: the result has {len(models)} models ({', '.join(map(safe_text, models))}); "
+                             "--model is for a one-model result")
+        network, captures, _ = load_inputs(result, live[0], model=args.model, arch=args.arch,
+                                           captures=args.captures)
+        return captures, {models[0]: network}
+    return _checked_captures(result, args.captures), None
+
+
+def _checked_captures(result, path):
+    """The captures at ``path`` when their sha256 is the one the result records."""
+    from ..captures import read_captures
+
+    recorded = ((result.provenance.get("inputs") or {}).get("captures") or {})
+    if recorded.get("preprocess"):
+        raise ValueError(f"--captures {path}: the result's captures were preprocessed; pass --model too, "
+                         "so the recorded preprocessing is read with them")
+    caps = read_captures(path)
+    if not recorded.get("sha256"):
+        raise ValueError(f"--captures {path}: the result records no captures sha256 to check them against")
+    if caps.sha256 != recorded["sha256"]:
+        raise ValueError(f"--captures {path}: sha256 {caps.sha256[:16]}... is not the result's "
+                         f"{recorded['sha256'][:16]}... (another file; pass the one that was certified)")
+    return caps
 
 
 def _source_file(source: str, quiet: bool, cte: bool = False) -> Path:

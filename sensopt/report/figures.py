@@ -143,7 +143,7 @@ def certificates_figure(cases: list, classes=None, *, windowed: bool = False, ti
     markers = class_markers(names)
     rows = [[n for n in names if n in c["classes"]] for c in cases]
     heights = [max(len(r), 1) * 0.34 + 0.75 for r in rows]
-    n_handles = len(names) + 3
+    n_handles = len(names) + 4
     legend_in = 0.2 * math.ceil(n_handles / 4) + 0.25  # inches under the panels for the legend
     fig_h = sum(heights) + 0.6 + legend_in
     fig, axes = plt.subplots(len(cases), 1, figsize=(9.0, fig_h), squeeze=False,
@@ -183,6 +183,8 @@ def certificates_figure(cases: list, classes=None, *, windowed: bool = False, ti
     handles = [Line2D([], [], ls="none", marker=markers[n], color="k", label=f"{n} witness") for n in names]
     handles += [Patch(color=VERDICT_COLOURS[v], alpha=0.45, label=f"certified [lo, hi]: {v}")
                 for v in (CERTIFIED, INCONCLUSIVE, VIOLATED)]
+    handles.append(Patch(facecolor="#2e9e4f", alpha=0.25, edgecolor="#2e9e4f", ls="--",
+                         label="the corridor [-1, 1] (within tol)"))
     tol = cases[0].get("tol")
     fig.suptitle(title or ("Certified interval (bars) and replayed witnesses (markers) per profile class"
                            + (f", in units of tol = {tol:.6f}" if tol else "")), fontsize=11)
@@ -351,6 +353,112 @@ def route(xy, worst_dev, path, tol: float | None = None, *, label: str | None = 
                               diverging=diverging, line_labels=line_labels), path)
 
 
+def split_directions(pose) -> list:
+    """The captured poses (P, 3: x, y, heading) cut into the passes they were driven in,
+    without a study to say so: a new pass starts where the heading turns by more than a
+    right angle from one pose to the next (the road driven back the other way), or where
+    the poses come back to the pass's first one (a loop closed: the next loop, another
+    direction of it, starts there). [(name, indices)], one ``("", all)`` for one pass."""
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.ndim != 2 or pose.shape[1] < 3 or len(pose) < 2:
+        return [("", np.arange(len(pose)))]
+    steps = np.hypot(*np.diff(pose[:, :2], axis=0).T)
+    step = float(np.median(steps)) if steps.size else 0.0
+    turn = np.abs((np.diff(pose[:, 2]) + np.pi) % (2 * np.pi) - np.pi)
+    cuts, first, travelled = [], 0, 0.0
+
+    def gap(i):  # from pose i to the pass's first pose
+        return float(np.hypot(*(pose[i, :2] - pose[first, :2])))
+
+    for i in range(1, len(pose)):
+        travelled += steps[i - 1]
+        # back where the pass began: the nearest pose to its start, with poses after it
+        back = (step > 0 and travelled > 3 * step and i + 1 < len(pose) and gap(i) < 0.5 * step
+                and gap(i) <= gap(i + 1))
+        if turn[i - 1] > np.pi / 2 or back:
+            cuts.append(i)
+            first, travelled = i, 0.0
+    parts = np.split(np.arange(len(pose)), cuts)
+    return [("", parts[0])] if len(parts) == 1 else [(f"pass {i + 1}", p) for i, p in enumerate(parts)]
+
+
+def _constant(v) -> float | None:
+    finite = v[np.isfinite(v)]
+    return float(finite[0]) if finite.size and np.all(finite == finite[0]) else None
+
+
+def route_directions_figure(xy, panels: dict, directions: list, *, label: str, title: str,
+                            diverging: bool):
+    """The Figure of :func:`route_directions`. ``panels``: case title -> (P,) values;
+    ``directions``: [(name, pose indices, centre-line polyline (N, 2) or None)], one panel
+    per case and direction, each direction drawn on its own; a case's panels share its
+    colour scale (one colourbar), a scale centred at 0 when ``diverging``."""
+    panels = {printable(k): np.asarray(v, dtype=np.float64) for k, v in panels.items()}
+    plt = _plt()
+    from matplotlib.lines import Line2D
+
+    xy = np.asarray(xy, dtype=np.float64)
+    nd = max(len(directions), 1)
+    per_row = max(1, 4 // nd)  # cases side by side, each its directions' panels
+    n = len(panels)
+    rows = math.ceil(n / per_row)
+    cols = nd * min(n, per_row)
+    span = np.ptp(xy, axis=0)
+    aspect = min(max(span[1] / max(span[0], 1e-9), 0.4), 2.0)
+    pw = 3.6
+    fig, axes = plt.subplots(rows, cols, figsize=(pw * cols + 1.0, rows * (0.72 * pw * aspect + 1.0) + 0.8), squeeze=False,
+                             layout="constrained")
+    for ax in axes.flat:
+        ax.set_visible(False)
+    for i, (name, v) in enumerate(panels.items()):
+        if v.shape != (xy.shape[0],):
+            raise ValueError(f"{name}: {v.shape} values for {xy.shape[0]} poses")
+        r, c0 = divmod(i, per_row)
+        mine = [axes[r, c0 * nd + j] for j in range(nd)]
+        finite = v[np.isfinite(v)]
+        if diverging:
+            m = float(np.max(np.abs(finite))) if finite.size else 1.0
+            kw = {"cmap": "RdBu_r", "vmin": -(m or 1.0), "vmax": m or 1.0}
+        else:
+            lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+            kw = {"cmap": "viridis", "vmin": lo - 0.5 if lo == hi else lo, "vmax": hi + 0.5 if lo == hi else hi}
+        sc = None
+        for ax, (dname, idx, line) in zip(mine, directions):
+            ax.set_visible(True)
+            if line is not None:
+                ax.plot(line[:, 0], line[:, 1], color="0.75", lw=3.0, zorder=1)
+            sc = ax.scatter(xy[idx, 0], xy[idx, 1], c=v[idx], s=22, edgecolors="k", linewidths=0.3, zorder=2, **kw)
+            if len(idx) > 0:  # where the pass starts
+                ax.plot(*xy[idx[0]], marker=">", ms=9, color="k", zorder=3)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.set_xlabel("x (m)", fontsize=8)
+            ax.set_ylabel("y (m)", fontsize=8)
+            ax.tick_params(labelsize=7)
+            const = _constant(v[idx])
+            ax.set_title(f"{name}" + (f"\n{dname}" if dname else "")
+                         + (f"\n{label} = {const:g} at every pose" if const is not None else ""), fontsize=8)
+        cb = fig.colorbar(sc, ax=mine, shrink=0.85)
+        cb.set_label(label, fontsize=8)
+        cb.ax.tick_params(labelsize=7)
+    handles = [Line2D([], [], ls="none", marker="o", mfc="0.6", mec="k", label=f"captured pose, coloured by {label}"),
+               Line2D([], [], ls="none", marker=">", color="k", label="the pass's first pose")]
+    if any(line is not None for _, _, line in directions):
+        handles.append(Line2D([], [], color="0.75", lw=3.0, label="the route's centre line"))
+    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8, frameon=False)
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def route_directions(xy, panels: dict, directions: list, path, *, label: str, title: str,
+                     diverging: bool) -> Path:
+    """The route in plan (x, y in m), one panel per case and driving direction (the
+    directions of a loop lie on one road: drawn apart, never on one another), the captured
+    poses coloured by a per-pose value of the case (``label`` names it); a panel whose value
+    is the same at every pose says so in its title."""
+    return _save(route_directions_figure(xy, panels, directions, label=label, title=title,
+                                         diverging=diverging), path)
+
+
 # ------------------------------------------------------------------ 4. the CTE trace
 
 
@@ -458,21 +566,33 @@ def _view(window: dict) -> tuple:
     return a, b
 
 
+def truth_count(window: dict) -> int:
+    """How many of a window's cases have a closed-loop truth (``window["truth"]``, which
+    :func:`sensopt.report.pages.window_record` adds; a window without it: none known)."""
+    return sum(v is not None for v in (window.get("truth") or {}).values())
+
+
 def tcl_window_figure(window: dict, title: str | None = None):
     """The Figure of :func:`tcl_window`."""
     window = _escaped(window)
     plt = _plt()
+    from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
     hs = window["horizons"]
     a, b = _view(window)
-    fig, ax = plt.subplots(figsize=(9.0, 0.42 * len(hs) + 1.9))
+    fig, ax = plt.subplots(figsize=(9.0, 0.42 * len(hs) + 2.9))
     ys = np.arange(len(hs))[::-1]
     for y, h in zip(ys, hs):
         for t0, t1, v in _verdict_segments(h, a, b):
             ax.barh(y, t1 - t0, left=t0, height=0.6, color=VERDICT_COLOURS[v], alpha=0.85, gid=f"{h['name']}:{v}")
         exp = window.get("expected", {}).get(h["name"], "")
-        ax.text(1.01, y, f"expected: {exp}", transform=ax.get_yaxis_transform(), va="center", fontsize=8)
+        known = (window.get("truth") or {}).get(h["name"]) is not None
+        ax.text(1.01, y, f"{exp}{'' if known else ' *'}", transform=ax.get_yaxis_transform(), va="center",
+                fontsize=8)
+    known = truth_count(window)
+    ax.text(1.01, len(hs) - 0.35, "expected", transform=ax.get_yaxis_transform(), va="bottom", fontsize=8,
+            fontweight="bold")
     if window.get("found"):
         lo = window["lo"] if window["lo"] and window["lo"] > 0 else a
         hi = min(window["hi"], b)
@@ -491,14 +611,22 @@ def tcl_window_figure(window: dict, title: str | None = None):
     ax.set_yticks(ys, [h["name"] for h in hs], fontsize=8.5)
     ax.set_xlabel("T_cl (s, log scale); tol falls as T_cl grows", fontsize=9)
     ax.tick_params(axis="x", labelsize=8)
-    handles = [Patch(color=VERDICT_COLOURS[v], label=v) for v in (CERTIFIED, INCONCLUSIVE, VIOLATED)]
-    handles.append(Patch(facecolor="none", edgecolor="k", hatch="//", label="every verdict agrees"))
-    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.22 if len(hs) > 3 else -0.4),
-              ncol=4, fontsize=8, frameon=False)
+    handles = [Patch(color=VERDICT_COLOURS[v], label=f"{v} at that T_cl") for v in (CERTIFIED, INCONCLUSIVE, VIOLATED)]
+    handles.append(Patch(facecolor="none", edgecolor="k", hatch="//",
+                         label="window: every verdict equals its expected one (solid lines: its ends)"))
+    handles.append(Line2D([], [], color="#1f3fbf", lw=1.6, ls="--", label=f"nominal T_cl = {t0:g} s"))
+    n = len(hs)
+    expected = ("expected (right) = the closed-loop truth: certified for a case whose laps keep the lane, "
+                "violated for one whose laps leave it" if known == n else
+                "expected * (right) = the nominal verdict: the result has no closed-loop laps to compare with"
+                if known == 0 else "expected (right) = the closed-loop truth; * = no laps recorded: the nominal verdict")
+    ax.legend(handles=handles[:3] + handles[4:] + handles[3:4], loc="upper left",
+              bbox_to_anchor=(0.0, -0.16 if n > 3 else -0.3), ncol=2, fontsize=8, frameon=False)
+    fig.text(0.02, 0.015, expected, fontsize=8, ha="left", va="bottom")
     model = window.get("model") or ""
     ax.set_title(title or ("Lap-mean (triangle) verdict of each case against T_cl"
                            + (f" ({model} tolerance)" if model else "") + f"; {wtxt}"), fontsize=9.5)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     return fig
 
 
@@ -511,5 +639,6 @@ def tcl_window(window: dict, path, title: str | None = None) -> Path:
 
 
 __all__ = ["certificates", "certificates_figure", "class_markers", "cte_trace", "cte_trace_figure",
-           "family_strip", "family_strip_figure", "has_traces", "route", "route_figure", "route_xy",
+           "family_strip", "family_strip_figure", "has_traces", "route", "route_directions",
+           "route_directions_figure", "route_figure", "route_xy", "split_directions", "truth_count",
            "tcl_window", "tcl_window_figure"]

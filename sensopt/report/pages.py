@@ -92,8 +92,11 @@ def window_record(result, profile_class: str = "triangle", model: str = "linear"
         if not isinstance(result, StudyResult):
             result = StudyResult.from_dict(result)
         inputs = result.tolerance_inputs()
-        return tcl_window(case_bounds(result, profile_class), nominal_tcl=inputs.t_cl, inputs=inputs,
-                          model=model).as_dict()
+        bounds = case_bounds(result, profile_class)
+        out = tcl_window(bounds, nominal_tcl=inputs.t_cl, inputs=inputs, model=model).as_dict()
+        # whose expected verdict is a closed-loop truth (the others' is their nominal verdict)
+        out["truth"] = {c.name: c.truth for c in bounds}
+        return out
     except (SensitivityError, ValueError) as e:
         raise ValueError(f"cannot compute the T_cl window: {e}") from None
 
@@ -112,29 +115,89 @@ def per_pose_deviation(network, captures, case: CaseRecord, profile_class: str =
     return (f[:, 1] - f[:, 0]) / case.tol
 
 
-def _plan(built, captures) -> tuple:
-    """(pose xy (P, 2), centre-line polylines, their labels) for the route figure. On a tour
-    of several directions every direction after the first is drawn shifted in y (the loops
-    share their first straight, where the poses would lie on one another); the labels say
-    by how much. Without a world study: the poses as captured and no centre line."""
-    xy = np.asarray(captures.pose, dtype=np.float64)[:, :2].copy()
+def _directions(built, captures) -> list:
+    """[(name, pose indices, centre line (N, 2) or None)] of the route figure: a world study's
+    tour split by its directions (their centre lines drawn), else the passes the poses'
+    headings show (:func:`sensopt.report.figures.split_directions`), no centre line."""
     try:
         tour = built.config.spec.tour
     except AttributeError:
-        return xy, None, None
-    lines, labels = [], []
-    k = np.zeros(len(xy), dtype=int) if captures.station is None else tour.split(captures.station)[0]
+        return [(name, idx, None) for name, idx in F.split_directions(captures.pose)]
+    P = len(captures.pose)
+    k = np.zeros(P, dtype=int) if captures.station is None else tour.split(captures.station)[0]
+    out = []
     for i, (r, name) in enumerate(zip(tour.routes, tour.directions)):
         x, y, _, _ = r.centre(np.linspace(0.0, r.length, 600))
-        lines.append(np.stack([x, y], axis=1))
-        labels.append(name)
-    span = max(float(np.ptp(np.concatenate(lines)[:, 1])), 1.0)
-    shift = round(0.12 * span, -1) or 10.0
-    for i in range(1, len(lines)):
-        lines[i][:, 1] -= i * shift
-        xy[k == i, 1] -= i * shift
-        labels[i] += f"\n(drawn {i * shift:g} m lower)"
-    return xy, lines, labels
+        out.append((name, np.flatnonzero(k == i), np.stack([x, y], axis=1)))
+    return [d for d in out if len(d[1])]
+
+
+def _network_of(model: str, built, networks):
+    if networks is not None and model in networks:
+        return networks[model]
+    if built is not None:
+        return built.network(model)
+    return None
+
+
+def _captures_figures(captures, live, built, networks, how, draw, skipped) -> None:
+    """The family strip and the route of the cases ``live``, drawn (or skipped, with why)."""
+    P = captures.P
+    match = all(c.poses == P for c in live)
+    worst = _worst_case(live)
+    dev, dev_note = {}, ""
+    if match and (built is not None or networks):
+        try:
+            for c in live:
+                net = _network_of(c.model, built, networks)
+                if net is None:
+                    raise KeyError(f"no network for model {c.model}")
+                v = per_pose_deviation(net, captures, c)
+                dev[f"{c.model} / {c.condition} (road mean {v.mean():+.3f})"] = v
+        except (ValueError, KeyError) as e:  # a student or a condition the study does not have
+            dev, dev_note = {}, f" (no per-pose deviation: {e})"
+    cond = worst.condition if worst.condition in captures.conditions else next(iter(captures.conditions))
+    if dev:
+        pose = int(np.argmax(np.abs(dev[next(k for k in dev if k.startswith(f"{worst.model} / "
+                                                                     f"{worst.condition} ("))])))
+    else:  # no per-pose deviation to pick the pose by
+        pose = P // 3
+    station = None if captures.station is None else float(captures.station[pose])
+    draw("family_strip.png", f"Top: the clear frame and every condition at pose {pose} as the network sees them; "
+         f"bottom: the family x(s) = clear + s ({cond} - clear) at six strengths (the case with the largest "
+         f"certified triangle bound, {worst.model} / {cond}).",
+         lambda p: F.family_strip(captures.clear, dict(captures.conditions), p, pose, cond, 6, station))
+    if not match:
+        skipped.append(("route.png", f"the cases have {sorted({c.poses for c in live})} poses, the captures "
+                                     f"{P} (a strided run): the poses cannot be placed"))
+        return
+    if captures.pose is None:
+        skipped.append(("route.png", "the captures have no poses (x, y, heading)"))
+        return
+    dirs = _directions(built, captures)
+    xy = np.asarray(captures.pose, dtype=np.float64)[:, :2]
+    apart = (f"each of the {len(dirs)} directions ({', '.join(d[0] for d in dirs)}) in its own panel"
+             if len(dirs) > 1 else "one pass")
+    if dev:
+        caption = ("The captured poses of the route in plan (x, y in m), " + apart + ", per case coloured by the "
+                   "per-pose deviation D_p(s_p) / tol of the triangle's exhibited witness (worse side) replayed on "
+                   "the student: the terms whose road average (in each panel's title) is the exhibited value; "
+                   "each case its own scale; a black triangle marks where a pass starts.")
+        draw("route.png", caption, lambda p: F.route_directions(
+            xy, dev, dirs, p, label="D_p(s_p) / tol", diverging=True,
+            title="Per-pose deviation of the triangle's exhibited witness, in units of tol"))
+        return
+    prof = {f"{c.model} / {c.condition}": _exhibited_witness(c.classes["triangle"], c.tol)[1] for c in live}
+    same = {float(v[0]) for v in prof.values() if np.all(v == v[0])}
+    flat = len(same) == 1 and all(np.all(v == v[0]) for v in prof.values())
+    caption = ("The captured poses of the route in plan (x, y in m), " + apart + ", per case coloured by the "
+               "strength s_p of the triangle's exhibited witness (worse side)"
+               + (f"; the witness strength is {next(iter(same)):g} at every pose of every case (the whole "
+                  "rendered condition), so the colour says nothing more" if flat else "")
+               + f". Without the network the deviation cannot be drawn ({how['network']}){dev_note}.")
+    draw("route.png", caption, lambda p: F.route_directions(
+        xy, prof, dirs, p, label="witness strength s_p", diverging=False,
+        title="Triangle witness strength per pose" + (" (the same at every pose)" if flat else "")))
 
 
 # ------------------------------------------------------------------ the report
@@ -148,11 +211,20 @@ def _data_uri(path: Path) -> str:
     return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
 
 
-def write_report(result, folder, *, captures=None, built=None) -> Path:
+#: how a caller supplies what a skipped figure needs, in the words of the Python API
+#: (``sensopt report`` passes its own flags: :data:`sensopt.cli.results.REPORT_HOW`)
+PYTHON_HOW = {"captures": "pass captures= (the captures the result was certified on) or built=",
+              "network": "pass networks= {model: Network} or built="}
+
+
+def write_report(result, folder, *, captures=None, built=None, networks=None, how=None) -> Path:
     """Write ``folder/report.md``, ``folder/report.html`` (self-contained: figures embedded as
     base64 PNG data URIs, tables as ``<pre>``, no external CSS or JS) and the PNGs under
-    ``folder/figures/``; returns ``folder``. ``result``: a StudyResult (or its JSON). See the
-    module note for what each figure needs."""
+    ``folder/figures/``; returns ``folder``. ``result``: a StudyResult (or its JSON).
+    ``networks``: the students by model name (else ``built``'s), for the per-pose deviation;
+    ``how``: what a skipped figure's reason tells the reader to pass (default
+    :data:`PYTHON_HOW`). See the module note for what each figure needs."""
+    how = {**PYTHON_HOW, **(how or {})}
     folder = check_folder(folder)  # a link, or a figures/ that is one, would write outside it
     figdir = check_folder(folder / "figures")
     figdir.mkdir(parents=True, exist_ok=True)
@@ -186,76 +258,31 @@ def write_report(result, folder, *, captures=None, built=None) -> Path:
         skipped.append(("certificates.png", "every case is vacuous (clear against clear)"))
 
     # 2. the T_cl window
-    def window(p):
-        w = window_record(result)
-        F.tcl_window(w, p)
-        return w
-
     win = {}
-    draw("tcl_window.png", "Each case's lap-mean (triangle) verdict as a function of T_cl under the linear "
-         "tolerance model: certified up to the T_cl where tol meets the certified bound, violated beyond the one "
-         "where it meets the exhibited value; hatched: the window where every verdict equals the closed-loop "
-         "truth (or the nominal verdict where no closed loop is recorded); dashed: the nominal T_cl.",
-         lambda p: win.update(window(p)))
+    try:
+        win = window_record(result)
+    except ValueError as e:
+        skipped.append(("tcl_window.png", str(e)))
+    if win:
+        known, n = F.truth_count(win), len(win["horizons"])
+        expected = ("the closed-loop truth (certified for a case whose laps keep the lane, violated for one "
+                    "whose laps leave it)" if known == n else
+                    "the nominal verdict (the result has no closed-loop laps to compare with)" if known == 0 else
+                    f"the closed-loop truth for the {known} cases that have laps, the nominal verdict (*) for the others")
+        draw("tcl_window.png", "Each case's lap-mean (triangle) verdict as a function of T_cl (s, log scale) under "
+             "the linear tolerance model: certified up to the T_cl where tol meets the certified bound, violated "
+             "beyond the one where it meets the exhibited value; hatched: the window of T_cl where every verdict "
+             f"equals its expected one, at the right: {expected}; dashed: the nominal T_cl.",
+             lambda p: F.tcl_window(win, p))
 
     # 3. the family strip and 4. the route need the captures
-    match = None
     if captures is None:
-        reason = "no captures given (pass captures= or built=)"
+        reason = f"no captures given ({how['captures']})"
         skipped += [("family_strip.png", reason), ("route.png", reason)]
     elif not live:
         skipped += [("family_strip.png", "every case is vacuous"), ("route.png", "every case is vacuous")]
     else:
-        P = captures.P
-        match = all(c.poses == P for c in live)
-        worst = _worst_case(live)
-        dev, dev_note = {}, ""
-        if match and built is not None:
-            try:
-                nets = {}
-                for c in live:
-                    if c.model not in nets:
-                        nets[c.model] = built.network(c.model)
-                    v = per_pose_deviation(nets[c.model], captures, c)
-                    dev[f"{c.model} / {c.condition}: road mean {v.mean():+.3f}"] = v
-            except (ValueError, KeyError) as e:  # a student or a condition the study does not have
-                dev, dev_note = {}, f" (no per-pose deviation: {e})"
-        cond = worst.condition if worst.condition in captures.conditions else next(iter(captures.conditions))
-        if dev:
-            pose = int(np.argmax(np.abs(dev[next(k for k in dev if k.startswith(f"{worst.model} / "
-                                                                         f"{worst.condition}:"))])))
-        else:  # no per-pose deviation to pick the pose by
-            pose = P // 3
-        station = None if captures.station is None else float(captures.station[pose])
-        draw("family_strip.png", f"Top: the clear frame and every condition at pose {pose} as the network sees them; "
-             f"bottom: the family x(s) = clear + s ({cond} - clear) at six strengths (the case with the largest "
-             f"certified triangle bound, {worst.model} / {cond}).",
-             lambda p: F.family_strip(captures.clear, dict(captures.conditions), p, pose, cond, 6, station))
-        if not match:
-            skipped.append(("route.png", f"the cases have {sorted({c.poses for c in live})} poses, the captures "
-                                         f"{P} (a strided run): the poses cannot be placed"))
-        elif captures.pose is None:
-            skipped.append(("route.png", "the captures have no poses (x, y, heading)"))
-        else:
-            xy, lines, names = _plan(built, captures)
-            if dev:
-                caption = ("The captured poses of the route in plan, per case coloured by the per-pose deviation "
-                           "D_p(s_p) / tol of the triangle's exhibited witness (worse side) replayed on the student: "
-                           "the terms whose road average (in each panel's title) is the exhibited value; each panel its own scale.")
-                draw("route.png", caption, lambda p: F.route(xy, None, p, panels=dev, line_xy=lines,
-                                                             line_labels=names, diverging=True,
-                                                             label="D_p(s_p) / tol", title="Per-pose deviation of "
-                                                             "the triangle's exhibited witness, in units of tol"))
-            else:
-                prof = {f"{c.model} / {c.condition}": _exhibited_witness(c.classes["triangle"], c.tol)[1]
-                        for c in live}
-                caption = ("The captured poses of the route in plan, per case coloured by the strength s_p of the "
-                           "triangle's exhibited witness (worse side); no network was given, so not by the "
-                           "deviation" + dev_note + ".")
-                draw("route.png", caption, lambda p: F.route(xy, None, p, panels=prof, line_xy=lines,
-                                                             line_labels=names, diverging=False,
-                                                             label="witness strength s_p",
-                                                             title="Triangle witness strength per pose"))
+        _captures_figures(captures, live, built, networks, how, draw, skipped)
 
     # 5. the CTE traces
     def has_cte(c: CaseRecord) -> bool:
@@ -263,7 +290,8 @@ def write_report(result, folder, *, captures=None, built=None) -> Path:
 
     with_cte = [c for c in cases if has_cte(c)]
     if not with_cte:
-        skipped.append(("cte_*.png", "no case has a CTE record (certify with --cte)"))
+        skipped.append(("cte_*.png", "no case has a CTE record (certify --cte STUDY, or sensopt report STUDY --cte, "
+                                  "certifies the CTE of a world study's student)"))
     elif len(with_cte) < len(live):
         skipped.append(("cte_*.png", "no CTE record for " + ", ".join(c.name for c in live if not has_cte(c))))
     for c in with_cte:
@@ -306,28 +334,40 @@ def _head(result: dict) -> list:
 
 
 def _window_line(win: dict) -> str:
+    """The T_cl window in one sentence, true of what the result holds: agreement with the
+    closed loop only where cases have one, else the verdicts staying as they are at nominal."""
     if not win:
         return ""
+    known = F.truth_count(win)
+    n = len(win.get("horizons", []))
+    if known == n:
+        what = "agrees with the closed loop"
+    elif known == 0:
+        what = ("stays what it is at the nominal T_cl; the result has no closed-loop laps to compare with "
+                "(certify --closed-loop closedloop.json joins a world study's)")
+    else:
+        what = (f"agrees with the closed loop ({known} of {n} cases have one) or, without one, stays "
+                "what it is at the nominal T_cl")
     if not win.get("found"):
-        return f"T_cl window: no T_cl makes every verdict agree (nominal {win['nominal_tcl']:g} s)."
+        return (f"T_cl window: no T_cl makes every lap-mean verdict agree with its expected one "
+                f"(nominal {win['nominal_tcl']:g} s).")
     where = "containing" if win.get("at_nominal") else "not containing"
-    return (f"T_cl window: every lap-mean verdict agrees with the closed loop for T_cl in "
-            f"[{win['lo']:.3g}, {win['hi']:.3g}] s ({where} the nominal {win['nominal_tcl']:g} s).")
+    return (f"T_cl window: for T_cl in [{win['lo']:.3g}, {win['hi']:.3g}] s ({where} the nominal "
+            f"{win['nominal_tcl']:g} s), every lap-mean verdict {what}.")
 
 
-SECTIONS = (("Table 1: the certificate per case", "table1"), ("Summary", "summary"),
-            ("Every profile class", "classes"), ("The CTE criterion (no T_cl)", "cte"))
+#: the tables, after the figures (the summary comes first, as prose)
+SECTIONS = (("Table 1: the certificate per case", "table1"), ("Every profile class", "classes"),
+            ("The CTE criterion (no T_cl)", "cte"))
 
 
 def _markdown(result, tabs, drawn, skipped, win) -> str:
     """report.md: every text that can hold a value from the result goes through :func:`_md`
-    (prose) or, for the tables, sits HTML-escaped in a ``<pre>`` block (shown as it is)."""
+    (prose) or, for the tables, sits HTML-escaped in a ``<pre>`` block (shown as it is).
+    The summary, then the figures, then the tables."""
     out = [f"# {TITLE}", ""] + [f"{_md(x)}  " for x in _head(result)] + [""]
-    for title, key in SECTIONS:
-        if key == "summary" and key in tabs:
-            out += [f"## {title}", "", _md(tabs[key]), ""]
-        elif key in tabs:
-            out += [f"## {title}", "", "<pre>", html.escape(tabs[key], quote=False), "</pre>", ""]
+    if "summary" in tabs:
+        out += ["## Summary", "", _md(tabs["summary"]), ""]
     if win:
         out += [_md(_window_line(win)), ""]
     out += ["## Figures", ""]
@@ -337,6 +377,9 @@ def _markdown(result, tabs, drawn, skipped, win) -> str:
         out += ["## Skipped figures", ""]
         out += [f"- `{name}`: {_md(why)}" for name, why in skipped]  # names: sensopt's own (slugs)
         out.append("")
+    for title, key in SECTIONS:
+        if key in tabs:
+            out += [f"## {title}", "", "<pre>", html.escape(tabs[key], quote=False), "</pre>", ""]
     return "\n".join(out)
 
 
@@ -351,11 +394,8 @@ def _html(result, tabs, drawn, skipped, win, figdir: Path) -> str:
     out = ["<!DOCTYPE html>", "<html><head><meta charset=\"utf-8\">", f"<title>{e(TITLE)}</title>",
            f"<style>{CSS}</style></head><body>", f"<h1>{e(TITLE)}</h1>"]
     out += [f"<p>{e(x)}</p>" for x in _head(result)]
-    for title, key in SECTIONS:
-        if key == "summary" and key in tabs:
-            out += [f"<h2>{e(title)}</h2>", f"<p>{e(tabs[key])}</p>"]
-        elif key in tabs:
-            out += [f"<h2>{e(title)}</h2>", f"<pre>{e(tabs[key])}</pre>"]
+    if "summary" in tabs:
+        out += ["<h2>Summary</h2>", f"<p>{e(tabs['summary'])}</p>"]
     if win:
         out.append(f"<p>{e(_window_line(win))}</p>")
     out.append("<h2>Figures</h2>")
@@ -366,8 +406,11 @@ def _html(result, tabs, drawn, skipped, win, figdir: Path) -> str:
         out.append("<h2>Skipped figures</h2><ul>")
         out += [f"<li class=\"skip\"><code>{e(name)}</code>: {e(why)}</li>" for name, why in skipped]
         out.append("</ul>")
+    for title, key in SECTIONS:
+        if key in tabs:
+            out += [f"<h2>{e(title)}</h2>", f"<pre>{e(tabs[key])}</pre>"]
     out.append("</body></html>")
     return "\n".join(out)
 
 
-__all__ = ["per_pose_deviation", "tables", "window_record", "write_report"]
+__all__ = ["PYTHON_HOW", "per_pose_deviation", "tables", "window_record", "write_report"]

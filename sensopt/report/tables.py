@@ -265,7 +265,7 @@ def summary(cases: list) -> str:
         return "Every case is vacuous (clear against clear): nothing to certify."
     count = {v: sum(c.verdict == v for c in live) for v in (CERTIFIED, VIOLATED, INCONCLUSIVE, TIMEOUT)}
     words = ", ".join(f"{n} {v}" for v, n in count.items() if n)
-    text = f"{len(live)} cases (the triangle class: any strength per pose, the seed paper's criterion): {words}."
+    text = f"{len(live)} case{'s' if len(live) != 1 else ''} (the triangle class: any strength per pose, the seed paper's criterion): {words}."
 
     def rel(c, what):
         return _worst(c.classes["triangle"].relative(what, c.tol))
