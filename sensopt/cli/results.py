@@ -102,7 +102,8 @@ def cmd_report(args) -> int:
     write_report(result, folder, built=built, captures=captures, networks=networks, how=REPORT_HOW)
     given = built is not None or captures is not None
     print(f"wrote {folder / 'report.md'} and {folder / 'report.html'}"
-          + ("" if given else " (no study, and no --captures: the figures that need frames are skipped)"))
+          + ("" if given else " (no study to read frames and networks from: the figures that need them are "
+                              "skipped; --captures and --model give them)"))
     return 0
 
 
