@@ -8,10 +8,12 @@ Everything is drawn from the result's records (a :class:`~sensopt.results.record
 or its JSON, whose cases are read and self-checked first; the T_cl window needs the whole
 result to check, the tolerance inputs it was judged with included). Two figures need more than the result: the
 family strip needs the captured frames (``captures``), and the route's per-pose deviation
-needs the students (``built``: a :class:`sensopt.study.studies.BuiltStudy`, whose captures are used
-when ``captures`` is not given); without a network the route is coloured by the witness
-strength instead. Figures whose inputs are missing are skipped, and the report says which
-and why.
+needs the students (``networks``, or ``built``: a :class:`sensopt.study.studies.BuiltStudy`, whose
+captures are used when ``captures`` is not given); without a network the route is coloured
+by the witness strength instead. The route draws each driving direction in its own panel.
+Figures whose inputs are missing are skipped, and the report says which and what to pass
+(``how``: the words of the Python API, or ``sensopt report``'s flags). The summary and the
+figures come before the tables.
 """
 from __future__ import annotations
 
