@@ -491,7 +491,7 @@ def cte_trace_figure(cte: dict, title: str | None = None):
         t = lap["trace"]
         st = _unwrapped(t["station_m"])
         hi, lo = np.asarray(t["certified_hi_m"]), np.asarray(t["certified_lo_m"])
-        ax.axhspan(-budget, budget, color="#2e9e4f", alpha=0.07, zorder=0)
+        ax.axhspan(-budget, budget, color="#2e9e4f", alpha=0.07, zorder=0, label="within the budget (shaded)")
         for b in (-budget, budget):
             ax.axhline(b, color="#d1453b", lw=1.0, ls="--", zorder=1,
                        label=f"budget \u00b1{budget:.3f} m" if b > 0 else None)

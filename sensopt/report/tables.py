@@ -166,7 +166,9 @@ def format_cte(cases: list) -> str:
     out.append("CTE criterion: worst |cross-track error| over the lap (the clear lap's own CTE "
                "included, tick by tick) through the closed-loop error model, no T_cl; certified = "
                "sound deviation bounds on every tick through the validated (fitted) model plus its "
-               "measured model error; exhibited = a class member's real deviations through the model.")
+               "measured model error; exhibited = a class member's real deviations through the model; gap = "
+               "certified minus exhibited; direction = the lap whose worst |CTE| it is; driven witness = that "
+               "member driven round the world's lap: whether it keeps the lane, its worst |CTE|; all in metres.")
     return "\n".join(out)
 
 
