@@ -444,7 +444,10 @@ def route_directions_figure(xy, panels: dict, directions: list, *, label: str, t
                Line2D([], [], ls="none", marker=">", color="k", label="the pass's first pose")]
     if any(line is not None for _, _, line in directions):
         handles.append(Line2D([], [], color="0.75", lw=3.0, label="the route's centre line"))
-    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8, frameon=False)
+    try:  # under the panels, room made by the layout (matplotlib 3.7 and later)
+        fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8, frameon=False)
+    except ValueError:
+        fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
     fig.suptitle(title, fontsize=10)
     return fig
 
