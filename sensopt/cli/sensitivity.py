@@ -56,7 +56,9 @@ def add_parsers(sub) -> None:
     s.add_argument("--tolerance-model", dest="model", default="linear",
                    help=f"tolerance model: {models} (default linear)")
     s.add_argument("--csv", help="write one row per grid point here")
-    s.add_argument("--plot", help="write a contour figure of tol and each verdict here (needs matplotlib)")
+    s.add_argument("--plot", help="write a figure of tol and each verdict here (needs matplotlib): contours "
+                                  "over the first two grid parameters of two values or more, or lines along "
+                                  "one; the file type from its suffix (.png, .pdf, .svg)")
     f = sub.add_parser("whatif", help="every case's verdict under a baseline and alternatives side by side "
                                       "(tol, its change, the verdicts; --drive: the laps driven again)",
                        description="e.g. sensopt whatif result.json --baseline tesla_model_3 --vs delivery_van "
@@ -243,9 +245,10 @@ def cmd_sweep(args) -> int:
         if name in _OVERRIDES and getattr(args, name, None) is not None:
             raise ValueError(f"--{name.replace('_', '-')} and --grid {name}=... both set {name}; the grid "
                              "replaces the flag at every point: give one of them")
-    if args.plot and (len(grids) < 2 or min(len(v) for v in list(grids.values())[:2]) < 2):
-        raise ValueError("--plot draws the first two grid parameters against each other: give two --grid "
-                         "parameters with two values or more each (or --csv for one)")
+    if args.plot:  # a figure that cannot be drawn is refused before any work
+        from ..sensitivity import check_plot
+
+        check_plot(grids, args.plot)
     cases, nominal, inputs = _sensitivity_inputs(args)
     base, _ = _overridden(nominal, args)
     res = sweep(cases, base, grids, model=args.model, vehicle=args.vehicle)
