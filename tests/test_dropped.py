@@ -159,7 +159,7 @@ def test_sensitivity_flags_that_cannot_apply_are_errors(bounds_csv, tmp_path, ca
     fails(["window", src, "--tolerance-models", ","], capsys, "--tolerance-models", "names no")
     fails(["sweep", src, "--grid", "t_cl=0.5:3:4", "--t-cl", "2"], capsys, "--t-cl", "--grid t_cl")
     plot = tmp_path / "s.png"
-    fails(["sweep", src, "--grid", "t_cl=0.5:3:4", "--plot", str(plot)], capsys, "--plot", "two --grid")
+    fails(["sweep", src, "--grid", "t_cl=2", "--plot", str(plot)], capsys, "--plot", "at least two values")
     assert not plot.exists()
     rc, out, err = run(["sweep", src, "--grid", "t_cl=0.5:3:4", "--speed", "10"], capsys)
     assert rc == 0 and "4 points" in out, err

@@ -152,7 +152,14 @@ def reports(tmp_path_factory):
         for name, extra in (("plain", []), ("captures", ["--captures", str(caps)]),
                             ("model", ["--model", str(model)])):
             folders[name] = root / f"rep-{name}"
-            assert cli.main(["report", str(out), "--to", str(folders[name]), "--quiet", *extra]) == 0
+            hidden = caps.with_name("hidden-" + caps.name)
+            if name == "plain":  # the recorded captures are not where the result says: skipped
+                caps.rename(hidden)
+            try:
+                assert cli.main(["report", str(out), "--to", str(folders[name]), "--quiet", *extra]) == 0
+            finally:
+                if name == "plain":
+                    hidden.rename(caps)
     return {"result": out, "model_file": model, "captures_file": caps, "route": seen, "root": root,
             "flat": flat,
             **{k: (v / "report.md").read_text() for k, v in folders.items()},
