@@ -76,12 +76,14 @@ from ..family import make_family
 from ..network.errors import NetworkError
 from ..network.load import load_model, refuse_code_from_file, torch_class_of
 from ..results.records import read_result
-from . import vnnlib
+from . import floaterror, vnnlib
+from .floaterror import FLOAT, SPLITS, FloatRuleError
 
 EXTRA = "sensopt[onnx]"
 OPSET = 13  # Clip with input bounds (11+), Gemm, Conv, pools: what converters to torch read
 IR_VERSION = 7  # the IR of opset 13, so older onnx and onnxruntime read the file
 OUTPUT = "f(x_p(s))"
+WIDENING_SHARE = 0.10  # a widening above this share of the bound's width is warned about
 CONVENTION = {
     "input": "X (shape [1,1], VNN-LIB X_0): the strength s; the graph clamps it to [s_lo, s_hi] "
              "(the piece's ends rounded inward to the graph's float type)",
@@ -109,13 +111,8 @@ def _onnx():
     return onnx, helper, numpy_helper
 
 
-# ----- the float error of the exported graph ---------------------------------------------------
-_FLOAT = {"float32": (np.float32, 2.0 ** -24, 2.0 ** -126), "float64": (np.float64, 2.0 ** -53, 2.0 ** -1022)}
-_U64 = 2.0 ** -53
-
-
-def _gamma(k: int, u: float) -> float:
-    return k * u / (1 - k * u)
+# ----- the float error of the exported graph (floaterror.py) ----------------------------------
+_FLOAT = FLOAT
 
 
 def clamp_ends(a: float, b: float, dtype: str = "float32") -> tuple:
@@ -131,74 +128,13 @@ def clamp_ends(a: float, b: float, dtype: str = "float32") -> tuple:
     return float(lo), float(hi)
 
 
-class _ErrorState:
-    """What :func:`evaluation_error` carries through the layers: intervals [lo, hi] holding
-    the exact values and ``err``, a bound on the graph's error, batched over sub-intervals.
-    Each layer kind's ``float_error`` applies one of the rules in this module's docstring."""
-
-    def __init__(self, lo, hi, err, u: float, tiny: float):
-        self.lo, self.hi, self.err, self.u, self.tiny = lo, hi, err, u, tiny
-
-    def affine(self, op, W, centre_bias, bias, n: int) -> None:
-        """An affine operator of ``n`` terms: ``op(y, w)`` its linear map with the weights
-        ``w`` (``W``, its absolute value, or None for fixed positive weights such as average
-        pooling's), ``centre_bias`` the bias as it adds to an output batch (or None) and
-        ``bias`` its absolute value (or 0.0)."""
-        absW = None if W is None else W.abs()
-        wmax = 1.0 if W is None else float(absW.max())
-        lo, hi, err = self.lo, self.hi, self.err
-        mid, rad = (lo + hi) / 2, (hi - lo) / 2
-        rad = rad + 4 * _U64 * (mid.abs() + rad)  # [mid - rad, mid + rad] holds [lo, hi]
-        M = mid.abs() + rad  # |y| of the exact values
-        centre = op(mid, W)
-        if centre_bias is not None:
-            centre = centre + centre_bias
-        spread = op(M, absW) + bias  # |W| |y| + |b| >= every term's magnitude
-        radius = op(rad, absW) + 2 * _gamma(n + 2, _U64) * spread  # the float64 rounding here
-        radius = radius + 4 * _U64 * (centre.abs() + radius)
-        self.lo, self.hi = centre - radius, centre + radius
-        under = (2 * n + 2) * self.tiny * (1 + wmax) * (1 + float((M + err).max()))
-        err = op(err, absW) + _gamma(n + 2, self.u) * (op(M + err, absW) + bias) + under
-        self.err = err * (1 + 4 * _gamma(n + 4, _U64))  # this float64 computation's own rounding
-
-    def relu(self) -> None:
-        """ReLU: 1-Lipschitz and exact; 0 exactly where the input is negative even with its error."""
-        self.err = torch.where(self.hi + self.err > 0, self.err, torch.zeros_like(self.err))
-        self.lo, self.hi = torch.relu(self.lo), torch.relu(self.hi)
-
-    def each(self, fn) -> None:
-        """A monotone 1-Lipschitz map computed exactly (max pooling, a reshape): applied to
-        the interval's ends and to the error."""
-        self.lo, self.hi, self.err = fn(self.lo), fn(self.hi), fn(self.err)
-
-
 def evaluation_error(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "float32",
-                     splits: int = 256) -> float:
-    """A rigorous bound on |Y - f(x(s))| for s in [s_lo, s_hi], Y the exported graph
-    evaluated in ``dtype`` (constants rounded to it), f the float64 network in exact
-    arithmetic, x(s) = clear + s delta; the argument is in this module's docstring, and
-    each layer kind applies its rule (``Layer.float_error``).
-
-    The magnitudes come from interval bounds, which are loose on a wide piece; the bound is
-    the largest of the bounds on ``splits`` equal sub-intervals, computed side by side (on
-    the 168x56-class highway students 256 of them give a bound 30x smaller than one)."""
-    _, u, tiny = _FLOAT[dtype]
-    c = torch.tensor(np.array(clear, dtype=np.float64))[None]
-    d = torch.tensor(np.array(delta, dtype=np.float64))[None]
-    edges = np.linspace(s_lo, s_hi, int(splits) + 1)  # exact ends: the sub-intervals tile it
-    sl = torch.tensor(edges[:-1]).reshape(-1, 1, 1, 1)
-    sh = torch.tensor(edges[1:]).reshape(-1, 1, 1, 1)
-    smax = torch.maximum(sl.abs(), sh.abs())
-    ends = (c + sl * d, c + sh * d)
-    mag = c.abs() + smax * d.abs()
-    state = _ErrorState(torch.minimum(*ends) - 4 * _U64 * mag, torch.maximum(*ends) + 4 * _U64 * mag,
-                        _gamma(6, u) * mag + 3 * tiny, u, tiny)
-    for i, layer in enumerate(network.layers):
-        try:
-            layer.float_error(state)
-        except NetworkError as exc:  # a kind without a rule: say so, never guess
-            raise ExportError(f"layer {i} ({type(layer).__name__}): {exc} for export") from None
-    return float(state.err.max()) * (1 + 1e-9)
+                     splits: int = SPLITS, detail: bool = False):
+    """:func:`sensopt.export.floaterror.evaluation_error`, a layer without a rule an ExportError."""
+    try:
+        return floaterror.evaluation_error(network, clear, delta, s_lo, s_hi, dtype, splits, detail)
+    except FloatRuleError as exc:
+        raise ExportError(str(exc)) from None
 
 
 class _Writer:
@@ -219,7 +155,7 @@ class _Writer:
 
 # ----- the ONNX graph --------------------------------------------------------------------------
 def onnx_model(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "float32",
-               doc: str = "", metadata: dict | None = None):
+               doc: str = "", metadata: dict | None = None, check: bool = True):
     """The ONNX ModelProto of s -> f(clear + clip(s, s_lo, s_hi) delta), input X [1, 1],
     output Y [1, 1]; checked with ``onnx.checker`` (full check) before it is returned."""
     onnx, helper, numpy_helper = _onnx()
@@ -253,7 +189,8 @@ def onnx_model(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "fl
     model.ir_version = IR_VERSION
     if metadata:
         helper.set_model_props(model, {str(k): str(v) for k, v in metadata.items()})
-    onnx.checker.check_model(model, full_check=True)
+    if check:  # graphs that differ only in their constants are checked once
+        onnx.checker.check_model(model, full_check=True)
     return model
 
 
@@ -274,6 +211,12 @@ class Piece:
     method: str
     dtype: str
     model: object = field(repr=False, default=None)  # the onnx ModelProto
+
+    @property
+    def ratio(self) -> float:
+        """The widening over the bound's width (inf for a zero-width bound)."""
+        width = self.hi - self.lo
+        return self.widening / width if width > 0 else float("inf")
 
     @property
     def property_lo(self) -> float:
@@ -440,10 +383,9 @@ def _stem(case, pose: int, piece: int) -> str:
     return f"case{hashlib.sha256(case.name.encode()).hexdigest()[:12]}-{tail}"  # names never make paths
 
 
-def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arch=None, captures=None,
-           dtype: str = "float32", trust_edited: bool = False) -> dict:
-    """Export piece ``piece`` of pose ``pose`` of ``case`` of the result in
-    ``result_path`` to the folder ``to``; returns the manifest (its ``files`` say where)."""
+def prepare(result_path, case: str, *, model=None, arch=None, captures=None, trust_edited: bool = False):
+    """What every export of ``case`` needs, checked: ``(result, case record, pieces, stride,
+    method, network, captures, inputs record)``."""
     _onnx()  # the missing extra is said before any work
     where = str(result_path)
     result = read_result(result_path, trust_edited=trust_edited)
@@ -460,9 +402,19 @@ def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arc
     except ParameterError as exc:
         raise ExportError(f"{where}: provenance.parameters.{exc}") from None
     method = str(params["method"])
+    network, caps, record = load_inputs(result, c, model, arch, captures)
+    return result, c, n, stride, method, network, caps, record
+
+
+def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arch=None, captures=None,
+           dtype: str = "float32", trust_edited: bool = False) -> dict:
+    """Export piece ``piece`` of pose ``pose`` of ``case`` of the result in
+    ``result_path`` to the folder ``to``; returns the manifest (its ``files`` say where)."""
+    where = str(result_path)
+    result, c, n, stride, method, network, caps, record = prepare(
+        result_path, case, model=model, arch=arch, captures=captures, trust_edited=trust_edited)
     if not (isinstance(piece, int) and 0 <= piece < n):
         raise ExportError(f"--piece {piece} is out of range: the result has {n} pieces per pose (0 to {n - 1})")
-    network, caps, record = load_inputs(result, c, model, arch, captures)
     stem = _stem(c, pose, piece)
     folder = check_folder(to)
     files = {"onnx": folder / f"{stem}.onnx", "query": folder / f"{stem}.vnnlib",
@@ -514,7 +466,10 @@ def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arc
         "piece": {"index": piece, "of": n, "a": a, "b": b}, "clamp": [p.s_lo, p.s_hi],
         "dtype": dtype, "output": OUTPUT, "method": method,
         "bound": {"lo": p.lo, "hi": p.hi, "margin": p.margin, "arithmetic": "exact, on the float64 network"},
-        "widening": p.widening,
+        "widening": p.widening, "widening_ratio": p.ratio,
+        "warning": (f"the {dtype} widening {p.widening:.3g} is {p.ratio:.3g}x the bound's width (over "
+                    f"{WIDENING_SHARE:.0%}): a verifier re-proves a much weaker claim; --float64 writes a graph "
+                    "whose widening is about 1e-9 of float32's") if p.ratio > WIDENING_SHARE else None,
         "property": {"lo": p.property_lo, "hi": p.property_hi},
         "query": {"lo": p.query_lo, "hi": p.query_hi},
         "deviation": {"f0": p.f0, "lo": p.property_lo - p.f0, "hi": p.property_hi - p.f0,

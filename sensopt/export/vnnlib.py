@@ -54,11 +54,12 @@ def _box(s_lo: float, s_hi: float) -> list:
             f"(assert (>= X_0 {number(s_lo)}))", f"(assert (<= X_0 {number(s_hi)}))", ""]
 
 
-def query(s_lo: float, s_hi: float, lo: float, hi: float, comments=()) -> str:
+def query(s_lo: float, s_hi: float, lo: float, hi: float, comments=(),
+          unsafe: str = "outside the certified bound (unsat = the bound holds)") -> str:
     """The VNN-COMP query: some s in the box with Y_0 <= lo or Y_0 >= hi (the caller
-    passes lo, hi already one step outside the claimed bound)."""
+    passes lo, hi already one step outside the claimed bound); ``unsafe`` says what that is."""
     return "\n".join(_header(comments) + _box(s_lo, s_hi) + [
-        "; the unsafe set: outside the certified bound (unsat = the bound holds)",
+        f"; the unsafe set: {unsafe}",
         f"(assert (or (and (<= Y_0 {number(lo)})) (and (>= Y_0 {number(hi)}))))", ""])
 
 
@@ -111,4 +112,30 @@ def read(text: str) -> dict:
     return {"box": (box[">="], box["<="]), "kind": kind, "lo": out["lo"], "hi": out["hi"]}
 
 
-__all__ = ["VnnlibError", "claim", "number", "query", "read"]
+def counterexample(xs, ys) -> str:
+    """A counterexample as VNN-COMP tools write it: ``sat``, then every input and output
+    as ``((X_0 v) (X_1 v) ... (Y_0 v))``, one pair a line."""
+    pairs = [f"(X_{i} {number(v)})" for i, v in enumerate(np.asarray(xs, dtype=np.float64).reshape(-1))]
+    pairs += [f"(Y_{i} {number(v)})" for i, v in enumerate(np.asarray(ys, dtype=np.float64).reshape(-1))]
+    return "sat\n(" + "\n ".join(pairs) + ")\n"
+
+
+_PAIR = re.compile(r"\(([XY])_([0-9]+)\s+(-?[0-9]+(?:\.[0-9]*)?(?:[eE][-+]?[0-9]+)?)\)")
+
+
+def read_counterexample(text: str) -> tuple:
+    """(status, X values, Y values) of a counterexample file (``sat`` and the pairs)."""
+    lines = text.strip().splitlines()
+    if not lines or lines[0].strip() not in ("sat", "unsat", "unknown", "timeout"):
+        raise VnnlibError("a counterexample file starts with its status (sat)")
+    got = {"X": {}, "Y": {}}
+    for var, i, v in _PAIR.findall(" ".join(lines[1:])):
+        got[var][int(i)] = float(v)
+    xs = [got["X"][i] for i in range(len(got["X"]))] if set(got["X"]) == set(range(len(got["X"]))) else None
+    ys = [got["Y"][i] for i in range(len(got["Y"]))] if set(got["Y"]) == set(range(len(got["Y"]))) else None
+    if xs is None or ys is None:
+        raise VnnlibError("the counterexample's X_i and Y_i are not numbered 0, 1, ...")
+    return lines[0].strip(), xs, ys
+
+
+__all__ = ["VnnlibError", "claim", "counterexample", "number", "query", "read", "read_counterexample"]

@@ -64,7 +64,7 @@ class Flatten(Layer):
         return f"h{i}"
 
     def float_error(self, st):
-        st.each(lambda t: t.flatten(1))  # exact
+        st.linear(lambda t: t.flatten(1))  # exact, moves values
 
     def magnitude(self, h):
         return self.forward(h)
