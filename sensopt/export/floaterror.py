@@ -30,13 +30,15 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..network.errors import NetworkError
+from ..network.layers.conv import Conv2d
 
 #: (numpy type, unit roundoff u, smallest normal number) of each graph type
 FLOAT = {"float32": (np.float32, 2.0 ** -24, 2.0 ** -126), "float64": (np.float64, 2.0 ** -53, 2.0 ** -1022)}
 U64 = 2.0 ** -53
-SPLITS = 64  # sub-intervals of a piece (docs/export.md: the measured choice)
+SPLITS = 16  # sub-intervals of a piece (docs/export.md: 16, 64 and 256 give the same bound)
 
 
 def gamma(k: int, u: float) -> float:
@@ -95,6 +97,8 @@ class ErrorState:
         wmax = 1.0 if W is None else float(absW.max())
         shape = self.c.shape
         M, err = self.magnitude, self.err
+        under = (2 * n + 2) * self.tiny * (1 + wmax) * (1 + float((M + err).max()))
+        R = (self._rounding(op, W, centre_bias, n) + under) * (1 + 4 * gamma(n + 4, U64))
         c = op(self.c, W)
         if centre_bias is not None:
             c = c + centre_bias
@@ -103,10 +107,37 @@ class ErrorState:
         r = op(self.r, absW) + 2 * gamma(n + 2, U64) * spread  # the rounding of c and g here
         slack = 1 + 4 * gamma(n + 4, U64)  # the rounding of the sums of nonnegative terms
         self.c, self.g, self.r = c, g, r * slack + 4 * U64 * (c.abs() + g.abs())
-        under = (2 * n + 2) * self.tiny * (1 + wmax) * (1 + float((M + err).max()))
-        R = (gamma(n + 2, self.u) * (op(M + err, absW) + bias) + under) * (1 + 4 * gamma(n + 4, U64))
         self.err = (op(err, absW) * (1 + 4 * gamma(n + 4, U64)) + R) * (1 + 4 * U64)
         self.tape.append(("affine", op, W, absW, shape, R, n))
+
+    def _rounding(self, op, W, centre_bias, n: int):
+        """The rounding of an affine operator's n products and n + 1 sums, in any order.
+
+        Every partial sum of the terms t_i = w_i y_i and the bias is the sum of a subset of
+        them, so lies in [-N, P] (P, N the sums of the terms' positive and negative parts),
+        and an addition errs by at most u times its result and by at most its smaller
+        operand. So with the weights split at tau = u max|W| / (n + 1) into the k large
+        ones (per output) and the small ones: the sums err by at most
+        gamma_{k+2} max(P, N) + 2 sum_small |t_i| (each small-only subtree of the summation
+        is added once, erring by at most its own sum), the rounded constants and products
+        by gamma_2 (P + N). (gamma_{n+2} (P + N) before: larger by up to 2 n / k.)"""
+        ylo, yhi = self.lo - self.err, self.hi + self.err  # the computed input's interval
+        up, down = yhi.clamp_min(0), (-ylo).clamp_min(0)  # |y|'s positive and negative reach
+        if W is None:  # fixed positive weights (average pooling): no cancellation to use
+            P, N = op(up, None), op(down, None)
+            k, small = float(n), 0.0
+        else:
+            absW = W.abs()
+            tau = self.u * float(absW.max()) / (n + 1)
+            large = absW > tau
+            Wp, Wn = W.clamp_min(0), (-W).clamp_min(0)
+            P, N = op(up, Wp) + op(down, Wn), op(down, Wp) + op(up, Wn)
+            k = op(torch.ones_like(up[:1]), large.to(W.dtype))  # large weights a sum meets
+            small = 2 * op(up + down, torch.where(large, torch.zeros_like(absW), absW))
+        if centre_bias is not None:
+            P, N = P + centre_bias.clamp_min(0), N + (-centre_bias).clamp_min(0)
+        k = k + 2
+        return gamma(2, self.u) * (P + N) + k * self.u / (1 - k * self.u) * torch.maximum(P, N) + small * (1 + 1e-6)
 
     def relu(self) -> None:
         """ReLU: 1-Lipschitz and exact; 0 exactly where the input is negative even with its
@@ -229,21 +260,56 @@ def piece_errors(network, clear, delta, a, b, dtype: str = "float32", splits: in
     return per.reshape(a.size, k).max(axis=1) * (1 + 1e-9)
 
 
+class Folded:
+    """The network's first convolution folded into the segment: the graph computes
+    h(s) = C + s D with C = conv(clear) + b and D = conv(delta) (no bias), both computed
+    here in float64, ``slack_c`` and ``slack_d`` bounding their float64 rounding."""
+
+    def __init__(self, layer, clear, delta):
+        W, b = layer.weight.double(), layer.bias.double()
+        conv = lambda x, w, bias: F.conv2d(x, w, bias, layer.stride, layer.padding)  # noqa: E731
+        cl, d = torch.tensor(np.array(clear, dtype=np.float64))[None], \
+            torch.tensor(np.array(delta, dtype=np.float64))[None]
+        n = int(W[0].numel())
+        self.C, self.D = conv(cl, W, b)[0], conv(d, W, None)[0]
+        self.slack_c = 2 * gamma(n + 2, U64) * conv(cl.abs(), W.abs(), b.abs())[0]
+        self.slack_d = 2 * gamma(n + 2, U64) * conv(d.abs(), W.abs(), None)[0]
+
+
+def fold_first(network, clear, delta):
+    """:class:`Folded` when the network starts with a convolution, else None: a folded
+    first layer has no n-term sums in the graph (its rounding is then that of C + s D)."""
+    first = network.layers[0] if network.layers else None
+    return Folded(first, clear, delta) if isinstance(first, Conv2d) else None
+
+
 def _bounds(network, clear, delta, lo, hi, dtype: str):
     """(forward, backward) bounds on the graph's error over each sub-interval [lo[i], hi[i]]."""
     _, u, tiny = FLOAT[dtype]
-    cl = torch.tensor(np.array(clear, dtype=np.float64))[None]
-    d = torch.tensor(np.array(delta, dtype=np.float64))[None]
+    fold = fold_first(network, clear, delta)
+    if fold is None:
+        cl = torch.tensor(np.array(clear, dtype=np.float64))[None]
+        d = torch.tensor(np.array(delta, dtype=np.float64))[None]
+        slack = 0.0
+    else:  # h(s) = C + s D, C and D within slack_c, slack_d of the exact ones
+        cl, d = fold.C[None], fold.D[None]
     sl = torch.tensor(np.asarray(lo, dtype=np.float64)).reshape(-1, 1, 1, 1)
     sh = torch.tensor(np.asarray(hi, dtype=np.float64)).reshape(-1, 1, 1, 1)
     mid, half = (sl + sh) / 2, (sh - sl) / 2
     smax = torch.maximum(sl.abs(), sh.abs())
     mag = cl.abs() + smax * d.abs()
+    if fold is not None:
+        slack = fold.slack_c[None] + smax * fold.slack_d[None]
     c, g = cl + mid * d, half * d
     # [mid - half, mid + half] holds [sl, sh] up to the rounding of mid and half
-    r = 4 * U64 * mag + (2 * U64 * smax) * d.abs()
-    state = ErrorState(c, g.expand_as(c).clone(), r, gamma(6, u) * mag + 3 * tiny, u, tiny)
+    r = 4 * U64 * mag + (2 * U64 * smax) * d.abs() + slack
+    # the graph: fl(c' + fl(s d')), c' and d' rounded to its type (from float64 values that
+    # are themselves within slack of the exact ones): gamma_6 also covers delta's rounding
+    err = gamma(6, u) * mag * (1 + 2 * u) + 2 * slack + 3 * tiny
+    state = ErrorState(c, g.expand_as(c).clone(), r, err, u, tiny)
     for i, layer in enumerate(network.layers):
+        if i == 0 and fold is not None:
+            continue
         try:
             layer.float_error(state)
         except NetworkError as exc:  # a kind without a rule: say so, never guess
@@ -251,4 +317,5 @@ def _bounds(network, clear, delta, lo, hi, dtype: str):
     return state.err.flatten(1).amax(1).numpy(), state.backward_bound().numpy()
 
 
-__all__ = ["FLOAT", "SPLITS", "ErrorState", "FloatRuleError", "evaluation_error", "gamma", "piece_errors"]
+__all__ = ["FLOAT", "SPLITS", "ErrorState", "FloatRuleError", "Folded", "evaluation_error", "fold_first", "gamma",
+           "piece_errors"]

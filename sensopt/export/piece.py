@@ -77,7 +77,7 @@ from ..network.errors import NetworkError
 from ..network.load import load_model, refuse_code_from_file, torch_class_of
 from ..results.records import read_result
 from . import floaterror, vnnlib
-from .floaterror import FLOAT, SPLITS, FloatRuleError
+from .floaterror import FLOAT, SPLITS, FloatRuleError, fold_first
 
 EXTRA = "sensopt[onnx]"
 OPSET = 13  # Clip with input bounds (11+), Gemm, Conv, pools: what converters to torch read
@@ -164,17 +164,25 @@ def onnx_model(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "fl
     w = _Writer(helper, numpy_helper, t)
     inits, nodes, const = w.inits, w.nodes, w.const
 
-    C, H, W = network.input_shape
-    flat = C * H * W
+    fold = fold_first(network, clear, delta)
+    if fold is None:  # x = clear + s delta, then every layer
+        shape, start = tuple(network.input_shape), 0
+        base, slope = np.asarray(clear, dtype=np.float64), np.asarray(delta, dtype=np.float64)
+    else:  # the first convolution folded in: h = C + s D, then the layers after it
+        shape, start = tuple(fold.C.shape), 1
+        base, slope = fold.C.numpy(), fold.D.numpy()
+    flat = int(np.prod(shape))
     nodes.append(helper.make_node("Clip", ["X", const("s_lo", s_lo), const("s_hi", s_hi)], ["s"],
                                   name="clamp_to_piece"))
-    nodes.append(helper.make_node("Gemm", ["s", const("delta", np.reshape(delta, (1, flat))),
-                                           const("clear", np.reshape(clear, (1, flat)))], ["x_flat"],
+    nodes.append(helper.make_node("Gemm", ["s", const("delta", np.reshape(slope, (1, flat))),
+                                           const("clear", np.reshape(base, (1, flat)))], ["x_flat"],
                                   name="segment"))
-    nodes.append(helper.make_node("Reshape", ["x_flat", const("frame_shape", [1, C, H, W], np.int64)],
+    nodes.append(helper.make_node("Reshape", ["x_flat", const("frame_shape", [1, *shape], np.int64)],
                                   ["x"], name="frame"))
     cur = "x"
     for i, layer in enumerate(network.layers):
+        if i < start:
+            continue
         try:
             cur = layer.onnx_nodes(w, cur, i)
         except NetworkError as exc:  # a kind without an ONNX form
