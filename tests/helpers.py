@@ -245,3 +245,34 @@ SELF_CONTRADICTIONS = [
     ("CTE worst not its classes'", lambda d: (_cte(d, "inconclusive"), d["cases"][1]["cte"].update(certified_worst_cte_m=0.4)),
      "cte: certified_worst_cte_m 0.4 is not its classes' worst"),
 ]
+
+
+def pilotnet(seed: int = 0, he: bool = True):
+    """A PilotNet-style network sized to the students' 3x28x84 input: convolutions of 24, 36
+    (5x5), 48, 64, 64 (3x3) channels, the first of stride 2 (PilotNet's three stride-2 5x5
+    layers do not fit 28 rows), FC 100, 50, 10, 1, ReLU; random weights (He-normal for
+    ``he``, else torch's default uniform), biases 0.1 of the default, fixed seed."""
+    g = torch.Generator().manual_seed(seed)
+
+    def weight(*shape, fan):
+        if he:
+            return torch.randn(*shape, generator=g, dtype=torch.float64) * (2.0 / fan) ** 0.5
+        return (torch.rand(*shape, generator=g, dtype=torch.float64) * 2 - 1) / fan ** 0.5
+
+    def bias(m, fan):
+        return (torch.rand(m, generator=g, dtype=torch.float64) * 2 - 1) / fan ** 0.5 * 0.1
+
+    from sensopt.network import Conv2d, Flatten, Linear, ReLU, network_from_layers
+
+    layers, (c, h, w) = [], (3, 28, 84)
+    for out, k, s in zip((24, 36, 48, 64, 64), (5, 5, 3, 3, 3), (2, 1, 1, 1, 1)):
+        layers += [Conv2d(weight(out, c, k, k, fan=c * k * k), bias(out, c * k * k), (s, s)), ReLU()]
+        c, h, w = out, (h - k) // s + 1, (w - k) // s + 1
+    layers.append(Flatten())
+    n = c * h * w
+    for m in (100, 50, 10, 1):
+        layers.append(Linear(weight(m, n, fan=n), bias(m, n)))
+        if m != 1:
+            layers.append(ReLU())
+        n = m
+    return network_from_layers(layers, (3, 28, 84))

@@ -187,8 +187,12 @@ def export_case(result_path, case: str, to, *, model=None, arch=None, captures=N
             f"on {len(wide)} of {len(rows)} pieces the {dtype} widening exceeds {WIDENING_SHARE:.0%} of the bound's "
             f"width (up to {worst['ratio']:.3g}x at pose {worst['pose']} piece {worst['piece']}); --float64 writes "
             "graphs whose widening is about 1e-9 of float32's, for verifiers that read double")
-    manifest["counterexample"] = counterexample(network, clear, cond, c, n, folder, dtype) \
-        if c.verdict == "violated" else None
+    manifest["counterexample"] = None
+    if c.verdict == "violated" and dtype == "float32":
+        manifest["counterexample"] = counterexample(network, clear, cond, c, n, folder, dtype)
+    elif c.verdict == "violated":  # the counterexample's outputs are onnxruntime's
+        manifest["warnings"].append("no counterexample written: onnxruntime's CPU provider cannot run a "
+                                    "double graph; export without --float64 for it")
     manifest["files"] = {k: {"path": p, "sha256": file_sha256(folder / p)}
                          for k, p in (("instances", "instances.csv"), ("network", "onnx/network.onnx"),
                                       ("weights", "onnx/weights.data"))}

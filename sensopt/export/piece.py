@@ -25,33 +25,13 @@ whose reload is checked once more against the case's recorded circle value.
 
 **The float32 widening.** The bound [lo, hi] holds for f in exact arithmetic on the float64
 network and frames. The ONNX graph holds float32 copies of the weights and frames and is
-evaluated in float32; :func:`evaluation_error` is a rigorous bound E on how far its output
-can be from f, so the property states ``lo - E <= Y <= hi + E`` (both ends rounded outward).
-:mod:`sensopt.bounds.margin` does not fit as it is: its RoundingModel assumes constants that
-are exact in the working precision (here they are rounded to float32 first) and sees max
-pooling only through its lowering. The argument here, in IEEE
-arithmetic with unit roundoff u (2^-24 for float32), gamma_k = k u / (1 - k u):
-
-* an affine operator z = W y + b with n terms, its constants rounded once (W' = W(1+d)),
-  evaluated on a computed input y' = y + err, in any summation order, fused multiply-add
-  or not, gives z' with |z' - z| <= |W| |err| + gamma_{n+2} (|W| (|y| + |err|) + |b|)
-  (one rounding for the constant, one for the product, n for the n+1 sums);
-* the blend x' = fl(c' + fl(s d')) errs by at most gamma_6 (|c| + |s| |d|) (gamma_6 also
-  covers the float64 difference d = cond - clear);
-* ReLU and max pooling are 1-Lipschitz and computed exactly (an error ``err`` stays at most
-  ``err``; a ReLU whose input is provably negative even with its error outputs 0 exactly),
-  flatten and reshape are exact, average pooling is an affine operator of weights 1/k;
-* |y| is bounded by interval bounds over each of 256 sub-intervals of the clamped piece
-  (the largest bound wins), computed in float64 and widened by their own rounding; every
-  operator also adds (2n + 2) 2^-126 (1 + max|W|)
-  (1 + max(|y| + |err|)) for underflow (flush-to-zero included).
-
-E covers any IEEE float32 evaluation of the graph (onnxruntime's CPU kernels) and the graph
-in exact arithmetic (what complete verifiers analyse), since exact arithmetic is the case
-of no rounding. It does not cover reduced-precision modes (TF32 tensor cores, bfloat16
-fast math) or Winograd/FFT convolutions. ``float64=True`` writes the same graph in double
-(E then uses u = 2^-53), for tools that read it; onnxruntime's CPU provider has no double
-Conv kernel.
+evaluated in float32; :func:`evaluation_error` (:mod:`sensopt.export.floaterror`, the proof
+in docs/export.md) is a rigorous bound E on how far its output can be from f, so the
+property states ``lo - E <= Y <= hi + E`` (both ends rounded outward). When the network
+starts with a convolution it is folded into the segment's Gemm (the graph computes
+conv(x_p(s)) = C + s D). ``float64=True`` writes the same graph in double (E then uses
+u = 2^-53), for tools that read it; onnxruntime's CPU provider has no double Conv. A whole
+case is :mod:`sensopt.export.case`.
 """
 from __future__ import annotations
 
@@ -94,7 +74,7 @@ CONVENTION = {
     "claim": "<stem>-bound.vnnlib: the widened bound lo <= Y_0 <= hi as a claim for every X_0 in the box "
              "(for tools that prove a post-condition; a VNN-COMP tool finds it trivially sat)",
     "widening": "bound [lo, hi] on f in exact arithmetic, widened by a rigorous bound on the graph's "
-                "floating-point evaluation error (sensopt/export.py)",
+                "floating-point evaluation error (sensopt/export/floaterror.py, docs/export.md)",
 }
 
 
