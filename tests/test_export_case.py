@@ -198,3 +198,53 @@ def test_the_float64_graph_of_a_pilotnet_is_within_a_tenth_and_evaluates_within_
         ref = net.forward(x).reshape(-1).numpy()
     assert np.max(np.abs(got - ref)) <= p.widening
     assert np.all((p.property_lo <= got) & (got <= p.property_hi))
+
+
+def test_the_error_state_rules_for_other_kinds_are_sound_on_samples():
+    """elementwise (a tanh with an error allowance) and a residual join_add: the bound holds
+    for float32 evaluations of the same computation at sampled inputs (a torch float32 run
+    is one IEEE evaluation order)."""
+    from sensopt.export.floaterror import FLOAT, ErrorState, gamma
+
+    rng = np.random.default_rng(0)
+    W = torch.tensor(rng.normal(size=(6, 5)))
+    b = torch.tensor(rng.normal(size=6))
+    _, u, tiny = FLOAT["float32"]
+    c, g = torch.tensor(rng.uniform(-1, 0, (1, 5))), torch.tensor(rng.normal(size=(1, 5))) * 0.01
+    lo, hi = c - g.abs(), c + g.abs()  # the segment x = c + t g, t in [-1, 1] (one strength)
+    st = ErrorState(c, g, torch.zeros_like(c), u * (lo.abs() + hi.abs()), u, tiny)
+    skip = st.fork()
+    st.affine(lambda y, w: torch.nn.functional.linear(y, w), W, b[None], b.abs()[None], 5)
+    st.elementwise(torch.tanh, 1.0, 4 * u)  # float32 tanh: within a few ulps of 1
+    skip.affine(lambda y, w: torch.nn.functional.linear(y, w), W, b[None], b.abs()[None], 5)
+    st.join_add(skip)
+    assert st.tape[0][0] == "start" and float(st.err.max()) < 1e-4
+    for _ in range(200):
+        x = c + float(rng.uniform(-1, 1)) * g
+        exact = torch.tanh(x @ W.T + b) + (x @ W.T + b)
+        x32, W32, b32 = x.float(), W.float(), b.float()
+        got = torch.tanh(x32 @ W32.T + b32) + (x32 @ W32.T + b32)
+        assert torch.all((got.double() - exact).abs() <= st.err)
+        assert torch.all((st.lo <= exact) & (exact <= st.hi))
+    assert gamma(1, u) > 0
+
+
+def test_a_widening_over_the_share_is_warned_and_recorded(certified, capsys, monkeypatch, tmp_path):
+    """The tiny student's widening is far inside 10% of its widths; with the share set to 0
+    every piece is over it: the command warns on stderr and the manifests record it."""
+    import sensopt.export.case as case_mod
+    import sensopt.export.piece as piece_mod
+
+    monkeypatch.setattr(case_mod, "WIDENING_SHARE", 0.0)
+    monkeypatch.setattr(piece_mod, "WIDENING_SHARE", 0.0)
+    assert cli.main(["export", str(certified["result"]), "--case", "student/night", "--to",
+                     str(tmp_path / "all")]) == 0
+    err = capsys.readouterr().err
+    m = json.loads((tmp_path / "all" / "manifest.json").read_text())
+    assert "warning: on 9 of 9 pieces the float32 widening exceeds 0% of the bound's width" in err
+    assert m["warnings"] and m["warnings"][0] in err
+    assert cli.main(["export", str(certified["result"]), "--case", "student/night", "--pose", "0", "--piece", "1",
+                     "--to", str(tmp_path / "one")]) == 0
+    one = json.loads((tmp_path / "one" / "student-night-pose0-piece1.json").read_text())
+    assert one["warning"] and f"warning: {one['warning']}" in capsys.readouterr().err
+    assert one["widening_ratio"] == one["widening"] / (one["bound"]["hi"] - one["bound"]["lo"])

@@ -24,7 +24,8 @@ A layer kind applies its rule through the :class:`ErrorState` methods (``Layer.f
 ``affine`` (Conv, Linear, BatchNorm, average pooling), ``relu``, ``linear`` (an exact linear
 map that moves values: reshape, flatten), ``each`` (any exactly computed, monotone,
 1-Lipschitz map, e.g. max pooling: the backward pass stops there and uses the forward bound)
-and ``elementwise`` (a monotone map computed with a known error, for tanh-like kinds).
+and ``elementwise`` (a monotone map computed with a known error, for tanh-like kinds); a DAG
+carries a branch on ``fork()`` and joins it with ``join_add`` or ``join_concat``.
 """
 from __future__ import annotations
 
@@ -180,6 +181,32 @@ class ErrorState:
         self.err = (L * self.err + R) * (1 + 4 * U64)
         flo, fhi = fn(lo), fn(hi)
         self.c, self.g, self.r = (flo + fhi) / 2, torch.zeros_like(lo), (fhi - flo).abs() / 2 * (1 + 8 * U64)
+
+    # -- branches (a DAG of layers) ---------------------------------------------------------
+    def fork(self) -> "ErrorState":
+        """A copy to carry through one branch of a DAG (the tensors shared, the tape copied)."""
+        other = ErrorState(self.c, self.g, self.r, self.err, self.u, self.tiny)
+        other.tape = list(self.tape)
+        return other
+
+    def join_add(self, other: "ErrorState") -> None:
+        """This state becomes the sum of two branches' outputs (a residual Add), computed with
+        one rounding: e = e_1 + e_2 + rho, |rho| <= u |y'_1 + y'_2|. The backward pass stops
+        here and takes the forward bound (the branches' paths are not followed back)."""
+        m1, m2 = self.magnitude + self.err, other.magnitude + other.err
+        err = (self.err + other.err + gamma(1, self.u) * (m1 + m2) + self.tiny) * (1 + 4 * U64)
+        c, g = self.c + other.c, self.g + other.g
+        r = (self.r + other.r) * (1 + 4 * U64) + 4 * U64 * (self.magnitude + other.magnitude)
+        self.c, self.g, self.r, self.err = c, g, r, err
+        self.tape = [("start", err)]
+
+    def join_concat(self, others, dim: int = 1) -> None:
+        """This state becomes the concatenation of its values and ``others``' along ``dim``
+        (exact); the backward pass stops here and takes the forward bound."""
+        parts = [self] + list(others)
+        self.c, self.g, self.r, self.err = (torch.cat([getattr(p, k) for p in parts], dim)
+                                            for k in ("c", "g", "r", "err"))
+        self.tape = [("start", self.err)]
 
     # -- the backward pass ---------------------------------------------------------------------
     def backward_bound(self):
