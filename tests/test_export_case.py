@@ -169,10 +169,25 @@ def _ratio(net, caps, pose, piece, dtype="float32", pieces=16):
                                         ("S_mixed_84x28_w3.pth", "s_mixed_84x28")])
 def test_the_float32_widening_is_within_a_tenth_of_the_width_on_the_peer_students(fname, arch):
     """Before: up to 0.39 (S_clear) and 2.95 (S_mixed) of the bound's width on these pieces."""
+    from sensopt.export.piece import onnx_model
+
     net = load_network(CHECKPOINTS / fname, arch)
     caps = read_captures(HIGHWAY)
     for pose, piece in ((3, 0), (3, 15), (70, 0), (70, 15)):
         assert _ratio(net, caps, pose, piece) <= 0.10, (pose, piece)
+    # and the tighter bound still holds: onnxruntime's float32 graph against the float64 network
+    pose, a, b = 70, 0.0, 1 / 16
+    clear, cond = caps.clear[pose], caps.conditions["fog"][pose]
+    s_lo, s_hi = clamp_ends(a, b)
+    E = evaluation_error(net, clear, cond - clear, s_lo, s_hi)
+    sess = ort.InferenceSession(onnx_model(net, clear, cond - clear, s_lo, s_hi).SerializeToString(),
+                                providers=["CPUExecutionProvider"])
+    s = np.linspace(s_lo, s_hi, 40).astype(np.float32)
+    got = np.array([sess.run(None, {"X": np.array([[v]], dtype=np.float32)})[0][0, 0] for v in s])
+    with torch.no_grad():
+        ref = net.forward(torch.tensor(clear)[None] + torch.tensor(s.astype(np.float64))[:, None, None, None]
+                          * torch.tensor(cond - clear)[None]).reshape(-1).numpy()
+    assert np.max(np.abs(got - ref)) <= E
 
 
 @pytest.mark.skipif(not HIGHWAY.exists(), reason="the highway captures absent")
@@ -182,22 +197,23 @@ def test_the_float64_graph_of_a_pilotnet_is_within_a_tenth_and_evaluates_within_
     onnxruntime's CPU provider lacks) stays within it of sensopt's network."""
     from onnx.reference import ReferenceEvaluator
 
-    from sensopt.export.piece import export_piece
+    from sensopt.export.piece import onnx_model
 
     net = pilotnet()
     caps = read_captures(HIGHWAY)
     pose, a, b = 3, 15 / 16, 1.0
     clear, cond = caps.clear[pose], caps.conditions["fog"][pose]
-    p = export_piece(net, clear, cond, a, b, "crown", "float64")
-    assert p.ratio <= 0.10
-    ev = ReferenceEvaluator(p.model)
-    s = np.array([a, (a + b) / 2])
-    got = np.array([ev.run(None, {"X": np.array([[v]])})[0][0, 0] for v in s])
+    E = evaluation_error(net, clear, cond - clear, a, b, "float64")
+    # the range of f on samples of the piece is inside any sound bound's [lo, hi]: a lower
+    # bound on the width (CROWN's own bound would cost 2 s here)
+    s = np.linspace(a, b, 9)
     with torch.no_grad():
-        x = torch.tensor(clear)[None] + torch.tensor(s)[:, None, None, None] * torch.tensor(cond - clear)[None]
-        ref = net.forward(x).reshape(-1).numpy()
-    assert np.max(np.abs(got - ref)) <= p.widening
-    assert np.all((p.property_lo <= got) & (got <= p.property_hi))
+        f = net.forward(torch.tensor(clear)[None] + torch.tensor(s)[:, None, None, None]
+                        * torch.tensor(cond - clear)[None]).reshape(-1).numpy()
+    assert E <= 0.10 * (f.max() - f.min())
+    model = onnx_model(net, clear, cond - clear, a, b, "float64", check=False)
+    got = ReferenceEvaluator(model).run(None, {"X": np.array([[s[4]]])})[0][0, 0]
+    assert abs(got - f[4]) <= E
 
 
 def test_the_error_state_rules_for_other_kinds_are_sound_on_samples():

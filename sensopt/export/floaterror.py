@@ -39,7 +39,7 @@ from ..network.layers.conv import Conv2d
 #: (numpy type, unit roundoff u, smallest normal number) of each graph type
 FLOAT = {"float32": (np.float32, 2.0 ** -24, 2.0 ** -126), "float64": (np.float64, 2.0 ** -53, 2.0 ** -1022)}
 U64 = 2.0 ** -53
-SPLITS = 16  # sub-intervals of a piece (docs/export.md: 16, 64 and 256 give the same bound)
+SPLITS = 8  # sub-intervals of a piece (docs/export.md: 4 to 256 give the same bound on the peer students)
 
 
 def gamma(k: int, u: float) -> float:
@@ -100,15 +100,16 @@ class ErrorState:
         M, err = self.magnitude, self.err
         under = (2 * n + 2) * self.tiny * (1 + wmax) * (1 + float((M + err).max()))
         R = (self._rounding(op, W, centre_bias, n) + under) * (1 + 4 * gamma(n + 4, U64))
-        c = op(self.c, W)
+        B = M.shape[0]
+        c, g = op(torch.cat([self.c, self.g]), W).split(B)  # one call for the batch of both
         if centre_bias is not None:
             c = c + centre_bias
-        g = op(self.g, W)
-        spread = op(M, absW) + bias  # |W| |y| + |b| >= every term's magnitude
-        r = op(self.r, absW) + 2 * gamma(n + 2, U64) * spread  # the rounding of c and g here
+        spread, r, werr = op(torch.cat([M, self.r, err]), absW).split(B)
+        spread = spread + bias  # |W| |y| + |b| >= every term's magnitude
+        r = r + 2 * gamma(n + 2, U64) * spread  # the rounding of c and g here
         slack = 1 + 4 * gamma(n + 4, U64)  # the rounding of the sums of nonnegative terms
         self.c, self.g, self.r = c, g, r * slack + 4 * U64 * (c.abs() + g.abs())
-        self.err = (op(err, absW) * (1 + 4 * gamma(n + 4, U64)) + R) * (1 + 4 * U64)
+        self.err = (werr * (1 + 4 * gamma(n + 4, U64)) + R) * (1 + 4 * U64)
         self.tape.append(("affine", op, W, absW, shape, R, n))
 
     def _rounding(self, op, W, centre_bias, n: int):
@@ -132,7 +133,13 @@ class ErrorState:
             tau = self.u * float(absW.max()) / (n + 1)
             large = absW > tau
             Wp, Wn = W.clamp_min(0), (-W).clamp_min(0)
-            P, N = op(up, Wp) + op(down, Wn), op(down, Wp) + op(up, Wn)
+            B = up.shape[0]
+            if bool((down > 0).any()):
+                a1, a2 = op(torch.cat([up, down]), Wp).split(B)
+                b1, b2 = op(torch.cat([down, up]), Wn).split(B)
+                P, N = a1 + b1, a2 + b2
+            else:  # a nonnegative input (after a ReLU): the parts come from the weights' signs
+                P, N = op(up, Wp), op(up, Wn)
             k = op(torch.ones_like(up[:1]), large.to(W.dtype))  # large weights a sum meets
             small = 2 * op(up + down, torch.where(large, torch.zeros_like(absW), absW))
         if centre_bias is not None:
