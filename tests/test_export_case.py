@@ -118,6 +118,7 @@ def test_a_violated_case_writes_its_counterexample_in_vnncomp_form(certified, wh
     case = next(c for c in result["cases"] if c["condition"] == "fog")
     assert case["verdict"] == "violated"
     cx = m["counterexample"]
+    assert cx["confirmed"] and not m["warnings"]
     tri = case["classes"]["triangle"]
     lo, hi = tri["exhibited"]
     witness = tri["witness_hi"] if abs(hi) >= abs(lo) else tri["witness_lo"]

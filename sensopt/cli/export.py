@@ -68,9 +68,12 @@ def _whole_case(args) -> int:
     pieces = m["pieces_exported"]
     print(f"wrote {len(pieces)} pieces of {m['poses']} poses to {args.to}: instances.csv, onnx/ "
           f"({m['poses']} pose graphs, network.onnx, weights.data written once), vnnlib/, manifest.json")
-    worst = max(pieces, key=lambda e: e["ratio"])
-    print(f"{m['dtype']} widening: up to {max(e['widening'] for e in pieces):.3g}, at most {worst['ratio']:.3g}x "
-          f"a bound's width (pose {worst['pose']} piece {worst['piece']})")
+    worst = max(pieces, key=lambda e: float("inf") if e["ratio"] is None else e["ratio"])
+    print(f"{m['dtype']} widening: up to {max(e['widening'] for e in pieces):.3g}, at most "
+          f"{worst['ratio'] if worst['ratio'] is not None else float('inf'):.3g}x a bound's width "
+          f"(pose {worst['pose']} piece {worst['piece']})")
+    for note in m.get("notes", []):
+        print(f"note: {note}")
     cx = m.get("counterexample")
     if cx:
         print(f"case violated: counterexample at pose {cx['pose']} (s = {cx['s']:.6g}, deviation "

@@ -173,7 +173,7 @@ def export_case(result_path, case: str, to, *, model=None, arch=None, captures=N
         manifest["done"][str(pose)] = kept
         for e in entries:
             rows.append(f"{_csv_path(e['onnx'])},{_csv_path(e['query'])},{float(timeout):g}")
-            if e["ratio"] > WIDENING_SHARE:
+            if e["ratio"] is None or e["ratio"] > WIDENING_SHARE:
                 wide.append(e)
         write_json(folder / "manifest.json", manifest)  # after every pose: what --resume keeps
     write_bytes(onnx_dir / "weights.data", shared.data())
@@ -181,15 +181,21 @@ def export_case(result_path, case: str, to, *, model=None, arch=None, captures=N
     write_text(folder / "instances.csv", "\n".join(rows) + "\n")
     manifest["pieces_exported"] = [e for pose in range(P) for e in manifest["done"][str(pose)]["pieces"]]
     manifest["warnings"] = []
-    if wide:
-        worst = max(wide, key=lambda e: e["ratio"])
+    if wide and c.vacuous:  # clear against clear: the width is the float64 margin, the ratio says nothing
+        manifest["notes"] = ["a vacuous case: each bound's width is its float64 margin, so the widening's ratio "
+                             "to it is not warned about"]
+    elif wide:
+        worst = max(wide, key=lambda e: float("inf") if e["ratio"] is None else e["ratio"])
         manifest["warnings"].append(
             f"on {len(wide)} of {len(rows)} pieces the {dtype} widening exceeds {WIDENING_SHARE:.0%} of the bound's "
-            f"width (up to {worst['ratio']:.3g}x at pose {worst['pose']} piece {worst['piece']}); --float64 writes "
+            f"width (up to {worst['ratio'] or float('inf'):.3g}x at pose {worst['pose']} piece {worst['piece']}); --float64 writes "
             "graphs whose widening is about 1e-9 of float32's, for verifiers that read double")
     manifest["counterexample"] = None
     if c.verdict == "violated" and dtype == "float32":
         manifest["counterexample"] = counterexample(network, clear, cond, c, n, folder, dtype)
+        if not manifest["counterexample"]["confirmed"]:
+            manifest["warnings"].append("the counterexample's onnxruntime output is inside the band: the witness "
+                                        "leaves it by less than the graph's float32 error")
     elif c.verdict == "violated":  # the counterexample's outputs are onnxruntime's
         manifest["warnings"].append("no counterexample written: onnxruntime's CPU provider cannot run a "
                                     "double graph; export without --float64 for it")
@@ -253,7 +259,7 @@ def _pose(network, bounder, shared, clear, cond, pose, P, a, b, dtype, stem, c, 
         write_text(files[f"c{j}"], vnnlib.claim(p.a, p.b, p.property_lo, p.property_hi,
                                                 ["the bound itself, as a claim (not a VNN-COMP query)"] + comments))
         entries.append({"pose": pose, "piece": j, "a": p.a, "b": p.b, "lo": p.lo, "hi": p.hi,
-                        "widening": p.widening, "ratio": p.ratio,
+                        "widening": p.widening, "ratio": p.ratio if np.isfinite(p.ratio) else None,
                         "property": [p.property_lo, p.property_hi], "unsafe": [p.query_lo, p.query_hi],
                         "f0": f0, "onnx": str(files["onnx"].relative_to(folder)),
                         "query": str(files[f"q{j}"].relative_to(folder)),
@@ -311,7 +317,11 @@ def counterexample(network, clear, cond, c, n: int, folder, dtype: str = "float3
                                                                 "(sat: the counterexample files beside it)"))
     write_text(files["band"], vnnlib.counterexample([xs], [y_s]))
     write_text(files["pixels"], vnnlib.counterexample(pixels.reshape(-1).astype(np.float64), [y_x]))
+    band = (float(f0[pose]) - tol, float(f0[pose]) + tol)
     return {"pose": pose, "piece": j, "s": sp, "x0": xs, "y": y_s, "y_pixels": y_x, "deviation": float(dev[pose]),
+            # onnxruntime's outputs in the query's unsafe set (they are, unless the deviation
+            # leaves the band by less than the graph's float32 error)
+            "confirmed": not (band[0] < y_s < band[1]) and not (band[0] < y_x < band[1]),
             "f0": float(f0[pose]), "tol": tol, "witness": [float(v) for v in s],
             "onnx": f"onnx/{stem}.onnx", "pixels_onnx": "onnx/network.onnx",
             "files": {name: str(f.relative_to(folder)) for name, f in files.items()}}

@@ -454,10 +454,11 @@ def export(result_path, case: str, pose: int, piece: int, to, *, model=None, arc
         "piece": {"index": piece, "of": n, "a": a, "b": b}, "clamp": [p.s_lo, p.s_hi],
         "dtype": dtype, "output": OUTPUT, "method": method,
         "bound": {"lo": p.lo, "hi": p.hi, "margin": p.margin, "arithmetic": "exact, on the float64 network"},
-        "widening": p.widening, "widening_ratio": p.ratio,
+        "widening": p.widening, "widening_ratio": p.ratio if np.isfinite(p.ratio) else None,
         "warning": (f"the {dtype} widening {p.widening:.3g} is {p.ratio:.3g}x the bound's width (over "
                     f"{WIDENING_SHARE:.0%}): a verifier re-proves a much weaker claim; --float64 writes a graph "
-                    "whose widening is about 1e-9 of float32's") if p.ratio > WIDENING_SHARE else None,
+                    "whose widening is about 1e-9 of float32's")
+        if p.ratio > WIDENING_SHARE and not c.vacuous else None,  # a vacuous case's width is its margin
         "property": {"lo": p.property_lo, "hi": p.property_hi},
         "query": {"lo": p.query_lo, "hi": p.query_hi},
         "deviation": {"f0": p.f0, "lo": p.property_lo - p.f0, "hi": p.property_hi - p.f0,
