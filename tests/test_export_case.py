@@ -103,6 +103,14 @@ def test_an_existing_folder_is_refused_and_resume_keeps_the_poses(certified, who
     assert {p: p.stat().st_mtime_ns for p in (to / "vnnlib").iterdir()} == before
     rc = cli.main(["export", str(certified["result"]), "--case", "student/night", "--to", str(to), "--resume"])
     assert rc == 2 and "another result, case or dtype" in capsys.readouterr().err
+    # an interrupted export: pose 2's graph lost; --resume redoes that pose only
+    (to / "onnx" / "student-fog-pose2.onnx").unlink()
+    assert cli.main(["export", str(certified["result"]), "--case", "student/fog", "--to", str(to),
+                     "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "pose 0: kept" in err and "pose 1: kept" in err and "pose 2: 3 pieces" in err
+    assert (to / "onnx" / "student-fog-pose2.onnx").is_file()
+    assert len((to / "instances.csv").read_text().splitlines()) == 3 * PIECES
 
 
 def test_pose_without_piece_is_one_line(certified, capsys, tmp_path):
