@@ -24,7 +24,7 @@ from sensopt.bounds.exact import line_restriction
 from sensopt.bounds.output_map import split_output
 from sensopt.family import make_family
 from sensopt.network import NetworkError, from_traced, network_from_layers
-from sensopt.network.layers import Atan, Clamp, Conv2d, Flatten, Linear, ReLU, Residual, Sigmoid, Tanh
+from sensopt.network.layers import Atan, Clamp, Concat, Conv2d, Flatten, Linear, ReLU, Residual, Sigmoid, Tanh
 
 from helpers import SmallPilotNet
 
@@ -48,6 +48,8 @@ def _random_network(seed: int, residual: str, clamp: bool, out: str, inner: str 
         layers += [Residual((conv(2, 3), ReLU(), conv(3, 2)))]
     elif residual == "relu first":  # x + W relu(x): the body's first stage is empty
         layers += [Residual((ReLU(), conv(2, 2)))]
+    elif residual == "concat":  # a dense connection cat(x, F(x)), then back to 2 channels
+        layers += [ReLU(), Concat((conv(2, 2), ReLU())), conv(4, 2)]
     if clamp:
         layers += [Clamp(-0.4, 0.5)]
     act = {"relu": ReLU(), "tanh": Tanh(), "sigmoid": Sigmoid(2.0, -1.0), "atan": Atan()}[inner]
@@ -58,7 +60,7 @@ def _random_network(seed: int, residual: str, clamp: bool, out: str, inner: str 
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**31 - 1), residual=st.sampled_from(["none", "after relu", "signed", "relu first"]),
+@given(seed=st.integers(0, 2**31 - 1), residual=st.sampled_from(["none", "after relu", "signed", "relu first", "concat"]),
        clamp=st.booleans(), out=st.sampled_from(["none", "tanh", "sigmoid", "atan", "tanh scaled"]),
        inner=st.sampled_from(["relu", "tanh", "sigmoid", "atan"]), method=st.sampled_from(METHODS),
        pieces=st.integers(1, 3))
@@ -266,5 +268,45 @@ def test_both_torch_exporters_batchnorm_and_gemm_variants_read_as_the_module(tmp
     net = read_onnx(path)
     assert net.layers[-1].kind() == "Atan" and net.layers[-1].scale == 2.0
     x = torch.rand(5, *IN)
+    with torch.no_grad():
+        assert torch.allclose(net.forward(x.double()), module(x).double().reshape(-1), atol=1e-6)
+
+
+class Dense(nn.Module):
+    """A dense connection cat(x, f(x)) and a cat(f(x), x), then a tanh output."""
+
+    def __init__(self):
+        super().__init__()
+        self.c1, self.c2, self.c3 = nn.Conv2d(1, 2, 3, padding=1), nn.Conv2d(2, 2, 3, padding=1), nn.Conv2d(4, 1, 1)
+        self.fc = nn.Linear(2 * 20, 1)
+
+    def forward(self, x):
+        x = torch.relu(self.c1(x))
+        x = torch.cat([x, torch.relu(self.c2(x))], 1)
+        x = torch.relu(self.c3(x))
+        x = torch.cat([torch.relu(x), x], 1)
+        return torch.tanh(self.fc(x.flatten(1)))
+
+
+@pytest.mark.parametrize("how", ["traced", "onnx"])
+def test_dense_connections_read_as_concat_records(tmp_path, how):
+    torch.manual_seed(3)
+    module = Dense().eval()
+    if how == "traced":
+        net = from_traced(module, IN)
+    else:
+        pytest.importorskip("onnx")
+        import warnings
+
+        from sensopt.network import read_onnx
+
+        path = tmp_path / "dense.onnx"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(module, (torch.rand(1, *IN),), str(path), dynamo=False)
+        net = read_onnx(path)
+    cats = [layer for layer in net.layers if layer.kind() == "Concat"]
+    assert [c.first for c in cats] == ["skip", "body"]
+    x = torch.rand(4, *IN)
     with torch.no_grad():
         assert torch.allclose(net.forward(x.double()), module(x).double().reshape(-1), atol=1e-6)

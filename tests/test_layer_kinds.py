@@ -31,7 +31,7 @@ from sensopt.network import layers
 from sensopt.bounds.output_map import apply_maps, split_output
 from sensopt.network import (AvgPool2d, BatchNorm, Conv2d, Flatten, Linear, MaxPool2d, NetworkError, ReLU,
                              from_module, from_traced, network_from_layers, read_onnx)
-from sensopt.network.layers import Atan, Clamp, Residual, Sigmoid, Tanh
+from sensopt.network.layers import Atan, Clamp, Concat, Residual, Sigmoid, Tanh
 
 ROOT = Path(__file__).resolve().parents[1]
 IN = (2, 6, 7)
@@ -76,6 +76,9 @@ EXAMPLES = {
     "Tanh(scaled)": (lambda rng: Tanh(-0.7, 0.2), "out"),
     "Sigmoid": (lambda rng: Sigmoid(), "out"),
     "Atan": (lambda rng: Atan(2.0, 0.1), "out"),
+    "Concat": (lambda rng: Concat((Conv2d(_t(rng, 3, 2, 3, 3, scale=0.4), _t(rng, 3), (1, 1), (1, 1)), ReLU(),
+                                   Conv2d(_t(rng, 1, 3, 1, 1), _t(rng, 1), (1, 1), (0, 0)))), False),
+    "Concat(body first)": (lambda rng: Concat((Linear(_t(rng, 5, 84, scale=0.2), _t(rng, 5)), ReLU()), "body"), True),
     "Tanh(inside)": (lambda rng: Tanh(0.8, 0.1), False),
     "Sigmoid(inside)": (lambda rng: Sigmoid(), True),
     "Atan(inside)": (lambda rng: Atan(), False),

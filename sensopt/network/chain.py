@@ -5,7 +5,7 @@ import torch
 
 from ..core import params
 from .errors import NetworkError
-from .layers import BATCH, Flatten, Residual
+from .layers import BATCH, Concat, Flatten, Residual
 from .model import Network
 from .tensors import checked_float64, numel, shape_str
 
@@ -66,25 +66,29 @@ class LayerChain:
             self.fence = len(self.layers)
         return (len(self.layers), self.shape, early)
 
-    def residual(self, token: tuple, where: str) -> None:
+    def residual(self, token: tuple, where: str, cat: str = "") -> None:
         """The live tensor plus the tensor of ``token`` (a :meth:`fork`): the layers since
-        then become one Residual record, ``x + F(x)``."""
+        then become one Residual record, ``x + F(x)``; with ``cat`` ("skip" or "body": which
+        comes first) one Concat record, the two concatenated along the channels."""
         self._open(where)
         start, shape, early = token
         if early:
             raise NetworkError(f"{where}: a skip connection from before the first Conv or Linear layer "
                                "is not supported")
-        if tuple(shape) != tuple(self.shape):
+        if not cat and tuple(shape) != tuple(self.shape):
             raise NetworkError(f"{where}: adds a tensor of shape {shape_str(shape)} to one of shape "
                                f"{shape_str(self.shape)}")
         body = self.layers[start:]
         if not body:
-            raise NetworkError(f"{where}: adds a tensor to itself (2 x); write it as a multiplication")
+            raise NetworkError(f"{where}: combines a tensor with itself; sensopt reads x + F(x) and "
+                               "cat(x, F(x)) with F of at least one layer")
         try:
-            record = Residual(tuple(body))
+            record = Concat(tuple(body), cat) if cat else Residual(tuple(body))
+            out = record.out_shape(shape)
         except NetworkError as exc:
             raise NetworkError(f"{where}: {exc}") from None
         self.layers[start:] = [record]
+        self.shape = out
         self.fence = len(self.layers)
 
     def _constant(self, value, where: str) -> torch.Tensor:

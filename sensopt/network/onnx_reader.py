@@ -469,14 +469,22 @@ class _Reader:
                 and other[0] in tokens and not node.attribute:
             self.chain.residual(tokens[other[0]], where)
             return
+        if op == "Concat" and len(computed) == 2 and live in computed and len(other) == 1 and other[0] in tokens:
+            axis = next((int(self.onnx.helper.get_attribute_value(a)) for a in node.attribute if a.name == "axis"), None)
+            rank = len(self.chain.shape) + 1
+            if axis is None or not -rank <= axis < rank or axis % rank != 1:
+                raise NetworkError(f"unsupported {where}: a concatenation along axis {axis}; sensopt reads "
+                                   "cat(x, F(x)) along the channels (axis 1)")
+            self.chain.residual(tokens[other[0]], where, cat="skip" if computed[0] == other[0] else "body")
+            return
         if op in ("Add", "Sum"):
             raise NetworkError(
                 f"{where} adds two computed tensors ({ascii(computed[0])} and {ascii(computed[1])}) "
                 "that are not a tensor and one computed from it by a chain of layers: sensopt reads "
                 "identity skips x + F(x), not a skip with layers of its own (a projection shortcut)")
         if op == "Concat":
-            raise NetworkError(f"unsupported {where}: a concatenation of computed tensors (sensopt reads "
-                               "chains of layers with identity skips x + F(x))")
+            raise NetworkError(f"unsupported {where}: a concatenation of computed tensors that are not a tensor "
+                               "and one computed from it (sensopt reads x + F(x) and cat(x, F(x)))")
         raise NetworkError(f"{where} combines {len(computed)} computed tensors; sensopt reads chains "
                            "of layers with identity skips x + F(x)")
 

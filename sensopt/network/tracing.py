@@ -81,7 +81,7 @@ _FUNCTIONS = {
     operator.add: "add", torch.add: "add", operator.sub: "sub", torch.sub: "sub",
     operator.mul: "mul", torch.mul: "mul", operator.truediv: "div", torch.div: "div",
     torch.true_divide: "div",
-    operator.getitem: "getitem", getattr: "getattr",
+    operator.getitem: "getitem", getattr: "getattr", torch.cat: "cat", torch.concat: "cat",
 }
 _METHODS = {
     "flatten": "flatten", "view": "reshape",
@@ -255,6 +255,17 @@ class _Reader:
         plain_add = op == "add" and not node.kwargs and len(node.args) == 2 and len(args) == 2
         if plain_add and len(data) == 2 and self.live in data and len(other) == 1 and other[0] in self.tokens:
             self.chain.residual(self.tokens[other[0]], where)
+            self._set_data(node, where)
+            return
+        if op == "cat" and len(data) == 2 and self.live in data and len(other) == 1 and other[0] in self.tokens:
+            a = _bind(lambda tensors, dim=0: None, node.args, node.kwargs, where)
+            parts = list(a["tensors"]) if isinstance(a["tensors"], (list, tuple)) else []
+            rank = len(self.chain.shape) + 1
+            dim = a["dim"]
+            if len(parts) != 2 or not isinstance(dim, int) or not -rank <= dim < rank or dim % rank != 1:
+                raise NetworkError(f"unsupported {where}: a concatenation along dim {dim!r}; sensopt reads "
+                                   "torch.cat([x, f(x)], 1) along the channels")
+            self.chain.residual(self.tokens[other[0]], where, cat="skip" if parts[0] is other[0] else "body")
             self._set_data(node, where)
             return
         if op == "add":

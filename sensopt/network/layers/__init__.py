@@ -23,10 +23,10 @@ from .linear import Linear
 from .pool import AvgPool2d, MaxPool2d
 from .activation import Atan, Clamp, Sigmoid, Tanh
 from .relu import ReLU
-from .residual import Residual
+from .residual import Concat, Residual
 
 #: the layer kinds a Network holds
-KINDS = (Conv2d, Linear, ReLU, Flatten, AvgPool2d, MaxPool2d, BatchNorm, Clamp, Tanh, Sigmoid, Atan, Residual)
+KINDS = (Conv2d, Linear, ReLU, Flatten, AvgPool2d, MaxPool2d, BatchNorm, Clamp, Tanh, Sigmoid, Atan, Residual, Concat)
 #: torch modules that are the identity at eval time: every reader drops them
 DROPPED = (nn.Identity, nn.Dropout, nn.Dropout1d, nn.Dropout2d, nn.Dropout3d, nn.AlphaDropout,
            nn.FeatureAlphaDropout)
@@ -99,5 +99,5 @@ def names() -> str:
 
 
 __all__ = ["BATCH", "DROPPED", "KINDS", "LAYER_TYPES", "READ", "Atan", "AvgPool2d", "BatchNorm", "Clamp",
-           "Conv2d", "Flatten", "Layer", "Linear", "MaxPool2d", "ReLU", "Residual", "Sigmoid", "Tanh", "call_kind", "dropped", "kind_named",
+           "Concat", "Conv2d", "Flatten", "Layer", "Linear", "MaxPool2d", "ReLU", "Residual", "Sigmoid", "Tanh", "call_kind", "dropped", "kind_named",
            "method_kind", "module_kind", "names", "onnx_attributes", "onnx_kind", "torch_leaves"]

@@ -17,7 +17,7 @@ same function, with the pair's relaxations. A body without a ReLU is affine and 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import nn
@@ -28,6 +28,14 @@ from ..tensors import numel
 from .base import Layer
 
 _U64 = 2.0 ** -53
+
+
+def concat_shape(a: tuple, b: tuple) -> tuple:
+    """The shape of two samples concatenated along their first axis (channels or features)."""
+    if len(a) != len(b) or tuple(a[1:]) != tuple(b[1:]):
+        raise NetworkError(f"cannot concatenate samples of shapes {tuple(a)} and {tuple(b)} along their "
+                           "channels: the other dimensions differ")
+    return (a[0] + b[0],) + tuple(a[1:])
 
 
 class BoundIdentity(BoundAffine):
@@ -61,17 +69,23 @@ class BoundCarry(BoundAffine):
     (``pair`` False: x >= 0) or ``(x, -x)``, flattened.
     """
 
-    def __init__(self, inner: BoundAffine, skip_shape, pair: bool, split: bool, join: bool):
+    def __init__(self, inner: BoundAffine, skip_shape, pair: bool, split: bool, join: bool, cat: str = ""):
         self.inner, self.pair, self.split, self.join = inner, bool(pair), bool(split), bool(join)
+        self.cat = cat if join else ""  # "" adds the copy back; "skip" / "body": concatenated, that one first
         self.skip_shape = tuple(skip_shape)
         self.n_x = numel(self.skip_shape)
         self.n_c = self.n_x * (2 if self.pair else 1)
         self.n_in, self.n_out = numel(inner.in_shape), numel(inner.out_shape)
         self.in_shape = (self.n_in + self.n_c,) if self.split else tuple(inner.in_shape)
-        self.out_shape = tuple(inner.out_shape) if self.join else (self.n_out + self.n_c,)
+        if not self.join:
+            self.out_shape = (self.n_out + self.n_c,)
+        elif self.cat:
+            self.out_shape = concat_shape(self.skip_shape, tuple(inner.out_shape))
+        else:
+            self.out_shape = tuple(inner.out_shape)
         if not self.split and tuple(inner.in_shape) != self.skip_shape:
             raise NetworkError(f"a residual body starts on shape {inner.in_shape}, its input is {self.skip_shape}")
-        if self.join and tuple(inner.out_shape) != self.skip_shape:
+        if self.join and not self.cat and tuple(inner.out_shape) != self.skip_shape:
             raise NetworkError(f"a residual body ends in shape {inner.out_shape}, its input is {self.skip_shape}")
 
     # -- the parts ---------------------------------------------------------------------------
@@ -90,7 +104,17 @@ class BoundCarry(BoundAffine):
         if not self.join:
             return torch.cat([y.reshape(y.shape[0], -1), c], dim=1)
         x = c if not self.pair else (c[:, :self.n_x] + c[:, self.n_x:] if absolute else c[:, :self.n_x] - c[:, self.n_x:])
+        if self.cat:
+            x = x.reshape((x.shape[0],) + self.skip_shape)
+            return torch.cat([x, y] if self.cat == "skip" else [y, x], dim=1)
         return y + x.reshape(y.shape)
+
+    def _parts(self, t):
+        """An output batch of a concatenating join as (the skip's part, the body's part)."""
+        k = self.skip_shape[0]
+        if self.cat == "skip":
+            return t[:, :k], t[:, k:]
+        return t[:, t.shape[1] - k:], t[:, :t.shape[1] - k]
 
     def apply(self, x):
         h, c = self._take(x)
@@ -107,8 +131,9 @@ class BoundCarry(BoundAffine):
     def _back(self, lam, inner_t, absolute: bool):
         R = lam.shape[0]
         if self.join:
-            lam_y = lam.reshape((R,) + tuple(self.inner.out_shape))
-            flat = lam.reshape(R, -1)
+            lam_x, lam_y = self._parts(lam) if self.cat else (lam, lam)
+            lam_y = lam_y.reshape((R,) + tuple(self.inner.out_shape))
+            flat = lam_x.reshape(R, -1)
             lam_c = flat if not self.pair else torch.cat([flat, flat if absolute else -flat], dim=1)
         else:
             lam_y = lam[:, :self.n_out].reshape((R,) + tuple(self.inner.out_shape))
@@ -128,24 +153,29 @@ class BoundCarry(BoundAffine):
 
     def _inner_lam(self, lam):
         R = lam.shape[0]
-        part = lam if self.join else lam[:, :self.n_out]
+        part = (self._parts(lam)[1] if self.cat else lam) if self.join else lam[:, :self.n_out]
         return part.reshape((R,) + tuple(self.inner.out_shape))
 
     def bias_dot(self, lam):
         return self.inner.bias_dot(self._inner_lam(lam))
 
     def fan_in(self):
+        if self.cat:  # concatenated: only the pair's restoring subtraction is a new rounding
+            return self.inner.fan_in() + (1 if self.pair else 0)
         return self.inner.fan_in() + ((2 if self.pair else 1) if self.join else 0)
 
     def abs_bias(self, like):
-        if self.join:
+        if self.join and not self.cat:
             return self.inner.abs_bias(like)
-        return self.bias_vector(self.n_out + self.n_c).to(device=like.device, dtype=like.dtype)
+        n = numel(self.out_shape)
+        return self.bias_vector(n).reshape(self.out_shape).to(device=like.device, dtype=like.dtype)
 
     def bias_vector(self, size):
-        if self.join:
+        if self.join and not self.cat:
             return self.inner.bias_vector(size)
-        return torch.cat([self.inner.bias_vector(self.n_out), torch.zeros(self.n_c, dtype=torch.float64)])
+        zeros = torch.zeros(self.n_x if self.cat else self.n_c, dtype=torch.float64)
+        body = self.inner.bias_vector(self.n_out)
+        return torch.cat([zeros, body] if self.cat == "skip" else [body, zeros])
 
     def nonneg_reach(self, bad):
         if self.split:
@@ -159,6 +189,9 @@ class BoundCarry(BoundAffine):
             reach = torch.ones((1,) + tuple(self.inner.out_shape), dtype=bad.dtype, device=bad.device)
         if self.join:
             back = bad_c if not self.pair else torch.ones_like(bad_c[:, :self.n_x])
+            if self.cat:
+                back = back.reshape((1,) + self.skip_shape)
+                return torch.cat([back, reach] if self.cat == "skip" else [reach, back], dim=1)
             return reach + back.reshape(reach.shape)
         return torch.cat([reach.reshape(1, -1), bad_c], dim=1)
 
@@ -177,6 +210,9 @@ class Residual(Layer):
     """``x + F(x)``, ``F`` the layer records of ``body`` (the same shape in and out)."""
 
     body: tuple
+
+    #: how the skip joins the body's output: "" adds it; "skip" / "body" concatenate, that one first
+    cat = ""
 
     def __post_init__(self):
         body = tuple(self.body)
@@ -218,11 +254,14 @@ class Residual(Layer):
     def describe(self) -> str:
         return "Residual(" + " ".join(layer.describe() for layer in self.body) + ")"
 
+    def _with(self, body) -> "Residual":
+        return replace(self, body=tuple(body))
+
     def to(self, device=None, dtype=None) -> "Residual":
-        return Residual(tuple(layer.to(device, dtype) for layer in self.body))
+        return self._with(layer.to(device, dtype) for layer in self.body)
 
     def as_float64(self, label: str) -> "Residual":
-        return Residual(tuple(layer.as_float64(f"{label} body {j}") for j, layer in enumerate(self.body)))
+        return self._with(layer.as_float64(f"{label} body {j}") for j, layer in enumerate(self.body))
 
     def relu_units(self, in_shape) -> int:
         return sum(layer.relu_units(s) for layer, s in zip(self.body, self._shapes(in_shape)))
@@ -250,7 +289,8 @@ class Residual(Layer):
         pair = not nonneg and len(stages) > 1  # a signed copy that crosses a ReLU
         out = []
         for k, stage in enumerate(stages):
-            out.append([BoundCarry(op, in_shape, pair=pair, split=(k, j) != first, join=(k, j) == last)
+            out.append([BoundCarry(op, in_shape, pair=pair, split=(k, j) != first, join=(k, j) == last,
+                                   cat=self.cat)
                         for j, op in enumerate(stage)])
         return out
 
@@ -298,4 +338,85 @@ class Residual(Layer):
         return err + y
 
 
-__all__ = ["BoundCarry", "BoundIdentity", "Residual"]
+class _ConcatModule(nn.Module):
+    def __init__(self, body: nn.Sequential, skip_first: bool):
+        super().__init__()
+        self.body, self.skip_first = body, skip_first
+
+    def forward(self, x):
+        y = self.body(x)
+        return torch.cat([x, y] if self.skip_first else [y, x], dim=1)
+
+
+@dataclass(frozen=True, eq=False)
+class Concat(Residual):
+    """``cat(x, F(x))`` along the channels (or features), or ``cat(F(x), x)`` (``first`` is
+    "body"): a dense connection. The same lowering as the residual's, the copy concatenated
+    instead of added."""
+
+    first: str = field(default="skip")
+
+    def __post_init__(self):
+        if self.first not in ("skip", "body"):
+            raise NetworkError(f"Concat first must be 'skip' or 'body', got {self.first!r}")
+        object.__setattr__(self, "cat", self.first)
+        super().__post_init__()
+
+    def _parts(self, x, y):
+        return [x, y] if self.first == "skip" else [y, x]
+
+    def forward(self, x):
+        y = x
+        for layer in self.body:
+            y = layer.forward(y)
+        return torch.cat(self._parts(x, y), dim=1)
+
+    def out_shape(self, shape):
+        out = self._shapes(shape)[-1]
+        try:
+            return concat_shape(*self._parts(tuple(shape), tuple(out)))
+        except NetworkError as exc:
+            raise NetworkError(f"a concatenated body: {exc}") from None
+
+    def signature(self) -> str:
+        return f"Concat[{self.first};" + ";".join(layer.signature() for layer in self.body) + "]"
+
+    def describe(self) -> str:
+        return f"Concat({self.first} first: " + " ".join(layer.describe() for layer in self.body) + ")"
+
+    def torch_module(self, device=None, dtype=None):
+        return _ConcatModule(nn.Sequential(*[layer.torch_module(device, dtype) for layer in self.body]),
+                             self.first == "skip")
+
+    def onnx_nodes(self, w, cur, i):
+        y = cur
+        for j, layer in enumerate(self.body):
+            y = layer.onnx_nodes(w, y, f"{i}_{j}")
+        w.node("Concat", self._parts(cur, y), [f"r{i}"], name=f"concat{i}", axis=1)
+        return f"r{i}"
+
+    def float_error(self, st):
+        """Concatenation moves values: intervals and errors are concatenated as they are."""
+        lo, hi, err = st.lo, st.hi, st.err
+        for layer in self.body:
+            layer.float_error(st)
+        err = err.expand_as(lo) if err.shape != lo.shape else err
+        berr = st.err.expand_as(st.lo) if st.err.shape != st.lo.shape else st.err
+        st.lo = torch.cat(self._parts(lo, st.lo), dim=1)
+        st.hi = torch.cat(self._parts(hi, st.hi), dim=1)
+        st.err = torch.cat(self._parts(err, berr), dim=1)
+
+    def magnitude(self, h):
+        y = h
+        for layer in self.body:
+            y = layer.magnitude(y)
+        return torch.cat(self._parts(h, y), dim=1)
+
+    def abs_apply(self, err):
+        y = err
+        for layer in self.body:
+            y = layer.abs_apply(y)
+        return torch.cat(self._parts(err, y), dim=1)
+
+
+__all__ = ["BoundCarry", "BoundIdentity", "Concat", "Residual", "concat_shape"]
