@@ -31,10 +31,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from ..network.errors import NetworkError
-from ..network.layers.conv import Conv2d
 
 #: (numpy type, unit roundoff u, smallest normal number) of each graph type
 FLOAT = {"float32": (np.float32, 2.0 ** -24, 2.0 ** -126), "float64": (np.float64, 2.0 ** -53, 2.0 ** -1022)}
@@ -177,14 +175,17 @@ class ErrorState:
         self.c, self.g, self.r = (lo + hi) / 2, torch.zeros_like(lo), (hi - lo) / 2 * (1 + 8 * U64)
         self.tape.append(("start", self.err))
 
-    def elementwise(self, fn, lipschitz: float, error) -> None:
-        """A nondecreasing elementwise map ``fn`` with slope in [0, ``lipschitz``], computed
-        in the graph with absolute error at most ``error`` (a number, or a function of the
-        input's interval ends (lo, hi) giving a tensor): tanh, sigmoid, atan."""
+    def elementwise(self, fn, lipschitz: float, error, decreasing: bool = False) -> None:
+        """A nondecreasing elementwise map ``fn`` with slope in [0, ``lipschitz``] (with
+        ``decreasing``, a nonincreasing one with slope in [-lipschitz, 0]), computed in the
+        graph with absolute error at most ``error`` (a number, or a function of the input's
+        interval ends (lo, hi) giving a tensor): tanh, sigmoid, atan, a clamp."""
         lo, hi = self.lo, self.hi
         R = error(lo - self.err, hi + self.err) if callable(error) else torch.full_like(lo, float(error))
         L = float(lipschitz)
-        self.tape.append(("scale", torch.zeros_like(lo), torch.full_like(lo, L), R))
+        slopes = (torch.full_like(lo, -L), torch.zeros_like(lo)) if decreasing else \
+            (torch.zeros_like(lo), torch.full_like(lo, L))
+        self.tape.append(("scale", *slopes, R))
         self.err = (L * self.err + R) * (1 + 4 * U64)
         flo, fhi = fn(lo), fn(hi)
         self.c, self.g, self.r = (flo + fhi) / 2, torch.zeros_like(lo), (fhi - flo).abs() / 2 * (1 + 8 * U64)
@@ -295,26 +296,23 @@ def piece_errors(network, clear, delta, a, b, dtype: str = "float32", splits: in
 
 
 class Folded:
-    """The network's first convolution folded into the segment: the graph computes
-    h(s) = C + s D with C = conv(clear) + b and D = conv(delta) (no bias), both computed
-    here in float64, ``slack_c`` and ``slack_d`` bounding their float64 rounding."""
+    """The network's first layer folded into the segment: the graph computes
+    h(s) = C + s D with C = A(clear) + b and D = A(delta) (no bias), both computed in
+    float64 by the layer (``Layer.segment_fold``), ``slack_c`` and ``slack_d`` bounding their
+    float64 rounding (2 gamma_{n+2} of the magnitudes |A| |x| + |b|)."""
 
-    def __init__(self, layer, clear, delta):
-        W, b = layer.weight.double(), layer.bias.double()
-        conv = lambda x, w, bias: F.conv2d(x, w, bias, layer.stride, layer.padding)  # noqa: E731
-        cl, d = torch.tensor(np.array(clear, dtype=np.float64))[None], \
-            torch.tensor(np.array(delta, dtype=np.float64))[None]
-        n = int(W[0].numel())
-        self.C, self.D = conv(cl, W, b)[0], conv(d, W, None)[0]
-        self.slack_c = 2 * gamma(n + 2, U64) * conv(cl.abs(), W.abs(), b.abs())[0]
-        self.slack_d = 2 * gamma(n + 2, U64) * conv(d.abs(), W.abs(), None)[0]
+    def __init__(self, parts: dict):
+        self.C, self.D = parts["C"], parts["D"]
+        self.slack_c, self.slack_d = parts["slack_c"], parts["slack_d"]
 
 
 def fold_first(network, clear, delta):
-    """:class:`Folded` when the network starts with a convolution, else None: a folded
-    first layer has no n-term sums in the graph (its rounding is then that of C + s D)."""
+    """:class:`Folded` when the network's first layer folds into the segment (a
+    convolution: ``Layer.segment_fold``), else None: a folded first layer has no n-term sums
+    in the graph (its rounding is then that of C + s D)."""
     first = network.layers[0] if network.layers else None
-    return Folded(first, clear, delta) if isinstance(first, Conv2d) else None
+    parts = None if first is None else first.segment_fold(clear, delta, lambda n: 2 * gamma(n + 2, U64))
+    return None if parts is None else Folded(parts)
 
 
 def _bounds(network, clear, delta, lo, hi, dtype: str):

@@ -167,16 +167,17 @@ class OutputMap(Layer):
         return out
 
     def float_error(self, st):
-        """g is L-Lipschitz and increasing: the interval's ends map through it, the error
-        scales by L|scale|, plus the graph's own evaluation of g, scale and shift (taken as
-        within 64 units in the last place of the output's magnitude: runtimes compute g by
-        polynomial approximations of a few units in the last place)."""
-        lo, hi = self.g(st.lo) * self.scale + self.shift, self.g(st.hi) * self.scale + self.shift
-        lo, hi = torch.minimum(lo, hi), torch.maximum(lo, hi)
+        """``|scale| g`` is nondecreasing with slope in [0, L |scale|]; the graph computes g, the
+        product and the sum, erring by at most 64 units in the last place of sup|g| for g
+        (runtimes compute tanh, sigmoid and atan by polynomial approximations of a few) and
+        by one rounding of the output's magnitude for each of the other two (a negative
+        scale makes the map nonincreasing)."""
         mag = abs(self.scale) * self.g_sup + abs(self.shift)
-        slack = 8e-16 * mag  # this float64 evaluation of the interval's ends
-        st.lo, st.hi = lo - slack, hi + slack
-        st.err = self.lipschitz * abs(self.scale) * st.err + 64 * st.u * mag + 4 * st.tiny
+        error = abs(self.scale) * 64 * st.u * self.g_sup + 4 * st.u * mag + 4 * st.tiny
+        st.elementwise(lambda z: self.scale * self.g(z), self.lipschitz * abs(self.scale), error,
+                       decreasing=self.scale < 0)
+        if self.shift:  # the exact values move; the sum's rounding is in ``error``
+            st.c = st.c + self.shift
 
     # -- simplification ----------------------------------------------------------------------
 
@@ -448,8 +449,8 @@ class Clamp(Layer):
         return f"h{i}"
 
     def float_error(self, st):
-        """1-Lipschitz and exact in floating point: the ends clamp, the error stays."""
-        st.lo, st.hi = self.forward(st.lo), self.forward(st.hi)
+        """Nondecreasing, 1-Lipschitz and exact in floating point."""
+        st.elementwise(self.forward, 1.0, 0.0)
 
     # -- simplification ----------------------------------------------------------------------
 

@@ -225,6 +225,13 @@ class Layer:
         """Whether the output is known to be >= 0, given whether the input is."""
         return False
 
+    def segment_fold(self, clear, delta, slack_of):
+        """For export: this layer, first in a network, folded into the segment x(s) = clear +
+        s delta as C + s D, C = layer(clear) and D = its linear part of delta (float64), with
+        ``slack_of(n)`` times the magnitudes of those n-term sums bounding their rounding:
+        {"C", "D", "slack_c", "slack_d"}; None when it does not fold."""
+        return None
+
     def gap_map(self):
         """The smooth map its lowering puts between its two stages (itself, for tanh, sigmoid
         and atan inside a network), or None when every gap it makes is a ReLU."""

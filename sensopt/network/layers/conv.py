@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -165,6 +166,16 @@ class Conv2d(Layer):
                         w.const(f"conv{i}.bias", self.bias.double().numpy())], [out], name=f"conv{i}",
                kernel_shape=[int(kh), int(kw)], strides=list(self.stride), pads=p + p)
         return out
+
+    def segment_fold(self, clear, delta, slack_of):
+        W, b = self.weight.double(), self.bias.double()
+        conv = lambda x, w, bias: F.conv2d(x, w, bias, self.stride, self.padding)  # noqa: E731
+        cl = torch.tensor(np.array(clear, dtype=np.float64))[None]
+        d = torch.tensor(np.array(delta, dtype=np.float64))[None]
+        slack = slack_of(int(W[0].numel()))
+        return {"C": conv(cl, W, b)[0], "D": conv(d, W, None)[0],
+                "slack_c": slack * conv(cl.abs(), W.abs(), b.abs())[0],
+                "slack_d": slack * conv(d.abs(), W.abs(), None)[0]}
 
     def float_error(self, st):
         W, b = self.weight.double(), self.bias.double()

@@ -27,9 +27,6 @@ from ..ops import BoundAffine
 from ..tensors import numel
 from .base import Layer
 
-_U64 = 2.0 ** -53
-
-
 def concat_shape(a: tuple, b: tuple) -> tuple:
     """The shape of two samples concatenated along their first axis (channels or features)."""
     if len(a) != len(b) or tuple(a[1:]) != tuple(b[1:]):
@@ -313,15 +310,12 @@ class Residual(Layer):
         return f"r{i}"
 
     def float_error(self, st):
-        """The body's rule on a copy of the interval and error, then the sum: intervals add,
-        errors add, and the graph's own addition rounds by at most u times the magnitude."""
-        lo, hi, err = st.lo, st.hi, st.err
+        """The body's rules on a copy of the state (``fork``), then the sum (``join_add``: the
+        errors add, and the graph's own addition rounds by at most u of its magnitude)."""
+        body = st.fork()
         for layer in self.body:
-            layer.float_error(st)
-        mag = torch.maximum(lo.abs(), hi.abs()) + torch.maximum(st.lo.abs(), st.hi.abs())
-        slack = 4 * _U64 * mag
-        st.lo, st.hi = lo + st.lo - slack, hi + st.hi + slack
-        st.err = (err + st.err + st.u * (mag + err + st.err)) * (1 + 8 * _U64)
+            layer.float_error(body)
+        st.join_add(body)
 
     # -- simplification ----------------------------------------------------------------------
 
@@ -396,15 +390,15 @@ class Concat(Residual):
         return f"r{i}"
 
     def float_error(self, st):
-        """Concatenation moves values: intervals and errors are concatenated as they are."""
-        lo, hi, err = st.lo, st.hi, st.err
+        """Concatenation moves values: the skip's and the body's states side by side, exact."""
+        body = st.fork()
         for layer in self.body:
-            layer.float_error(st)
-        err = err.expand_as(lo) if err.shape != lo.shape else err
-        berr = st.err.expand_as(st.lo) if st.err.shape != st.lo.shape else st.err
-        st.lo = torch.cat(self._parts(lo, st.lo), dim=1)
-        st.hi = torch.cat(self._parts(hi, st.hi), dim=1)
-        st.err = torch.cat(self._parts(err, berr), dim=1)
+            layer.float_error(body)
+        if self.first == "skip":
+            st.join_concat([body], 1)
+            return
+        body.join_concat([st], 1)
+        st.c, st.g, st.r, st.err, st.tape = body.c, body.g, body.r, body.err, body.tape
 
     def magnitude(self, h):
         y = h
