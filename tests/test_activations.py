@@ -188,16 +188,45 @@ class ResidualPilotNet(SmallPilotNet):
         return torch.tanh(self.out(x))
 
 
+def _needs_onnxscript():
+    """Skip without onnxscript, found, not imported: importing it here changes torch.onnx's
+    state in this process (auto_LiRPA's own ONNX tracing in tests/test_export.py trips on it)."""
+    import importlib.util
+
+    if importlib.util.find_spec("onnxscript") is None:
+        pytest.skip("torch.onnx.export's default exporter needs onnxscript")
+
+
+def _residual_pilot():
+    torch.manual_seed(4)
+    return ResidualPilotNet().eval()
+
+
+def _default_export(factory: str, path, input_shape, dynamo: bool = True):
+    """``factory()`` (a function of this module) exported to ``path`` by torch.onnx.export in a
+    process of its own: an export of these modules changes torch.onnx's global state in the
+    process, and auto_LiRPA's own ONNX tracing (tests/test_export.py) then trips on it (an
+    onnx::Mod it does not take)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    code = (f"import sys, warnings, torch; sys.path.insert(0, {str(here)!r}); warnings.simplefilter('ignore'); "
+            f"from test_activations import {factory}; m = {factory}(); "
+            f"torch.onnx.export(m, (torch.rand(1, *{tuple(input_shape)!r}),), {str(path)!r}, dynamo={dynamo})")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
 def test_a_residual_pilotnet_with_a_tanh_output_from_the_default_exporter_certifies_and_exports(tmp_path, capsys):
-    pytest.importorskip("onnxscript", reason="torch.onnx.export's default exporter needs onnxscript")
+    _needs_onnxscript()
     pytest.importorskip("onnxruntime")
     from sensopt.captures import captures_from_arrays, write_captures
 
-    torch.manual_seed(4)
-    module = ResidualPilotNet().eval()
+    module = _residual_pilot()
     model = tmp_path / "pilot.onnx"
-    with torch.no_grad():
-        torch.onnx.export(module, (torch.rand(1, *module.input_shape),), str(model), verbose=False)
+    _default_export("_residual_pilot", model, module.input_shape)
     rng = np.random.default_rng(3)
     clear = rng.uniform(size=(3, *module.input_shape))
     caps = tmp_path / "caps.npz"
@@ -227,6 +256,12 @@ def test_a_residual_pilotnet_with_a_tanh_output_from_the_default_exporter_certif
     for s in np.linspace(lo, hi, 5, dtype=np.float32):
         y = float(sess.run(None, {"X": np.array([[s]], dtype=np.float32)})[0][0, 0])
         assert -1.0 <= y <= 1.0 and math.isfinite(y)
+    whole = tmp_path / "case"  # and the whole case, as a VNN-COMP benchmark
+    rc = cli.main(["export", str(out), "--case", fog["name"] if "name" in fog else "fog", "--to", str(whole)])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    rows = (whole / "instances.csv").read_text().strip().splitlines()
+    assert len(rows) == 3 * 2  # every piece of every pose
 
 
 class Normed(nn.Module):
@@ -244,27 +279,29 @@ class Normed(nn.Module):
         return 2 * torch.atan(self.o(torch.relu(self.bn1(self.f(x)))))
 
 
-@pytest.mark.parametrize("dynamo", [True, False])
-def test_both_torch_exporters_batchnorm_and_gemm_variants_read_as_the_module(tmp_path, dynamo):
-    """torch 2.13's default exporter folds the BatchNorms and writes Gemm; the TorchScript one
-    writes MatMul and BatchNormalization: both read as the module's function."""
-    pytest.importorskip("onnx")
-    if dynamo:
-        pytest.importorskip("onnxscript", reason="torch.onnx.export's default exporter needs onnxscript")
-    import warnings
-
-    from sensopt.network import read_onnx
-
+def _normed():
     torch.manual_seed(1)
     module = Normed().eval()
     with torch.no_grad():
         for bn in (module.bn, module.bn1):
             bn.running_mean.uniform_(-0.2, 0.2)
             bn.running_var.uniform_(0.5, 2.0)
+    return module
+
+
+@pytest.mark.parametrize("dynamo", [True, False])
+def test_both_torch_exporters_batchnorm_and_gemm_variants_read_as_the_module(tmp_path, dynamo):
+    """torch 2.13's default exporter folds the BatchNorms and writes Gemm; the TorchScript one
+    writes MatMul and BatchNormalization: both read as the module's function."""
+    pytest.importorskip("onnx")
+    if dynamo:
+        _needs_onnxscript()
+
+    from sensopt.network import read_onnx
+
+    module = _normed()
     path = tmp_path / "normed.onnx"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(module, (torch.rand(1, *IN),), str(path), dynamo=dynamo)
+    _default_export("_normed", path, IN, dynamo=dynamo)
     net = read_onnx(path)
     assert net.layers[-1].kind() == "Atan" and net.layers[-1].scale == 2.0
     x = torch.rand(5, *IN)
@@ -288,22 +325,22 @@ class Dense(nn.Module):
         return torch.tanh(self.fc(x.flatten(1)))
 
 
+def _dense():
+    torch.manual_seed(3)
+    return Dense().eval()
+
+
 @pytest.mark.parametrize("how", ["traced", "onnx"])
 def test_dense_connections_read_as_concat_records(tmp_path, how):
-    torch.manual_seed(3)
-    module = Dense().eval()
+    module = _dense()
     if how == "traced":
         net = from_traced(module, IN)
     else:
         pytest.importorskip("onnx")
-        import warnings
-
         from sensopt.network import read_onnx
 
         path = tmp_path / "dense.onnx"
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            torch.onnx.export(module, (torch.rand(1, *IN),), str(path), dynamo=False)
+        _default_export("_dense", path, IN, dynamo=False)
         net = read_onnx(path)
     cats = [layer for layer in net.layers if layer.kind() == "Concat"]
     assert [c.first for c in cats] == ["skip", "body"]
