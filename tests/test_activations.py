@@ -188,45 +188,59 @@ class ResidualPilotNet(SmallPilotNet):
         return torch.tanh(self.out(x))
 
 
-def _needs_onnxscript():
-    """Skip without onnxscript, found, not imported: importing it here changes torch.onnx's
-    state in this process (auto_LiRPA's own ONNX tracing in tests/test_export.py trips on it)."""
-    import importlib.util
-
-    if importlib.util.find_spec("onnxscript") is None:
-        pytest.skip("torch.onnx.export's default exporter needs onnxscript")
-
-
 def _residual_pilot():
     torch.manual_seed(4)
     return ResidualPilotNet().eval()
 
 
-def _default_export(factory: str, path, input_shape, dynamo: bool = True):
-    """``factory()`` (a function of this module) exported to ``path`` by torch.onnx.export in a
-    process of its own: an export of these modules changes torch.onnx's global state in the
-    process, and auto_LiRPA's own ONNX tracing (tests/test_export.py) then trips on it (an
-    onnx::Mod it does not take)."""
+#: the modules the tests export: name -> (this module's factory, input shape, dynamo)
+EXPORTS = {"pilot": ("_residual_pilot", ResidualPilotNet.input_shape, True),
+           "normed-dynamo": ("_normed", IN, True), "normed-legacy": ("_normed", IN, False),
+           "dense": ("_dense", IN, False)}
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """Every module of EXPORTS written by torch.onnx.export in one process of its own (name ->
+    path; None without onnxscript): an export of these modules changes torch.onnx's global
+    state in the process, and auto_LiRPA's own ONNX tracing (tests/test_export.py) then trips
+    on it (an onnx::Mod it does not take)."""
+    import importlib.util
     import subprocess
     import sys
     from pathlib import Path
 
-    here = Path(__file__).resolve().parent
-    code = (f"import sys, warnings, torch; sys.path.insert(0, {str(here)!r}); warnings.simplefilter('ignore'); "
-            f"from test_activations import {factory}; m = {factory}(); "
-            f"torch.onnx.export(m, (torch.rand(1, *{tuple(input_shape)!r}),), {str(path)!r}, dynamo={dynamo})")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    if importlib.util.find_spec("onnx") is None:
+        return None
+    here, root = Path(__file__).resolve().parent, tmp_path_factory.mktemp("exported")
+    dynamo = importlib.util.find_spec("onnxscript") is not None  # found, not imported (as above)
+    todo = {name: spec for name, spec in EXPORTS.items() if dynamo or not spec[2]}
+    paths = {name: root / f"{name}.onnx" for name in todo}
+    lines = [f"import sys, warnings, torch; sys.path.insert(0, {str(here)!r}); warnings.simplefilter('ignore')",
+             "import test_activations as T"]
+    for name, (factory, shape, dyn) in todo.items():
+        lines.append(f"torch.onnx.export(T.{factory}(), (torch.rand(1, *{tuple(shape)!r}),), "
+                     f"{str(paths[name])!r}, dynamo={dyn})")
+    done = subprocess.run([sys.executable, "-c", "\n".join(lines)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
+    return {name: paths.get(name) for name in EXPORTS}
 
 
-def test_a_residual_pilotnet_with_a_tanh_output_from_the_default_exporter_certifies_and_exports(tmp_path, capsys):
-    _needs_onnxscript()
+def _export_of(exported, name):
+    if exported is None:
+        pytest.skip("onnx is not installed")
+    if exported[name] is None:
+        pytest.skip("torch.onnx.export's default exporter needs onnxscript")
+    return exported[name]
+
+
+def test_a_residual_pilotnet_with_a_tanh_output_from_the_default_exporter_certifies_and_exports(exported, tmp_path,
+                                                                                                  capsys):
+    model = _export_of(exported, "pilot")
     pytest.importorskip("onnxruntime")
     from sensopt.captures import captures_from_arrays, write_captures
 
     module = _residual_pilot()
-    model = tmp_path / "pilot.onnx"
-    _default_export("_residual_pilot", model, module.input_shape)
     rng = np.random.default_rng(3)
     clear = rng.uniform(size=(3, *module.input_shape))
     caps = tmp_path / "caps.npz"
@@ -290,18 +304,13 @@ def _normed():
 
 
 @pytest.mark.parametrize("dynamo", [True, False])
-def test_both_torch_exporters_batchnorm_and_gemm_variants_read_as_the_module(tmp_path, dynamo):
+def test_both_torch_exporters_batchnorm_and_gemm_variants_read_as_the_module(exported, dynamo):
     """torch 2.13's default exporter folds the BatchNorms and writes Gemm; the TorchScript one
     writes MatMul and BatchNormalization: both read as the module's function."""
-    pytest.importorskip("onnx")
-    if dynamo:
-        _needs_onnxscript()
-
+    path = _export_of(exported, "normed-dynamo" if dynamo else "normed-legacy")
     from sensopt.network import read_onnx
 
     module = _normed()
-    path = tmp_path / "normed.onnx"
-    _default_export("_normed", path, IN, dynamo=dynamo)
     net = read_onnx(path)
     assert net.layers[-1].kind() == "Atan" and net.layers[-1].scale == 2.0
     x = torch.rand(5, *IN)
@@ -331,17 +340,14 @@ def _dense():
 
 
 @pytest.mark.parametrize("how", ["traced", "onnx"])
-def test_dense_connections_read_as_concat_records(tmp_path, how):
+def test_dense_connections_read_as_concat_records(exported, how):
     module = _dense()
     if how == "traced":
         net = from_traced(module, IN)
     else:
-        pytest.importorskip("onnx")
         from sensopt.network import read_onnx
 
-        path = tmp_path / "dense.onnx"
-        _default_export("_dense", path, IN, dynamo=False)
-        net = read_onnx(path)
+        net = read_onnx(_export_of(exported, "dense"))
     cats = [layer for layer in net.layers if layer.kind() == "Concat"]
     assert [c.first for c in cats] == ["skip", "body"]
     x = torch.rand(4, *IN)
