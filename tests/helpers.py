@@ -54,6 +54,39 @@ def one_line_error(match: str, fn, *args, exc=ValueError, **kwargs) -> str:
     return msg
 
 
+def run_cli(argv, capsys):
+    """(exit code, stdout, stderr) of ``sensopt ARGV`` (arguments made text)."""
+    from sensopt import cli
+
+    rc = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def cli_fails(argv, capsys, *needles) -> str:
+    """``sensopt ARGV`` exits 2 with one ``sensopt: error:`` line holding every needle."""
+    rc, out, err = run_cli(argv, capsys)
+    assert rc == 2, (rc, out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sensopt: error: "), err
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    return lines[0]
+
+
+def certify_cli_inputs(folder, pieces: int) -> dict:
+    """:func:`cli_inputs` in ``folder`` certified with ``pieces`` pieces, no refinement:
+    its files and ``result`` (fog and night both violated)."""
+    from sensopt import cli
+
+    files = cli_inputs(folder)
+    out = folder / "cert.json"
+    assert cli.main(["certify", "--model", str(files["model"]), "--arch", CLI_ARCH, "--captures",
+                     str(files["captures"]), "--pieces", str(pieces), "--no-refine", "--quiet",
+                     "--fail-on", "never", "--out", str(out)]) == 0
+    return {**files, "result": out}
+
+
 def build_tiny_study(root, name: str, text: str, train=None):
     """Write ``text`` as ``root/NAME.toml`` and build that study in ``root/cache``; with
     ``train``, it stands in for ``train_student`` (students made by hand). (config, built)."""

@@ -15,7 +15,7 @@ from sensopt.network.architecture import parse_arch
 from sensopt.captures import captures_from_arrays, read_captures, write_captures
 from sensopt.certification.run import certify_study
 from sensopt.vehicle.inputs import ToleranceInputs, linear_tolerance
-from helpers import CLI_ARCH, cli_inputs
+from helpers import CLI_ARCH, cli_fails as fails, cli_inputs, run_cli as run
 
 ARCH = CLI_ARCH
 CONDITIONS = ("fog", "night")
@@ -38,23 +38,6 @@ def base(files, command="certify", *extra):
     verdicts = ["--fail-on", "never"] if command == "certify" else []
     return [command, "--model", str(files["model"]), "--arch", ARCH,
             "--captures", str(files["captures"]), "--pieces", "3", "--quiet", *verdicts, *extra]
-
-
-def run(argv, capsys):
-    rc = cli.main(argv)
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
-def fails(argv, capsys, *needles) -> str:
-    rc, out, err = run(argv, capsys)
-    assert rc == 2, (rc, out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("sensopt: error: "), err
-    for n in needles:
-        assert n in lines[0], (n, lines[0])
-    return lines[0]
 
 
 # ------------------------------------------------------------------ certify

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from helpers import cli_inputs, one_line_error
+from helpers import cli_fails as fails, cli_inputs, one_line_error, run_cli as run
 from sensopt import cli
 from sensopt.captures import captures_from_arrays
 from sensopt.certification.options import CertifyOptions
@@ -24,22 +24,6 @@ def files(tmp_path):
 def base(files, *extra):
     return ["certify", "--model", str(files["model"]), "--arch", ARCH, "--captures", str(files["captures"]),
             "--pieces", "1", "--no-refine", "--conditions", "fog", "--quiet", "--fail-on", "never", *extra]
-
-
-def run(argv, capsys):
-    rc = cli.main(argv)
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
-def fails(argv, capsys, *needles) -> str:
-    rc, out, err = run(argv, capsys)
-    assert rc == 2, (rc, out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("sensopt: error: "), err
-    for n in needles:
-        assert n in lines[0], (n, lines[0])
-    return lines[0]
 
 
 def _caps(P, spacing):

@@ -10,7 +10,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from helpers import CLI_ARCH, cli_inputs, state_dict
+from helpers import CLI_ARCH, certify_cli_inputs, cli_fails as _one_line_failure, run_cli as _run, state_dict
 
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
@@ -24,32 +24,11 @@ from sensopt.network import (AvgPool2d, Conv2d, Flatten, Linear, MaxPool2d, ReLU
 POSE, PIECE, PIECES = 1, 1, 3
 
 
-def _run(argv, capsys):
-    rc = cli.main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
-def _one_line_failure(argv, capsys, *needles) -> str:
-    rc, out, err = _run(argv, capsys)
-    assert rc == 2, (rc, out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    for n in needles:
-        assert n in lines[0], (n, lines[0])
-    return lines[0]
-
-
 @pytest.fixture(scope="module")
 def certified(tmp_path_factory):
     """A tiny certified study (3 poses, fog and night, 3 pieces, no refinement)."""
     folder = tmp_path_factory.mktemp("export")
-    files = cli_inputs(folder)
-    out = folder / "cert.json"
-    assert cli.main(["certify", "--model", str(files["model"]), "--arch", CLI_ARCH, "--captures",
-                     str(files["captures"]), "--pieces", str(PIECES), "--no-refine", "--quiet",
-                     "--fail-on", "never", "--out", str(out)]) == 0
-    return {**files, "result": out}
+    return certify_cli_inputs(folder, PIECES)
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import CLI_ARCH, cli_inputs, pilotnet
+from helpers import CLI_ARCH, certify_cli_inputs, pilotnet
 
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
@@ -32,12 +32,7 @@ HIGHWAY = Path(__file__).resolve().parents[1] / "studies" / "highway" / "capture
 def certified(tmp_path_factory):
     """The tiny command-line study (3 poses, fog and night, both violated, 3 pieces)."""
     folder = tmp_path_factory.mktemp("case")
-    files = cli_inputs(folder)
-    out = folder / "cert.json"
-    assert cli.main(["certify", "--model", str(files["model"]), "--arch", CLI_ARCH, "--captures",
-                     str(files["captures"]), "--pieces", str(PIECES), "--no-refine", "--quiet",
-                     "--fail-on", "never", "--out", str(out)]) == 0
-    return {**files, "result": out}
+    return certify_cli_inputs(folder, PIECES)
 
 
 @pytest.fixture(scope="module")

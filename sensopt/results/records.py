@@ -254,23 +254,24 @@ class CaseRecord:
         return VNNCOMP[self.verdict]
 
     # ----- in units of tol: the case verdict's class (triangle), None for a vacuous case without it
+    def _triangle_rel(self, what: str):
+        tri = self.classes.get("triangle")
+        return None if tri is None else tri.relative(what, self.tol)
+
     @property
     def certified_rel(self) -> tuple | None:
         """The triangle class's certified [lo, hi] over tol (the case verdict's bound)."""
-        tri = self.classes.get("triangle")
-        return None if tri is None else tri.relative("certified", self.tol)
+        return self._triangle_rel("certified")
 
     @property
     def exhibited_rel(self) -> tuple | None:
         """The triangle class's exhibited [lo, hi] over tol (its witnesses' values)."""
-        tri = self.classes.get("triangle")
-        return None if tri is None else tri.relative("exhibited", self.tol)
+        return self._triangle_rel("exhibited")
 
     @property
     def gap_rel(self) -> float | None:
         """The triangle class's gap over tol."""
-        tri = self.classes.get("triangle")
-        return None if tri is None else tri.relative("gap", self.tol)
+        return self._triangle_rel("gap")
 
     @property
     def gap_target_rel(self) -> float | None:

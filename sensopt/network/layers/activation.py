@@ -246,6 +246,14 @@ class Atan(OutputMap):
 
 
 # ----- the clamp ----------------------------------------------------------------------------------
+def _weighted(coef, parts):
+    """sum_j coef_j parts_j."""
+    out = None
+    for c, part in zip(coef, parts):
+        out = c * part if out is None else out + c * part
+    return out
+
+
 class BoundStack(BoundAffine):
     """Entrywise affine maps stacked along the first per-sample axis: ``k`` copies
     ``a_j x + b_j`` of the input (``combine`` False), or their sum ``sum_j a_j x_j + b``
@@ -270,10 +278,7 @@ class BoundStack(BoundAffine):
 
     def _linear(self, x, coef):
         if self.combine:
-            out = None
-            for c, part in zip(coef, self._parts(x)):
-                out = c * part if out is None else out + c * part
-            return out
+            return _weighted(coef, self._parts(x))
         return torch.stack([c * x for c in coef], 1).reshape((x.shape[0],) + self.out_shape)
 
     def apply(self, x):
@@ -289,10 +294,7 @@ class BoundStack(BoundAffine):
     def _transpose(self, lam, coef):
         if self.combine:  # the input is k parts, each coef_j times lam
             return torch.stack([c * lam for c in coef], 1).reshape((lam.shape[0],) + self.in_shape)
-        out = None
-        for c, part in zip(coef, lam.reshape((lam.shape[0], self.k) + self.in_shape).unbind(1)):
-            out = c * part if out is None else out + c * part
-        return out
+        return _weighted(coef, lam.reshape((lam.shape[0], self.k) + self.in_shape).unbind(1))
 
     def vjp(self, lam):
         return self._transpose(lam, self.coef)

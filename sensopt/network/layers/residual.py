@@ -230,10 +230,7 @@ class Residual(Layer):
         return shapes
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = x
-        for layer in self.body:
-            y = layer.forward(y)
-        return x + y
+        return self._join(x, self._through_body("forward", x))
 
     def out_shape(self, shape):
         out = self._shapes(shape)[-1]
@@ -319,17 +316,20 @@ class Residual(Layer):
 
     # -- simplification ----------------------------------------------------------------------
 
-    def magnitude(self, h):
-        y = h
+    def _through_body(self, hook: str, x):
+        """The body's layers' ``hook`` (forward, magnitude, abs_apply) applied in turn."""
         for layer in self.body:
-            y = layer.magnitude(y)
-        return h + y
+            x = getattr(layer, hook)(x)
+        return x
+
+    def _join(self, x, y):
+        return x + y
+
+    def magnitude(self, h):
+        return self._join(h, self._through_body("magnitude", h))
 
     def abs_apply(self, err):
-        y = err
-        for layer in self.body:
-            y = layer.abs_apply(y)
-        return err + y
+        return self._join(err, self._through_body("abs_apply", err))
 
 
 class _ConcatModule(nn.Module):
@@ -359,10 +359,7 @@ class Concat(Residual):
     def _parts(self, x, y):
         return [x, y] if self.first == "skip" else [y, x]
 
-    def forward(self, x):
-        y = x
-        for layer in self.body:
-            y = layer.forward(y)
+    def _join(self, x, y):
         return torch.cat(self._parts(x, y), dim=1)
 
     def out_shape(self, shape):
@@ -399,18 +396,6 @@ class Concat(Residual):
             return
         body.join_concat([st], 1)
         st.c, st.g, st.r, st.err, st.tape = body.c, body.g, body.r, body.err, body.tape
-
-    def magnitude(self, h):
-        y = h
-        for layer in self.body:
-            y = layer.magnitude(y)
-        return torch.cat(self._parts(h, y), dim=1)
-
-    def abs_apply(self, err):
-        y = err
-        for layer in self.body:
-            y = layer.abs_apply(y)
-        return torch.cat(self._parts(err, y), dim=1)
 
 
 __all__ = ["BoundCarry", "BoundIdentity", "Concat", "Residual", "concat_shape"]
