@@ -48,6 +48,9 @@ def _random_network(seed: int, residual: str, clamp: bool, out: str, inner: str 
         layers += [Residual((conv(2, 3), ReLU(), conv(3, 2)))]
     elif residual == "relu first":  # x + W relu(x): the body's first stage is empty
         layers += [Residual((ReLU(), conv(2, 2)))]
+    elif residual == "projection":  # P(x) + F(x), P a 1x1 convolution
+        proj = Conv2d(_t(rng, 2, 2, 1, 1, scale=0.7), _t(rng, 2, scale=0.3), (1, 1), (0, 0))
+        layers += [ReLU(), Residual((conv(2, 3), ReLU(), conv(3, 2)), (proj,))]
     elif residual == "concat":  # a dense connection cat(x, F(x)), then back to 2 channels
         layers += [ReLU(), Concat((conv(2, 2), ReLU())), conv(4, 2)]
     if clamp:
@@ -60,7 +63,7 @@ def _random_network(seed: int, residual: str, clamp: bool, out: str, inner: str 
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**31 - 1), residual=st.sampled_from(["none", "after relu", "signed", "relu first", "concat"]),
+@given(seed=st.integers(0, 2**31 - 1), residual=st.sampled_from(["none", "after relu", "signed", "relu first", "projection", "concat"]),
        clamp=st.booleans(), out=st.sampled_from(["none", "tanh", "sigmoid", "atan", "tanh scaled"]),
        inner=st.sampled_from(["relu", "tanh", "sigmoid", "atan"]), method=st.sampled_from(METHODS),
        pieces=st.integers(1, 3))
@@ -120,7 +123,7 @@ def test_refusals_name_the_layer():
     lin = Linear(_t(rng, 1, 20), _t(rng, 1))
     with pytest.raises(NetworkError, match="Tanh inside a residual body is not supported"):
         Residual((Linear(_t(rng, 20, 20), _t(rng, 20)), Tanh()))
-    with pytest.raises(NetworkError, match="an identity skip needs the same shape"):
+    with pytest.raises(NetworkError, match="not to its input's \\(an identity skip\\)"):
         network_from_layers([Flatten(), Residual((Linear(_t(rng, 3, 20), _t(rng, 3)),)), lin], IN)
     with pytest.raises(NetworkError, match="Clamp needs lo < hi"):
         Clamp(1.0, -1.0)
@@ -196,7 +199,8 @@ def _residual_pilot():
 #: the modules the tests export: name -> (this module's factory, input shape, dynamo)
 EXPORTS = {"pilot": ("_residual_pilot", ResidualPilotNet.input_shape, True),
            "normed-dynamo": ("_normed", IN, True), "normed-legacy": ("_normed", IN, False),
-           "dense": ("_dense", IN, False)}
+           "dense": ("_dense", IN, False), "shortcut": ("_shortcut", IN, False),
+           "shortcut-first": ("_shortcut_first", IN, True)}
 
 
 @pytest.fixture(scope="module")
@@ -316,6 +320,70 @@ def test_both_torch_exporters_batchnorm_and_gemm_variants_read_as_the_module(exp
     x = torch.rand(5, *IN)
     with torch.no_grad():
         assert torch.allclose(net.forward(x.double()), module(x).double().reshape(-1), atol=1e-6)
+
+
+class Shortcut(nn.Module):
+    """A ResNet downsampling block: a strided body and a 1x1 strided projection with its
+    BatchNorm, written shortcut first or body first."""
+
+    def __init__(self, shortcut_first: bool):
+        super().__init__()
+        self.first = shortcut_first
+        self.c0 = nn.Conv2d(1, 4, 3, padding=1)
+        self.c1, self.b1 = nn.Conv2d(4, 6, 3, stride=2, padding=1), nn.BatchNorm2d(6)
+        self.c2 = nn.Conv2d(6, 6, 3, padding=1)
+        self.down, self.bd = nn.Conv2d(4, 6, 1, stride=2), nn.BatchNorm2d(6)
+        self.fc = nn.Linear(6 * 2 * 3, 1)
+
+    def forward(self, x):
+        x = torch.relu(self.c0(x))
+        if self.first:
+            skip = self.bd(self.down(x))
+            out = self.c2(torch.relu(self.b1(self.c1(x))))
+        else:
+            out = self.c2(torch.relu(self.b1(self.c1(x))))
+            skip = self.bd(self.down(x))
+        return torch.tanh(self.fc(torch.relu(out + skip).flatten(1)))
+
+
+def _shortcut(first: bool = False):
+    torch.manual_seed(6)
+    module = Shortcut(first).eval()
+    with torch.no_grad():
+        for bn in (module.b1, module.bd):
+            bn.running_mean.uniform_(-0.2, 0.2)
+            bn.running_var.uniform_(0.5, 2.0)
+    return module
+
+
+def _shortcut_first():
+    return _shortcut(True)
+
+
+@pytest.mark.parametrize("first", [False, True])
+@pytest.mark.parametrize("how", ["traced", "onnx"])
+def test_a_projection_shortcut_reads_in_either_order_and_bounds_soundly(exported, how, first):
+    module = _shortcut(first)
+    if how == "traced":
+        net = from_traced(module, IN)
+    else:
+        from sensopt.network import read_onnx
+
+        net = read_onnx(_export_of(exported, "shortcut-first" if first else "shortcut"))
+    block = next(layer for layer in net.layers if layer.kind() == "Residual")
+    assert [layer.kind() for layer in block.skip] == ["Conv2d"]  # the BatchNorm folded into it
+    x = torch.rand(4, *IN)
+    with torch.no_grad():
+        assert torch.allclose(net.forward(x.double()), module(x).double().reshape(-1), atol=1e-6)
+    rng = np.random.default_rng(2)
+    fam = make_family(rng.uniform(size=(2,) + IN), rng.uniform(size=(2,) + IN), "c")
+    s = np.linspace(0, 1, 41)
+    with torch.no_grad():
+        f = net.forward(fam.images(np.tile(s, (2, 1)))).numpy().reshape(2, -1)
+    for method in METHODS:
+        pb = bound_family(net, fam, 2, method)
+        piece = np.minimum((s * 2).astype(int), 1)
+        assert np.all(pb.lo[:, piece] <= f) and np.all(f <= pb.hi[:, piece]), method
 
 
 class Dense(nn.Module):

@@ -264,13 +264,21 @@ def test_skips_that_are_not_identity_skips_after_a_layer_are_refused(tmp_path):
     nodes = [helper.make_node("Relu", ["f"], ["r"], name="relu"),
              helper.make_node("Add", ["f", "r"], ["m"], name="skip")]
     raises("a skip connection from before the first Conv or Linear layer", read_onnx, _simple(tmp_path, nodes))
+    # a projection shortcut P(x) + F(x) reads (tests/test_activations.py); two branches with activations do not
     nodes = [helper.make_node("Flatten", ["x"], ["f"]), helper.make_node("Gemm", ["f", "A"], ["a"], transB=1),
              helper.make_node("Relu", ["a"], ["r"]), helper.make_node("Gemm", ["a", "B"], ["p"], transB=1),
-             helper.make_node("Add", ["r", "p"], ["m"], name="proj"),
+             helper.make_node("Relu", ["p"], ["q"]), helper.make_node("Add", ["r", "q"], ["m"], name="both"),
              helper.make_node("Gemm", ["m", "G"], ["y"], transB=1)]
-    msg = raises("Gemm (node 3) reads 'a', not the output of the node before it ('r')", read_onnx,
+    raises("Add 'both' (node 5): adds two branches that both have activations", read_onnx,
+           _save(tmp_path, nodes, {"A": _f32(4, 16), "B": _f32(4, 4), "G": _f32(1, 4)}))
+    # a third tensor read from a branch's middle is refused
+    nodes = [helper.make_node("Flatten", ["x"], ["f"]), helper.make_node("Gemm", ["f", "A"], ["a"], transB=1),
+             helper.make_node("Relu", ["a"], ["r"]), helper.make_node("Gemm", ["a", "B"], ["p"], transB=1),
+             helper.make_node("Relu", ["p"], ["q"]), helper.make_node("Gemm", ["p", "B"], ["t"], transB=1),
+             helper.make_node("Add", ["r", "t"], ["m"]), helper.make_node("Gemm", ["m", "G"], ["y"], transB=1)]
+    msg = raises("Gemm (node 5) reads 'p', not the output of the node before it ('r')", read_onnx,
                  _save(tmp_path, nodes, {"A": _f32(4, 16), "B": _f32(4, 4), "G": _f32(1, 4)}))
-    assert "projection shortcut" in msg
+    assert "P(x) + F(x)" in msg
 
 
 def test_non_chain_graph_is_refused(tmp_path):

@@ -143,7 +143,7 @@ def _sneaky_skip(self, x):
     (lambda self, x: x.exp(), "unsupported call_method exp (node 2)"),
     (_sneaky_skip, "call_function _operator.add (node 2) adds two computed tensors ('conv' and 'conv')"),
     (lambda self, x: torch.cat([x, x], 1), "call_function torch.cat (node 2) combines 2 computed tensors"),
-    (lambda self, x: (torch.relu(x), x)[1], "reads 'conv', not the output of the op before it ('relu')"),
+    (lambda self, x: (torch.relu(x), x)[1], "forward returns 'fc', computed on a branch beside 'relu'"),
     (lambda self, x: x * x, "call_function _operator.mul (node 2) combines 2 computed tensors"),
     (lambda self, x: F.dropout(x, 0.5), "dropout with training=True drops units at random"),
     (lambda self, x: x[:, :1], "indexing a computed tensor"),

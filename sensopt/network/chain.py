@@ -10,6 +10,17 @@ from .model import Network
 from .tensors import checked_float64, numel, shape_str
 
 
+def _affine(layers, shape) -> bool:
+    """``layers`` (from one sample of ``shape``) lower to affine operators only: no ReLU, no map."""
+    for layer in layers:
+        after = layer.out_shape(shape)
+        if layer.gap_map() is not None or len(layer.lower(shape, after, False, torch.device("cpu"),
+                                                          torch.float64)) != 1:
+            return False
+        shape = after
+    return True
+
+
 class LayerChain:
     """Layer records gathered from a graph read node by node, in order, with the shape of
     one sample of the live tensor; ``finish`` makes the Network. Both graph readers
@@ -52,8 +63,10 @@ class LayerChain:
         if self.squeezed is not None:
             raise NetworkError(f"{where} comes after the output was squeezed ({self.squeezed})")
 
+    is_side = False  # a skip branch's chain (``side``): no input normalisation there
+
     def _before_layers(self) -> bool:
-        return all(layer.reshape_only for layer in self.layers)
+        return not self.is_side and all(layer.reshape_only for layer in self.layers)
 
     def _can_fold(self) -> bool:
         return len(self.layers) > self.fence
@@ -66,7 +79,20 @@ class LayerChain:
             self.fence = len(self.layers)
         return (len(self.layers), self.shape, early)
 
-    def residual(self, token: tuple, where: str, cat: str = "") -> None:
+    def side(self, token: tuple, where: str) -> "LayerChain":
+        """A chain for a skip's own layers (a projection shortcut), read from the tensor of
+        ``token`` (a :meth:`fork`); :meth:`residual` takes its layers as the skip."""
+        start, shape, early = token
+        if early:
+            raise NetworkError(f"{where}: a skip connection from before the first Conv or Linear layer "
+                               "is not supported")
+        side = LayerChain.__new__(LayerChain)
+        side.input_shape = side.shape = tuple(shape)
+        side.layers, side.pending, side.squeezed, side.fence = [], None, None, 0
+        side.is_side, side.token = True, token
+        return side
+
+    def residual(self, token: tuple, where: str, cat: str = "", skip=None) -> None:
         """The live tensor plus the tensor of ``token`` (a :meth:`fork`): the layers since
         then become one Residual record, ``x + F(x)``; with ``cat`` ("skip" or "body": which
         comes first) one Concat record, the two concatenated along the channels."""
@@ -75,15 +101,20 @@ class LayerChain:
         if early:
             raise NetworkError(f"{where}: a skip connection from before the first Conv or Linear layer "
                                "is not supported")
-        if not cat and tuple(shape) != tuple(self.shape):
+        if not cat and not skip and tuple(shape) != tuple(self.shape):
             raise NetworkError(f"{where}: adds a tensor of shape {shape_str(shape)} to one of shape "
                                f"{shape_str(self.shape)}")
-        body = self.layers[start:]
+        body, skip = self.layers[start:], list(skip or [])
         if not body:
             raise NetworkError(f"{where}: combines a tensor with itself; sensopt reads x + F(x) and "
                                "cat(x, F(x)) with F of at least one layer")
+        if skip and not _affine(skip, shape):  # the reader met the projection first: swap the branches
+            if not _affine(body, shape):
+                raise NetworkError(f"{where}: adds two branches that both have activations; sensopt reads "
+                                   "x + F(x) and P(x) + F(x) with P affine (a projection shortcut)")
+            body, skip = skip, body
         try:
-            record = Concat(tuple(body), cat) if cat else Residual(tuple(body))
+            record = Concat(tuple(body), first=cat) if cat else Residual(tuple(body), tuple(skip))
             out = record.out_shape(shape)
         except NetworkError as exc:
             raise NetworkError(f"{where}: {exc}") from None
@@ -150,6 +181,8 @@ class LayerChain:
                 raise NetworkError(f"{where}: the input normalisation overflows")
             self.pending = (a, b)
             return
+        if not self.layers:
+            raise NetworkError(f"{where}: arithmetic with a constant at the start of a skip branch is not supported")
         last = self.layers[-1]
         record = last.absorb_affine(a, b, where) if self._can_fold() else None
         if record is None:

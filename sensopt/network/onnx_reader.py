@@ -399,6 +399,7 @@ class _Reader:
         live = self.input
         data = {live: chain.shape}  # every computed tensor -> its per-sample shape
         tokens = {}  # tensors used twice (a skip starts there) -> their LayerChain.fork token
+        sides = {}  # tensors a skip branch computes -> its chain (LayerChain.side)
         for i, node in enumerate(self.graph.node):
             where = _where(node, i)
             if node.domain not in ("", "ai.onnx"):
@@ -423,31 +424,33 @@ class _Reader:
                 raise NetworkError(f"unsupported {where}: it computes from constants only; "
                                    "sensopt reads constants from initializers and Constant nodes")
             if len(computed) > 1:
-                self._combine(node, op, computed, live, tokens, where)
+                self._combine(node, op, computed, live, tokens, where, sides)
                 live = node.output[0]
                 data[live] = chain.shape
                 if self.uses[live] > 1:
                     tokens[live] = chain.fork(where)
                 continue
-            if computed[0] != live:
-                raise NetworkError(
-                    f"{where} reads {ascii(computed[0])}, not the output of the node before it "
-                    f"({ascii(live)}): the graph branches; sensopt reads chains of layers with identity "
-                    "skips x + F(x), not a branch with layers of its own (such as a projection shortcut)")
-            if op not in _ATTRS:
-                raise NetworkError(f"unsupported {where}; sensopt reads a chain of {SUPPORTED}")
-            attrs = self._attributes(node, where)
-            kind = layers.onnx_kind(op)
-            if kind is not None:
-                kind.read_onnx(self, node, ins, attrs, where)
-            else:
-                getattr(self, "_op_" + op)(node, ins, attrs, where)
-            for k, out in enumerate(node.output[1:], start=1):
-                if out and out in self.used:
-                    raise NetworkError(f"{where}: its output {k} ({ascii(out)}) is used; only the "
-                                       "first output is supported")
-            if not node.output or not node.output[0]:
-                raise NetworkError(f"{where} has no output")
+            if computed[0] != live:  # a skip branch's own layer (a projection shortcut), or a branch
+                src = computed[0]
+                side = sides.get(src)
+                if side is None and src in tokens and not tokens[src][2]:  # not from before the first layer
+                    side = chain.side(tokens[src], where)
+                    side.live = src
+                if side is None or side.live != src:
+                    raise NetworkError(
+                        f"{where} reads {ascii(src)}, not the output of the node before it "
+                        f"({ascii(live)}): the graph branches; sensopt reads chains of layers with skips "
+                        "x + F(x) and P(x) + F(x) (P affine), not other branches")
+                self.chain = side
+                try:
+                    self._read_node(node, op, ins, where)
+                finally:
+                    self.chain = chain
+                side.live = node.output[0]
+                sides[side.live] = side
+                data[side.live] = side.shape
+                continue
+            self._read_node(node, op, ins, where)
             live = node.output[0]
             data[live] = chain.shape
             if self.uses[live] > 1:
@@ -461,13 +464,35 @@ class _Reader:
             _check_float32_weights(network)
         return network
 
-    def _combine(self, node, op, computed, live, tokens, where: str) -> None:
+    def _read_node(self, node, op, ins, where: str) -> None:
+        """One op on the live tensor of ``self.chain``, read by its kind or here."""
+        if op not in _ATTRS:
+            raise NetworkError(f"unsupported {where}; sensopt reads a chain of {SUPPORTED}")
+        attrs = self._attributes(node, where)
+        kind = layers.onnx_kind(op)
+        if kind is not None:
+            kind.read_onnx(self, node, ins, attrs, where)
+        else:
+            getattr(self, "_op_" + op)(node, ins, attrs, where)
+        for k, out in enumerate(node.output[1:], start=1):
+            if out and out in self.used:
+                raise NetworkError(f"{where}: its output {k} ({ascii(out)}) is used; only the "
+                                   "first output is supported")
+        if not node.output or not node.output[0]:
+            raise NetworkError(f"{where} has no output")
+
+    def _combine(self, node, op, computed, live, tokens, where: str, sides=None) -> None:
         """A node reading two computed tensors: an identity skip ``x + F(x)`` (an Add or a
         Sum of the live tensor and one it was computed from), else refused by name."""
         other = [n for n in computed if n != live]
-        if op in ("Add", "Sum") and len(computed) == 2 and live in computed and len(other) == 1 \
-                and other[0] in tokens and not node.attribute:
+        pair = op in ("Add", "Sum") and len(computed) == 2 and live in computed and len(other) == 1 \
+            and not node.attribute
+        if pair and other[0] in tokens:
             self.chain.residual(tokens[other[0]], where)
+            return
+        if pair and sides and other[0] in sides:  # P(x) + F(x): the side chain's layers are P
+            side = sides[other[0]]
+            self.chain.residual(side.token, where, skip=side.layers)
             return
         if op == "Concat" and len(computed) == 2 and live in computed and len(other) == 1 and other[0] in tokens:
             axis = next((int(self.onnx.helper.get_attribute_value(a)) for a in node.attribute if a.name == "axis"), None)

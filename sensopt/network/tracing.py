@@ -181,6 +181,7 @@ class _Reader:
         self.value: dict = {}  # const and size nodes -> their value
         self.shape: dict = {}  # data nodes -> the per-sample shape they had
         self.tokens: dict = {}  # data nodes read twice -> their LayerChain.fork token
+        self.sides: dict = {}  # data nodes a skip branch computes -> its chain (LayerChain.side)
         self.live = None
 
     # -- values ------------------------------------------------------------------------------
@@ -228,7 +229,8 @@ class _Reader:
                         "sensopt needs one tensor (the steering output)"
                     )
                 if out is not self.live:
-                    raise NetworkError(f"{where}: forward returns {out.name!r}, not the last tensor "
+                    branch = f", computed on a branch beside {self.live.name!r}" if out in self.sides else ""
+                    raise NetworkError(f"{where}: forward returns {out.name!r}{branch}, not the last tensor "
                                        "computed; the graph is not a chain")
                 return self.chain.finish(name)
             try:
@@ -255,6 +257,11 @@ class _Reader:
         plain_add = op == "add" and not node.kwargs and len(node.args) == 2 and len(args) == 2
         if plain_add and len(data) == 2 and self.live in data and len(other) == 1 and other[0] in self.tokens:
             self.chain.residual(self.tokens[other[0]], where)
+            self._set_data(node, where)
+            return
+        if plain_add and len(data) == 2 and self.live in data and len(other) == 1 and other[0] in self.sides:
+            side = self.sides[other[0]]  # P(x) + F(x): the side chain's layers are P
+            self.chain.residual(side.token, where, skip=side.layers)
             self._set_data(node, where)
             return
         if op == "cat" and len(data) == 2 and self.live in data and len(other) == 1 and other[0] in self.tokens:
@@ -321,8 +328,29 @@ class _Reader:
         if len(data) > 1:
             self._combine(node, op, data, where)
             return
-        if data[0] is not self.live:
-            raise _NotChain(data[0])
+        if data[0] is not self.live:  # a skip branch's own layer (a projection shortcut), or a branch
+            src = data[0]
+            side = self.sides.get(src)
+            if side is None and src in self.tokens and not self.tokens[src][2]:  # not before the first layer
+                side = self.chain.side(self.tokens[src], where)
+                side.live = src
+            if side is None or side.live is not src:
+                raise _NotChain(src)
+            main, live = self.chain, self.live
+            self.chain, self.live = side, src
+            try:
+                self._dispatch(op, node, i, where)
+            finally:
+                self.chain, self.live = main, live
+            self.kind[node], self.shape[node] = "data", side.shape
+            side.live = node
+            self.sides[node] = side
+            return
+        self._dispatch(op, node, i, where)
+        self._set_data(node, where)
+
+    def _dispatch(self, op, node, i: int, where: str) -> None:
+        """One op on the live tensor of ``self.chain``."""
         args, kwargs = self._resolve(node.args), self._resolve(node.kwargs)
         if isinstance(op, tuple) and op[0] == "module":
             self._module(op[1], node, args, kwargs, i, where)
@@ -330,7 +358,6 @@ class _Reader:
             op[1].from_call(self, node.target, args, kwargs, where)
         else:
             self._function(op, node, args, kwargs, where)
-        self._set_data(node, where)
 
     # -- sizes and constants -----------------------------------------------------------------
 

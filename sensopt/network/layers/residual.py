@@ -35,6 +35,11 @@ def concat_shape(a: tuple, b: tuple) -> tuple:
     return (a[0] + b[0],) + tuple(a[1:])
 
 
+def _dtype(op):
+    w = getattr(op, "weight", None)
+    return torch.float64 if w is None else w.dtype
+
+
 class BoundIdentity(BoundAffine):
     """The identity on one shape: a body stage with no operator of its own (a ReLU first)."""
 
@@ -66,8 +71,10 @@ class BoundCarry(BoundAffine):
     (``pair`` False: x >= 0) or ``(x, -x)``, flattened.
     """
 
-    def __init__(self, inner: BoundAffine, skip_shape, pair: bool, split: bool, join: bool, cat: str = ""):
+    def __init__(self, inner: BoundAffine, skip_shape, pair: bool, split: bool, join: bool, cat: str = "",
+                 proj=()):
         self.inner, self.pair, self.split, self.join = inner, bool(pair), bool(split), bool(join)
+        self.proj = list(proj) if join else []  # the skip's own affine operators (a projection shortcut)
         self.cat = cat if join else ""  # "" adds the copy back; "skip" / "body": concatenated, that one first
         self.skip_shape = tuple(skip_shape)
         self.n_x = numel(self.skip_shape)
@@ -82,8 +89,15 @@ class BoundCarry(BoundAffine):
             self.out_shape = tuple(inner.out_shape)
         if not self.split and tuple(inner.in_shape) != self.skip_shape:
             raise NetworkError(f"a residual body starts on shape {inner.in_shape}, its input is {self.skip_shape}")
-        if self.join and not self.cat and tuple(inner.out_shape) != self.skip_shape:
-            raise NetworkError(f"a residual body ends in shape {inner.out_shape}, its input is {self.skip_shape}")
+        skip_out = tuple(self.proj[-1].out_shape) if self.proj else self.skip_shape
+        if self.join and not self.cat and tuple(inner.out_shape) != skip_out:
+            raise NetworkError(f"a residual body ends in shape {inner.out_shape}, its skip in {skip_out}")
+        if self.proj:  # |P| applied to 0 with the biases: what the projection adds in magnitude
+            y = torch.zeros((1,) + self.skip_shape, dtype=torch.float64)
+            for op in self.proj:
+                z = op.apply_abs(y.to(_dtype(op)))
+                y = z + op.abs_bias(z)
+            self.proj_bias = y.reshape(-1).double()
 
     # -- the parts ---------------------------------------------------------------------------
 
@@ -96,7 +110,7 @@ class BoundCarry(BoundAffine):
             return x, flat
         return x, torch.cat([flat, flat if fork_abs else -flat], dim=1)
 
-    def _give(self, y, c, absolute: bool = False):
+    def _give(self, y, c, absolute: bool = False, mode: str = "apply"):
         """The output batch from the inner operator's output ``y`` and the carry ``c``."""
         if not self.join:
             return torch.cat([y.reshape(y.shape[0], -1), c], dim=1)
@@ -104,6 +118,10 @@ class BoundCarry(BoundAffine):
         if self.cat:
             x = x.reshape((x.shape[0],) + self.skip_shape)
             return torch.cat([x, y] if self.cat == "skip" else [y, x], dim=1)
+        if self.proj:
+            x = x.reshape((x.shape[0],) + self.skip_shape)
+            for op in self.proj:
+                x = getattr(op, mode)(x)
         return y + x.reshape(y.shape)
 
     def _parts(self, t):
@@ -119,17 +137,19 @@ class BoundCarry(BoundAffine):
 
     def apply_linear(self, x):
         h, c = self._take(x)
-        return self._give(self.inner.apply_linear(h), c)
+        return self._give(self.inner.apply_linear(h), c, mode="apply_linear")
 
     def apply_abs(self, x):
         h, c = self._take(x, fork_abs=True)
-        return self._give(self.inner.apply_abs(h), c, absolute=True)
+        return self._give(self.inner.apply_abs(h), c, absolute=True, mode="apply_abs")
 
     def _back(self, lam, inner_t, absolute: bool):
         R = lam.shape[0]
         if self.join:
             lam_x, lam_y = self._parts(lam) if self.cat else (lam, lam)
             lam_y = lam_y.reshape((R,) + tuple(self.inner.out_shape))
+            for op in reversed(self.proj):  # through the projection's transpose
+                lam_x = (op.abs_vjp if absolute else op.vjp)(lam_x.reshape((R,) + tuple(op.out_shape)))
             flat = lam_x.reshape(R, -1)
             lam_c = flat if not self.pair else torch.cat([flat, flat if absolute else -flat], dim=1)
         else:
@@ -154,22 +174,32 @@ class BoundCarry(BoundAffine):
         return part.reshape((R,) + tuple(self.inner.out_shape))
 
     def bias_dot(self, lam):
-        return self.inner.bias_dot(self._inner_lam(lam))
+        const = self.inner.bias_dot(self._inner_lam(lam))
+        lam_p = lam
+        for op in reversed(self.proj):
+            lam_p = lam_p.reshape((lam.shape[0],) + tuple(op.out_shape))
+            const = const + op.bias_dot(lam_p)
+            lam_p = op.vjp(lam_p)
+        return const
 
     def fan_in(self):
         if self.cat:  # concatenated: only the pair's restoring subtraction is a new rounding
             return self.inner.fan_in() + (1 if self.pair else 0)
-        return self.inner.fan_in() + ((2 if self.pair else 1) if self.join else 0)
+        return self.inner.fan_in() + sum(op.fan_in() for op in self.proj) + ((2 if self.pair else 1) if self.join else 0)
 
     def abs_bias(self, like):
         if self.join and not self.cat:
-            return self.inner.abs_bias(like)
+            base = self.inner.abs_bias(like)
+            if not self.proj:
+                return base
+            return base + self.proj_bias.reshape(self.out_shape).to(device=like.device, dtype=like.dtype)
         n = numel(self.out_shape)
         return self.bias_vector(n).reshape(self.out_shape).to(device=like.device, dtype=like.dtype)
 
     def bias_vector(self, size):
         if self.join and not self.cat:
-            return self.inner.bias_vector(size)
+            base = self.inner.bias_vector(size)
+            return base + self.proj_bias.to(base.device) if self.proj else base
         zeros = torch.zeros(self.n_x if self.cat else self.n_c, dtype=torch.float64)
         body = self.inner.bias_vector(self.n_out)
         return torch.cat([zeros, body] if self.cat == "skip" else [body, zeros])
@@ -189,24 +219,31 @@ class BoundCarry(BoundAffine):
             if self.cat:
                 back = back.reshape((1,) + self.skip_shape)
                 return torch.cat([back, reach] if self.cat == "skip" else [reach, back], dim=1)
+            back = back.reshape((1,) + self.skip_shape)
+            for op in self.proj:
+                nxt = op.nonneg_reach(back)
+                back = torch.ones((1,) + tuple(op.out_shape), dtype=bad.dtype, device=bad.device) if nxt is None else nxt
             return reach + back.reshape(reach.shape)
         return torch.cat([reach.reshape(1, -1), bad_c], dim=1)
 
 
 class _ResidualModule(nn.Module):
-    def __init__(self, body: nn.Sequential):
+    def __init__(self, body: nn.Sequential, skip: nn.Sequential):
         super().__init__()
-        self.body = body
+        self.body, self.skip = body, skip
 
     def forward(self, x):
-        return x + self.body(x)
+        return self.skip(x) + self.body(x)
 
 
 @dataclass(frozen=True, eq=False)
 class Residual(Layer):
-    """``x + F(x)``, ``F`` the layer records of ``body`` (the same shape in and out)."""
+    """``P(x) + F(x)``, ``F`` the layer records of ``body`` and ``P`` those of ``skip``: the
+    identity when empty, else affine layers (a projection shortcut: a 1x1 convolution and its
+    BatchNorm, a pool, a Linear); ``F(x)`` and ``P(x)`` of one shape."""
 
     body: tuple
+    skip: tuple = ()
 
     #: how the skip joins the body's output: "" adds it; "skip" / "body" concatenate, that one first
     cat = ""
@@ -221,7 +258,24 @@ class Residual(Layer):
             if layer.gap_map() is not None:
                 raise NetworkError(f"{layer.kind()} inside a residual body is not supported (only ReLU "
                                    "and clamp activations there)")
+        skip = tuple(self.skip)
+        for layer in skip:
+            if not isinstance(layer, Layer) or layer.gap_map() is not None:
+                raise NetworkError(f"a residual skip holds affine layer records, got {type(layer).__name__}")
+        if skip and self.cat:
+            raise NetworkError("a concatenated skip is the identity: cat(x, F(x))")
         object.__setattr__(self, "body", body)
+        object.__setattr__(self, "skip", skip)
+
+    def _skip_shape(self, shape):
+        for layer in self.skip:
+            shape = layer.out_shape(shape)
+        return tuple(shape)
+
+    def _through_skip(self, hook: str, x):
+        for layer in self.skip:
+            x = getattr(layer, hook)(x)
+        return x
 
     def _shapes(self, shape):
         shapes = [tuple(shape)]
@@ -230,32 +284,39 @@ class Residual(Layer):
         return shapes
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self._join(x, self._through_body("forward", x))
+        return self._join(self._through_skip("forward", x), self._through_body("forward", x))
 
     def out_shape(self, shape):
-        out = self._shapes(shape)[-1]
-        if tuple(out) != tuple(shape):
-            raise NetworkError(f"a residual body maps shape {tuple(shape)} to {tuple(out)}; an identity "
-                               "skip needs the same shape")
-        return tuple(shape)
+        out, skip = self._shapes(shape)[-1], self._skip_shape(shape)
+        if tuple(out) != skip:
+            what = "its skip's" if self.skip else "its input's (an identity skip)"
+            raise NetworkError(f"a residual body maps shape {tuple(shape)} to {tuple(out)}, not to "
+                               f"{what} {skip}")
+        return skip
 
     def tensors(self) -> tuple:
-        return tuple(t for layer in self.body for t in layer.tensors())
+        return tuple(t for layer in self.body + self.skip for t in layer.tensors())
 
     def signature(self) -> str:
-        return "Residual[" + ";".join(layer.signature() for layer in self.body) + "]"
+        skip = ("|skip:" + ";".join(layer.signature() for layer in self.skip)) if self.skip else ""
+        return "Residual[" + ";".join(layer.signature() for layer in self.body) + skip + "]"
 
     def describe(self) -> str:
-        return "Residual(" + " ".join(layer.describe() for layer in self.body) + ")"
+        skip = ("; skip " + " ".join(layer.describe() for layer in self.skip)) if self.skip else ""
+        return "Residual(" + " ".join(layer.describe() for layer in self.body) + skip + ")"
 
-    def _with(self, body) -> "Residual":
-        return replace(self, body=tuple(body))
+    def _with(self, body, skip=None) -> "Residual":
+        if skip is None or not self.skip:
+            return replace(self, body=tuple(body))
+        return replace(self, body=tuple(body), skip=tuple(skip))
 
     def to(self, device=None, dtype=None) -> "Residual":
-        return self._with(layer.to(device, dtype) for layer in self.body)
+        return self._with((layer.to(device, dtype) for layer in self.body),
+                          [layer.to(device, dtype) for layer in self.skip])
 
     def as_float64(self, label: str) -> "Residual":
-        return self._with(layer.as_float64(f"{label} body {j}") for j, layer in enumerate(self.body))
+        return self._with((layer.as_float64(f"{label} body {j}") for j, layer in enumerate(self.body)),
+                          [layer.as_float64(f"{label} skip {j}") for j, layer in enumerate(self.skip)])
 
     def relu_units(self, in_shape) -> int:
         return sum(layer.relu_units(s) for layer, s in zip(self.body, self._shapes(in_shape)))
@@ -281,29 +342,42 @@ class Residual(Layer):
         flat = [(k, j) for k, stage in enumerate(stages) for j in range(len(stage))]
         first, last = flat[0], flat[-1]
         pair = not nonneg and len(stages) > 1  # a signed copy that crosses a ReLU
+        proj, shape, known = [], tuple(in_shape), nonneg
+        for layer in self.skip:  # the projection: affine, one stage
+            after = layer.out_shape(shape)
+            parts = layer.lower(shape, after, known, device, dtype)
+            if len(parts) != 1:
+                raise NetworkError(f"a residual skip must be affine; {layer.kind()} in it lowers to a ReLU")
+            proj.extend(parts[0])
+            known, shape = layer.nonneg_after(known), after
         out = []
         for k, stage in enumerate(stages):
             out.append([BoundCarry(op, in_shape, pair=pair, split=(k, j) != first, join=(k, j) == last,
-                                   cat=self.cat)
+                                   cat=self.cat, proj=proj)
                         for j, op in enumerate(stage)])
         return out
 
     def nonneg_after(self, nonneg):
-        known = nonneg
+        known = skip = nonneg
         for layer in self.body:
             known = layer.nonneg_after(known)
-        return nonneg and known
+        for layer in self.skip:
+            skip = layer.nonneg_after(skip)
+        return skip and known
 
     # -- torch, export -----------------------------------------------------------------------
 
     def torch_module(self, device=None, dtype=None):
-        return _ResidualModule(nn.Sequential(*[layer.torch_module(device, dtype) for layer in self.body]))
+        return _ResidualModule(nn.Sequential(*[layer.torch_module(device, dtype) for layer in self.body]),
+                               nn.Sequential(*[layer.torch_module(device, dtype) for layer in self.skip]))
 
     def onnx_nodes(self, w, cur, i):
-        y = cur
+        y, x = cur, cur
         for j, layer in enumerate(self.body):
             y = layer.onnx_nodes(w, y, f"{i}_{j}")
-        w.node("Add", [cur, y], [f"r{i}"], name=f"residual{i}")
+        for j, layer in enumerate(self.skip):
+            x = layer.onnx_nodes(w, x, f"{i}_s{j}")
+        w.node("Add", [x, y], [f"r{i}"], name=f"residual{i}")
         return f"r{i}"
 
     def float_error(self, st):
@@ -312,6 +386,8 @@ class Residual(Layer):
         body = st.fork()
         for layer in self.body:
             layer.float_error(body)
+        for layer in self.skip:
+            layer.float_error(st)
         st.join_add(body)
 
     # -- simplification ----------------------------------------------------------------------
@@ -326,10 +402,10 @@ class Residual(Layer):
         return x + y
 
     def magnitude(self, h):
-        return self._join(h, self._through_body("magnitude", h))
+        return self._join(self._through_skip("magnitude", h), self._through_body("magnitude", h))
 
     def abs_apply(self, err):
-        return self._join(err, self._through_body("abs_apply", err))
+        return self._join(self._through_skip("abs_apply", err), self._through_body("abs_apply", err))
 
 
 class _ConcatModule(nn.Module):
