@@ -81,14 +81,7 @@ class OutputMap(Layer):
         object.__setattr__(self, "scale", scale)
         object.__setattr__(self, "shift", shift)
 
-    # g, g' and the torch function, per kind
-    @staticmethod
-    def g(z):
-        raise NotImplementedError
-
-    @staticmethod
-    def g_prime(z):
-        raise NotImplementedError
+    # each kind (Tanh, Sigmoid, Atan) defines g and g_prime, static methods on tensors
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.g(x)
