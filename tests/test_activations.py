@@ -421,3 +421,21 @@ def test_dense_connections_read_as_concat_records(exported, how):
     x = torch.rand(4, *IN)
     with torch.no_grad():
         assert torch.allclose(net.forward(x.double()), module(x).double().reshape(-1), atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["residual", "clamp", "tanh inside"])
+def test_the_auto_lirpa_back_end_refuses_what_its_chain_walk_does_not_take_in_one_line(kind):
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pytest.importorskip("auto_LiRPA", reason="auto_LiRPA (optional) is not installed")
+    from sensopt.bounds.auto_lirpa import AutoLirpaError
+
+    net = _random_network(1, "after relu" if kind == "residual" else "none", kind == "clamp", "tanh",
+                          "tanh" if kind == "tanh inside" else "relu")
+    rng = np.random.default_rng(0)
+    fam = make_family(rng.uniform(size=(1,) + IN), rng.uniform(size=(1,) + IN), "c")
+    name = {"residual": "Residual", "clamp": "Clamp", "tanh inside": "Tanh"}[kind]
+    with pytest.raises(AutoLirpaError, match=f"this network has {name}: use --method crown"):
+        bound_family(net, fam, 2, "auto_lirpa_crown")

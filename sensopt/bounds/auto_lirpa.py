@@ -148,6 +148,10 @@ class AutoLirpaBounder:
         net = prep.simplified
         if net is None:
             raise AutoLirpaError("the prepared network does not keep its simplified network")
+        other = [layer.kind() for layer in net.layers if not layer.lirpa_ok]
+        if other:
+            raise AutoLirpaError(f"the auto_LiRPA back end walks a chain of Conv, Linear, ReLU, pools and "
+                                 f"BatchNorm; this network has {other[0]}: use --method crown (sensopt's engine)")
         self.net, self.compiled = net, prep.compiled
         self.clear, self.delta = clear, delta
         dev, dt = net.device, net.dtype

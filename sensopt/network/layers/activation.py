@@ -71,6 +71,7 @@ class OutputMap(Layer):
     g_zero = 0.0
     g_range = (-1.0, 1.0)
     output_only = True  # at the network's end, bounds are carried through it exactly at the ends
+    lirpa_ok = False  # inside a network (at its end it is stripped before the back end sees it)
 
     def __post_init__(self):
         scale = _number(self.kind(), "scale", self.scale)
@@ -340,6 +341,7 @@ class Clamp(Layer):
     hi: float = 1.0
 
     torch_types = (nn.Hardtanh,)  # ReLU6 is a Hardtanh
+    lirpa_ok = False
     torch_calls = (torch.clamp, torch.clip, F.hardtanh, F.relu6)
     torch_tensor_methods = ("clamp", "clip", "clamp_", "clip_")
     onnx_ops = {"Clip": {"min", "max"}}

@@ -126,6 +126,8 @@ class Layer:
     commutes_with_relu = False
     #: its output units can be dropped by the simplification (``dead_outputs`` etc.)
     prunable = False
+    #: the optional auto_LiRPA back end bounds it as sensopt lowers it (its ReLU-chain walk)
+    lirpa_ok = True
 
     @classmethod
     def kind(cls) -> str:

@@ -247,6 +247,7 @@ class Residual(Layer):
 
     #: how the skip joins the body's output: "" adds it; "skip" / "body" concatenate, that one first
     cat = ""
+    lirpa_ok = False
 
     def __post_init__(self):
         body = tuple(self.body)
