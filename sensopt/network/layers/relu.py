@@ -1,4 +1,5 @@
-"""The ReLU kind, the one activation the bound engine relaxes (``bounds/relu.py``)."""
+"""The ReLU kind: what the bound engine puts between its blocks and relaxes (``bounds/relu.py``), as it
+relaxes the smooth maps of ``activation.py``."""
 from __future__ import annotations
 
 from dataclasses import dataclass
