@@ -113,10 +113,7 @@ class Gap:
 
     def magnitude(self, h):
         """A bound on |gap(z)| for |z| <= h (a float or a tensor)."""
-        if self.layer is None:
-            return h
-        L, g0, top = self.layer.lipschitz, abs(self.layer.g_zero), self.layer.g_sup
-        return min(L * h + g0, top) if isinstance(h, (int, float)) else torch.clamp(L * h + g0, max=top)
+        return h if self.layer is None else self.layer.g_bound(h)
 
     @property
     def rounding(self) -> float:
@@ -144,11 +141,6 @@ class CompiledNetwork:
     def depth(self) -> int:
         return len(self.blocks)
 
-    @property
-    def relu_only(self) -> bool:
-        """Every gap is a ReLU: the network is piecewise linear."""
-        return all(gap.relu for gap in self.gaps)
-
     def act(self, i: int, z):
         """The gap after block ``i`` applied to ``z``."""
         return self.gaps[i].apply(z)
@@ -157,7 +149,7 @@ class CompiledNetwork:
         for i, block in enumerate(self.blocks):
             x = block.apply(x)
             if i < len(self.blocks) - 1:
-                x = self.gaps[i].apply(x)
+                x = self.act(i, x)
         return x.reshape(x.shape[0])
 
 

@@ -109,27 +109,31 @@ class LineRestriction:
         return lo - f0, hi - f0
 
 
+def not_piecewise_linear(compiled: CompiledNetwork, maps=()) -> str | None:
+    """Why the exact line restriction does not apply to a network compiled as ``compiled``
+    and ending in the output ``maps``: a smooth map at its end or inside it; None when it is
+    piecewise linear."""
+    if maps:
+        return f"this one ends in {maps[0].kind()}"
+    smooth = [gap.layer.kind() for gap in compiled.gaps if not gap.relu]
+    return f"this one has {smooth[0]} inside" if smooth else None
+
+
 def _compiled(network_or_compiled) -> CompiledNetwork:
-    obj = network_or_compiled
+    obj, maps = network_or_compiled, ()
     if isinstance(obj, CompiledNetwork):
         compiled = obj
     elif isinstance(obj, Network):
         maps = split_output(obj)[1]
-        if maps:
-            raise NetworkError(f"the exact line restriction is for piecewise-linear networks; this one ends "
-                               f"in {maps[0].kind()}, which is not (certify without --exact)")
         compiled = compile_network(obj.to(dtype=torch.float64))
     elif isinstance(getattr(obj, "compiled", None), CompiledNetwork):  # PreparedNetwork
-        if getattr(obj, "maps", ()):
-            raise NetworkError(f"the exact line restriction is for piecewise-linear networks; this one ends "
-                               f"in {obj.maps[0].kind()}, which is not (certify without --exact)")
-        compiled = obj.compiled
+        compiled, maps = obj.compiled, obj.maps
     else:
         raise TypeError(f"expected a Network or CompiledNetwork, got {type(obj).__name__}")
-    if not compiled.relu_only:
-        smooth = next(gap.layer.kind() for gap in compiled.gaps if not gap.relu)
-        raise NetworkError(f"the exact line restriction is for piecewise-linear networks; this one has "
-                           f"{smooth} inside, which is not (certify without --exact)")
+    why = not_piecewise_linear(compiled, maps)
+    if why:
+        raise NetworkError(f"the exact line restriction is for piecewise-linear networks; {why}, which is "
+                           "not (certify without --exact)")
     if compiled.dtype != torch.float64:
         raise ValueError(f"the exact line restriction needs a float64 network, got {compiled.dtype}")
     return compiled

@@ -43,6 +43,11 @@ def split_output(network: Network):
     return Network(tuple(pre), network.input_shape, network.name), tuple(maps)
 
 
+def _box_slack(layer) -> float:
+    """The outward widening of a box through ``layer``: 64 ulp of the output's magnitude."""
+    return _SLACK * (abs(layer.scale) * layer.g_sup + abs(layer.shift) + 1.0)
+
+
 def _g(layer, z: np.ndarray) -> np.ndarray:
     return layer.g(torch.as_tensor(z, dtype=torch.float64)).numpy()
 
@@ -55,7 +60,7 @@ def _through_one(layer, lo, hi, lin_lo, lin_hi, a, b):
         def form(lin, low: bool):
             at_a, at_b = lin[:, 0] * a + lin[:, 1], lin[:, 0] * b + lin[:, 1]
             p, q = np.minimum(at_a, at_b), np.maximum(at_a, at_b)
-            m = layer.min_slope(p, q)
+            m = layer.min_slope(torch.as_tensor(p), torch.as_tensor(q)).numpy()
             anchor = p if low else q
             g_anchor = _g(layer, anchor)
             slope, icpt = m * lin[:, 0], m * (lin[:, 1] - anchor) + g_anchor
@@ -65,7 +70,7 @@ def _through_one(layer, lo, hi, lin_lo, lin_hi, a, b):
         lo_s, lo_i, lo_size = form(lin_lo, True)
         hi_s, hi_i, hi_size = form(lin_hi, False)
     sc, sh = layer.scale, layer.shift
-    box = _SLACK * (abs(sc) * layer.g_sup + abs(sh) + 1.0)
+    box = _box_slack(layer)
     if sc > 0:
         new_lo, new_hi = sc * g_lo + sh, sc * g_hi + sh
         f_lo = (sc * lo_s, sc * lo_i + sh, lo_size)
@@ -101,7 +106,7 @@ def through(maps, out: dict, a, b) -> dict:
 def margin_through(maps, margin: float) -> float:
     """A margin on the value before ``maps`` as it is after them (for the records)."""
     for layer in maps:
-        margin = layer.lipschitz * abs(layer.scale) * margin + _SLACK * (abs(layer.scale) * layer.g_sup + abs(layer.shift) + 1.0)
+        margin = layer.lipschitz * abs(layer.scale) * margin + _box_slack(layer)
     return margin
 
 

@@ -170,7 +170,8 @@ class SegmentBounder:
             self.f0 = self.prep.network.forward(family.clear.to(dev)).cpu().numpy()
             self.f1 = self.prep.network.forward(family.cond.to(dev)).cpu().numpy()
             orig = self.prep.original()
-            self.z0 = orig.forward(family.clear.to(dev)).cpu().numpy()  # before the output maps
+            # the vacuous family's point value before the output maps (f0 itself without any)
+            self.z0 = orig.forward(family.clear.to(dev)).cpu().numpy() if self.prep.maps else self.f0
             ends = torch.maximum(point_error(orig, family.clear.to(dev)),
                                  point_error(orig, family.cond.to(dev)))
         self.factor = safety_factor(self.prep.compiled)

@@ -94,15 +94,14 @@ _SLACK = 16 * 2.0 ** -53
 
 def smooth_relaxation(layer, l: torch.Tensor, u: torch.Tensor) -> ReluRelaxation:
     """A map ``g`` between blocks (tanh, sigmoid, atan: ``network/layers/activation.py``),
-    relaxed on [l, u] by two parallel lines of the least slope ``m`` of g there (g' falls
-    with |z|, so at the end farther from 0):
+    relaxed on [l, u] by two parallel lines of the least slope ``m`` of g there
+    (``OutputMap.min_slope``):
 
         g(l) + m (z - l)  <=  g(z)  <=  g(u) + m (z - u)      for z in [l, u],
 
     both by the mean value theorem; exact where l = u. The intercepts are widened outward
     against their own rounding; no slope is left to choose (``unstable`` is all False)."""
-    far = torch.where(l.abs() > u.abs(), l, u)
-    m = layer.g_prime(far) * (1 - 1e-9)
+    m = layer.min_slope(l, u)
     gl, gu = layer.g(l), layer.g(u)
     lo_i = gl - m * l
     up_i = gu - m * u

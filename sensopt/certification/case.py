@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ..bounds import PieceSet, PiecewiseBounds, PreparedNetwork, SegmentBounder, bound_family
-from ..bounds.exact import as_upper, line_restriction
+from ..bounds.exact import as_upper, line_restriction, not_piecewise_linear
 from ..core import timing
 from ..core.params import ParameterError
 from ..core.verdict import SoundnessError, decide
@@ -182,10 +182,10 @@ def certify_case(network: Network, family: Family, spec: CaseSpec, *, prepared: 
     tol, classes, budget, solver = spec.tol, list(spec.classes), spec.budget, spec.solver
     method, batch, pieces, check = spec.method, spec.batch, spec.pieces, spec.check
     prep = prepared or PreparedNetwork.of(network)
-    if spec.exact and (prep.maps or not prep.compiled.relu_only):  # before any bound is computed
-        smooth = prep.maps[0] if prep.maps else next(g.layer for g in prep.compiled.gaps if not g.relu)
+    why = not_piecewise_linear(prep.compiled, prep.maps) if spec.exact else None
+    if why:  # before any bound is computed
         raise ParameterError(f"--exact (the exact line restriction) is for piecewise-linear networks; "
-                             f"{network.name or 'this network'} has {smooth.kind()}")
+                             f"{network.name or 'this network'}: {why}")
     t0 = time.perf_counter()
     bounder = SegmentBounder(network, family, method, batch, prep)
     pb = bound_family(network, family, pieces, method, progress=progress, bounder=bounder, blocks=blocks)

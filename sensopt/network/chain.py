@@ -46,13 +46,16 @@ class LayerChain:
     ``where`` names the node in every message (its op type and position).
     """
 
-    def __init__(self, input_shape):
+    def __init__(self, input_shape, side: tuple | None = None):
+        """``side``: the :meth:`fork` token of the skip branch this chain reads (:meth:`side`)."""
         self.input_shape = tuple(int(d) for d in input_shape)
-        if len(self.input_shape) != 3 or min(self.input_shape) < 1:
-            raise NetworkError(f"input_shape must be (C,H,W) of positive sizes, got {input_shape}")
-        # a normalisation keeps a few tensors of one sample: checked before any is made
-        params.require_memory(f"the input, one sample of shape {self.input_shape} in float64 (with its "
-                              "normalisation),", 8 * 4 * numel(self.input_shape), NetworkError)
+        self.is_side, self.token = side is not None, side
+        if not self.is_side:
+            if len(self.input_shape) != 3 or min(self.input_shape) < 1:
+                raise NetworkError(f"input_shape must be (C,H,W) of positive sizes, got {input_shape}")
+            # a normalisation keeps a few tensors of one sample: checked before any is made
+            params.require_memory(f"the input, one sample of shape {self.input_shape} in float64 (with its "
+                                  "normalisation),", 8 * 4 * numel(self.input_shape), NetworkError)
         self.shape = self.input_shape  # one sample of the live tensor
         self.layers: list = []
         self.pending = None  # (a, b), tensors of self.shape: the input normalisation so far
@@ -62,8 +65,6 @@ class LayerChain:
     def _open(self, where: str) -> None:
         if self.squeezed is not None:
             raise NetworkError(f"{where} comes after the output was squeezed ({self.squeezed})")
-
-    is_side = False  # a skip branch's chain (``side``): no input normalisation there
 
     def _before_layers(self) -> bool:
         return not self.is_side and all(layer.reshape_only for layer in self.layers)
@@ -79,28 +80,27 @@ class LayerChain:
             self.fence = len(self.layers)
         return (len(self.layers), self.shape, early)
 
-    def side(self, token: tuple, where: str) -> "LayerChain":
-        """A chain for a skip's own layers (a projection shortcut), read from the tensor of
-        ``token`` (a :meth:`fork`); :meth:`residual` takes its layers as the skip."""
+    @staticmethod
+    def _skip_start(token: tuple, where: str) -> tuple:
+        """(start, shape) of a :meth:`fork` token a skip may start from."""
         start, shape, early = token
         if early:
             raise NetworkError(f"{where}: a skip connection from before the first Conv or Linear layer "
                                "is not supported")
-        side = LayerChain.__new__(LayerChain)
-        side.input_shape = side.shape = tuple(shape)
-        side.layers, side.pending, side.squeezed, side.fence = [], None, None, 0
-        side.is_side, side.token = True, token
-        return side
+        return start, shape
+
+    def side(self, token: tuple, where: str) -> "LayerChain":
+        """A chain for a skip's own layers (a projection shortcut), read from the tensor of
+        ``token`` (a :meth:`fork`); :meth:`residual` takes its layers as the skip."""
+        self._skip_start(token, where)
+        return LayerChain(token[1], side=token)
 
     def residual(self, token: tuple, where: str, cat: str = "", skip=None) -> None:
         """The live tensor plus the tensor of ``token`` (a :meth:`fork`): the layers since
         then become one Residual record, ``x + F(x)``; with ``cat`` ("skip" or "body": which
         comes first) one Concat record, the two concatenated along the channels."""
         self._open(where)
-        start, shape, early = token
-        if early:
-            raise NetworkError(f"{where}: a skip connection from before the first Conv or Linear layer "
-                               "is not supported")
+        start, shape = self._skip_start(token, where)
         if not cat and not skip and tuple(shape) != tuple(self.shape):
             raise NetworkError(f"{where}: adds a tensor of shape {shape_str(shape)} to one of shape "
                                f"{shape_str(self.shape)}")
@@ -265,4 +265,47 @@ class LayerChain:
         return Network(tuple(self.layers), self.input_shape, name)
 
 
-__all__ = ["BATCH", "LayerChain"]
+class Skips:
+    """The skips a graph reader meets on ``chain``, keyed by the reader's own tensor handles
+    (ONNX names, torch.fx nodes): tensors read twice (``fork`` tokens) and the side chains of
+    projection shortcuts that read from them. Both readers keep their skips here."""
+
+    def __init__(self, chain: LayerChain):
+        self.chain = chain
+        self.tokens: dict = {}  # tensor read twice -> its LayerChain.fork token
+        self.sides: dict = {}  # tensor a skip branch computed last -> that branch's chain
+
+    def fork(self, tensor, where: str) -> None:
+        """``tensor``, the live one, is read twice: a skip may start there."""
+        self.tokens[tensor] = self.chain.fork(where)
+
+    def branch(self, src, where: str) -> "LayerChain | None":
+        """The side chain whose live tensor is ``src`` (started when ``src`` is a fork's and
+        comes after the first layer), or None: ``src`` is an earlier tensor of no skip."""
+        side = self.sides.get(src)
+        token = self.tokens.get(src)
+        if side is None and token is not None and not token[2]:
+            side = self.chain.side(token, where)
+            self.sides[src] = side
+        return side if side is not None and self.sides.get(src) is side else None
+
+    def advance(self, side: LayerChain, src, out) -> None:
+        """``side`` read one node from ``src`` to ``out``: ``out`` is its live tensor now."""
+        del self.sides[src]
+        self.sides[out] = side
+
+    def join(self, other, where: str, cat: str = "") -> bool:
+        """The live tensor joined with ``other``: a fork's tensor (``x + F(x)``, or with ``cat``
+        a concatenation) or, for a sum, a side chain's (``P(x) + F(x)``). False when ``other``
+        is neither (the reader refuses the node)."""
+        if other in self.tokens:
+            self.chain.residual(self.tokens[other], where, cat=cat)
+            return True
+        if not cat and other in self.sides:
+            side = self.sides[other]
+            self.chain.residual(side.token, where, skip=side.layers)
+            return True
+        return False
+
+
+__all__ = ["BATCH", "LayerChain", "Skips"]

@@ -46,7 +46,7 @@ import torch
 
 from ..core import params
 from . import layers
-from .chain import LayerChain
+from .chain import LayerChain, Skips
 from .errors import NetworkError
 from .layers import BATCH
 from .model import Network
@@ -398,8 +398,7 @@ class _Reader:
         self.chain = chain
         live = self.input
         data = {live: chain.shape}  # every computed tensor -> its per-sample shape
-        tokens = {}  # tensors used twice (a skip starts there) -> their LayerChain.fork token
-        sides = {}  # tensors a skip branch computes -> its chain (LayerChain.side)
+        skips = Skips(chain)
         for i, node in enumerate(self.graph.node):
             where = _where(node, i)
             if node.domain not in ("", "ai.onnx"):
@@ -424,19 +423,16 @@ class _Reader:
                 raise NetworkError(f"unsupported {where}: it computes from constants only; "
                                    "sensopt reads constants from initializers and Constant nodes")
             if len(computed) > 1:
-                self._combine(node, op, computed, live, tokens, where, sides)
+                self._combine(node, op, computed, live, skips, where)
                 live = node.output[0]
                 data[live] = chain.shape
                 if self.uses[live] > 1:
-                    tokens[live] = chain.fork(where)
+                    skips.fork(live, where)
                 continue
             if computed[0] != live:  # a skip branch's own layer (a projection shortcut), or a branch
                 src = computed[0]
-                side = sides.get(src)
-                if side is None and src in tokens and not tokens[src][2]:  # not from before the first layer
-                    side = chain.side(tokens[src], where)
-                    side.live = src
-                if side is None or side.live != src:
+                side = skips.branch(src, where)
+                if side is None:
                     raise NetworkError(
                         f"{where} reads {ascii(src)}, not the output of the node before it "
                         f"({ascii(live)}): the graph branches; sensopt reads chains of layers with skips "
@@ -446,15 +442,14 @@ class _Reader:
                     self._read_node(node, op, ins, where)
                 finally:
                     self.chain = chain
-                side.live = node.output[0]
-                sides[side.live] = side
-                data[side.live] = side.shape
+                skips.advance(side, src, node.output[0])
+                data[node.output[0]] = side.shape
                 continue
             self._read_node(node, op, ins, where)
             live = node.output[0]
             data[live] = chain.shape
             if self.uses[live] > 1:
-                tokens[live] = chain.fork(where)
+                skips.fork(live, where)
         out = self.graph.output[0].name
         if out != live:
             raise NetworkError(f"the graph output {ascii(out)} is not the last tensor computed "
@@ -481,26 +476,21 @@ class _Reader:
         if not node.output or not node.output[0]:
             raise NetworkError(f"{where} has no output")
 
-    def _combine(self, node, op, computed, live, tokens, where: str, sides=None) -> None:
-        """A node reading two computed tensors: an identity skip ``x + F(x)`` (an Add or a
-        Sum of the live tensor and one it was computed from), else refused by name."""
+    def _combine(self, node, op, computed, live, skips, where: str) -> None:
+        """A node reading two computed tensors: a skip (an Add or a Sum of the live tensor and
+        one it was computed from, or a projection shortcut's; a Concat of the live tensor and
+        one it was computed from), else refused by name."""
         other = [n for n in computed if n != live]
-        pair = op in ("Add", "Sum") and len(computed) == 2 and live in computed and len(other) == 1 \
-            and not node.attribute
-        if pair and other[0] in tokens:
-            self.chain.residual(tokens[other[0]], where)
+        two = len(computed) == 2 and live in computed and len(other) == 1
+        if op in ("Add", "Sum") and two and not node.attribute and skips.join(other[0], where):
             return
-        if pair and sides and other[0] in sides:  # P(x) + F(x): the side chain's layers are P
-            side = sides[other[0]]
-            self.chain.residual(side.token, where, skip=side.layers)
-            return
-        if op == "Concat" and len(computed) == 2 and live in computed and len(other) == 1 and other[0] in tokens:
+        if op == "Concat" and two and other[0] in skips.tokens:
             axis = next((int(self.onnx.helper.get_attribute_value(a)) for a in node.attribute if a.name == "axis"), None)
             rank = len(self.chain.shape) + 1
             if axis is None or not -rank <= axis < rank or axis % rank != 1:
                 raise NetworkError(f"unsupported {where}: a concatenation along axis {axis}; sensopt reads "
                                    "cat(x, F(x)) along the channels (axis 1)")
-            self.chain.residual(tokens[other[0]], where, cat="skip" if computed[0] == other[0] else "body")
+            skips.join(other[0], where, cat="skip" if computed[0] == other[0] else "body")
             return
         if op in ("Add", "Sum"):
             raise NetworkError(

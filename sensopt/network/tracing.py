@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import layers
-from .chain import LayerChain
+from .chain import LayerChain, Skips
 from .errors import NetworkError
 from .layers import BATCH, Flatten
 from .model import Network
@@ -180,8 +180,7 @@ class _Reader:
         self.kind: dict = {}  # node -> "data" | "const" | "size"
         self.value: dict = {}  # const and size nodes -> their value
         self.shape: dict = {}  # data nodes -> the per-sample shape they had
-        self.tokens: dict = {}  # data nodes read twice -> their LayerChain.fork token
-        self.sides: dict = {}  # data nodes a skip branch computes -> its chain (LayerChain.side)
+        self.skips = Skips(self.chain)  # data nodes read twice, and the projection shortcuts' chains
         self.live = None
 
     # -- values ------------------------------------------------------------------------------
@@ -229,7 +228,7 @@ class _Reader:
                         "sensopt needs one tensor (the steering output)"
                     )
                 if out is not self.live:
-                    branch = f", computed on a branch beside {self.live.name!r}" if out in self.sides else ""
+                    branch = f", computed on a branch beside {self.live.name!r}" if out in self.skips.sides else ""
                     raise NetworkError(f"{where}: forward returns {out.name!r}{branch}, not the last tensor "
                                        "computed; the graph is not a chain")
                 return self.chain.finish(name)
@@ -248,23 +247,18 @@ class _Reader:
         self.live = node
         # read twice for its values (not only its size): a skip starts here
         if node.op != "placeholder" and sum(1 for user in node.users if not _size_only(user)) > 1:
-            self.tokens[node] = self.chain.fork(where)
+            self.skips.fork(node, where)
 
     def _combine(self, node, op, data, where: str) -> None:
         """A node reading two computed tensors: an identity skip ``x + F(x)``, else refused."""
         args = [a for a in node.args if isinstance(a, fx.Node)]
         other = [n for n in data if n is not self.live]
         plain_add = op == "add" and not node.kwargs and len(node.args) == 2 and len(args) == 2
-        if plain_add and len(data) == 2 and self.live in data and len(other) == 1 and other[0] in self.tokens:
-            self.chain.residual(self.tokens[other[0]], where)
+        two = len(data) == 2 and self.live in data and len(other) == 1
+        if plain_add and two and self.skips.join(other[0], where):
             self._set_data(node, where)
             return
-        if plain_add and len(data) == 2 and self.live in data and len(other) == 1 and other[0] in self.sides:
-            side = self.sides[other[0]]  # P(x) + F(x): the side chain's layers are P
-            self.chain.residual(side.token, where, skip=side.layers)
-            self._set_data(node, where)
-            return
-        if op == "cat" and len(data) == 2 and self.live in data and len(other) == 1 and other[0] in self.tokens:
+        if op == "cat" and two and other[0] in self.skips.tokens:
             a = _bind(lambda tensors, dim=0: None, node.args, node.kwargs, where)
             parts = list(a["tensors"]) if isinstance(a["tensors"], (list, tuple)) else []
             rank = len(self.chain.shape) + 1
@@ -272,7 +266,7 @@ class _Reader:
             if len(parts) != 2 or not isinstance(dim, int) or not -rank <= dim < rank or dim % rank != 1:
                 raise NetworkError(f"unsupported {where}: a concatenation along dim {dim!r}; sensopt reads "
                                    "torch.cat([x, f(x)], 1) along the channels")
-            self.chain.residual(self.tokens[other[0]], where, cat="skip" if parts[0] is other[0] else "body")
+            self.skips.join(other[0], where, cat="skip" if parts[0] is other[0] else "body")
             self._set_data(node, where)
             return
         if op == "add":
@@ -330,11 +324,8 @@ class _Reader:
             return
         if data[0] is not self.live:  # a skip branch's own layer (a projection shortcut), or a branch
             src = data[0]
-            side = self.sides.get(src)
-            if side is None and src in self.tokens and not self.tokens[src][2]:  # not before the first layer
-                side = self.chain.side(self.tokens[src], where)
-                side.live = src
-            if side is None or side.live is not src:
+            side = self.skips.branch(src, where)
+            if side is None:
                 raise _NotChain(src)
             main, live = self.chain, self.live
             self.chain, self.live = side, src
@@ -343,8 +334,7 @@ class _Reader:
             finally:
                 self.chain, self.live = main, live
             self.kind[node], self.shape[node] = "data", side.shape
-            side.live = node
-            self.sides[node] = side
+            self.skips.advance(side, src, node)
             return
         self._dispatch(op, node, i, where)
         self._set_data(node, where)

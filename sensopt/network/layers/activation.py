@@ -22,7 +22,6 @@ import math
 from dataclasses import dataclass
 from numbers import Real
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -40,25 +39,21 @@ def _number(kind: str, name: str, v) -> float:
     return float(v)
 
 
-class _Scalar(nn.Module):
-    """``scale * fn(x) + shift`` as a torch module (auto_LiRPA and tests)."""
+class _Elementwise(nn.Module):
+    """An elementwise kind's own forward as a torch module (tests; it holds no tensors)."""
 
-    def __init__(self, fn, scale: float, shift: float):
+    def __init__(self, layer):
         super().__init__()
-        self.fn, self.scale, self.shift = fn, float(scale), float(shift)
+        self.layer = layer
 
     def forward(self, x):
-        y = self.fn(x)
-        if self.scale != 1.0:
-            y = y * self.scale
-        if self.shift != 0.0:
-            y = y + self.shift
-        return y
+        return self.layer.forward(x)
 
 
 @dataclass(frozen=True)
 class OutputMap(Layer):
-    """``scale * g(z) + shift`` elementwise, bounded at the network's output only."""
+    """``scale * g(z) + shift`` elementwise: the output map at the network's end, a relaxed gap
+    of the engine inside it."""
 
     scale: float = 1.0
     shift: float = 0.0
@@ -99,11 +94,16 @@ class OutputMap(Layer):
             return self.kind()
         return f"{self.scale:g}*{self.kind()}{self.shift:+g}" if self.shift else f"{self.scale:g}*{self.kind()}"
 
-    def min_slope(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    def min_slope(self, p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """A lower bound on g' over [p, q] (elementwise, p <= q): g' falls with |z|, so its
         least value is at the end farther from 0; taken a little low against rounding."""
-        far = np.where(np.abs(p) > np.abs(q), p, q)
-        return self.g_prime(torch.as_tensor(far, dtype=torch.float64)).numpy() * (1 - 1e-9)
+        return self.g_prime(torch.where(p.abs() > q.abs(), p, q)) * (1 - 1e-9)
+
+    def g_bound(self, h):
+        """A bound on |g(z)| for |z| <= h (a number or a tensor): L h + |g(0)|, at most sup|g|."""
+        if isinstance(h, (int, float)):
+            return min(self.lipschitz * h + abs(self.g_zero), self.g_sup)
+        return torch.clamp(self.lipschitz * h + abs(self.g_zero), max=self.g_sup)
 
     # -- readers -----------------------------------------------------------------------------
 
@@ -147,7 +147,7 @@ class OutputMap(Layer):
     # -- torch, export -----------------------------------------------------------------------
 
     def torch_module(self, device=None, dtype=None):
-        return _Scalar(type(self).g, self.scale, self.shift)
+        return _Elementwise(self)
 
     def onnx_nodes(self, w, cur, i):
         w.node(self.onnx_op, [cur], [f"g{i}"], name=f"{self.onnx_op.lower()}{i}")
@@ -176,8 +176,7 @@ class OutputMap(Layer):
     # -- simplification ----------------------------------------------------------------------
 
     def magnitude(self, h):
-        bound = torch.clamp(self.lipschitz * h + abs(self.g_zero), max=self.g_sup)
-        return abs(self.scale) * bound + abs(self.shift)
+        return abs(self.scale) * self.g_bound(h) + abs(self.shift)
 
     def abs_apply(self, err):
         return self.lipschitz * abs(self.scale) * err
@@ -324,15 +323,6 @@ def _stacked(shape, k: int) -> tuple:
     return (k * shape[0],) + tuple(shape[1:])
 
 
-class _Clamp(nn.Module):
-    def __init__(self, lo, hi):
-        super().__init__()
-        self.lo, self.hi = lo, hi
-
-    def forward(self, x):
-        return torch.clamp(x, None if math.isinf(self.lo) else self.lo, None if math.isinf(self.hi) else self.hi)
-
-
 @dataclass(frozen=True)
 class Clamp(Layer):
     """``clamp(x, lo, hi)`` elementwise (either end may be infinite, not both)."""
@@ -373,10 +363,10 @@ class Clamp(Layer):
 
     @classmethod
     def from_call(cls, reader, name, args, kwargs, where):
-        if name in (F.hardtanh,):
+        if name is F.hardtanh:
             a = reader.bind(lambda input, min_val=-1.0, max_val=1.0, inplace=False: None, args, kwargs, where)
             lo, hi = a["min_val"], a["max_val"]
-        elif name in (F.relu6,):
+        elif name is F.relu6:
             a = reader.bind(lambda input, inplace=False: None, args, kwargs, where)
             lo, hi = 0.0, 6.0
         else:
@@ -435,9 +425,7 @@ class Clamp(Layer):
     # -- torch, export -----------------------------------------------------------------------
 
     def torch_module(self, device=None, dtype=None):
-        if math.isfinite(self.lo) and math.isfinite(self.hi):
-            return nn.Hardtanh(self.lo, self.hi)
-        return _Clamp(self.lo, self.hi)
+        return _Elementwise(self)
 
     def onnx_nodes(self, w, cur, i):
         lo = w.const(f"clip_lo{i}", self.lo) if math.isfinite(self.lo) else ""

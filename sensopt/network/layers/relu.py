@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import NetworkError
+from ..tensors import numel
 from .base import Layer
 
 
@@ -50,10 +51,7 @@ class ReLU(Layer):
         return True
 
     def relu_units(self, in_shape):
-        n = 1
-        for d in in_shape:
-            n *= int(d)
-        return n
+        return numel(in_shape)
 
     def torch_module(self, device=None, dtype=None):
         return nn.ReLU()

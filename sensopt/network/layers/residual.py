@@ -1,9 +1,9 @@
-"""The Residual kind: an identity skip, ``y = x + F(x)``, with ``F`` a chain of layer records.
+"""The skip kinds: Residual, ``y = P(x) + F(x)`` (P the identity or affine: a projection
+shortcut), and Concat, ``y = cat(x, F(x))``, with ``F`` and ``P`` chains of layer records.
 
-A Network is then a series-parallel graph: a chain whose links may be residual blocks,
-nested to any depth. The readers make one where a graph adds a tensor to an earlier one it
-was computed from (``LayerChain.residual``); a skip with layers of its own (a projection
-shortcut) or a concatenation is refused by name.
+A Network is then a series-parallel graph: a chain whose links may be such blocks, nested
+to any depth. The readers make one where a graph adds (or concatenates) a tensor and one
+computed from it (``LayerChain.residual``); other branches are refused by name.
 
 The bound engine needs no new rule: the kind lowers to the affine operators and ReLUs it
 already bounds. Each operator of the body becomes a :class:`BoundCarry` that computes that
@@ -26,6 +26,7 @@ from ..errors import NetworkError
 from ..ops import BoundAffine
 from ..tensors import numel
 from .base import Layer
+
 
 def concat_shape(a: tuple, b: tuple) -> tuple:
     """The shape of two samples concatenated along their first axis (channels or features)."""
@@ -227,13 +228,15 @@ class BoundCarry(BoundAffine):
         return torch.cat([reach.reshape(1, -1), bad_c], dim=1)
 
 
-class _ResidualModule(nn.Module):
-    def __init__(self, body: nn.Sequential, skip: nn.Sequential):
+class _Branches(nn.Module):
+    """A skip kind as a torch module: its body and its skip as modules, joined as it joins them."""
+
+    def __init__(self, body: nn.Sequential, skip: nn.Sequential, join):
         super().__init__()
-        self.body, self.skip = body, skip
+        self.body, self.skip, self.join = body, skip, join
 
     def forward(self, x):
-        return self.skip(x) + self.body(x)
+        return self.join(self.skip(x), self.body(x))
 
 
 @dataclass(frozen=True, eq=False)
@@ -273,10 +276,16 @@ class Residual(Layer):
             shape = layer.out_shape(shape)
         return tuple(shape)
 
-    def _through_skip(self, hook: str, x):
-        for layer in self.skip:
+    @staticmethod
+    def _walk(layers, hook: str, x):
+        """``layers``' ``hook`` (forward, magnitude, abs_apply) applied in turn."""
+        for layer in layers:
             x = getattr(layer, hook)(x)
         return x
+
+    def _both(self, hook: str, x):
+        """The skip's and the body's ``hook`` of ``x``, joined."""
+        return self._join(self._walk(self.skip, hook, x), self._walk(self.body, hook, x))
 
     def _shapes(self, shape):
         shapes = [tuple(shape)]
@@ -285,7 +294,7 @@ class Residual(Layer):
         return shapes
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self._join(self._through_skip("forward", x), self._through_body("forward", x))
+        return self._both("forward", x)
 
     def out_shape(self, shape):
         out, skip = self._shapes(shape)[-1], self._skip_shape(shape)
@@ -369,8 +378,8 @@ class Residual(Layer):
     # -- torch, export -----------------------------------------------------------------------
 
     def torch_module(self, device=None, dtype=None):
-        return _ResidualModule(nn.Sequential(*[layer.torch_module(device, dtype) for layer in self.body]),
-                               nn.Sequential(*[layer.torch_module(device, dtype) for layer in self.skip]))
+        module = lambda layers: nn.Sequential(*[layer.torch_module(device, dtype) for layer in layers])  # noqa: E731
+        return _Branches(module(self.body), module(self.skip), self._join)
 
     def onnx_nodes(self, w, cur, i):
         y, x = cur, cur
@@ -378,45 +387,38 @@ class Residual(Layer):
             y = layer.onnx_nodes(w, y, f"{i}_{j}")
         for j, layer in enumerate(self.skip):
             x = layer.onnx_nodes(w, x, f"{i}_s{j}")
+        return self._onnx_join(w, x, y, i)
+
+    def _onnx_join(self, w, x, y, i) -> str:
         w.node("Add", [x, y], [f"r{i}"], name=f"residual{i}")
         return f"r{i}"
 
     def float_error(self, st):
-        """The body's rules on a copy of the state (``fork``), then the sum (``join_add``: the
-        errors add, and the graph's own addition rounds by at most u of its magnitude)."""
+        """The body's rules on a copy of the state (``fork``), the skip's on the state, then
+        the join (``_float_join``)."""
         body = st.fork()
         for layer in self.body:
             layer.float_error(body)
         for layer in self.skip:
             layer.float_error(st)
+        self._float_join(st, body)
+
+    @staticmethod
+    def _float_join(st, body) -> None:
+        """The sum (``join_add``: the errors add, and the graph's own addition rounds by at
+        most u of its magnitude)."""
         st.join_add(body)
 
     # -- simplification ----------------------------------------------------------------------
-
-    def _through_body(self, hook: str, x):
-        """The body's layers' ``hook`` (forward, magnitude, abs_apply) applied in turn."""
-        for layer in self.body:
-            x = getattr(layer, hook)(x)
-        return x
 
     def _join(self, x, y):
         return x + y
 
     def magnitude(self, h):
-        return self._join(self._through_skip("magnitude", h), self._through_body("magnitude", h))
+        return self._both("magnitude", h)
 
     def abs_apply(self, err):
-        return self._join(self._through_skip("abs_apply", err), self._through_body("abs_apply", err))
-
-
-class _ConcatModule(nn.Module):
-    def __init__(self, body: nn.Sequential, skip_first: bool):
-        super().__init__()
-        self.body, self.skip_first = body, skip_first
-
-    def forward(self, x):
-        y = self.body(x)
-        return torch.cat([x, y] if self.skip_first else [y, x], dim=1)
+        return self._both("abs_apply", err)
 
 
 @dataclass(frozen=True, eq=False)
@@ -452,22 +454,12 @@ class Concat(Residual):
     def describe(self) -> str:
         return f"Concat({self.first} first: " + " ".join(layer.describe() for layer in self.body) + ")"
 
-    def torch_module(self, device=None, dtype=None):
-        return _ConcatModule(nn.Sequential(*[layer.torch_module(device, dtype) for layer in self.body]),
-                             self.first == "skip")
-
-    def onnx_nodes(self, w, cur, i):
-        y = cur
-        for j, layer in enumerate(self.body):
-            y = layer.onnx_nodes(w, y, f"{i}_{j}")
-        w.node("Concat", self._parts(cur, y), [f"r{i}"], name=f"concat{i}", axis=1)
+    def _onnx_join(self, w, x, y, i) -> str:
+        w.node("Concat", self._parts(x, y), [f"r{i}"], name=f"concat{i}", axis=1)
         return f"r{i}"
 
-    def float_error(self, st):
+    def _float_join(self, st, body) -> None:
         """Concatenation moves values: the skip's and the body's states side by side, exact."""
-        body = st.fork()
-        for layer in self.body:
-            layer.float_error(body)
         if self.first == "skip":
             st.join_concat([body], 1)
             return
