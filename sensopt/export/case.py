@@ -35,11 +35,10 @@ from ..core.provenance import file_sha256, git_commit
 from ..core.storage import check_folder, check_run_files, read_json, write_bytes, write_json, write_text
 from ..core.verdict import vnncomp_status
 from ..family import make_family
-from ..network.errors import NetworkError
 from . import vnnlib
 from .floaterror import FLOAT, FloatRuleError, piece_errors
 from .piece import (CONVENTION, OUTPUT, WIDENING_SHARE, ExportError, Piece, _Writer, _onnx, _reproduces, _segment,
-                    _stem, onnx_model, prepare)
+                    _stem, finish_model, onnx_model, prepare)
 
 #: per-pose constants of a pose graph (everything else is the network's, shared)
 _POSE_CONSTANTS = frozenset({"s_lo", "s_hi", "delta", "clear", "frame_shape"})
@@ -49,22 +48,9 @@ _ALIGN = 64
 def _network_model(network, dtype: str):
     """The network alone as ONNX: X [1, C, H, W] -> Y [1, 1] (for pixel counterexamples)."""
     onnx, helper, numpy_helper = _onnx()
-    t = FLOAT[dtype][0]
     elem = onnx.TensorProto.FLOAT if dtype == "float32" else onnx.TensorProto.DOUBLE
-    w = _Writer(helper, numpy_helper, t)
-    cur = "X"
-    for i, layer in enumerate(network.layers):
-        try:
-            cur = layer.onnx_nodes(w, cur, i)
-        except NetworkError as exc:
-            raise ExportError(f"layer {i} ({type(layer).__name__}): {exc} in sensopt export") from None
-    w.node("Reshape", [cur, w.const("out_shape", [1, 1], np.int64)], ["Y"], name="output")
-    graph = helper.make_graph(w.nodes, "sensopt_network",
-                              [helper.make_tensor_value_info("X", elem, [1, *network.input_shape])],
-                              [helper.make_tensor_value_info("Y", elem, [1, 1])], w.inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], producer_name="sensopt",
-                              producer_version=__version__)
-    model.ir_version = 7
+    w = _Writer(helper, numpy_helper, FLOAT[dtype][0])
+    model = finish_model(w, network, "X", 0, "sensopt_network", [1, *network.input_shape], elem)
     onnx.checker.check_model(model, full_check=True)
     return model
 

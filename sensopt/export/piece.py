@@ -134,6 +134,26 @@ class _Writer:
 
 
 # ----- the ONNX graph --------------------------------------------------------------------------
+def finish_model(w, network, cur: str, start: int, name: str, x_shape, elem, doc: str = ""):
+    """The ModelProto of the nodes ``w`` holds so far, then the network's layers from
+    ``start`` reading ``cur``, and the output reshaped to Y [1, 1]; input X of ``x_shape``."""
+    helper = w.helper
+    for i, layer in enumerate(network.layers):
+        if i < start:
+            continue
+        try:
+            cur = layer.onnx_nodes(w, cur, i)
+        except NetworkError as exc:  # a kind without an ONNX form
+            raise ExportError(f"layer {i} ({type(layer).__name__}): {exc} in sensopt export") from None
+    w.node("Reshape", [cur, w.const("out_shape", [1, 1], np.int64)], ["Y"], name="output")
+    graph = helper.make_graph(w.nodes, name, [helper.make_tensor_value_info("X", elem, list(x_shape))],
+                              [helper.make_tensor_value_info("Y", elem, [1, 1])], w.inits, doc_string=doc)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
+                              producer_name="sensopt", producer_version=__version__, doc_string=doc)
+    model.ir_version = IR_VERSION
+    return model
+
+
 def onnx_model(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "float32",
                doc: str = "", metadata: dict | None = None, check: bool = True):
     """The ONNX ModelProto of s -> f(clear + clip(s, s_lo, s_hi) delta), input X [1, 1],
@@ -142,7 +162,7 @@ def onnx_model(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "fl
     t = _FLOAT[dtype][0]
     elem = onnx.TensorProto.FLOAT if dtype == "float32" else onnx.TensorProto.DOUBLE
     w = _Writer(helper, numpy_helper, t)
-    inits, nodes, const = w.inits, w.nodes, w.const
+    nodes, const = w.nodes, w.const
 
     fold = fold_first(network, clear, delta)
     if fold is None:  # x = clear + s delta, then every layer
@@ -159,22 +179,7 @@ def onnx_model(network, clear, delta, s_lo: float, s_hi: float, dtype: str = "fl
                                   name="segment"))
     nodes.append(helper.make_node("Reshape", ["x_flat", const("frame_shape", [1, *shape], np.int64)],
                                   ["x"], name="frame"))
-    cur = "x"
-    for i, layer in enumerate(network.layers):
-        if i < start:
-            continue
-        try:
-            cur = layer.onnx_nodes(w, cur, i)
-        except NetworkError as exc:  # a kind without an ONNX form
-            raise ExportError(f"layer {i} ({type(layer).__name__}): {exc} in sensopt export") from None
-    nodes.append(helper.make_node("Reshape", [cur, const("out_shape", [1, 1], np.int64)], ["Y"],
-                                  name="output"))
-    graph = helper.make_graph(nodes, "sensopt_piece", [helper.make_tensor_value_info("X", elem, [1, 1])],
-                              [helper.make_tensor_value_info("Y", elem, [1, 1])], inits,
-                              doc_string=doc)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
-                              producer_name="sensopt", producer_version=__version__, doc_string=doc)
-    model.ir_version = IR_VERSION
+    model = finish_model(w, network, "x", start, "sensopt_piece", [1, 1], elem, doc)
     if metadata:
         helper.set_model_props(model, {str(k): str(v) for k, v in metadata.items()})
     if check:  # graphs that differ only in their constants are checked once
