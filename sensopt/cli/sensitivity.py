@@ -425,7 +425,7 @@ def _whatif_drives(res, src, args):
                 if log:
                     log(f"driving {student} in {condition} ({col.label}: {params.vehicle.name}, "
                         f"{params.speed:.4g} m/s)")
-                memo[key] = redrive_kept(built, student, condition, col.inputs, col.vehicle, profile,
+                memo[key] = redrive_kept(built, student, condition, params, loop, profile,
                                          folder=cache_root() / "whatif", trust_edited=args.trust_edited, log=log)
             out[case][col.label] = memo[key]
     files = (built.manifest or {}).get("files", {})

@@ -67,23 +67,14 @@ def world_setup(spec, inputs, preset: str | None = None):
     return params, loop
 
 
-def redrive(built, student, condition: str, inputs, preset: str | None = None, profile="1", *,
-            trust_edited: bool = False, log=None) -> DriveResult:
-    """The study's laps of ``student`` in ``condition`` through ``profile`` (a strength, or a
-    spec of :func:`.drive.parse_profile_spec`) on the vehicle and at the speed of ``inputs``
-    and ``preset`` (:func:`world_setup`)."""
-    params, loop = world_setup(_world_spec(built), inputs, preset)
-    return drive_profile(built, student, condition, profile, trust_edited=trust_edited, params=params,
-                         loop=loop, log=log)
-
-
-def redrive_kept(built, student: str, condition: str, inputs, preset: str | None = None, profile="1", *,
+def redrive_kept(built, student: str, condition: str, params, loop, profile="1", *,
                  folder=None, trust_edited: bool = False, log=None) -> dict:
-    """:func:`drive_summary` of :func:`redrive`, kept in ``folder`` (None: driven each time)
-    and taken back from it when it was driven from the same study, student, condition,
-    profile, loop, laps, vehicle and speed by this sensopt."""
+    """:func:`drive_summary` of the study's laps of ``student`` in ``condition`` through
+    ``profile`` (a strength, or a spec of :func:`.drive.parse_profile_spec`) with the vehicle,
+    speed and loop ``params``, ``loop`` (:func:`world_setup`'s), kept in ``folder`` (None:
+    driven each time) and taken back from it when it was driven from the same study,
+    student, condition, profile, loop, laps, vehicle and speed by this sensopt."""
     spec = _world_spec(built)
-    params, loop = world_setup(spec, inputs, preset)
     prof = parse_profile_spec(profile, built, trust_edited=trust_edited)
     identity = {"what": "whatif drive", "study": built.config.name, "digest": (built.manifest or {}).get("digest"),
                 "student": _student_sha(built, student), "condition": condition,
@@ -114,4 +105,4 @@ def drive_summary(result: DriveResult, params) -> dict:
             "seconds": float(result.seconds)}
 
 
-__all__ = ["drive_summary", "redrive", "redrive_kept", "world_setup"]
+__all__ = ["drive_summary", "redrive_kept", "world_setup"]
