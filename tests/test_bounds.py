@@ -640,8 +640,10 @@ def test_alpha_options_are_checked_and_zero_steps_is_crown():
     centre, direction = _t((clear + cond) / 2), _t((cond - clear) / 2)
     crown = propagate(compiled, centre, direction, "crown")
     still = propagate(compiled, centre, direction, "alpha", alpha_options=AlphaOptions(steps=0))
+    # crown ends its output passes at the sparse first ReLU, alpha crosses it densely: the
+    # same bound summed in another order
     for name in ("lo", "hi", "lo_w", "lo_k", "hi_w", "hi_k"):
-        assert torch.equal(getattr(crown, name), getattr(still, name)), name
+        assert torch.allclose(getattr(crown, name), getattr(still, name), rtol=0, atol=1e-13), name
 
 
 # ---------------------------------------------------------------------- simplification

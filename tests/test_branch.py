@@ -243,3 +243,20 @@ def test_windowed_witnesses_are_members_over_the_whole_route(seed):
             assert cls.base.contains(w), (o.profile_class, w)
             worst = road(net, fam, np.asarray(w)[:, None], window=cls.window)[pick][0]
             assert worst == pytest.approx(exh, abs=1e-9), (o.profile_class, worst, exh)
+
+
+def test_only_the_poses_that_carry_the_gap_are_split():
+    from sensopt.certification.branch import worth_splitting
+
+    gap = 1.0
+    # one pose holds almost all the excess: splitting it alone leaves a mean of 0.3 < gap / 2
+    e = np.array([0.3, 0.3, 9.0, 0.3, 0.3, 0.3, 0.3, 0.3, 0.3, 0.3])
+    assert worth_splitting(e, gap).tolist() == [i == 2 for i in range(10)]
+    # every pose above half the gap, none alone enough: the largest go first until the rest
+    # keep their mean within gap / 2
+    e = np.array([0.6, 0.9, 0.8, 0.7])
+    want = worth_splitting(e, gap)
+    assert want.tolist() == [False, True, True, False]
+    assert e[~want].sum() <= gap * e.size / 2 < e[~want].sum() + e[want].min()
+    # nothing to gain anywhere: still the largest, so a round always splits something
+    assert worth_splitting(np.array([0.0, -1e-12, 0.0]), gap).sum() == 1

@@ -207,7 +207,7 @@ class _Engine:
         minus, plus = self.end_values(k)
         out = []
         for i, (relax, zm, zp) in enumerate(zip(self.relax[:k], minus, plus)):
-            if relax is None:  # the sparse first ReLU takes the end itself (FirstRelu.close)
+            if relax is None or (i == 0 and self.first is not None):  # FirstRelu.close takes the end itself
                 out.append(None)
                 continue
             if not self.net.gaps[i].relu:  # a smooth map's slopes are its relaxation's, fixed
@@ -355,7 +355,7 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
     mags = [float(input_abs), K1.abs() + aw]  # |input| of every block, for the rounding error
     del aw
     sparse = None
-    if method in ("forward", "fast") and net.gaps[0].relu:
+    if method in ("forward", "fast", "crown") and net.gaps[0].relu:
         op = sparse_operator(net.blocks[1])
         sparse = None if op is None else FirstRelu(op, K1, W1, l, u, max_elems)
     eng = _Engine(net, K1, W1, max_elems, sparse)
@@ -365,7 +365,8 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
         block = net.blocks[idx]
         l, u = _floor(net.blocks[idx - 1], l, u)
         if idx == 1 and sparse is not None:
-            eng.relax.append(None)
+            # crown's windowed intermediate passes still cross the first ReLU densely
+            eng.relax.append(net.gaps[0].relax(l, u) if method == "crown" else None)
             stats["unstable"].append(sparse.unstable)
             chain = _Chain(*sparse.chain)
         else:

@@ -94,6 +94,24 @@ def window_mean(dev: np.ndarray, W: int | None):
     return float(m[i]), i
 
 
+def worth_splitting(excess: np.ndarray, gap: float) -> np.ndarray:
+    """Which poses to split: the fewest, largest excess first, that leave the others' mean
+    excess at most half the gap.
+
+    The round's certified value is the mean over the window of the pieces' bounds at s*,
+    and its replay the mean of the deviations there, so U - L is at most the mean excess.
+    Splitting only these (rather than every pose whose excess passes a fixed threshold)
+    spends pieces where the gap is; the half left to the split poses is what their
+    children must close. Always at least the largest."""
+    e = np.maximum(np.asarray(excess, dtype=np.float64), 0.0)
+    order = np.argsort(-e, kind="stable")
+    left = e.sum() - np.cumsum(e[order])  # the excess of the poses not split, after k + 1
+    k = int(np.argmax(left <= gap * e.size / 2)) + 1
+    want = np.zeros(e.size, dtype=bool)
+    want[order[:k]] = True
+    return want
+
+
 class Refinement:
     """The shared state of one case's branch and bound: pieces, replays, budget."""
 
@@ -240,9 +258,7 @@ class Refinement:
                 raise SoundnessError(
                     f"{cls.name}: the bound at pose {p}, s = {m.profile[p]:.9g} is below the "
                     f"network's deviation by {-excess[same].min():.3g}")
-            want = excess > gap / 2
-            if not want.any():
-                want = excess >= excess.max()
+            want = worth_splitting(excess, gap)
             idx = g.piece_index(m.profile)[poses[want]]
             order = np.argsort(-excess[want])
             idx = idx[order]
