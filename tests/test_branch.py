@@ -260,3 +260,22 @@ def test_only_the_poses_that_carry_the_gap_are_split():
     assert e[~want].sum() <= gap * e.size / 2 < e[~want].sum() + e[want].min()
     # nothing to gain anywhere: still the largest, so a round always splits something
     assert worth_splitting(np.array([0.0, -1e-12, 0.0]), gap).sum() == 1
+
+
+def test_crown_cases_refine_with_fast_children_and_say_so():
+    net, fam, case = refined(0)
+    assert case.record().other["bounds"]["method"] == "crown"
+    assert case.record().other["bounds"]["refine_method"] == "fast"
+    # the sibling shares the per-pose work and bounds the same pieces as a fresh fast bounder
+    from sensopt.bounds import SegmentBounder
+
+    crown = SegmentBounder(net, fam, "crown")
+    fast = crown.sibling("fast")
+    assert fast.method == "fast" and crown.method == "crown" and fast.alpha is crown.alpha
+    pose, a, b = np.array([0, 1, 1]), np.array([0.0, 0.25, 0.5]), np.array([0.5, 0.5, 1.0])
+    got, want = fast.bound(pose, a, b), SegmentBounder(net, fam, "fast").bound(pose, a, b)
+    for k in ("lo", "hi", "lin_lo", "lin_hi"):
+        np.testing.assert_array_equal(got[k], want[k])
+    assert crown.sibling("crown") is crown
+    with pytest.raises(ValueError, match="engine method"):
+        crown.sibling("auto_lirpa_crown")

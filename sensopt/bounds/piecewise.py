@@ -6,6 +6,8 @@ Each bound says which interval of s it is sound on: piece i of pose p is [a[p,i]
 """
 from __future__ import annotations
 
+import copy
+
 import time
 from dataclasses import dataclass, field
 
@@ -185,6 +187,20 @@ class SegmentBounder:
         if method not in ENGINE_METHODS:
             self.backend = AutoLirpaBounder(method, self.prep, family.clear.to(dev),
                                             family.delta.to(dev))
+
+    def sibling(self, method: str) -> "SegmentBounder":
+        """A bounder of the same family and network with another engine method, sharing
+        everything computed once per pose (first block, end-point values and rounding);
+        its own counts, time and largest margin start from this one's margin."""
+        if method == self.method:
+            return self
+        if method not in ENGINE_METHODS or self.backend is not None:
+            raise ValueError(f"a sibling bounder runs an engine method ({', '.join(ENGINE_METHODS)}) "
+                             f"beside an engine method, not {method!r} beside {self.method!r}")
+        twin = copy.copy(self)
+        twin.method, twin.pieces_bounded, twin.seconds = method, 0, 0.0
+        twin.stats = {"unstable": None, "backward_rows": None}
+        return twin
 
     @property
     def backend_name(self) -> str:

@@ -16,6 +16,7 @@ import torch
 
 from ..bounds import PieceSet, PiecewiseBounds, PreparedNetwork, SegmentBounder, bound_family
 from ..bounds.exact import as_upper, line_restriction, not_piecewise_linear
+from ..bounds.methods import refine_method
 from ..core import timing
 from ..core.params import ParameterError
 from ..core.verdict import SoundnessError, decide
@@ -115,6 +116,7 @@ class CaseResult:
     timings: dict = field(default_factory=dict)
     evaluations: int = 0
     pieces: PieceSet | None = None  # the refined pieces at the end
+    refine_method: str | None = None  # what the split pieces' children were bounded with
     budget: Budget | None = None
     exact: dict | None = None  # region counts of the exact line restriction, when computed
 
@@ -139,6 +141,7 @@ class CaseResult:
                 "backward_rows_per_layer": pb.stats.get("backward_rows", []),
                 "removed_units": pb.stats.get("removed_units", 0),
                 "simplify_error": float(pb.stats.get("simplify_error", 0.0)),
+                "refine_method": self.refine_method or pb.method,
                 "refined_pieces": int(refined.N) if refined is not None else int(pb.P * pb.pieces),
                 "refined_pieces_per_pose_max": int(refined.counts().max()) if refined is not None else int(pb.pieces),
                 "refined_width_min": float((refined.b - refined.a).min()) if refined is not None else float((pb.b - pb.a).min()),
@@ -200,7 +203,10 @@ def certify_case(network: Network, family: Family, spec: CaseSpec, *, prepared: 
         return prep.search_forward(x.to(device=prep.compiled.device, dtype=torch.float32)).double()
 
     P = family.P
-    ref = Refinement(network, family, bounder, PieceSet.from_bounds(pb), budget, solver)
+    # a split piece's children are bounded by the refinement's method (crown's: fast), each
+    # keeping whatever of its parent's bound is tighter
+    children = bounder if bounder.backend is not None else bounder.sibling(refine_method(method))
+    ref = Refinement(network, family, children, PieceSet.from_bounds(pb), budget, solver)
     ref.progress = progress
     ref.exhibit(np.zeros(P))
     ref.exhibit(np.ones(P))
@@ -248,10 +254,10 @@ def certify_case(network: Network, family: Family, spec: CaseSpec, *, prepared: 
         model=network.name, condition=family.condition, tol=tol, vacuous=family.vacuous,
         outcomes=outcomes, bounds=pb,
         timings={"bounds_s": t1 - t0, "witness_s": t2 - t1, "refine_s": t3 - t2,
-                 "bounder_s": bounder.seconds,
+                 "bounder_s": bounder.seconds + (children.seconds if children is not bounder else 0.0),
                  **({"bounds_blocks": len(blocks)} if blocks is not None else {})},
         evaluations=calls[0] + sum(r.profile.size for r in ref.replays.values()),
-        pieces=ref.pieces, budget=budget, exact=exact_stats,
+        pieces=ref.pieces, budget=budget, exact=exact_stats, refine_method=children.method,
     )
 
 
