@@ -252,7 +252,8 @@ def main():
         print(f"{r['arch']:14s} {r['cond']:8s} {tbb:7.2f} {tm['bounds_s']:7.2f} {tm['witness_s']:8.2f} "
               f"{tm['refine_s']:7.2f} {tm['bounder_s']:8.2f} {f(ss, sn):>15s} {f(cs, cn):>15s} "
               f"{f(rs, rn):>15s} {other:7.2f} {r['split']['pieces']:9d} {misc:9.2f}")
-        print(f"{'':23s} case.timings = " + ", ".join(f"{k}={v:.3f}" for k, v in tm.items()))
+        print(f"{'':23s} case.timings = " + ", ".join(f"{k}={v:.3f}" for k, v in tm.items()
+                                                       if isinstance(v, (int, float))))
     print("  xN: number of calls; replays in the witness phase (s = 0, 1 and the search's four) are"
           " inside witness.")
 

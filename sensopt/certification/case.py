@@ -9,7 +9,7 @@ pieces); :meth:`CaseResult.record` is its result record, as a certificate stores
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -146,12 +146,20 @@ class CaseResult:
             "exact_restriction": self.exact,
             "gap_target": float(self.budget.gap) if self.budget is not None else None,
             "gap_target_rel": float(self.budget.gap / tol) if self.budget is not None else None,
-            "timings": {k: float(v) for k, v in self.timings.items()},
+            "timings": {k: _plain(v) if isinstance(v, dict) else float(v) for k, v in self.timings.items()},
             "network_evaluations": int(self.evaluations),
         }
         return CaseRecord(self.model, self.condition, self.verdict, bool(self.vacuous), float(tol),
                           FrozenMap((name, o.record(tol)) for name, o in self.outcomes.items()),
                           int(pb.P), FrozenMap(other))
+
+
+def _plain(v):
+    """A timing as JSON holds it: numbers as floats (counts and calls as ints), mappings
+    (the stages) member by member."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return int(v) if isinstance(v, int) and not isinstance(v, bool) else float(v)
 
 
 def _order(classes):
@@ -176,7 +184,19 @@ def certify_case(network: Network, family: Family, spec: CaseSpec, *, prepared: 
     regions per pose), reporting its region counts; ``search_grid`` also seeds the
     witnesses with a grid search (always done without refinement, where the replayed
     maximisers of one round are all there is).
+
+    ``timings`` holds the seconds of the case's steps (``bounds_s``, ``witness_s``,
+    ``refine_s``, ``bounder_s``) and ``stages``: this case's :mod:`sensopt.core.timing`
+    stages (seconds, calls, the split's pieces; ``other`` the rest of the three steps).
     """
+    with timing.stage_times() as st:
+        case = _certify_case(network, family, spec, prepared, progress, blocks)
+    t = case.timings
+    stages = st.summary(sum(t[k] for k in ("bounds_s", "witness_s", "refine_s")))
+    return replace(case, timings={**t, "stages": stages})
+
+
+def _certify_case(network, family, spec, prepared, progress, blocks) -> CaseResult:
     if not isinstance(spec, CaseSpec):
         raise ParameterError(f"certify_case takes a CaseSpec (CaseSpec.of(options, poses)), got {type(spec).__name__}")
     tol, classes, budget, solver = spec.tol, list(spec.classes), spec.budget, spec.solver

@@ -24,6 +24,7 @@ from ..bounds.margin import MARGIN_RULE
 from ..core import cache, params
 from ..core.names import safe_text
 from ..core.provenance import provenance
+from ..core.timing import format_stages
 from ..core.workers import one_thread_pool
 from ..criterion.profile import parse_profiles
 from ..family import ends, make_family, require_finite_float32, require_frames_match
@@ -85,7 +86,7 @@ class _Plan:
 
 def run_study(network: Network, captures, options: CertifyOptions | None = None, *,
               conditions=None, inputs: dict | None = None, checkpoint=None,
-              include_clear: bool = True, log=None, progress: bool = False) -> StudyResult:
+              include_clear: bool = True, log=None, progress: bool = False, stages: bool = False) -> StudyResult:
     """Certify every condition of a capture set under ``options`` (a
     :class:`~sensopt.certification.options.CertifyOptions`, default its defaults); the
     :class:`~sensopt.results.records.StudyResult`, self-checked.
@@ -94,7 +95,8 @@ def run_study(network: Network, captures, options: CertifyOptions | None = None,
     ``include_clear``). ``inputs``: provenance of the inputs (hashes), recorded with the
     parameters. With ``checkpoint`` (a folder), every finished case is saved there at once
     and a rerun with the same inputs and parameters takes it from there instead of
-    recomputing it. ``log``: a function of one message line; ``progress``: bars on stderr.
+    recomputing it. ``log``: a function of one message line; ``progress``: bars on stderr;
+    ``stages``: with ``log``, one more line per case with its stage times (``sensopt -v``).
 
     ``options.workers`` > 1 certifies the conditions in that many processes of one thread
     each (on CPU): the bound engine is bound by memory traffic, and one-thread processes
@@ -104,7 +106,7 @@ def run_study(network: Network, captures, options: CertifyOptions | None = None,
     stops it); the record says how it ran (``workers``, ``scheduler``).
     """
     return run_models([(network, inputs)], captures, options, conditions=conditions, checkpoint=checkpoint,
-                      include_clear=include_clear, log=log, progress=progress)
+                      include_clear=include_clear, log=log, progress=progress, stages=stages)
 
 
 def certify_study(network: Network, captures, options: CertifyOptions | None = None, **kw) -> dict:
@@ -113,7 +115,8 @@ def certify_study(network: Network, captures, options: CertifyOptions | None = N
 
 
 def run_models(models, captures, options: CertifyOptions | None = None, *, conditions=None,
-               checkpoint=None, include_clear: bool = True, log=None, progress: bool = False) -> StudyResult:
+               checkpoint=None, include_clear: bool = True, log=None, progress: bool = False,
+               stages: bool = False) -> StudyResult:
     """Certify several networks on one capture set (a seed sweep): ``models`` is a list of
     ``(network, inputs)``, each as :func:`run_study` takes them. Every (model, condition)
     case is one task for the workers or the cluster, all of them side by side; the result
@@ -136,7 +139,7 @@ def run_models(models, captures, options: CertifyOptions | None = None, *, condi
     if len(set(names)) < len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
         raise params.ParameterError(f"models: two models are named {dup[0]!r}; every model needs its own name")
-    _run(plans, o, log, progress)
+    _run(plans, o, log, progress, stages)
     runs = [_payload(p) for p in plans]
     if len(runs) == 1:
         return runs[0].checked("certify")
@@ -226,7 +229,7 @@ def _segment(caps, name, memo: dict):
     return memo[name]
 
 
-def _run(plans, o: CertifyOptions, log, progress: bool) -> None:
+def _run(plans, o: CertifyOptions, log, progress: bool, stages: bool = False) -> None:
     """Certify every pending case of every plan: in process, in a process pool
     (``workers`` > 1) or on a dask cluster (``scheduler``); each finished case is saved to
     its part as it arrives, so an interrupted run resumes from there."""
@@ -239,6 +242,8 @@ def _run(plans, o: CertifyOptions, log, progress: bool) -> None:
             t = record.other.get("timings", {})
             log(f"{_who(plan.net, name)}: {record.verdict} in "
                 f"{sum(t.get(k, 0.0) for k in ('bounds_s', 'witness_s', 'refine_s')):.1f} s")
+            if stages:
+                log(f"  stages: {format_stages(t.get('stages'))}")
 
     memo = {}
     # the conditions other than clear (the long ones) first

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import _bound_args, _criterion_args, _defaults, _device, _finish, _guard, _input_args, _load_inputs, _log, _options, _out_path, _parts, _print_tables, _result_args, _tables_to, _tolerance_args
+from .common import _bound_args, _cpu_times, _criterion_args, _defaults, _device, _finish, _guard, _input_args, _load_inputs, _log, _options, _out_path, _parts, _print_tables, _result_args, _stage_total, _tables_to, _tolerance_args
 
 
 def _cte_model_error_arg(p) -> None:
@@ -104,7 +104,8 @@ def _certify(network, captures, inputs, conditions, options, args, parts: Path |
     from ..certification.run import run_study
 
     return run_study(network, captures, options, conditions=conditions, inputs=inputs,
-                     checkpoint=parts, log=_log(args), progress=not args.quiet and sys.stderr.isatty())
+                     checkpoint=parts, log=_log(args), progress=not args.quiet and sys.stderr.isatty(),
+                     stages=args.verbose > 0)
 
 
 def _confirm(result, built, out, args, student=None):
@@ -166,7 +167,9 @@ def cmd_certify(args) -> int:
         loop = built.closed_loop
     if cte_built is not None and loop is None:
         loop = cte_built.closed_loop
+    cpu0 = _cpu_times()
     result = _certify(network, captures, inputs, conditions, options, args, _parts(out))
+    _stage_total(args, result.cases, cpu0)
     study = built or cte_built
     if study is not None:  # the world study the network and captures belong to (report reads it)
         result = result.with_study(study.config.name)
@@ -224,10 +227,12 @@ def _certify_models_study(args) -> int:
             check_float32(path, ends(captures))
         models.append((net, {"model": model_record(path, net, source, name=name), **shared}))
     out = _out_path(args)
+    cpu0 = _cpu_times()
     result = run_models(models, captures, options,
                         conditions=list(study.conditions) if study.conditions else None,
                         checkpoint=_parts(out), log=_log(args),
-                        progress=not args.quiet and sys.stderr.isatty())
+                        progress=not args.quiet and sys.stderr.isatty(), stages=args.verbose > 0)
+    _stage_total(args, result.cases, cpu0)
     # the study file is recorded, not keyed: adding a model to it keeps the finished cases
     prov = dict(result.provenance)
     prov["inputs"] = {**prov["inputs"], "study": {"config": str(study.path), "config_sha256": file_sha256(study.path)}}
@@ -329,6 +334,7 @@ def cmd_demo(args) -> int:
             else f"built-in world, route {config.spec.route}")
     print(f"study {config.name}: {captures.P} poses ({kind})")
     parts, runs = [], []
+    cpu0 = _cpu_times()
     for name, path, arch in built.students or (("", built.model_path, built.arch),):
         network = built.network(name or None)
         inputs = {
@@ -341,6 +347,7 @@ def cmd_demo(args) -> int:
         part = _parts(out, f".{name}" if name else "")
         runs.append(_certify(network, captures, inputs, None, options, args, part))
         parts.append(part)
+    _stage_total(args, [c for r in runs for c in r.cases], cpu0)
     prov = copy.deepcopy(dict(runs[0].provenance))  # the parameters are the same for every student
     if len(runs) > 1:
         prov["inputs"]["models"] = [r.provenance["inputs"]["model"] for r in runs]

@@ -185,6 +185,36 @@ def _log(args):
     return logging.getLogger("sensopt").info
 
 
+def _cpu_times() -> tuple:
+    """(this process's CPU seconds, its finished children's): where a certification begins."""
+    import time
+
+    try:
+        import resource
+    except ImportError:  # not on this system (Windows): the children's are not known
+        return time.process_time(), None
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time(), kids.ru_utime + kids.ru_stime
+
+
+def _stage_total(args, cases, cpu0: tuple) -> None:
+    """With -v: one line of the stage times summed over ``cases`` (as their records hold
+    them) and the CPU seconds spent since ``cpu0`` (:func:`_cpu_times`), in this process and
+    in the child processes (the workers) that have ended."""
+    log = _log(args)
+    if not log or not args.verbose:
+        return
+    from ..core.timing import add_stages, format_stages
+
+    stages = [c.other.get("timings", {}).get("stages") for c in cases]
+    n = sum(s is not None for s in stages)
+    own, kids = (now - then if then is not None else None for now, then in zip(_cpu_times(), cpu0))
+    cpu = f"CPU {own:.1f} s in this process"
+    if kids is not None and kids >= 0.05:  # the workers (and any other child) that have ended
+        cpu += f", {kids:.1f} s in child processes ({own + kids:.1f} s in all)"
+    log(f"stages, {n} case(s): {format_stages(add_stages(stages))}; {cpu}")
+
+
 def _configure_logging(args) -> None:
     """``sensopt`` logger to stderr, message only: INFO by default, DEBUG with -vv,
     WARNING with -q or a command's --quiet (warnings are never silenced)."""

@@ -9,6 +9,10 @@ Stages: ``bounds`` (bound_family), ``split`` (branch and bound re-bounding piece
 maximisation), ``replay`` (float64 network evaluations of witness profiles). Outside a
 ``stage_times`` block the instrumented functions run untimed (one list test per call).
 ``since("refine", stage)`` is a stage's share after certify_case began branch and bound.
+
+certify_case collects its own case's stages (:meth:`StageTimes.summary`) into its
+``timings["stages"]``; :func:`format_stages` is the line ``sensopt -v`` prints of them and
+:func:`add_stages` sums several cases'.
 """
 from __future__ import annotations
 
@@ -36,6 +40,54 @@ class StageTimes:
 
     def as_dict(self) -> dict:
         return {"seconds": dict(self.seconds), "calls": dict(self.calls), "counts": dict(self.counts)}
+
+    def summary(self, total: float) -> dict:
+        """Plain numbers of every stage of :data:`STAGES` (zero when it did not run), with
+        ``other``: what of ``total`` seconds no stage accounts for (never below zero)."""
+        seconds = {s: float(self.seconds.get(s, 0.0)) for s in STAGES}
+        seconds["other"] = max(0.0, float(total) - sum(seconds.values()))
+        return {"seconds": seconds, "calls": {s: int(self.calls.get(s, 0)) for s in STAGES},
+                "counts": {k: int(v) for k, v in self.counts.items()}}
+
+
+#: the instrumented stages, in the order a case meets them
+STAGES = ("bounds", "split", "criterion", "replay")
+
+
+def _number(d, key) -> float:
+    v = d.get(key, 0) if hasattr(d, "get") else 0
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else 0.0
+
+
+def add_stages(summaries) -> dict:
+    """The sum of several :meth:`StageTimes.summary` records (e.g. every case of a study);
+    records that are not mappings (a case without stage times) are left out."""
+    out = {"seconds": {s: 0.0 for s in STAGES + ("other",)}, "calls": {s: 0 for s in STAGES}, "counts": {}}
+    for rec in summaries:
+        if not hasattr(rec, "get"):
+            continue
+        for part in ("seconds", "calls", "counts"):
+            got = rec.get(part)
+            for k in (got.keys() if hasattr(got, "keys") else ()):
+                v = _number(got, k)
+                out[part][k] = out[part].get(k, 0) + (v if part == "seconds" else int(v))
+    return out
+
+
+def format_stages(rec) -> str:
+    """One line of a summary: ``bounds 2.1 s, split 3.0 s (1,204 pieces), criterion 0.4 s,
+    replay 0.3 s, other 0.2 s``."""
+    seconds = rec.get("seconds") if hasattr(rec, "get") else None
+    if not hasattr(seconds, "get"):
+        return "not recorded"
+    pieces = int(_number(rec.get("counts") or {}, "split_pieces"))
+    parts = []
+    for s in STAGES + ("other",):
+        text = f"{s} {_number(seconds, s):.1f} s"
+        if s == "split":
+            text += f" ({pieces:,} pieces)"
+        parts.append(text)
+    return ", ".join(parts)
 
 
 @contextmanager
@@ -86,4 +138,4 @@ def count(name: str, n: int) -> None:
         rec.counts[name] += int(n)
 
 
-__all__ = ["StageTimes", "count", "mark", "stage_times", "timed"]
+__all__ = ["STAGES", "StageTimes", "add_stages", "count", "format_stages", "mark", "stage_times", "timed"]
