@@ -1,5 +1,8 @@
 """sensopt: certify, or refute with a witness, a steering network over a disturbance family.
 
+Importing sensopt before torch sets ``OMP_WAIT_POLICY=PASSIVE`` unless the environment
+names a policy (see :func:`sensopt.core.workers.passive_openmp`).
+
 The public surface (imported on first use, so ``import sensopt`` stays light)::
 
     net = sensopt.load_network("student.pt", "s_clear_84x28")    # weights_only, checked
@@ -21,7 +24,16 @@ back ends), ``sensopt.sim`` (the built-in lane-keeping world), ``sensopt.certifi
 (driving, the CTE criterion), ``sensopt.report`` (tables, figures, the report folder).
 """
 
+import sys as _sys
+
 from .core.lazy import lazy_exports
+from .core.workers import passive_openmp as _passive_openmp
+
+# torch's OpenMP threads spin between parallel regions by default and, on a shared machine,
+# take the cores the next region needs (docs/commands.md, "Threads"): ask for a passive wait
+# while torch's runtime has not read the variable yet; a policy the environment sets wins
+if "torch" not in _sys.modules:
+    _passive_openmp()
 
 __version__ = "0.1.0"
 

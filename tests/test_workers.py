@@ -110,3 +110,37 @@ def test_workers_exit_when_their_parent_is_killed():
         for w in workers:
             if _running(w):
                 os.kill(w, signal.SIGKILL)  # the old behaviour: do not leave them behind
+
+
+# ------------------------------------------------------------------ OpenMP's wait policy
+# (issue 25: with a spinning neighbour two torch threads bounded S_mixed 10x slower)
+
+def _python(code: str, **env):
+    import subprocess
+
+    base = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**base, **env})
+    assert p.returncode == 0, p.stderr
+    return p.stdout.strip()
+
+
+def test_importing_sensopt_asks_for_a_passive_wait_unless_the_environment_names_one():
+    show = "import sensopt, os; print(os.environ.get('OMP_WAIT_POLICY'))"
+    assert _python(show) == "PASSIVE"
+    assert _python(show, OMP_WAIT_POLICY="ACTIVE") == "ACTIVE"
+    # torch imported first: its runtime has read the variable already, sensopt leaves it be
+    assert _python("import torch, sensopt, os; print(os.environ.get('OMP_WAIT_POLICY'))") == "None"
+
+
+def test_workers_get_the_passive_wait_policy_unless_one_is_set(monkeypatch):
+    from sensopt.core.workers import child_environment
+
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    assert child_environment()["OMP_WAIT_POLICY"] == "PASSIVE"  # what a pool and a local cluster start with
+    with one_thread_pool(1) as pool:
+        assert pool.submit(os.getenv, "OMP_WAIT_POLICY").result() == "PASSIVE"
+    assert "OMP_WAIT_POLICY" not in os.environ  # the parent's environment is as it was
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    assert child_environment()["OMP_WAIT_POLICY"] == "ACTIVE"
+    with one_thread_pool(1) as pool:
+        assert pool.submit(os.getenv, "OMP_WAIT_POLICY").result() == "ACTIVE"

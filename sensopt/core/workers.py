@@ -6,7 +6,8 @@ threads spin while they wait. Measured on 2 cores with 4 workers running: a batc
 renders in 183 ms a frame with the default pools and in 23 ms with one thread each. The
 pool therefore sets ``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS`` and ``MKL_NUM_THREADS``
 to 1 for as long as it may spawn (children copy the environment when they start), and
-each job sets torch's own thread count.
+each job sets torch's own thread count. They also get ``OMP_WAIT_POLICY=PASSIVE`` unless
+this process's environment names a policy (:func:`child_environment`).
 
 The children are also started with ``PYTHONSAFEPATH=1``: a spawned process begins as
 ``python -c ...``, which would put the working folder first on its ``sys.path`` and import a
@@ -35,6 +36,13 @@ CHILD_ENVIRONMENT = {**{k: "1" for k in THREAD_VARIABLES}, "PYTHONSAFEPATH": "1"
 
 #: OpenMP's wait policy for the process (see :func:`passive_openmp`)
 OPENMP_WAIT = ("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def child_environment() -> dict:
+    """What a spawned child's environment holds while a pool starts: :data:`CHILD_ENVIRONMENT`
+    and OpenMP's wait policy, this process's own when its environment names one, else
+    ``PASSIVE`` (a worker's threads then sleep, not spin, whoever imported torch first)."""
+    return {**CHILD_ENVIRONMENT, OPENMP_WAIT[0]: os.environ.get(OPENMP_WAIT[0], OPENMP_WAIT[1])}
 
 
 def passive_openmp() -> bool:
@@ -70,11 +78,12 @@ def exit_with_parent(parent: int, poll: float = PARENT_POLL_S) -> None:
 
 @contextmanager
 def one_thread_env():
-    """While it lasts, the environment asks for one-thread pools and a ``sys.path`` without
-    the working folder (children spawned meanwhile copy it); yields those variables; the
+    """While it lasts, the environment asks for one-thread pools, a passive OpenMP wait
+    (unless it names a policy) and a ``sys.path`` without the working folder (children
+    spawned meanwhile copy it); yields those variables (:func:`child_environment`); the
     caller's environment is restored afterwards."""
-    saved = {k: os.environ.get(k) for k in CHILD_ENVIRONMENT}
-    env = dict(CHILD_ENVIRONMENT)
+    env = child_environment()
+    saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     try:
         yield dict(env)
@@ -100,5 +109,5 @@ def one_thread_pool(workers: int):
         yield pool
 
 
-__all__ = ["CHILD_ENVIRONMENT", "OPENMP_WAIT", "PARENT_POLL_S", "THREAD_VARIABLES", "exit_with_parent", "one_thread_env", "passive_openmp",
+__all__ = ["CHILD_ENVIRONMENT", "OPENMP_WAIT", "child_environment", "PARENT_POLL_S", "THREAD_VARIABLES", "exit_with_parent", "one_thread_env", "passive_openmp",
            "one_thread_pool"]
