@@ -41,6 +41,12 @@ def _dtype(op):
     return torch.float64 if w is None else w.dtype
 
 
+def _device(op):
+    """Where an operator's weights are (a projection lowered for CUDA computes there)."""
+    w = getattr(op, "weight", None)
+    return torch.device("cpu") if w is None else w.device
+
+
 class BoundIdentity(BoundAffine):
     """The identity on one shape: a body stage with no operator of its own (a ReLU first)."""
 
@@ -94,7 +100,7 @@ class BoundCarry(BoundAffine):
         if self.join and not self.cat and tuple(inner.out_shape) != skip_out:
             raise NetworkError(f"a residual body ends in shape {inner.out_shape}, its skip in {skip_out}")
         if self.proj:  # |P| applied to 0 with the biases: what the projection adds in magnitude
-            y = torch.zeros((1,) + self.skip_shape, dtype=torch.float64)
+            y = torch.zeros((1,) + self.skip_shape, dtype=torch.float64, device=_device(self.proj[0]))
             for op in self.proj:
                 z = op.apply_abs(y.to(_dtype(op)))
                 y = z + op.abs_bias(z)
@@ -201,8 +207,8 @@ class BoundCarry(BoundAffine):
         if self.join and not self.cat:
             base = self.inner.bias_vector(size)
             return base + self.proj_bias.to(base.device) if self.proj else base
-        zeros = torch.zeros(self.n_x if self.cat else self.n_c, dtype=torch.float64)
         body = self.inner.bias_vector(self.n_out)
+        zeros = torch.zeros(self.n_x if self.cat else self.n_c, dtype=torch.float64, device=body.device)
         return torch.cat([zeros, body] if self.cat == "skip" else [body, zeros])
 
     def nonneg_reach(self, bad):
