@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -72,3 +73,18 @@ def test_stage_lines_add_up_and_tolerate_a_case_without_them():
     assert format_stages(a) == ("bounds 1.0 s, split 2.0 s (1,204 pieces), criterion 0.2 s, "
                                 "replay 0.5 s, other 0.2 s")
     assert format_stages(None) == "not recorded"
+
+
+def test_verbose_demo_prints_every_cases_stages_and_their_total(tmp_path, monkeypatch, capsys):
+    from test_study import TINY_TOML, write_toml
+
+    monkeypatch.setenv("SENSOPT_CACHE", str(tmp_path / "cache"))
+    toml = write_toml(tmp_path, TINY_TOML)
+    rc, _, err = run(["-v", "demo", "--study", toml, "--workers", "1", "--out", tmp_path / "demo.json"], capsys)
+    assert rc == 0, err
+    lines = err.splitlines()
+    done = re.compile(r"^\S+/\S+: (certified|violated|inconclusive|timeout) in [0-9.]+ s$")
+    cases = [i for i, line in enumerate(lines) if done.match(line)]
+    assert len(cases) == 4 and all(lines[i + 1].startswith("  stages: bounds ") for i in cases)
+    total = [line for line in lines if line.startswith("stages, ")]
+    assert len(total) == 1 and f"{len(cases)} case(s)" in total[0] and "CPU " in total[0]

@@ -34,7 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="exit codes: " + "; ".join(f"{k} {v}" for k, v in EXIT_CODES.items()))
     parser.add_argument("--version", action="version", version=f"sensopt {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0,
-                        help="more log lines (-vv: debugging detail); before the command")
+                        help="more log lines: each case's stage times and their total with the CPU "
+                             "seconds (-vv: debugging detail); before the command")
     parser.add_argument("-q", dest="log_quiet", action="store_true",
                         help="warnings and errors only (as every command's --quiet); before the command")
     sub = parser.add_subparsers(dest="command", required=True)
