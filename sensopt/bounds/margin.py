@@ -107,7 +107,8 @@ class RoundingModel:
             if gap.relu:
                 self.gap_terms.append(0.0)
                 continue
-            reach = self.ops[k][0][1] if self.ops[k] else torch.ones(compiled.blocks[k].size, dtype=compiled.dtype)
+            reach = self.ops[k][0][1] if self.ops[k] else torch.ones(compiled.blocks[k].size, dtype=compiled.dtype,
+                                                                           device=compiled.device)
             self.gap_terms.append(gap.rounding * self.u * float(reach.double().sum()))
 
     def _gamma(self, op) -> float:

@@ -103,6 +103,10 @@ class PreparedNetwork:
     @staticmethod
     def of(network: Network, simplify_units: bool = True, threshold: float = 1e-30):
         net = network.to(dtype=torch.float64)
+        if net.device.type == "cuda":
+            # cuDNN may pick FFT or Winograd convolutions, whose rounding is not the
+            # per-dot-product error the margin model charges; CUDA's own kernels are
+            torch.backends.cudnn.enabled = False
         pre, maps = split_output(net)
         err, removed = 0.0, 0
         if simplify_units:
@@ -470,7 +474,7 @@ def time_crown(network, family, pieces: int = 16, poses=None, method: str = "aut
     call with ``method="crown"`` times ours. The network's preparation (simplification,
     compilation) is outside the time when ``prepared`` is given."""
     if poses is not None:
-        idx = torch.as_tensor(np.asarray(poses, dtype=np.int64))
+        idx = torch.as_tensor(np.asarray(poses, dtype=np.int64), device=family.clear.device)
         family = Family(family.condition, family.clear[idx], family.cond[idx])
     t0 = time.perf_counter()
     pb = bound_family(network, family, pieces, method, prepared=prepared)
