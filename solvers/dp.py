@@ -74,8 +74,13 @@ class PiecewiseUpper:
         st = self.starts
         idx = np.concatenate([np.arange(st[p], st[p + 1]) for p in poses])
         new_pose = np.repeat(np.arange(len(poses)), st[poses + 1] - st[poses])
-        return PiecewiseUpper(len(poses), new_pose, self.a[idx], self.b[idx], self.slope[idx],
-                              self.icpt[idx], self.cap[idx])
+        # whole poses of a checked tiling are a tiling: not checked again (the windowed
+        # criterion takes one subset per window, and the checks were most of its time)
+        out = object.__new__(PiecewiseUpper)
+        for k, v in (("P", len(poses)), ("pose", new_pose), ("a", self.a[idx]), ("b", self.b[idx]),
+                     ("slope", self.slope[idx]), ("icpt", self.icpt[idx]), ("cap", self.cap[idx])):
+            object.__setattr__(out, k, v)
+        return out
 
     def breakpoints(self) -> np.ndarray:
         """The union G of every pose's piece edges and kinks, sorted, 0 and 1 included."""
