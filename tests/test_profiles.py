@@ -235,3 +235,20 @@ def test_segments_beyond_the_poses_allocates_no_table():
         tracemalloc.stop()
     assert value == dp.maximise(g, "free").value
     assert peak < 4 * 2**20, f"{peak / 2**20:.0f} MiB"
+
+
+@given(st.integers(0, 2**31 - 1))
+def test_window_members_are_the_windows_contains_accepts(seed):
+    from sensopt.criterion.profile import parse_profile
+
+    rng = np.random.default_rng(seed)
+    P = int(rng.integers(1, 12))
+    levels = np.array([0.0, 0.25, 0.5, 1.0])
+    s = levels[rng.integers(0, 4, P)] if rng.random() < 0.7 else rng.uniform(0, 1, P)
+    if rng.random() < 0.2:
+        s[rng.integers(P)] = 1.5  # outside [0, 1]
+    for name in ("circle", "square", "triangle", "rate:0.3", "onset", "clearing", "monotone", "segments:2"):
+        cls = parse_profile(name)
+        for W in range(1, P + 2):
+            want = [cls.contains(s[st:st + W]) for st in range(P - W + 1)]
+            assert cls.window_members(s, W).tolist() == want, (name, W, s)

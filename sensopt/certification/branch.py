@@ -192,13 +192,12 @@ class Refinement:
 
     def _member_windows(self, cls, sign, r):
         W = cls.window
-        best = (-np.inf, None)
-        for st in range(r.profile.size - W + 1):
-            if cls.base.contains(r.profile[st:st + W]):
-                v = float(sign * r.deviations[st:st + W].mean())
-                if v > best[0]:
-                    best = (v, st)
-        return best
+        ok = cls.base.window_members(r.profile, W)
+        if not ok.any():
+            return (-np.inf, None)
+        means = np.array([float(sign * r.deviations[st:st + W].mean()) for st in np.flatnonzero(ok)])
+        k = int(means.argmax())  # the first of equal ones, as a scan in order keeps
+        return (float(means[k]), int(np.flatnonzero(ok)[k]))
 
     def _spent(self) -> bool:
         tl = self.budget.time_limit

@@ -130,6 +130,37 @@ class ProfileClass:
             return int(np.count_nonzero(d)) + 1 <= self.param
         return True
 
+    def window_members(self, s, W: int) -> np.ndarray:
+        """(P - W + 1,) bool: which windows s[st:st + W] are members, the same as
+        :meth:`contains` of each, by sliding counts instead of one test per window."""
+        s = np.asarray(s, dtype=np.float64)
+        if s.size < W:
+            return np.zeros(0, dtype=bool)
+        inside = _all_over(np.isfinite(s) & (s >= 0) & (s <= 1), W)
+        if self.kind == "circle":
+            return inside & _all_over(s == 1.0, W)
+        d = np.diff(s)
+        if self.kind == "single":
+            return inside & _all_over(d == 0, W - 1)
+        if self.kind == "rate":
+            return inside & _all_over(np.abs(d) <= self.param * (1 + 1e-12) + 1e-15, W - 1)
+        if self.kind == "onset":
+            return inside & _all_over(d >= 0, W - 1)
+        if self.kind == "clearing":
+            return inside & _all_over(d <= 0, W - 1)
+        if self.kind == "monotone":
+            return inside & (_all_over(d >= 0, W - 1) | _all_over(d <= 0, W - 1))
+        if self.kind == "segments":
+            c = np.concatenate([[0], np.cumsum(d != 0)])
+            return inside & (c[W - 1:] - c[:c.size - W + 1] + 1 <= self.param)
+        return inside
+
+
+def _all_over(ok: np.ndarray, L: int) -> np.ndarray:
+    """(len(ok) - L + 1,) bool: whether ok[i:i + L] is all true, for every i (L = 0: true)."""
+    c = np.concatenate([[0], np.cumsum(~np.asarray(ok, dtype=bool))])
+    return c[L:] == c[:c.size - L]
+
 
 def parse_profile(spec: str) -> ProfileClass:
     text = spec.strip().lower()
