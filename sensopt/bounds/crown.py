@@ -34,10 +34,11 @@ passes' worth):
   two backward passes from the output only, intersected with the forward output bound.
   Never looser than ``forward``; about forward's cost.
 
-``forward`` and ``fast`` relax the first ReLU only where it is unstable when block 1 is one
-Conv2d or Linear (``first_relu.py``): the same bounds, to rounding, for a fraction of the
-arithmetic. ``crown`` and ``alpha`` keep the dense pass (their intermediate backward passes
-and slope optimisation run through every ReLU).
+``forward``, ``fast`` and ``crown`` relax the first ReLU only where it is unstable when
+block 1 is one Conv2d or Linear (``first_relu.py``): the same bounds, to rounding, for a
+fraction of the arithmetic; every backward pass, crown's windowed intermediate ones too,
+ends at block 1 without its transposed operator. ``alpha`` keeps the dense pass (its slope
+optimisation moves the first ReLU's lower slopes too).
 
 All return, for every element, an interval on the output and linear lower/upper bounds
 in t, each sound for t in [-1, 1] (before the floating-point margin, which the caller adds).
@@ -109,6 +110,16 @@ class _Engine:
         K1 = self.K1.reshape((B,) + net.blocks[0].out_shape)
         W1 = self.W1.reshape((B,) + net.blocks[0].out_shape)
         start = 0
+        pending, held = [], [0]  # windows ended at block 1, closed together (FirstRelu.close)
+
+        def close_pending():
+            if pending:
+                gs = torch.cat([q[0] for q in pending])
+                w1, k1 = self.first.close(torch.cat([q[1] for q in pending]), rows[gs])
+                out_w[gs], out_k[gs] = w1, torch.cat([q[2] for q in pending]) + k1
+                pending.clear()
+                held[0] = 0
+
         for p, n in zip(uniq.tolist(), counts.tolist()):
             group = order[start:start + n]
             start += n
@@ -125,12 +136,21 @@ class _Engine:
                     a, b, c, d = win
                     lam, c_relu = relax_step(lam, *(None if t is None else t[r] for t in _crop(relax, shape, win)))
                     const = const + c_relu
+                    if i == 1 and self.first is not None:  # ends at block 1, as dense_chunk does
+                        full = lam.new_zeros((r.shape[0],) + tuple(shape))
+                        full[:, :, a:b, c:d] = lam
+                        pending.append((g, _flat(full), const))
+                        held[0] += full.numel()
+                        if held[0] >= self.max_elems:
+                            close_pending()
+                        break
                     if i == 0:
                         out_k[g] = const + (lam * K1[r, :, a:b, c:d]).sum(dim=(1, 2, 3))
                         out_w[g] = (lam * W1[r, :, a:b, c:d]).sum(dim=(1, 2, 3))
                     else:
                         lam, win, cst = net.blocks[i].backward_window(lam, win)
                         const = const + cst
+        close_pending()
         return out_w, out_k
 
     def dense_chunk(self, k, r, j, sg, lower=None, vjp=None, end=None):
@@ -207,7 +227,7 @@ class _Engine:
         minus, plus = self.end_values(k)
         out = []
         for i, (relax, zm, zp) in enumerate(zip(self.relax[:k], minus, plus)):
-            if relax is None or (i == 0 and self.first is not None):  # FirstRelu.close takes the end itself
+            if relax is None:  # the sparse first ReLU takes the end itself (FirstRelu.close)
                 out.append(None)
                 continue
             if not self.net.gaps[i].relu:  # a smooth map's slopes are its relaxation's, fixed
@@ -365,8 +385,7 @@ def propagate(net: CompiledNetwork, centre: torch.Tensor | None = None,
         block = net.blocks[idx]
         l, u = _floor(net.blocks[idx - 1], l, u)
         if idx == 1 and sparse is not None:
-            # crown's windowed intermediate passes still cross the first ReLU densely
-            eng.relax.append(net.gaps[0].relax(l, u) if method == "crown" else None)
+            eng.relax.append(None)  # every backward pass ends at block 1 (FirstRelu.close)
             stats["unstable"].append(sparse.unstable)
             chain = _Chain(*sparse.chain)
         else:
