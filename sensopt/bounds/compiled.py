@@ -45,14 +45,6 @@ class Block:
         """Only window operators (Conv2d, AvgPool2d): backward passes can stay windowed."""
         return bool(self.ops) and all(op.windowed for op in self.ops)
 
-    def backward_window(self, lam, window):
-        """Windowed ``backward``: lam (R, C, h, w) on an output window -> input window."""
-        const = lam.new_zeros(lam.shape[0])
-        for op in reversed(self.ops):
-            const = const + op.bias_dot(lam)
-            lam, window = op.vjp_window(lam, window)
-        return lam, window, const
-
     @property
     def chained(self) -> bool:
         """More than one operator that changes values (Flatten only reshapes)."""

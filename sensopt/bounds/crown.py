@@ -56,7 +56,8 @@ from .compiled import CompiledNetwork
 from .first_relu import FirstRelu, sparse_operator
 from .margin import rounding_model
 from .methods import ENGINE_METHODS
-from .relu import ReluRelaxation, relax_step
+from .relu import ReluRelaxation
+from .windows import backward_batched
 
 
 @dataclass
@@ -87,71 +88,8 @@ class _Engine:
     def backward_bounds(self, k: int, rows: torch.Tensor, units: torch.Tensor, sign: torch.Tensor):
         """Upper bounds (w, k) in t of sign * z_k[unit] for batch rows, by CROWN."""
         if all(b.spatial for b in self.net.blocks[1: k + 1]) and len(self.net.blocks[0].out_shape) == 3:
-            return self._backward_windowed(k, rows, units, sign)
+            return backward_batched(self, k, rows, units, sign)  # inside the receptive fields
         return self._backward_dense(k, rows, units, sign)
-
-    def _backward_windowed(self, k, rows, units, sign):
-        """Rows that start at a convolution: coefficients stay inside the receptive field.
-
-        Rows are grouped by output position; every tensor of the backward pass is cropped to
-        the window that position reaches in each layer, which is the same algebra as the
-        dense pass on a fraction of the entries.
-        """
-        net = self.net
-        block = net.blocks[k]
-        C, H, W = block.out_shape
-        out_w = torch.empty(rows.shape[0], dtype=net.dtype, device=net.device)
-        out_k = torch.empty_like(out_w)
-        pos = units % (H * W)
-        order = torch.argsort(pos, stable=True)
-        uniq, counts = torch.unique_consecutive(pos[order], return_counts=True)
-        B = self.K1.shape[0]
-        views = [(self.relax[i], net.blocks[i].out_shape) for i in range(k)]
-        K1 = self.K1.reshape((B,) + net.blocks[0].out_shape)
-        W1 = self.W1.reshape((B,) + net.blocks[0].out_shape)
-        start = 0
-        pending, held = [], [0]  # windows ended at block 1, closed together (FirstRelu.close)
-
-        def close_pending():
-            if pending:
-                gs = torch.cat([q[0] for q in pending])
-                w1, k1 = self.first.close(torch.cat([q[1] for q in pending]), rows[gs])
-                out_w[gs], out_k[gs] = w1, torch.cat([q[2] for q in pending]) + k1
-                pending.clear()
-                held[0] = 0
-
-        for p, n in zip(uniq.tolist(), counts.tolist()):
-            group = order[start:start + n]
-            start += n
-            y, x = divmod(p, W)
-            chunk = max(1, self.max_elems // max(net.blocks[0].size // 8, 1))
-            for s0 in range(0, n, chunk):
-                g = group[s0:s0 + chunk]
-                r, ch, sg = rows[g], units[g] // (H * W), sign[g]
-                lam = torch.zeros(r.shape[0], C, 1, 1, dtype=net.dtype, device=net.device)
-                lam[torch.arange(r.shape[0], device=net.device), ch, 0, 0] = sg
-                lam, win, const = block.backward_window(lam, (y, y + 1, x, x + 1))
-                for i in range(k - 1, -1, -1):
-                    relax, shape = views[i]
-                    a, b, c, d = win
-                    lam, c_relu = relax_step(lam, *(None if t is None else t[r] for t in _crop(relax, shape, win)))
-                    const = const + c_relu
-                    if i == 1 and self.first is not None:  # ends at block 1, as dense_chunk does
-                        full = lam.new_zeros((r.shape[0],) + tuple(shape))
-                        full[:, :, a:b, c:d] = lam
-                        pending.append((g, _flat(full), const))
-                        held[0] += full.numel()
-                        if held[0] >= self.max_elems:
-                            close_pending()
-                        break
-                    if i == 0:
-                        out_k[g] = const + (lam * K1[r, :, a:b, c:d]).sum(dim=(1, 2, 3))
-                        out_w[g] = (lam * W1[r, :, a:b, c:d]).sum(dim=(1, 2, 3))
-                    else:
-                        lam, win, cst = net.blocks[i].backward_window(lam, win)
-                        const = const + cst
-        close_pending()
-        return out_w, out_k
 
     def dense_chunk(self, k, r, j, sg, lower=None, vjp=None, end=None):
         """Upper bounds (w, k) of sg * z_k[j] for batch rows r, one chunk, dense tensors.
@@ -271,14 +209,6 @@ def _block_backward(block, lam, vjp=None):
         const = const + op.bias_dot(lam)
         lam = vjp(op, lam)
     return lam, const
-
-
-def _crop(relax: ReluRelaxation, shape, win):
-    """The relaxation's slopes and intercepts on a window of a (C, H, W) map, all batch rows."""
-    a, b, c, d = win
-    B = relax.upper_slope.shape[0]
-    return tuple(None if t is None else t.reshape((B,) + tuple(shape))[:, :, a:b, c:d]
-                 for t in (relax.upper_slope, relax.lower_slope, relax.upper_icpt, relax.lower_icpt))
 
 
 def first_block(net: CompiledNetwork, centre: torch.Tensor, direction: torch.Tensor):

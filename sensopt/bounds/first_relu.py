@@ -87,19 +87,25 @@ class FirstRelu:
         entry = starts[r][owner] + torch.arange(owner.shape[0], device=r.device) - first
         return owner, entry
 
-    def close(self, lam, r, end=None):
+    def close(self, lam, r, end=None, exact=None, positions_first=False):
         """Upper bound (w, k) in t of ``lam . z_1`` for batch rows r: lam (R, n_1).
 
         ``end`` (R,), if given: -1 or +1 takes for every unstable neuron the lower slope
         exact at that end of the piece, 0 CROWN's adaptive one (as ``_Engine.end_slopes``).
+        ``exact``, if given, is (lam . G_W, lam . G_K) computed by the caller (on the window
+        where lam can be nonzero); ``positions_first``: lam's entries are laid out position
+        by position, the channels innermost (``op.gather``'s).
         """
-        w = (lam * self.GW[r]).sum(dim=1)
-        k = (lam * self.GK[r]).sum(dim=1)
+        if exact is None:
+            w = (lam * self.GW[r]).sum(dim=1)
+            k = (lam * self.GK[r]).sum(dim=1)
+        else:
+            w, k = exact
         if self.rows.numel() == 0:
             return w, k
         B = self.GK.shape[0]
         R = r.shape[0]
-        if R % B == 0 and torch.equal(r, torch.arange(B, device=r.device).repeat(R // B)):
+        if not positions_first and R % B == 0 and torch.equal(r, torch.arange(B, device=r.device).repeat(R // B)):
             # the usual call: every element once per coefficient set (both signs of the
             # output): one gather over the entries, the sets side by side
             n = R // B
@@ -112,7 +118,7 @@ class FirstRelu:
             owner, entry = self._entries(r)
             if entry.numel() == 0:
                 return w, k
-            mu = self.op.gather(lam, owner, self.index[entry], self.max_elems)
+            mu = self.op.gather(lam, owner, self.index[entry], self.max_elems, positions_first=positions_first)
         lower = self.lower[entry]
         if end is not None:
             e = end[owner]

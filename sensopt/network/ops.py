@@ -19,7 +19,8 @@ Each operator knows these things about itself, all batched over a leading dimens
 * ``nonneg_reach(bad)``: which outputs can be negative when the inputs ``bad`` can be
   (``bounds/compiled.py`` raises the lower bounds of the others to zero); None when the
   operator cannot say;
-* ``windowed`` (``vjp_window`` exists: a backward pass stays inside a receptive field) and
+* ``windowed`` (``vjp_unclipped`` and ``window_origin`` exist: a backward pass stays inside a
+  receptive field, ``bounds/windows.py``) and
   ``reshape_only`` (values are moved, never changed);
 * Conv2d and Linear also ``scatter`` (the operator on inputs nonzero at a few entries) and
   ``gather`` (chosen entries of the transposed operator), which ``bounds/first_relu.py`` uses.
@@ -42,27 +43,11 @@ def _output_padding(in_shape, out_shape, kernel, stride, padding) -> tuple[int, 
             w - ((wo - 1) * stride[1] - 2 * padding[1] + kernel[1]))
 
 
-def _window_transpose(lam, window, weight, stride, padding, in_shape, groups):
-    """The transposed window op restricted to an output window.
-
-    ``lam`` (R, C_out, oh, ow) holds coefficients on output rows [y0, y1) and columns
-    [x0, x1) (``window``); returns the coefficients on the input rectangle they reach,
-    clipped to the input map, and that rectangle.
-    """
-    y0, _, x0, _ = window
-    kh, kw = weight.shape[2:]
-    full = F.conv_transpose2d(lam, weight, None, stride, 0, 0, groups)
-    iy0, ix0 = y0 * stride[0] - padding[0], x0 * stride[1] - padding[1]
-    H, W = in_shape[1:]
-    a, b = max(iy0, 0), min(iy0 + full.shape[2], H)
-    c, d = max(ix0, 0), min(ix0 + full.shape[3], W)
-    return full[:, :, a - iy0:b - iy0, c - ix0:d - ix0], (a, b, c, d)
-
-
 class BoundAffine(ABC):
     in_shape: tuple
     out_shape: tuple
-    #: ``vjp_window`` exists: backward passes through it can stay inside a receptive field
+    #: ``vjp_unclipped`` and ``window_origin`` exist: backward passes through it can stay
+    #: inside a receptive field (``bounds/windows.py``)
     windowed = False
     #: it only moves values (a reshape): it does not count as an operator that changes them
     reshape_only = False
@@ -157,9 +142,14 @@ class BoundConv2d(BoundAffine):
     def bias_dot(self, lam):
         return lam.sum(dim=(2, 3)) @ self.bias
 
-    def vjp_window(self, lam, window):
-        return _window_transpose(lam, window, self.weight, self.stride, self.padding,
-                                 self.in_shape, groups=self.groups)
+    def vjp_unclipped(self, lam):
+        """The transposed operator on an output window, to the whole input rectangle it
+        reaches (not clipped to the map; :meth:`window_origin` says where it starts)."""
+        return F.conv_transpose2d(lam, self.weight, None, self.stride, 0, 0, self.groups)
+
+    def window_origin(self, y, x):
+        """Where the input rectangle of an output window starting at (y, x) starts."""
+        return y * self.stride[0] - self.padding[0], x * self.stride[1] - self.padding[1]
 
     def fan_in(self):
         return int(self.weight[0].numel()) + 1
@@ -204,8 +194,8 @@ class BoundConv2d(BoundAffine):
     def scatter(self, B, rows, index, values, abs_values=None, max_elems=1 << 22, taps=None):
         return _scatter(self, B, rows, index, values, abs_values, max_elems, taps)
 
-    def gather(self, lam, rows, index, max_elems=1 << 22, taps=None):
-        return _gather(self, lam, rows, index, max_elems, taps)
+    def gather(self, lam, rows, index, max_elems=1 << 22, taps=None, positions_first=False):
+        return _gather(self, lam, rows, index, max_elems, taps, positions_first)
 
 
 class BoundLinear(BoundAffine):
@@ -253,8 +243,8 @@ class BoundLinear(BoundAffine):
     def scatter(self, B, rows, index, values, abs_values=None, max_elems=1 << 22, taps=None):
         return _scatter(self, B, rows, index, values, abs_values, max_elems, taps)
 
-    def gather(self, lam, rows, index, max_elems=1 << 22, taps=None):
-        return _gather(self, lam, rows, index, max_elems, taps)
+    def gather(self, lam, rows, index, max_elems=1 << 22, taps=None, positions_first=False):
+        return _gather(self, lam, rows, index, max_elems, taps, positions_first)
 
 
 def _chunks(op, index, width, max_elems, taps):
@@ -294,15 +284,19 @@ def _scatter(op, B, rows, index, values, abs_values, max_elems, taps):
     return out[:nv], (out[nv:] if na else None)
 
 
-def _gather(op, lam, rows, index, max_elems, taps):
+def _gather(op, lam, rows, index, max_elems, taps, positions_first=False):
     """(W^T lam)[rows[e], index[e]] for every entry. ``lam`` (R, out_size) gives (E,);
-    ``lam`` (R, out_size, n), n coefficient sets at once, gives (E, n)."""
+    ``lam`` (R, out_size, n), n coefficient sets at once, gives (E, n). ``positions_first``:
+    a 2-D ``lam`` is laid out position by position, the output channels innermost."""
     C_out, npos = op.grid
     flat = lam.dim() == 2
     lam3 = lam[..., None] if flat else lam
     n = lam3.shape[-1]
     # (n, R * npos, C_out): one coefficient set at a time, in 2-D (as _scatter)
-    lam_t = lam3.reshape(lam3.shape[0], C_out, npos, n).permute(3, 0, 2, 1).reshape(n, -1, C_out)
+    if positions_first and flat:
+        lam_t = lam.reshape(1, -1, C_out)
+    else:
+        lam_t = lam3.reshape(lam3.shape[0], C_out, npos, n).permute(3, 0, 2, 1).reshape(n, -1, C_out)
     out = lam.new_zeros(n, index.shape[0])
     for sl, (e, pos, cols) in _chunks(op, index, 1, max_elems, taps):
         at = rows[sl][e] * npos + pos
@@ -339,9 +333,11 @@ class BoundAvgPool2d(BoundAffine):
             groups=self.in_shape[0],
         )
 
-    def vjp_window(self, lam, window):
-        return _window_transpose(lam, window, self.weight, self.stride, self.padding,
-                                 self.in_shape, groups=self.in_shape[0])
+    def vjp_unclipped(self, lam):  # as BoundConv2d's
+        return F.conv_transpose2d(lam, self.weight, None, self.stride, 0, 0, self.in_shape[0])
+
+    def window_origin(self, y, x):
+        return y * self.stride[0] - self.padding[0], x * self.stride[1] - self.padding[1]
 
     def fan_in(self):
         return self.kernel[0] * self.kernel[1]

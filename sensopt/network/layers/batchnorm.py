@@ -232,8 +232,11 @@ class BoundScale(BoundAffine):
     def vjp(self, lam):
         return lam * self.scale
 
-    def vjp_window(self, lam, window):
-        return lam * self.scale, window
+    def vjp_unclipped(self, lam):  # elementwise: the window stays where it is
+        return lam * self.scale
+
+    def window_origin(self, y, x):
+        return y, x
 
     def bias_dot(self, lam):
         return (lam * self.shift).reshape(lam.shape[0], -1).sum(dim=1)
