@@ -178,28 +178,37 @@ def _rate_candidates(G: np.ndarray, r: float, limit: int) -> np.ndarray:
 
 
 def maximise(g: PiecewiseUpper, kind: str, param: float | int | None = None,
-             limit: int = 400_000) -> DPResult:
+             limit: int = 400_000, grid=None, values=None) -> DPResult:
     """Exact max of sum_p g_p(s_p) over the class ``kind`` (see :data:`KINDS`).
 
     ``param`` is r for ``rate`` and K for ``segments``. ``limit`` caps the candidate set;
-    beyond it :class:`TooLarge` is raised.
+    beyond it :class:`TooLarge` is raised. ``grid`` and ``values`` (g evaluated there, (P,
+    len(grid))), if given, are a sorted superset of g's breakpoints, taken as the candidates
+    of every kind but ``rate``: the maximum over more feasible strengths is the same (a
+    window's poses share the route's grid, evaluated once).
     """
     if kind not in KINDS:
         raise ValueError(f"unknown class {kind!r}; choose one of {', '.join(KINDS)}")
     if kind == "rate" and (param is None or not param >= 0):
         raise ValueError(f"a rate limit needs r >= 0, got {param!r}")
     P = g.P
-    G = g.breakpoints()
+    if kind == "rate" or grid is None:
+        G, values = g.breakpoints(), None
+    else:
+        G = np.asarray(grid, dtype=np.float64)
+
+    def at(C):
+        return g.evaluate(C) if values is None else values
     # K >= P constant runs bound nothing on P poses: the free class (its table would be
     # (P, K, candidates), so a K of 1e8 is never allocated)
     if kind == "free" or (kind == "rate" and param >= 1.0) or (
             kind == "segments" and param is not None and param >= P and int(param) == param):
-        V = g.evaluate(G)
+        V = at(G)
         j = V.argmax(axis=1)
         return DPResult(float(V[np.arange(P), j].sum()) + PAD, G[j], G.size)
     if kind == "single" or (kind == "rate" and param == 0) or (kind == "segments" and param == 1):
         C = G
-        V = g.evaluate(C)
+        V = at(C)
         tot = V.sum(axis=0)
         j = int(tot.argmax())
         return DPResult(float(tot[j]) + PAD, np.full(P, C[j]), C.size)
@@ -223,7 +232,7 @@ def maximise(g: PiecewiseUpper, kind: str, param: float | int | None = None,
         return DPResult(float(acc[-1].max()) + PAD, prof, C.size)
     if kind in ("onset", "clearing"):
         C = G
-        V = g.evaluate(C)
+        V = at(C)
         if kind == "clearing":  # non-increasing along the route = non-decreasing in reverse
             V = V[:, ::-1]
             C = C[::-1]
@@ -242,7 +251,7 @@ def maximise(g: PiecewiseUpper, kind: str, param: float | int | None = None,
     if K < 1 or K != param:
         raise ValueError(f"segments needs a whole number K >= 1, got {param!r}")
     C = G
-    V = g.evaluate(C)
+    V = at(C)
     acc = np.empty((P, K, C.size))
     acc[0] = V[0]
     for p in range(1, P):

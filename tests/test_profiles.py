@@ -252,3 +252,18 @@ def test_window_members_are_the_windows_contains_accepts(seed):
         for W in range(1, P + 2):
             want = [cls.contains(s[st:st + W]) for st in range(P - W + 1)]
             assert cls.window_members(s, W).tolist() == want, (name, W, s)
+
+
+@given(uppers(max_poses=5), st.sampled_from(["square", "triangle", "onset", "monotone", "segments:2",
+                                            "rate:0.3"]), st.integers(1, 4))
+def test_windows_on_the_routes_grid_have_the_same_maximum(g, name, W):
+    """The windowed criterion evaluates every window on the whole route's grid (a superset
+    of each window's own candidates): the same maxima as each window solved alone."""
+    from dataclasses import replace
+
+    cls = parse_profile(name)
+    if W >= g.P:
+        return
+    got = maximise(g, replace(cls, window=W))
+    alone = max(maximise(g.subset(np.arange(st_, st_ + W)), cls).value for st_ in range(g.P - W + 1))
+    assert got.value == pytest.approx(alone, rel=1e-12, abs=1e-12)

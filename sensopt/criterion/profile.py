@@ -240,18 +240,19 @@ def _dp_kind(cls: ProfileClass):
             "clearing": ("clearing", None)}[cls.kind]
 
 
-def _route_max(g, cls: ProfileClass, solver: str, options: dict) -> tuple:
-    """(value of the sum, profile, status, info) over the whole chain of g."""
+def _route_max(g, cls: ProfileClass, solver: str, options: dict, grid=None, values=None) -> tuple:
+    """(value of the sum, profile, status, info) over the whole chain of g; ``grid`` and
+    ``values``: the candidates and g's values there, for the exact programme (``dp.maximise``)."""
     if cls.kind == "monotone":
-        a = _route_max(g, replace(cls, kind="onset"), solver, options)
-        b = _route_max(g, replace(cls, kind="clearing"), solver, options)
+        a = _route_max(g, replace(cls, kind="onset"), solver, options, grid, values)
+        b = _route_max(g, replace(cls, kind="clearing"), solver, options, grid, values)
         best = a if a[0] >= b[0] else b
         best[3]["direction"] = "onset" if best is a else "clearing"
         return best
     if solver == "dp":
         kind, param = _dp_kind(cls)
         try:
-            r = dp.maximise(g, kind, param, limit=options.get("dp_limit", 400_000))
+            r = dp.maximise(g, kind, param, limit=options.get("dp_limit", 400_000), grid=grid, values=values)
             return r.value, r.profile, "optimal", {"candidates": r.candidates}
         except dp.TooLarge as exc:
             if not options.get("fallback", True):
@@ -297,9 +298,14 @@ def maximise(g, cls: ProfileClass, solver: str = "dp", **options) -> Maximum:
         W = cls.window
         starts = range(P - W + 1)
     best = None
+    grid = values = None
+    if W < P and solver == "dp" and cls.base.kind != "rate":  # every window on the route's grid
+        grid = g.breakpoints()
+        values = g.evaluate(grid)
     for st in starts:
         sub = g if W == P else g.subset(np.arange(st, st + W))
-        v, prof, status, info = _route_max(sub, cls.base, solver, options)
+        v, prof, status, info = _route_max(sub, cls.base, solver, options, grid,
+                                           None if values is None else values[st:st + W])
         if best is None or v > best[0]:
             best = (v, prof, status, info, st)
     v, prof, status, info, st = best
