@@ -87,25 +87,19 @@ class FirstRelu:
         entry = starts[r][owner] + torch.arange(owner.shape[0], device=r.device) - first
         return owner, entry
 
-    def close(self, lam, r, end=None, exact=None, positions_first=False):
+    def close(self, lam, r, end=None):
         """Upper bound (w, k) in t of ``lam . z_1`` for batch rows r: lam (R, n_1).
 
         ``end`` (R,), if given: -1 or +1 takes for every unstable neuron the lower slope
         exact at that end of the piece, 0 CROWN's adaptive one (as ``_Engine.end_slopes``).
-        ``exact``, if given, is (lam . G_W, lam . G_K) computed by the caller (on the window
-        where lam can be nonzero); ``positions_first``: lam's entries are laid out position
-        by position, the channels innermost (``op.gather``'s).
         """
-        if exact is None:
-            w = (lam * self.GW[r]).sum(dim=1)
-            k = (lam * self.GK[r]).sum(dim=1)
-        else:
-            w, k = exact
+        w = (lam * self.GW[r]).sum(dim=1)
+        k = (lam * self.GK[r]).sum(dim=1)
         if self.rows.numel() == 0:
             return w, k
         B = self.GK.shape[0]
         R = r.shape[0]
-        if not positions_first and R % B == 0 and torch.equal(r, torch.arange(B, device=r.device).repeat(R // B)):
+        if R % B == 0 and torch.equal(r, torch.arange(B, device=r.device).repeat(R // B)):
             # the usual call: every element once per coefficient set (both signs of the
             # output): one gather over the entries, the sets side by side
             n = R // B
@@ -118,14 +112,42 @@ class FirstRelu:
             owner, entry = self._entries(r)
             if entry.numel() == 0:
                 return w, k
-            mu = self.op.gather(lam, owner, self.index[entry], self.max_elems, positions_first=positions_first)
+            mu = self.op.gather(lam, owner, self.index[entry], self.max_elems)
+        return self._relaxed(w, k, mu, owner, entry, end)
+
+    def close_rect(self, lam, r, ya, xa, exact):
+        """:meth:`close` of coefficients held on a rectangle of z_1's map per row: lam
+        (R, C_1, h, w) whose top-left is at (ya, xa) (may lie outside the map; entries there
+        are zero), ``exact`` = (lam . G_W, lam . G_K) on it. Only the taps of the unstable
+        entries that land inside a row's rectangle are read; no row is put on the whole map."""
+        w, k = exact
+        if self.rows.numel() == 0:
+            return w, k
+        owner, entry = self._entries(r)
+        if entry.numel() == 0:
+            return w, k
+        mu = lam.new_zeros(entry.shape[0])
+        OW = self.op.out_shape[2]
+        h, wd = lam.shape[2:]
+        rect = lam.permute(0, 2, 3, 1)  # (R, h, w, C_out): a tap reads one position's channels
+        for sl, (e, pos, cols) in self.op.taps_in_chunks(self.index[entry], self.max_elems):
+            o = owner[sl][e]
+            ry, rx = pos // OW - ya[o], pos % OW - xa[o]
+            ok = (ry >= 0) & (ry < h) & (rx >= 0) & (rx < wd)
+            e, o, ry, rx, cols = e[ok], o[ok], ry[ok], rx[ok], cols[ok]
+            mu[sl].index_add_(0, e, (rect[o, ry, rx] * cols).sum(dim=1))
+        return self._relaxed(w, k, mu, owner, entry, None)
+
+    def _relaxed(self, w, k, mu, owner, entry, end):
+        """(w, k) plus the unstable entries' relaxed terms, given mu = (W^T lam) there."""
         lower = self.lower[entry]
         if end is not None:
             e = end[owner]
-            at_end = (self.k[entry] + e.to(lam.dtype) * self.w[entry] > 0).to(lam.dtype)
+            at_end = (self.k[entry] + e.to(mu.dtype) * self.w[entry] > 0).to(mu.dtype)
             lower = torch.where(e == 0, lower, at_end)
         pos = mu.clamp(min=0)
         slope = pos * self.chord[entry] + (mu - pos) * lower
         w = w.index_add(0, owner, slope * self.w[entry])
         k = k.index_add(0, owner, slope * self.k[entry] + pos * self.icpt[entry])
         return w, k
+

@@ -33,18 +33,6 @@ def _take(t, r, yy, xx):
     return t.permute(0, 2, 3, 1)[r.view(n, 1, 1), yy.view(n, -1, 1), xx.view(n, 1, -1)].permute(0, 3, 1, 2)
 
 
-def _place(lam, yy, xx, inside, shape):
-    """(n, H * W * C): every row's rectangle put on the whole map, the rest zero, laid out
-    position by position (the channels innermost, as ``gather`` takes it)."""
-    n = lam.shape[0]
-    C, H, W = shape
-    full = lam.new_zeros(n, H, W, C)
-    rows = torch.arange(n, device=lam.device).view(n, 1, 1)
-    full.index_put_((rows, yy.view(n, -1, 1), xx.view(n, 1, -1)),
-                    (lam * inside).permute(0, 2, 3, 1), accumulate=True)
-    return full.reshape(n, -1)
-
-
 def _largest(net, k) -> int:
     """The most values one row's rectangle holds on the way down (channels x rectangle)."""
     h = w = 1
@@ -98,7 +86,7 @@ def backward_batched(eng, k, rows, units, sign):
                 first = eng.first
                 exact = tuple((lam * _take(g.reshape((B,) + tuple(shape)), r, yy, xx)).sum(dim=(1, 2, 3))
                               for g in (first.GW, first.GK))
-                w1, k1 = first.close(_place(lam, yy, xx, inside, shape), r, exact=exact, positions_first=True)
+                w1, k1 = first.close_rect(lam, r, ya, xa, exact)
                 out_w[sl], out_k[sl] = w1, const + k1
                 break
             if i == 0:

@@ -194,8 +194,13 @@ class BoundConv2d(BoundAffine):
     def scatter(self, B, rows, index, values, abs_values=None, max_elems=1 << 22, taps=None):
         return _scatter(self, B, rows, index, values, abs_values, max_elems, taps)
 
-    def gather(self, lam, rows, index, max_elems=1 << 22, taps=None, positions_first=False):
-        return _gather(self, lam, rows, index, max_elems, taps, positions_first)
+    def gather(self, lam, rows, index, max_elems=1 << 22, taps=None):
+        return _gather(self, lam, rows, index, max_elems, taps)
+
+    def taps_in_chunks(self, index, max_elems=1 << 22):
+        """:meth:`taps` of ``index`` in chunks of about ``max_elems`` tap values: (slice of
+        the entries, their taps) each."""
+        return _chunks(self, index, 1, max_elems, None)
 
 
 class BoundLinear(BoundAffine):
@@ -243,8 +248,13 @@ class BoundLinear(BoundAffine):
     def scatter(self, B, rows, index, values, abs_values=None, max_elems=1 << 22, taps=None):
         return _scatter(self, B, rows, index, values, abs_values, max_elems, taps)
 
-    def gather(self, lam, rows, index, max_elems=1 << 22, taps=None, positions_first=False):
-        return _gather(self, lam, rows, index, max_elems, taps, positions_first)
+    def gather(self, lam, rows, index, max_elems=1 << 22, taps=None):
+        return _gather(self, lam, rows, index, max_elems, taps)
+
+    def taps_in_chunks(self, index, max_elems=1 << 22):
+        """:meth:`taps` of ``index`` in chunks of about ``max_elems`` tap values: (slice of
+        the entries, their taps) each."""
+        return _chunks(self, index, 1, max_elems, None)
 
 
 def _chunks(op, index, width, max_elems, taps):
@@ -284,19 +294,15 @@ def _scatter(op, B, rows, index, values, abs_values, max_elems, taps):
     return out[:nv], (out[nv:] if na else None)
 
 
-def _gather(op, lam, rows, index, max_elems, taps, positions_first=False):
+def _gather(op, lam, rows, index, max_elems, taps):
     """(W^T lam)[rows[e], index[e]] for every entry. ``lam`` (R, out_size) gives (E,);
-    ``lam`` (R, out_size, n), n coefficient sets at once, gives (E, n). ``positions_first``:
-    a 2-D ``lam`` is laid out position by position, the output channels innermost."""
+    ``lam`` (R, out_size, n), n coefficient sets at once, gives (E, n)."""
     C_out, npos = op.grid
     flat = lam.dim() == 2
     lam3 = lam[..., None] if flat else lam
     n = lam3.shape[-1]
     # (n, R * npos, C_out): one coefficient set at a time, in 2-D (as _scatter)
-    if positions_first and flat:
-        lam_t = lam.reshape(1, -1, C_out)
-    else:
-        lam_t = lam3.reshape(lam3.shape[0], C_out, npos, n).permute(3, 0, 2, 1).reshape(n, -1, C_out)
+    lam_t = lam3.reshape(lam3.shape[0], C_out, npos, n).permute(3, 0, 2, 1).reshape(n, -1, C_out)
     out = lam.new_zeros(n, index.shape[0])
     for sl, (e, pos, cols) in _chunks(op, index, 1, max_elems, taps):
         at = rows[sl][e] * npos + pos
