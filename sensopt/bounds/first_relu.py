@@ -150,4 +150,3 @@ class FirstRelu:
         w = w.index_add(0, owner, slope * self.w[entry])
         k = k.index_add(0, owner, slope * self.k[entry] + pos * self.icpt[entry])
         return w, k
-

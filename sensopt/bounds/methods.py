@@ -24,4 +24,5 @@ def refine_method(method: str) -> str:
     """The method children of split pieces are bounded with under ``method``."""
     return REFINE_METHODS.get(method, method)
 
+
 __all__ = ["AUTO_LIRPA_METHODS", "ENGINE_METHODS", "METHODS", "REFINE_METHODS", "refine_method"]

@@ -7,7 +7,6 @@ Each bound says which interval of s it is sound on: piece i of pose p is [a[p,i]
 from __future__ import annotations
 
 import copy
-
 import time
 from dataclasses import dataclass, field
 
@@ -194,8 +193,8 @@ class SegmentBounder:
 
     def sibling(self, method: str) -> "SegmentBounder":
         """A bounder of the same family and network with another engine method, sharing
-        everything computed once per pose (first block, end-point values and rounding);
-        its own counts, time and largest margin start from this one's margin."""
+        everything computed once per pose (first block, end-point values and rounding),
+        with its own counts and time; this bounder itself for its own method."""
         if method == self.method:
             return self
         if method not in ENGINE_METHODS or self.backend is not None:

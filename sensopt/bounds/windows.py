@@ -33,16 +33,25 @@ def _take(t, r, yy, xx):
     return t.permute(0, 2, 3, 1)[r.view(n, 1, 1), yy.view(n, -1, 1), xx.view(n, 1, -1)].permute(0, 3, 1, 2)
 
 
+def _dot(lam, t, r, yy, xx):
+    """lam . t per row, t (B, C, H, W) read on every row's rectangle (lam is zero outside)."""
+    return (lam * _take(t, r, yy, xx)).sum(dim=(1, 2, 3))
+
+
 def _largest(net, k) -> int:
-    """The most values one row's rectangle holds on the way down (channels x rectangle)."""
-    h = w = 1
-    most = net.blocks[k].out_shape[0]
-    for i in range(k, 0, -1):
-        for op in reversed(net.blocks[i].ops):
-            probe = torch.zeros((1, op.out_shape[0], h, w), dtype=net.dtype, device=net.device)
-            h, w = op.vjp_unclipped(probe).shape[2:]
-            most = max(most, op.in_shape[0] * h * w)
-    return most
+    """The most values one row's rectangle holds on the way down from block k (channels x
+    rectangle), worked out once per network and block."""
+    kept = net.__dict__.setdefault("_rectangles", {})
+    if k not in kept:
+        h = w = 1
+        most = net.blocks[k].out_shape[0]
+        for i in range(k, 0, -1):
+            for op in reversed(net.blocks[i].ops):
+                probe = torch.zeros((1, op.out_shape[0], h, w), dtype=net.dtype, device=net.device)
+                h, w = op.vjp_unclipped(probe).shape[2:]
+                most = max(most, op.in_shape[0] * h * w)
+        kept[k] = most
+    return kept[k]
 
 
 def backward_batched(eng, k, rows, units, sign):
@@ -82,17 +91,13 @@ def backward_batched(eng, k, rows, units, sign):
                                        for t in (relax.upper_slope, relax.lower_slope, relax.upper_icpt,
                                                  relax.lower_icpt)))
             const = const + c
-            if i == 1 and eng.first is not None:  # ends at block 1 (FirstRelu.close)
-                first = eng.first
-                exact = tuple((lam * _take(g.reshape((B,) + tuple(shape)), r, yy, xx)).sum(dim=(1, 2, 3))
-                              for g in (first.GW, first.GK))
-                w1, k1 = first.close_rect(lam, r, ya, xa, exact)
+            if i == 0 or (i == 1 and eng.first is not None):
+                # z_1 = G_K + t G_W exactly on the stable entries (FirstRelu.close_rect adds
+                # the unstable ones), or z_0 = K1 + t W1
+                slope, icpt = (eng.first.GW, eng.first.GK) if i == 1 else (eng.W1, eng.K1)
+                w1, k1 = (_dot(lam, g.reshape((B,) + tuple(shape)), r, yy, xx) for g in (slope, icpt))
+                if i == 1:
+                    w1, k1 = eng.first.close_rect(lam, r, ya, xa, (w1, k1))
                 out_w[sl], out_k[sl] = w1, const + k1
-                break
-            if i == 0:
-                K1 = _take(eng.K1.reshape((B,) + tuple(shape)), r, yy, xx)
-                W1 = _take(eng.W1.reshape((B,) + tuple(shape)), r, yy, xx)
-                out_k[sl] = const + (lam * K1).sum(dim=(1, 2, 3))
-                out_w[sl] = (lam * W1).sum(dim=(1, 2, 3))
                 break
     return out_w, out_k

@@ -225,7 +225,7 @@ def _certify_case(network, family, spec, prepared, progress, blocks) -> CaseResu
     P = family.P
     # a split piece's children are bounded by the refinement's method (crown's: fast), each
     # keeping whatever of its parent's bound is tighter
-    children = bounder if bounder.backend is not None else bounder.sibling(refine_method(method))
+    children = bounder.sibling(refine_method(method))
     ref = Refinement(network, family, children, PieceSet.from_bounds(pb), budget, solver)
     ref.progress = progress
     ref.exhibit(np.zeros(P))
