@@ -251,10 +251,6 @@ class BoundLinear(BoundAffine):
     def gather(self, lam, rows, index, max_elems=1 << 22, taps=None):
         return _gather(self, lam, rows, index, max_elems, taps)
 
-    def taps_in_chunks(self, index, max_elems=1 << 22):
-        """:meth:`taps` of ``index`` in chunks of about ``max_elems`` tap values: (slice of
-        the entries, their taps) each."""
-        return _chunks(self, index, 1, max_elems, None)
 
 
 def _chunks(op, index, width, max_elems, taps):
